@@ -1,0 +1,211 @@
+"""Sequential design: where to evaluate next, and a loop that integrates a black box."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import torch
+from gpytorch.kernels import Kernel
+from torch import Tensor
+
+from bq import _linalg
+from bq._validation import as_tensor, check_finite
+from bq.embeddings import initial_variance, kernel_mean
+from bq.exceptions import InputDataError, UnsupportedError
+from bq.fitting import fit_hyperparameters
+from bq.integrate import _kernel_like, integrate
+from bq.measures import Measure, UniformMeasure
+from bq.posterior import IntegralPosterior
+
+__all__ = ["AdaptiveResult", "adaptive_integrate", "integral_variance", "select_points"]
+
+
+def integral_variance(
+    kernel: Kernel, measure: Measure, x: Tensor, candidates: Tensor, *, noise: float = 0.0
+) -> Tensor:
+    r"""Posterior variance of the integral after adding each candidate to the design ``x``.
+
+    The variance does not depend on the values of the integrand, so it is known before they are
+    observed. With :math:`v` the current variance, :math:`C = (K + \sigma^2 I)^{-1}`:
+
+    .. math::
+        v(x_*) = v - \frac{(z(x_*) - k_*^\top C Z)^2}{k(x_*, x_*) + \sigma^2 - k_*^\top C k_*}.
+
+    Args:
+        kernel: the GP kernel.
+        measure: a scalar measure (one component).
+        x: ``M x D`` current design (``M`` may be 0).
+        candidates: ``N x D`` candidate points.
+        noise: noise variance of every evaluation.
+
+    Returns:
+        ``N`` variances.
+    """
+    if measure.num_components != 1:
+        raise UnsupportedError("integral_variance supports scalar measures only.")
+    kernel = _kernel_like(kernel, candidates)
+    measure = measure.to(dtype=candidates.dtype, device=candidates.device)
+    z0 = initial_variance(kernel, measure).reshape(())
+    zc = kernel_mean(kernel, measure, candidates).squeeze(-1)  # N
+    kcc = kernel(candidates, diag=True) + noise  # N
+    if x.shape[-2] == 0:
+        return (z0 - zc.square() / kcc).clamp_min(0.0)
+    gram = kernel(x).to_dense() + noise * torch.eye(x.shape[-2], dtype=x.dtype, device=x.device)
+    chol = _linalg.cholesky(gram)
+    w = torch.linalg.solve_triangular(chol, kernel_mean(kernel, measure, x), upper=False)  # M x 1
+    a = torch.linalg.solve_triangular(chol, kernel(x, candidates).to_dense(), upper=False)  # M x N
+    current = z0 - w.square().sum()
+    gain = (zc - (a * w).sum(-2)).square()
+    denom = (kcc - a.square().sum(-2)).clamp_min(torch.finfo(x.dtype).eps * kcc.abs().max())
+    return (current - gain / denom).clamp_min(0.0)
+
+
+def select_points(
+    kernel: Kernel,
+    measure: Measure,
+    x: Tensor,
+    num_points: int = 1,
+    *,
+    noise: float = 0.0,
+    candidates: Tensor | None = None,
+    num_candidates: int = 1024,
+    refine_steps: int = 30,
+    generator: torch.Generator | None = None,
+) -> Tensor:
+    """Choose ``num_points`` new points that minimise the integral's posterior variance.
+
+    Points are chosen greedily, one at a time (the variance does not depend on the unseen values,
+    so the greedy batch is exact for each step). Each point is the best of ``candidates`` (by
+    default ``num_candidates`` draws from the measure's sampling law), then refined by gradient
+    descent on the variance for ``refine_steps`` Adam steps (kept inside a box measure).
+
+    Returns:
+        ``num_points x D`` points.
+    """
+    x = check_finite(as_tensor(x, "x"), "x")
+    if x.dim() != 2 or x.shape[-1] != measure.dim:
+        raise InputDataError(f"Expected `x` of shape `M x {measure.dim}`, got {tuple(x.shape)}.")
+    if num_points < 1:
+        raise InputDataError(f"Expected `num_points` >= 1, got {num_points}.")
+    chosen = []
+    design = x
+    for _ in range(num_points):
+        pool = candidates
+        if pool is None:
+            pool = measure.sample(num_candidates, generator=generator).to(x)
+        with torch.no_grad():
+            scores = integral_variance(kernel, measure, design, pool, noise=noise)
+        best = pool[scores.argmin()].clone()
+        if refine_steps > 0:
+            best = _refine(kernel, measure, design, best, noise, refine_steps)
+        chosen.append(best)
+        design = torch.cat([design, best.unsqueeze(0)], dim=0)
+    return torch.stack(chosen)
+
+
+def _refine(kernel, measure, design, start, noise, steps):
+    point = start.clone().requires_grad_(True)
+    scale = float(design.std(0).mean()) if design.shape[0] > 1 else 1.0
+    optimizer = torch.optim.Adam([point], lr=0.02 * max(scale, 1e-3))
+    best, best_value = start, None
+    for _ in range(steps):
+        optimizer.zero_grad()
+        value = integral_variance(kernel, measure, design, point.unsqueeze(0), noise=noise)[0]
+        if best_value is None or value.item() < best_value:
+            best, best_value = point.detach().clone(), value.item()
+        value.backward()
+        optimizer.step()
+        if isinstance(measure, UniformMeasure):
+            with torch.no_grad():
+                point.copy_(torch.maximum(torch.minimum(point, measure.upper), measure.lower))
+    return best
+
+
+@dataclass
+class AdaptiveResult:
+    """Outcome of :func:`adaptive_integrate`: the final posterior and the evaluations."""
+
+    posterior: IntegralPosterior
+    x: Tensor
+    y: Tensor
+    history: list[dict] = field(default_factory=list)
+    converged: bool = False
+
+
+def adaptive_integrate(
+    f: Callable[[Tensor], Tensor],
+    kernel: Kernel,
+    measure: Measure,
+    *,
+    num_initial: int = 5,
+    budget: int = 50,
+    target_std: float | None = None,
+    batch_size: int = 1,
+    fit: bool = True,
+    noise: float = 0.0,
+    generator: torch.Generator | None = None,
+    callback: Callable[[int, IntegralPosterior], None] | None = None,
+) -> AdaptiveResult:
+    """Integrate a black-box ``f`` by sequential Bayesian quadrature.
+
+    Starts from ``num_initial`` draws of the measure, then adds ``batch_size`` points at a time
+    chosen by :func:`select_points`, refitting the hyperparameters by marginal likelihood when
+    ``fit`` is true, until the posterior standard deviation falls below ``target_std`` or
+    ``budget`` evaluations have been spent.
+
+    Args:
+        f: maps ``N x D`` points to ``N`` values.
+        kernel: the GP kernel (fitted in place when ``fit``).
+        measure: a scalar measure.
+        num_initial: initial design size.
+        budget: total number of evaluations of ``f``.
+        target_std: stop once the posterior standard deviation is at most this.
+        batch_size: points added per round.
+        fit: refit hyperparameters (and noise) every round.
+        noise: the noise variance when ``fit`` is false (or its floor when it is true).
+        generator: random generator for the initial design and candidates.
+        callback: called as ``callback(num_evaluations, posterior)`` after every round.
+
+    Returns:
+        An :class:`AdaptiveResult`.
+    """
+    if budget < 1 or num_initial < 1:
+        raise InputDataError(
+            f"Expected `budget` and `num_initial` >= 1, got {budget} and {num_initial}."
+        )
+    x = measure.sample(min(num_initial, budget), generator=generator)
+    if x.dim() != 2:
+        raise UnsupportedError("adaptive_integrate supports measures without batch dimensions.")
+    y = _evaluate(f, x)
+    history: list[dict] = []
+    while True:
+        if fit and x.shape[0] >= 3:
+            result = fit_hyperparameters(kernel, x, y)
+            current_noise = float(result.noise)
+            prior_mean = None
+        else:
+            current_noise, prior_mean = noise, None
+        with torch.no_grad():
+            posterior = integrate(kernel, measure, x, y, noise=current_noise, prior_mean=prior_mean)
+        std = float(posterior.stddev)
+        history.append({"num_evaluations": x.shape[0], "mean": float(posterior.mean), "std": std})
+        if callback is not None:
+            callback(x.shape[0], posterior)
+        converged = target_std is not None and std <= target_std
+        if converged or x.shape[0] >= budget:
+            return AdaptiveResult(posterior, x, y, history, converged)
+        q = min(batch_size, budget - x.shape[0])
+        new = select_points(kernel, measure, x, q, noise=current_noise, generator=generator)
+        x = torch.cat([x, new.detach()], dim=0)
+        y = torch.cat([y, _evaluate(f, new.detach())], dim=0)
+
+
+def _evaluate(f, x: Tensor) -> Tensor:
+    values = torch.as_tensor(f(x), dtype=x.dtype, device=x.device).reshape(-1)
+    if values.shape[0] != x.shape[0]:
+        raise InputDataError(
+            f"Expected `f` to return {x.shape[0]} values for {x.shape[0]} points, got "
+            f"{values.shape[0]}."
+        )
+    return check_finite(values, "f(x)")

@@ -1,0 +1,137 @@
+"""Embeddings of GPyTorch's composite kernels, for any measure their parts support.
+
+* ``ScaleKernel``: :math:`s^2` times the base kernel's embeddings.
+* ``AdditiveKernel`` (``k1 + k2``): sums of the parts' embeddings.
+* ``ProductKernel`` (``k1 * k2``) over disjoint ``active_dims``, under a measure that factorises
+  over those coordinates (a diagonal Gaussian, a box): products of the parts' embeddings.
+"""
+
+from __future__ import annotations
+
+import torch
+from gpytorch.kernels import AdditiveKernel, ProductKernel, RBFKernel, ScaleKernel
+from torch import Tensor
+
+from bq.embeddings.registry import (
+    Embedding,
+    get_embedding,
+    initial_variance,
+    kernel_mean,
+    register_embedding,
+)
+from bq.exceptions import UnsupportedError
+from bq.measures import GaussianMeasure, Measure, UniformMeasure
+from bq.measures.base import normalize_dims
+
+
+def _outputscale(kernel: ScaleKernel, like: Tensor, trailing: int) -> Tensor:
+    scale = kernel.outputscale.to(dtype=like.dtype, device=like.device)
+    return scale.reshape(*scale.shape, *([1] * trailing))
+
+
+@register_embedding(ScaleKernel, Measure)
+class ScaleEmbedding(Embedding):
+    """``ScaleKernel(base)``: the base kernel's embeddings times the output scale."""
+
+    # GPyTorch's ScaleKernel takes over its base kernel's active_dims and calls the base kernel's
+    # forward on inputs already restricted, so the base is embedded without restricting again.
+    def kernel_mean(self, kernel: ScaleKernel, measure: Measure, x: Tensor) -> Tensor:
+        z = get_embedding(kernel.base_kernel, measure).kernel_mean(kernel.base_kernel, measure, x)
+        return z * _outputscale(kernel, z, 2)
+
+    def initial_variance(self, kernel: ScaleKernel, measure: Measure) -> Tensor:
+        base = kernel.base_kernel
+        z0 = get_embedding(base, measure).initial_variance(base, measure)
+        return z0 * _outputscale(kernel, z0, 2)
+
+    def examples(self):
+        kernel = ScaleKernel(RBFKernel(ard_num_dims=2)).double()
+        kernel.outputscale = 2.5
+        kernel.base_kernel.lengthscale = torch.tensor([0.8, 0.4], dtype=torch.float64)
+        return [(kernel, GaussianMeasure(torch.ones(2, dtype=torch.float64), [0.5, 2.0]))]
+
+
+@register_embedding(AdditiveKernel, Measure)
+class AdditiveEmbedding(Embedding):
+    """``k1 + k2 + ...``: embeddings add."""
+
+    def kernel_mean(self, kernel: AdditiveKernel, measure: Measure, x: Tensor) -> Tensor:
+        terms = [kernel_mean(part, measure, x) for part in kernel.kernels]
+        return torch.stack(torch.broadcast_tensors(*terms)).sum(0)
+
+    def initial_variance(self, kernel: AdditiveKernel, measure: Measure) -> Tensor:
+        terms = [initial_variance(part, measure) for part in kernel.kernels]
+        return torch.stack(torch.broadcast_tensors(*terms)).sum(0)
+
+    def examples(self):
+        k1 = RBFKernel(active_dims=[0]).double()
+        k2 = ScaleKernel(RBFKernel(active_dims=[1])).double()
+        k2.outputscale = 0.5
+        k1.lengthscale, k2.base_kernel.lengthscale = 0.6, 1.4
+        k3 = RBFKernel(ard_num_dims=2).double()
+        k3.lengthscale = torch.tensor([2.0, 3.0], dtype=torch.float64)
+        return [(k1 + k2 + k3, UniformMeasure([0.0, 0.0], [2.0, 1.0]))]
+
+
+@register_embedding(ProductKernel, Measure)
+class ProductEmbedding(Embedding):
+    """``k1 * k2 * ...`` on disjoint ``active_dims``, under a measure that factorises over them.
+
+    With :math:`\\nu` a product over the coordinate groups and :math:`Z_g` the embedding of factor
+    :math:`g` under the whole :math:`\\nu`, :math:`Z = \\prod_g Z_g / \\nu(X)^{G-1}` and
+    :math:`Z_0 = \\prod_g Z_{0,g} / \\nu(X)^{2(G-1)}`.
+    """
+
+    def _check(self, kernel: ProductKernel, measure: Measure) -> None:
+        groups = []
+        for part in kernel.kernels:
+            if part.active_dims is None:
+                groups.append(list(range(measure.dim)))
+            else:
+                groups.append(normalize_dims(part.active_dims, measure.dim, "active_dims"))
+        flat = [d for g in groups for d in g]
+        if len(flat) != len(set(flat)):
+            raise UnsupportedError(
+                f"ProductKernel embeddings need factors on disjoint active_dims, got {groups}."
+            )
+        if measure.num_components != 1 or not measure.factorizes(groups):
+            raise UnsupportedError(
+                f"ProductKernel embedding under {type(measure).__name__}: the measure does not "
+                f"factorise over the factors' coordinate groups {groups} (use a diagonal "
+                "covariance or a box)."
+            )
+
+    def kernel_mean(self, kernel: ProductKernel, measure: Measure, x: Tensor) -> Tensor:
+        self._check(kernel, measure)
+        z = None
+        for part in kernel.kernels:
+            term = kernel_mean(part, measure, x)
+            z = term if z is None else z * term
+        return z / _mass(measure, z, len(kernel.kernels) - 1)
+
+    def initial_variance(self, kernel: ProductKernel, measure: Measure) -> Tensor:
+        self._check(kernel, measure)
+        z0 = None
+        for part in kernel.kernels:
+            term = initial_variance(part, measure)
+            z0 = term if z0 is None else z0 * term
+        return z0 / _mass(measure, z0, 2 * (len(kernel.kernels) - 1))
+
+    def examples(self):
+        k1 = RBFKernel(active_dims=[0]).double()
+        k2 = RBFKernel(active_dims=[2], ard_num_dims=1).double()
+        k1.lengthscale, k2.lengthscale = 0.5, 1.2
+        return [
+            (
+                k1 * k2,
+                GaussianMeasure(
+                    torch.tensor([0.0, 1.0, -0.5], dtype=torch.float64), [1.0, 0.4, 0.7]
+                ),
+            ),
+            (k1 * k2, UniformMeasure([0.0, 0.0, -1.0], [1.0, 3.0, 1.0])),
+        ]
+
+
+def _mass(measure: Measure, like: Tensor, power: int) -> Tensor:
+    mass = measure.mass.to(like).reshape(*measure.batch_shape, 1, 1)
+    return mass**power

@@ -1,0 +1,166 @@
+"""The one place where (kernel, measure) pairs get their closed-form embeddings.
+
+For a kernel :math:`k` and a measure :math:`\\nu` with :math:`m` components, the *kernel mean* is
+:math:`Z(x) = \\int k(x, x') \\, d\\nu(x')` (``... x M x m`` at ``M`` points) and the *initial
+variance* is :math:`Z_0 = \\iint k(x, x') \\, d\\nu(x) \\, d\\nu(x')^\\top` (``... x m x m``).
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Iterator
+
+import torch
+from gpytorch.kernels import Kernel
+from torch import Tensor
+
+from bq.exceptions import InputDataError, UnsupportedError
+from bq.measures.base import Measure, normalize_dims
+
+__all__ = [
+    "Embedding",
+    "get_embedding",
+    "initial_variance",
+    "kernel_mean",
+    "register_embedding",
+    "registered_embeddings",
+    "supported_pairs",
+]
+
+_REGISTRY: dict[tuple[type, type], Embedding] = {}
+
+
+class Embedding(abc.ABC):
+    """Closed-form integrals of one kernel type under one measure type.
+
+    Implement :meth:`kernel_mean` and :meth:`initial_variance`; both receive the inputs already
+    restricted to the kernel's ``active_dims`` and the measure restricted to them likewise, so an
+    embedding never looks at ``active_dims`` itself. Register the class with
+    :func:`register_embedding`; :meth:`examples` lets the test suite check it against Monte Carlo.
+    """
+
+    kernel_type: type[Kernel]
+    measure_type: type[Measure]
+
+    @abc.abstractmethod
+    def kernel_mean(self, kernel: Kernel, measure: Measure, x: Tensor) -> Tensor:
+        """:math:`Z(x)` for ``x`` of shape ``... x M x D``: a ``... x M x m`` tensor."""
+
+    @abc.abstractmethod
+    def initial_variance(self, kernel: Kernel, measure: Measure) -> Tensor:
+        """:math:`Z_0`: a ``... x m x m`` tensor."""
+
+    def examples(self) -> list[tuple[Kernel, Measure]]:
+        """Representative (kernel, measure) instances for the generic embedding test."""
+        return []
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.kernel_type.__name__}, {self.measure_type.__name__})"
+
+
+def register_embedding(kernel_type: type[Kernel], measure_type: type[Measure]):
+    """Class decorator that registers an :class:`Embedding` for a (kernel, measure) pair.
+
+    Lookup follows both classes' method resolution orders, so a subclass of a registered kernel or
+    measure is covered unless it registers a pair of its own.
+
+    Example:
+        >>> @register_embedding(MyKernel, GaussianMeasure)  # doctest: +SKIP
+        ... class MyKernelGaussian(Embedding):
+        ...     def kernel_mean(self, kernel, measure, x): ...
+        ...     def initial_variance(self, kernel, measure): ...
+    """
+
+    def decorator(cls: type[Embedding]) -> type[Embedding]:
+        if not (isinstance(cls, type) and issubclass(cls, Embedding)):
+            raise TypeError(f"register_embedding decorates Embedding subclasses, got {cls!r}.")
+        instance = cls()
+        instance.kernel_type, instance.measure_type = kernel_type, measure_type
+        _REGISTRY[(kernel_type, measure_type)] = instance
+        return cls
+
+    return decorator
+
+
+def registered_embeddings() -> Iterator[Embedding]:
+    """Every registered embedding."""
+    return iter(list(_REGISTRY.values()))
+
+
+def supported_pairs() -> list[tuple[str, str]]:
+    """Names of the registered (kernel, measure) pairs."""
+    return [(e.kernel_type.__name__, e.measure_type.__name__) for e in registered_embeddings()]
+
+
+def get_embedding(kernel: Kernel, measure: Measure) -> Embedding:
+    """The registered embedding for ``kernel`` under ``measure``, most specific first."""
+    if not isinstance(kernel, Kernel):
+        raise UnsupportedError(f"Expected a gpytorch Kernel, got {type(kernel).__name__}.")
+    if not isinstance(measure, Measure):
+        raise UnsupportedError(f"Expected a bq Measure, got {type(measure).__name__}.")
+    for kernel_cls in type(kernel).__mro__:
+        for measure_cls in type(measure).__mro__:
+            embedding = _REGISTRY.get((kernel_cls, measure_cls))
+            if embedding is not None:
+                return embedding
+    pairs = ", ".join(f"({k}, {m})" for k, m in supported_pairs())
+    raise UnsupportedError(
+        f"No closed-form embedding for kernel {type(kernel).__name__} under measure "
+        f"{type(measure).__name__}. Supported pairs: {pairs}. Add one with "
+        "bq.embeddings.register_embedding."
+    )
+
+
+def _restrict(kernel: Kernel, measure: Measure, x: Tensor | None):
+    """Apply the kernel's ``active_dims``: restrict x and push the measure forward onto them.
+
+    Returns the restricted measure, the restricted inputs and the push-forward's mass factor.
+    """
+    active = getattr(kernel, "active_dims", None)
+    if active is None:
+        return measure, x, None
+    dims = normalize_dims(active, measure.dim, f"{type(kernel).__name__}.active_dims")
+    if dims == list(range(measure.dim)):
+        return measure, x, None
+    sub = measure.marginal(dims)
+    factor = measure.mass / sub.mass
+    if x is not None:
+        x = x.index_select(-1, torch.as_tensor(dims, device=x.device))
+    return sub, x, factor
+
+
+def _check_inputs(measure: Measure, x: Tensor) -> None:
+    if x.dim() < 2 or x.shape[-1] != measure.dim:
+        raise InputDataError(
+            f"Expected `x` of shape `... x M x {measure.dim}` for a measure on R^{measure.dim}, "
+            f"got shape {tuple(x.shape)}."
+        )
+
+
+def _mass_factor(factor: Tensor, measure: Measure, trailing: int) -> Tensor:
+    """Reshape a ``batch + event`` mass ratio to broadcast against a result with extra dims."""
+    if measure.num_components != 1 or factor.shape[len(measure.batch_shape) :].numel() != 1:
+        raise UnsupportedError(
+            f"active_dims restriction is only supported for scalar measures, got "
+            f"{type(measure).__name__}."
+        )
+    return factor.reshape(*measure.batch_shape, *([1] * trailing))
+
+
+def kernel_mean(kernel: Kernel, measure: Measure, x: Tensor) -> Tensor:
+    """:math:`Z(x) = \\int k(x, x') d\\nu(x')` at ``x`` (``... x M x D``): ``... x M x m``."""
+    _check_inputs(measure, x)
+    sub, xs, factor = _restrict(kernel, measure, x)
+    z = get_embedding(kernel, sub).kernel_mean(kernel, sub, xs)
+    if factor is not None:
+        z = z * _mass_factor(factor, measure, 2)
+    return z
+
+
+def initial_variance(kernel: Kernel, measure: Measure) -> Tensor:
+    """:math:`Z_0 = \\iint k \\, d\\nu \\, d\\nu^T`: ``... x m x m``."""
+    sub, _, factor = _restrict(kernel, measure, None)
+    z0 = get_embedding(kernel, sub).initial_variance(kernel, sub)
+    if factor is not None:
+        z0 = z0 * _mass_factor(factor, measure, 2).square()
+    return z0

@@ -1,0 +1,111 @@
+"""The measure interface: what an embedding and a Monte Carlo check need to know of ``nu``."""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+from bq.exceptions import UnsupportedError
+
+
+class Measure(abc.ABC):
+    r"""A known measure :math:`\nu` on :math:`\mathbb{R}^D` with ``event_shape`` components.
+
+    A measure is represented by a probability law :math:`P` it can sample from and the weights
+    :math:`w = d\nu / dP`, so that :math:`\int g \, d\nu = E_P[g(X) w(X)]`. A probability measure
+    has :math:`w = 1`; a box's Lebesgue measure has :math:`w` equal to the box's volume; a signed
+    vector-valued measure (``event_shape = (m,)``) has vector weights.
+
+    Subclasses implement :meth:`sample` and the properties; everything else has a default.
+    """
+
+    #: shape of one value of the measure: ``()`` for a scalar measure, ``(m,)`` for ``m`` components
+    event_shape: torch.Size = torch.Size()
+
+    @property
+    @abc.abstractmethod
+    def dim(self) -> int:
+        """The dimension ``D`` of the space the measure lives on."""
+
+    @property
+    @abc.abstractmethod
+    def batch_shape(self) -> torch.Size:
+        """Leading batch shape of the measure's parameters."""
+
+    @property
+    @abc.abstractmethod
+    def dtype(self) -> torch.dtype: ...
+
+    @property
+    @abc.abstractmethod
+    def device(self) -> torch.device: ...
+
+    @property
+    @abc.abstractmethod
+    def mass(self) -> Tensor:
+        r"""Total mass :math:`\nu(\mathbb{R}^D)`, of shape ``batch_shape + event_shape``."""
+
+    @property
+    def num_components(self) -> int:
+        """``m``: the number of components of the measure (1 for a scalar measure)."""
+        return int(torch.Size(self.event_shape).numel())
+
+    @abc.abstractmethod
+    def sample(self, num_samples: int, generator: torch.Generator | None = None) -> Tensor:
+        """Draw ``num_samples`` points from the law :math:`P`: ``batch x num_samples x D``."""
+
+    def weights(self, x: Tensor) -> Tensor:
+        r"""Weights :math:`d\nu/dP` at ``x`` (``... x N x D``): shape ``... x N + event_shape``.
+
+        The default, a constant weight equal to :attr:`mass`, is right for every measure that is a
+        multiple of the law it samples from.
+        """
+        mass = self.mass.unsqueeze(len(self.batch_shape))  # batch x 1 (+ event)
+        shape = x.shape[:-1] + torch.Size(self.event_shape)
+        return mass.expand(torch.broadcast_shapes(shape, mass.shape))
+
+    def log_density(self, x: Tensor) -> Tensor:
+        """Log-density of the measure with respect to Lebesgue measure at ``x`` (``... x D``)."""
+        raise UnsupportedError(f"{type(self).__name__} does not provide a log-density.")
+
+    def marginal(self, dims: Sequence[int] | Tensor) -> Measure:
+        """The factor of the measure on the coordinates ``dims``.
+
+        For a product measure this is the factor itself (a Gaussian's sub-block, a sub-box); the
+        push-forward of the measure onto ``dims`` is ``marginal(dims)`` times
+        ``mass / marginal(dims).mass``.
+        """
+        raise UnsupportedError(f"{type(self).__name__} does not provide marginals.")
+
+    def factorizes(self, groups: Sequence[Sequence[int]]) -> bool:
+        """Whether the measure is a product of factors over the disjoint coordinate ``groups``."""
+        return False
+
+    @abc.abstractmethod
+    def to(self, dtype: torch.dtype | None = None, device=None) -> Measure:
+        """A copy of the measure with its tensors in ``dtype`` on ``device``."""
+
+    def _check_points(self, x: Tensor, name: str = "x") -> None:
+        from bq.exceptions import InputDataError
+
+        if x.dim() < 1 or x.shape[-1] != self.dim:
+            raise InputDataError(
+                f"Expected `{name}` of shape `... x {self.dim}` for a measure on R^{self.dim}, "
+                f"got shape {tuple(x.shape)}."
+            )
+
+
+def normalize_dims(dims: Sequence[int] | Tensor, dim: int, name: str = "dims") -> list[int]:
+    """Turn ``dims`` into a list of distinct valid coordinate indices."""
+    from bq.exceptions import InputDataError
+
+    out = [int(d) for d in (dims.tolist() if isinstance(dims, Tensor) else dims)]
+    out = [d + dim if d < 0 else d for d in out]
+    if any(d < 0 or d >= dim for d in out) or len(set(out)) != len(out):
+        raise InputDataError(
+            f"Expected `{name}` to be distinct coordinates in [0, {dim}), got {out}."
+        )
+    return out

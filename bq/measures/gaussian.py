@@ -1,0 +1,160 @@
+"""Gaussian probability measure N(mean, covariance)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+from bq._validation import as_tensor, check_finite, check_positive, check_spd
+from bq.exceptions import InputDataError
+from bq.measures.base import Measure, normalize_dims
+
+
+class GaussianMeasure(Measure):
+    r"""The Gaussian probability measure :math:`\mathcal{N}(\mu, \Sigma)` on :math:`\mathbb{R}^D`.
+
+    Args:
+        mean: ``batch x D`` mean :math:`\mu`.
+        covariance: the covariance :math:`\Sigma` (not a standard deviation): a ``batch x D x D``
+            symmetric positive definite matrix, a ``batch x D`` tensor of variances (diagonal
+            covariance; it has as many dimensions as ``mean``), or a positive number
+            (:math:`\sigma^2 I`).
+
+    Example:
+        >>> import torch
+        >>> nu = GaussianMeasure(torch.zeros(2), torch.tensor([1.0, 0.5], dtype=torch.float64))
+        >>> nu.sample(4, generator=torch.Generator().manual_seed(0)).shape
+        torch.Size([4, 2])
+    """
+
+    def __init__(self, mean, covariance) -> None:
+        mean = check_finite(as_tensor(mean, "mean"), "mean")
+        if mean.dim() == 0:
+            mean = mean.unsqueeze(0)
+        cov = as_tensor(covariance, "covariance", dtype=mean.dtype, device=mean.device)
+        if cov.dim() == 0:
+            check_positive(cov, "covariance")
+            cov = cov.expand(mean.shape).clone()
+        if cov.dim() == mean.dim():
+            if cov.shape[-1] != mean.shape[-1]:
+                raise InputDataError(
+                    f"Expected a diagonal `covariance` of shape `... x {mean.shape[-1]}` to match "
+                    f"`mean` {tuple(mean.shape)}, got {tuple(cov.shape)}."
+                )
+            check_positive(cov, "covariance")
+            self._diagonal = True
+        elif cov.dim() == mean.dim() + 1:
+            if cov.shape[-2:] != (mean.shape[-1], mean.shape[-1]):
+                raise InputDataError(
+                    f"Expected a full `covariance` of shape `... x {mean.shape[-1]} x "
+                    f"{mean.shape[-1]}` to match `mean` {tuple(mean.shape)}, got "
+                    f"{tuple(cov.shape)}."
+                )
+            check_spd(cov, "covariance")
+            cov = 0.5 * (cov + cov.mT)
+            self._diagonal = False
+        else:
+            raise InputDataError(
+                f"Expected `covariance` of shape `... x D` (diagonal) or `... x D x D` (full) for "
+                f"`mean` of shape {tuple(mean.shape)}, got {tuple(cov.shape)}."
+            )
+        self.mean = mean
+        self.covariance = cov
+        self._batch_shape = torch.broadcast_shapes(
+            mean.shape[:-1], cov.shape[: mean.dim() - 1] if self._diagonal else cov.shape[:-2]
+        )
+
+    # --- properties -----------------------------------------------------------------------------
+    @property
+    def is_diagonal(self) -> bool:
+        """Whether the covariance is stored as a vector of variances."""
+        return self._diagonal
+
+    @property
+    def dim(self) -> int:
+        return self.mean.shape[-1]
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        return self._batch_shape
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.mean.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.mean.device
+
+    @property
+    def mass(self) -> Tensor:
+        return torch.ones(self.batch_shape, dtype=self.dtype, device=self.device)
+
+    @property
+    def covariance_matrix(self) -> Tensor:
+        """The covariance as a dense ``batch x D x D`` matrix."""
+        return torch.diag_embed(self.covariance) if self._diagonal else self.covariance
+
+    @property
+    def scale_tril(self) -> Tensor:
+        """Lower Cholesky factor of the covariance."""
+        if self._diagonal:
+            return torch.diag_embed(self.covariance.sqrt())
+        return torch.linalg.cholesky(self.covariance)
+
+    # --- methods --------------------------------------------------------------------------------
+    def sample(self, num_samples: int, generator: torch.Generator | None = None) -> Tensor:
+        shape = (*self.batch_shape, num_samples, self.dim)
+        eps = torch.randn(shape, dtype=self.dtype, device=self.device, generator=generator)
+        if self._diagonal:
+            noise = eps * self.covariance.sqrt().unsqueeze(-2)
+        else:
+            noise = eps @ self.scale_tril.mT
+        return self.mean.unsqueeze(-2) + noise
+
+    def log_density(self, x: Tensor) -> Tensor:
+        self._check_points(x)
+        diff = x - self.mean
+        if self._diagonal:
+            quad = (diff.square() / self.covariance).sum(-1)
+            logdet = self.covariance.log().sum(-1)
+        else:
+            chol = torch.linalg.cholesky(self.covariance)
+            sol = torch.linalg.solve_triangular(chol, diff.unsqueeze(-1), upper=False).squeeze(-1)
+            quad = sol.square().sum(-1)
+            logdet = 2 * chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+        return -0.5 * (quad + logdet + self.dim * math.log(2 * math.pi))
+
+    def marginal(self, dims: Sequence[int] | Tensor) -> GaussianMeasure:
+        idx = torch.tensor(normalize_dims(dims, self.dim), device=self.device)
+        mean = self.mean.index_select(-1, idx)
+        if self._diagonal:
+            return GaussianMeasure(mean, self.covariance.index_select(-1, idx))
+        cov = self.covariance.index_select(-1, idx).index_select(-2, idx)
+        return GaussianMeasure(mean, cov)
+
+    def factorizes(self, groups: Sequence[Sequence[int]]) -> bool:
+        if self._diagonal:
+            return True
+        owner = torch.full((self.dim,), -1, dtype=torch.long)
+        for g, group in enumerate(groups):
+            owner[normalize_dims(group, self.dim, "groups")] = g
+        cross = owner.unsqueeze(0) != owner.unsqueeze(1)
+        cross &= (owner.unsqueeze(0) >= 0) | (owner.unsqueeze(1) >= 0)
+        return bool((self.covariance[..., cross.to(self.device)] == 0).all())
+
+    def to(self, dtype: torch.dtype | None = None, device=None) -> GaussianMeasure:
+        out = object.__new__(GaussianMeasure)
+        out.mean = self.mean.to(dtype=dtype or self.dtype, device=device or self.device)
+        out.covariance = self.covariance.to(dtype=dtype or self.dtype, device=device or self.device)
+        out._diagonal = self._diagonal
+        out._batch_shape = self._batch_shape
+        return out
+
+    def __repr__(self) -> str:
+        kind = "diagonal" if self._diagonal else "full"
+        batch = tuple(self.batch_shape)
+        return f"GaussianMeasure(dim={self.dim}, covariance={kind}, batch_shape={batch})"
