@@ -1,0 +1,5 @@
+import sys
+
+from bpg.cli import main
+
+sys.exit(main())
