@@ -179,9 +179,12 @@ def adaptive_integrate(
         raise UnsupportedError("adaptive_integrate supports measures without batch dimensions.")
     y = _evaluate(f, x)
     history: list[dict] = []
+    fitted = False
     while True:
         if fit and x.shape[0] >= 3:
-            result = fit_hyperparameters(kernel, x, y)
+            # warm start from the previous round's optimum after the first fit
+            result = fit_hyperparameters(kernel, x, y, initialize=not fitted, max_iter=100)
+            fitted = True
             current_noise = float(result.noise)
             prior_mean = None
         else:

@@ -20,7 +20,7 @@ class GaussianMeasure(Measure):
         mean: ``batch x D`` mean :math:`\mu`.
         covariance: the covariance :math:`\Sigma` (not a standard deviation): a ``batch x D x D``
             symmetric positive definite matrix, a ``batch x D`` tensor of variances (diagonal
-            covariance; it has as many dimensions as ``mean``), or a positive number
+            covariance; it has no more dimensions than ``mean``), or a positive number
             (:math:`\sigma^2 I`).
 
     Example:
@@ -38,7 +38,7 @@ class GaussianMeasure(Measure):
         if cov.dim() == 0:
             check_positive(cov, "covariance")
             cov = cov.expand(mean.shape).clone()
-        if cov.dim() == mean.dim():
+        if 0 < cov.dim() <= mean.dim():
             if cov.shape[-1] != mean.shape[-1]:
                 raise InputDataError(
                     f"Expected a diagonal `covariance` of shape `... x {mean.shape[-1]}` to match "
@@ -46,7 +46,7 @@ class GaussianMeasure(Measure):
                 )
             check_positive(cov, "covariance")
             self._diagonal = True
-        elif cov.dim() == mean.dim() + 1:
+        else:
             if cov.shape[-2:] != (mean.shape[-1], mean.shape[-1]):
                 raise InputDataError(
                     f"Expected a full `covariance` of shape `... x {mean.shape[-1]} x "
@@ -56,15 +56,10 @@ class GaussianMeasure(Measure):
             check_spd(cov, "covariance")
             cov = 0.5 * (cov + cov.mT)
             self._diagonal = False
-        else:
-            raise InputDataError(
-                f"Expected `covariance` of shape `... x D` (diagonal) or `... x D x D` (full) for "
-                f"`mean` of shape {tuple(mean.shape)}, got {tuple(cov.shape)}."
-            )
         self.mean = mean
         self.covariance = cov
         self._batch_shape = torch.broadcast_shapes(
-            mean.shape[:-1], cov.shape[: mean.dim() - 1] if self._diagonal else cov.shape[:-2]
+            mean.shape[:-1], cov.shape[:-1] if self._diagonal else cov.shape[:-2]
         )
 
     # --- properties -----------------------------------------------------------------------------

@@ -1,0 +1,45 @@
+"""The command line and the quadrature demo."""
+
+from __future__ import annotations
+
+import math
+
+from bpg import cli, demo
+
+
+def test_true_integral_matches_monte_carlo():
+    import torch
+
+    gen = torch.Generator().manual_seed(0)
+    x = (
+        torch.randn(400_000, 2, dtype=torch.float64, generator=gen)
+        * torch.tensor([1.0, 0.5]).sqrt()
+    )
+    values = demo.integrand(x)
+    se = values.std().item() / math.sqrt(len(values))
+    assert abs(values.mean().item() - demo.true_integral((1.0, 0.5))) < 4 * se
+
+
+def test_demo_prints_a_table_with_bq_beating_monte_carlo(capsys):
+    assert cli.main(["demo", "--sizes", "20", "40"]) == 0
+    out = capsys.readouterr().out
+    assert "Bayes-Hermite quadrature vs Monte Carlo" in out
+    rows = demo.run(demo.DemoConfig(sample_sizes=(40,)))
+    assert rows[0]["bq_std"] < rows[0]["mc_std"] / 5
+    assert abs(rows[0]["bq_mean"] - rows[0]["truth"]) < 3 * rows[0]["bq_std"] + 1e-3
+
+
+def test_no_command_runs_the_main_job(capsys, monkeypatch):
+    seen = {}
+    monkeypatch.setattr(
+        demo,
+        "run",
+        lambda config: (
+            (seen.setdefault("config", config) and [])
+            or [
+                {"n": 1, "truth": 0.0, "bq_mean": 0.0, "bq_std": 0.0, "mc_mean": 0.0, "mc_std": 0.0}
+            ]
+        ),
+    )
+    assert cli.main([]) == 0
+    assert seen["config"].sample_sizes == demo.DemoConfig().sample_sizes
