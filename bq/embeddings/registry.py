@@ -64,11 +64,12 @@ def register_embedding(kernel_type: type[Kernel], measure_type: type[Measure]):
     Lookup follows both classes' method resolution orders, so a subclass of a registered kernel or
     measure is covered unless it registers a pair of its own.
 
-    Example:
-        >>> @register_embedding(MyKernel, GaussianMeasure)  # doctest: +SKIP
-        ... class MyKernelGaussian(Embedding):
-        ...     def kernel_mean(self, kernel, measure, x): ...
-        ...     def initial_variance(self, kernel, measure): ...
+    Example::
+
+        @register_embedding(MyKernel, GaussianMeasure)
+        class MyKernelGaussian(Embedding):
+            def kernel_mean(self, kernel, measure, x): ...
+            def initial_variance(self, kernel, measure): ...
     """
 
     def decorator(cls: type[Embedding]) -> type[Embedding]:
