@@ -6,11 +6,13 @@ import copy
 
 import torch
 from gpytorch.kernels import Kernel
+from gpytorch.lazy import LazyEvaluatedKernelTensor
+from linear_operator.operators import RootLinearOperator
 from torch import Tensor
 
 from bq import _linalg
 from bq._validation import as_tensor, broadcast_batch, check_finite
-from bq.embeddings import initial_variance, kernel_mean
+from bq.embeddings import feature_mean, initial_variance, kernel_mean
 from bq.exceptions import InputDataError
 from bq.measures import Measure
 from bq.posterior import IntegralPosterior
@@ -88,22 +90,66 @@ def integrate(
         x.shape[:-2], Y.shape[:-2], measure.batch_shape, names=("x", "y", "measure")
     )
     f0, rho0 = _prior_mean(prior_mean, Y, output_shape, measure)
-    z = kernel_mean(kernel, measure, x)  # batch x M x m
-    z0 = initial_variance(kernel, measure)  # batch x m x m
     noise_diag, noise_full = _noise(noise, Y, num_points, output_shape)
-
-    gram = kernel(x).to_dense().unsqueeze(-3)  # batch x 1 x M x M
-    gram = gram + (noise_full if noise_full is not None else torch.diag_embed(noise_diag))
-    chol = _linalg.cholesky(gram)  # batch x d' x M x M
-    w = torch.linalg.solve_triangular(chol, z.unsqueeze(-3), upper=False)  # batch x d' x M x m
     resid = (Y - f0).mT.unsqueeze(-1)  # batch x d x M x 1
-    r = torch.linalg.solve_triangular(chol, resid, upper=False)  # batch x d x M x 1
-    mean = rho0 + (w.mT @ r).squeeze(-1)  # batch x d x m
-    cov = z0.unsqueeze(-3) - w.mT @ w  # batch x d' x m x m
+
+    features = _low_rank_features(kernel, measure, x, noise_diag)
+    if features is not None:
+        mean, cov = _weight_space_posterior(*features, noise_diag, resid)
+    else:
+        mean, cov = _dense_posterior(kernel, measure, x, noise_diag, noise_full, resid)
+    mean = rho0 + mean
     cov = _clamp_diagonal(0.5 * (cov + cov.mT))
     mean = mean.expand(*batch, *mean.shape[-2:])
     cov = cov.expand(*batch, *cov.shape[-3:])
     return IntegralPosterior(mean, cov, output_shape, measure.event_shape)
+
+
+def _dense_posterior(kernel, measure, x, noise_diag, noise_full, resid):
+    """``Z^T C (y - f0)`` and ``Z0 - Z^T C Z`` through a Cholesky factor of ``K + Sigma``."""
+    z = kernel_mean(kernel, measure, x)  # batch x M x m
+    z0 = initial_variance(kernel, measure)  # batch x m x m
+    gram = kernel(x).to_dense().unsqueeze(-3)  # batch x 1 x M x M
+    gram = gram + (noise_full if noise_full is not None else torch.diag_embed(noise_diag))
+    chol = _linalg.cholesky(gram)  # batch x d' x M x M
+    w = torch.linalg.solve_triangular(chol, z.unsqueeze(-3), upper=False)  # batch x d' x M x m
+    r = torch.linalg.solve_triangular(chol, resid, upper=False)  # batch x d x M x 1
+    return (w.mT @ r).squeeze(-1), z0.unsqueeze(-3) - w.mT @ w
+
+
+def _low_rank_features(kernel, measure, x, noise_diag):
+    """Features ``Phi`` (``batch x M x r``, ``r < M``) and their mean ``a`` (``batch x r x m``)
+    when the kernel matrix is a low-rank root, the embedding knows ``a`` and the noise is a
+    positive diagonal; otherwise ``None``."""
+    if noise_diag is None or not bool((noise_diag > 0).all()):
+        return None
+    op = kernel(x)
+    if isinstance(op, LazyEvaluatedKernelTensor):
+        op = op.evaluate_kernel()
+    if not isinstance(op, RootLinearOperator):
+        return None
+    root = op.root.to_dense()
+    if root.shape[-1] >= root.shape[-2]:
+        return None
+    mean_features = feature_mean(kernel, measure)
+    if mean_features is None:
+        return None
+    return root, mean_features.to(root)
+
+
+def _weight_space_posterior(phi, a, noise_diag, resid):
+    """The posterior for ``K = Phi Phi^T``, ``Z = Phi a``, ``Z0 = a^T a``, diagonal noise ``D``.
+
+    With ``S = Phi^T D^-1 Phi``: ``Z^T C y = a^T (I + S)^-1 Phi^T D^-1 y`` and
+    ``Z0 - Z^T C Z = a^T (I + S)^-1 a``, in ``O(M r^2)`` and without cancellation for tiny noise.
+    """
+    scaled = phi.unsqueeze(-3) / noise_diag.sqrt().unsqueeze(-1)  # batch x d' x M x r
+    eye = torch.eye(phi.shape[-1], dtype=phi.dtype, device=phi.device)
+    chol = _linalg.cholesky(eye + scaled.mT @ scaled, name="weight-space precision")
+    v = torch.linalg.solve_triangular(chol, a.unsqueeze(-3), upper=False)  # batch x d' x r x m
+    proj = phi.unsqueeze(-3).mT @ (resid / noise_diag.unsqueeze(-1))  # batch x d x r x 1
+    t = torch.linalg.solve_triangular(chol, proj, upper=False)
+    return (v.mT @ t).squeeze(-1), v.mT @ v
 
 
 def _outputs(y: Tensor, x: Tensor) -> tuple[Tensor, torch.Size]:

@@ -1,28 +1,33 @@
 """Closed-form kernel embeddings, one registry for every (kernel, measure) pair.
 
 The built-in pairs: ``RBFKernel`` under ``GaussianMeasure`` (Bayes-Hermite) and
-``UniformMeasure``; ``ScaleKernel``, ``AdditiveKernel`` and ``ProductKernel`` under any measure
-their parts support.
+``UniformMeasure``; the Fisher kernels under the score measure and its gradient measure
+(Bayesian policy gradient, Models 1 and 2); ``ScaleKernel``, ``AdditiveKernel`` and
+``ProductKernel`` under any measure their parts support.
 """
 
 # Importing the modules registers their embeddings.
-from bq.embeddings import composite, rbf  # noqa: F401
+from bq.embeddings import composite, fisher, rbf  # noqa: F401
 from bq.embeddings.registry import (
     Embedding,
+    feature_mean,
     get_embedding,
     initial_variance,
     kernel_mean,
     register_embedding,
+    register_unsupported,
     registered_embeddings,
     supported_pairs,
 )
 
 __all__ = [
     "Embedding",
+    "feature_mean",
     "get_embedding",
     "initial_variance",
     "kernel_mean",
     "register_embedding",
+    "register_unsupported",
     "registered_embeddings",
     "supported_pairs",
 ]

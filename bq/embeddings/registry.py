@@ -19,10 +19,12 @@ from bq.measures.base import Measure, normalize_dims
 
 __all__ = [
     "Embedding",
+    "feature_mean",
     "get_embedding",
     "initial_variance",
     "kernel_mean",
     "register_embedding",
+    "register_unsupported",
     "registered_embeddings",
     "supported_pairs",
 ]
@@ -49,6 +51,14 @@ class Embedding(abc.ABC):
     @abc.abstractmethod
     def initial_variance(self, kernel: Kernel, measure: Measure) -> Tensor:
         """:math:`Z_0`: a ``... x m x m`` tensor."""
+
+    def feature_mean(self, kernel: Kernel, measure: Measure) -> Tensor | None:
+        """Optional: for a kernel with explicit features :math:`\\phi` (a low-rank root), the
+        ``... x r x m`` matrix :math:`a = \\int \\phi \\, d\\nu^\\top`, so that
+        :math:`Z = \\Phi a` and :math:`Z_0 = a^\\top a`. It lets the posterior work in the
+        ``r``-dimensional weight space (``O(M r^2)``, stable for tiny noise). ``None`` by default.
+        """
+        return None
 
     def examples(self) -> list[tuple[Kernel, Measure]]:
         """Representative (kernel, measure) instances for the generic embedding test."""
@@ -83,9 +93,32 @@ def register_embedding(kernel_type: type[Kernel], measure_type: type[Measure]):
     return decorator
 
 
+class _Unsupported(Embedding):
+    """A pair known to have no closed form; looking it up raises with the reason."""
+
+    reason = ""
+
+    def kernel_mean(self, kernel, measure, x):
+        raise UnsupportedError(self.reason)
+
+    def initial_variance(self, kernel, measure):
+        raise UnsupportedError(self.reason)
+
+
+def register_unsupported(kernel_type: type[Kernel], measure_type: type[Measure], reason: str):
+    """Record that a pair has no closed form, so that using it raises ``reason``."""
+    instance = _Unsupported()
+    instance.kernel_type, instance.measure_type = kernel_type, measure_type
+    instance.reason = (
+        f"No closed-form embedding for kernel {kernel_type.__name__} under measure "
+        f"{measure_type.__name__}: {reason}"
+    )
+    _REGISTRY[(kernel_type, measure_type)] = instance
+
+
 def registered_embeddings() -> Iterator[Embedding]:
-    """Every registered embedding."""
-    return iter(list(_REGISTRY.values()))
+    """Every registered embedding (pairs registered as unsupported are left out)."""
+    return iter([e for e in _REGISTRY.values() if not isinstance(e, _Unsupported)])
 
 
 def supported_pairs() -> list[tuple[str, str]]:
@@ -102,6 +135,8 @@ def get_embedding(kernel: Kernel, measure: Measure) -> Embedding:
     for kernel_cls in type(kernel).__mro__:
         for measure_cls in type(measure).__mro__:
             embedding = _REGISTRY.get((kernel_cls, measure_cls))
+            if isinstance(embedding, _Unsupported):
+                raise UnsupportedError(embedding.reason)
             if embedding is not None:
                 return embedding
     pairs = ", ".join(f"({k}, {m})" for k, m in supported_pairs())
@@ -156,6 +191,13 @@ def kernel_mean(kernel: Kernel, measure: Measure, x: Tensor) -> Tensor:
     if factor is not None:
         z = z * _mass_factor(factor, measure, 2)
     return z
+
+
+def feature_mean(kernel: Kernel, measure: Measure) -> Tensor | None:
+    """The pair's feature mean ``a`` (``... x r x m``) if its embedding has one, else ``None``."""
+    if getattr(kernel, "active_dims", None) is not None:
+        return None
+    return get_embedding(kernel, measure).feature_mean(kernel, measure)
 
 
 def initial_variance(kernel: Kernel, measure: Measure) -> Tensor:

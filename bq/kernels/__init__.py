@@ -1,5 +1,6 @@
 """Named kernels of the BQ layer (stock GPyTorch kernels work as they are)."""
 
 from bq.kernels.bayes_hermite import BayesHermiteKernel
+from bq.kernels.fisher import FisherKernel, QuadraticFisherKernel
 
-__all__ = ["BayesHermiteKernel"]
+__all__ = ["BayesHermiteKernel", "FisherKernel", "QuadraticFisherKernel"]

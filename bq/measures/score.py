@@ -1,0 +1,94 @@
+"""The law of score vectors and its gradient measure, known through two moments.
+
+For a path law :math:`\\Pr(\\xi; \\theta)` with score :math:`u = \\nabla_\\theta \\log \\Pr(\\xi;
+\\theta)`, the *score measure* is the law of :math:`u` and the *score-gradient measure* is
+:math:`\\nabla_\\theta \\Pr(\\xi; \\theta) = u \\Pr(\\xi; \\theta)` (``n`` components). All the
+Fisher-kernel embeddings need is :math:`E[u] = 0` and :math:`E[u u^\\top] = G`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from torch import Tensor
+
+from bq._validation import as_tensor, check_spd
+from bq.exceptions import UnsupportedError
+from bq.measures.base import Measure
+
+Sampler = Callable[[int, "torch.Generator | None"], Tensor]
+
+
+class ScoreMeasure(Measure):
+    r"""The law of the score :math:`u`, with :math:`E[u] = 0` and :math:`E[u u^\top] = G`.
+
+    Args:
+        fisher: ``batch x n x n`` Fisher information :math:`G` (the second moment of ``u``).
+        sampler: optional ``sampler(num_samples, generator) -> batch x num_samples x n`` that
+            draws scores (used by Monte Carlo checks); without it :meth:`sample` raises.
+    """
+
+    def __init__(self, fisher, sampler: Sampler | None = None) -> None:
+        self.fisher = check_spd(as_tensor(fisher, "fisher"), "fisher")
+        self.sampler = sampler
+
+    @property
+    def dim(self) -> int:
+        return self.fisher.shape[-1]
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        return self.fisher.shape[:-2]
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.fisher.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.fisher.device
+
+    @property
+    def mass(self) -> Tensor:
+        return torch.ones(self.batch_shape, dtype=self.dtype, device=self.device)
+
+    def sample(self, num_samples: int, generator: torch.Generator | None = None) -> Tensor:
+        if self.sampler is None:
+            raise UnsupportedError(
+                f"{type(self).__name__} is known only through its moments; give it a `sampler` "
+                "or pass score samples to bq.testing.check_embedding(samples=...)."
+            )
+        return self.sampler(num_samples, generator).to(self.fisher)
+
+    def to(self, dtype: torch.dtype | None = None, device=None) -> ScoreMeasure:
+        out = object.__new__(type(self))
+        out.__dict__.update(self.__dict__)
+        out.fisher = self.fisher.to(dtype=dtype or self.dtype, device=device or self.device)
+        return out
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(n={self.dim}, batch_shape={tuple(self.batch_shape)})"
+
+
+class ScoreGradientMeasure(ScoreMeasure):
+    r"""The signed vector measure :math:`\nabla_\theta \Pr(\xi;\theta) = u \, \Pr(\xi; \theta)`.
+
+    It has ``n`` components and total mass :math:`E[u] = 0`; integrating a return against it gives
+    the policy gradient (Model 2). Its weights with respect to the score law are ``u`` itself.
+
+    Args:
+        fisher: ``batch x n x n`` Fisher information :math:`G`.
+        sampler: optional score sampler, as for :class:`ScoreMeasure`.
+    """
+
+    @property
+    def event_shape(self) -> torch.Size:  # type: ignore[override]
+        return torch.Size([self.dim])
+
+    @property
+    def mass(self) -> Tensor:
+        return torch.zeros((*self.batch_shape, self.dim), dtype=self.dtype, device=self.device)
+
+    def weights(self, x: Tensor) -> Tensor:
+        return x
