@@ -47,6 +47,7 @@ def run(config: DemoConfig = DemoConfig()) -> list[dict]:
         rows.append(
             {
                 "n": n,
+                "variances": tuple(config.variances),
                 "truth": truth,
                 "bq_mean": post.mean.item(),
                 "bq_std": post.stddev.item(),
@@ -60,8 +61,8 @@ def run(config: DemoConfig = DemoConfig()) -> list[dict]:
 def format_table(rows: list[dict]) -> str:
     """The demo's results as a plain-text table."""
     lines = [
-        "Bayes-Hermite quadrature vs Monte Carlo: E[f(X)], X ~ N(0, diag(1, 0.5)), "
-        f"truth {rows[0]['truth']:.5f}",
+        "Bayes-Hermite quadrature vs Monte Carlo: E[f(X)], X ~ N(0, diag"
+        f"{rows[0]['variances']}), truth {rows[0]['truth']:.5f}",
         f"{'N':>5}  {'BQ mean +- std':>22}  {'|error|':>9}  "
         f"{'MC mean +- s.e.':>22}  {'|error|':>9}",
     ]

@@ -44,6 +44,8 @@ def integral_variance(
     """
     if measure.num_components != 1:
         raise UnsupportedError("integral_variance supports scalar measures only.")
+    x = _points(x, "x", measure)
+    candidates = _points(candidates, "candidates", measure, like=x)
     kernel = _kernel_like(kernel, candidates)
     measure = measure.to(dtype=candidates.dtype, device=candidates.device)
     z0 = initial_variance(kernel, measure).reshape(())
@@ -83,9 +85,9 @@ def select_points(
     Returns:
         ``num_points x D`` points.
     """
-    x = check_finite(as_tensor(x, "x"), "x")
-    if x.dim() != 2 or x.shape[-1] != measure.dim:
-        raise InputDataError(f"Expected `x` of shape `M x {measure.dim}`, got {tuple(x.shape)}.")
+    x = _points(x, "x", measure)
+    if candidates is not None:
+        candidates = _points(candidates, "candidates", measure, like=x)
     if num_points < 1:
         raise InputDataError(f"Expected `num_points` >= 1, got {num_points}.")
     chosen = []
@@ -104,17 +106,27 @@ def select_points(
     return torch.stack(chosen)
 
 
+def _points(value, name: str, measure: Measure, like: Tensor | None = None) -> Tensor:
+    """An ``N x D`` finite tensor (in ``like``'s dtype when given)."""
+    points = check_finite(as_tensor(value, name, dtype=None if like is None else like.dtype), name)
+    if points.dim() != 2 or points.shape[-1] != measure.dim:
+        raise InputDataError(
+            f"Expected `{name}` of shape `N x {measure.dim}`, got {tuple(points.shape)}."
+        )
+    return points
+
+
 def _refine(kernel, measure, design, start, noise, steps):
     point = start.clone().requires_grad_(True)
     scale = float(design.std(0).mean()) if design.shape[0] > 1 else 1.0
     optimizer = torch.optim.Adam([point], lr=0.02 * max(scale, 1e-3))
     best, best_value = start, None
     for _ in range(steps):
-        optimizer.zero_grad()
         value = integral_variance(kernel, measure, design, point.unsqueeze(0), noise=noise)[0]
         if best_value is None or value.item() < best_value:
             best, best_value = point.detach().clone(), value.item()
-        value.backward()
+        # differentiate with respect to the point only: the kernel's parameters are left alone
+        (point.grad,) = torch.autograd.grad(value, point)
         optimizer.step()
         if isinstance(measure, UniformMeasure):
             with torch.no_grad():
@@ -185,7 +197,7 @@ def adaptive_integrate(
             # warm start from the previous round's optimum after the first fit
             result = fit_hyperparameters(kernel, x, y, initialize=not fitted, max_iter=100)
             fitted = True
-            current_noise = float(result.noise)
+            current_noise = max(float(result.noise), noise)
             prior_mean = None
         else:
             current_noise, prior_mean = noise, None

@@ -153,7 +153,8 @@ def fit_hyperparameters(
     if not math.isfinite(value):
         raise InputDataError("The marginal likelihood is not finite at the fitted hyperparameters.")
     fitted_mean = mean.constant.detach().clone() if constant_mean else None
-    return FitResult(kernel, likelihood.noise.detach().reshape(()).clone(), fitted_mean, value)
+    fitted_noise = noise_t if noise is not None else likelihood.noise.detach().reshape(())
+    return FitResult(kernel, fitted_noise.clone(), fitted_mean, value)
 
 
 def integrate_fitted(

@@ -87,7 +87,11 @@ def integrate(
     kernel = _kernel_like(kernel, x)
 
     batch = broadcast_batch(
-        x.shape[:-2], Y.shape[:-2], measure.batch_shape, names=("x", "y", "measure")
+        x.shape[:-2],
+        Y.shape[:-2],
+        measure.batch_shape,
+        kernel.batch_shape,
+        names=("x", "y", "measure", "kernel"),
     )
     f0, rho0 = _prior_mean(prior_mean, Y, output_shape, measure)
     noise_diag, noise_full = _noise(noise, Y, num_points, output_shape)

@@ -28,9 +28,8 @@ class FisherKernel(Kernel):
         >>> import torch
         >>> kernel = FisherKernel(torch.diag(torch.tensor([1.0, 2.0], dtype=torch.float64)))
         >>> u = torch.tensor([[1.0, 0.0], [0.0, 2.0]], dtype=torch.float64)
-        >>> kernel(u).to_dense()
-        tensor([[1., 0.],
-                [0., 2.]], dtype=torch.float64)
+        >>> torch.allclose(kernel(u).to_dense(), torch.tensor([[1.0, 0.0], [0.0, 2.0]]).double())
+        True
     """
 
     is_stationary = False

@@ -37,7 +37,15 @@ def test_no_command_runs_the_main_job(capsys, monkeypatch):
         lambda config: (
             (seen.setdefault("config", config) and [])
             or [
-                {"n": 1, "truth": 0.0, "bq_mean": 0.0, "bq_std": 0.0, "mc_mean": 0.0, "mc_std": 0.0}
+                {
+                    "n": 1,
+                    "variances": (1.0, 0.5),
+                    "truth": 0.0,
+                    "bq_mean": 0.0,
+                    "bq_std": 0.0,
+                    "mc_mean": 0.0,
+                    "mc_std": 0.0,
+                }
             ]
         ),
     )
