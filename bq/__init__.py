@@ -12,9 +12,14 @@ and the closed-form kernel embeddings of ``(kernel, measure)`` (see ``docs/mathe
 (torch.Size([]), torch.Size([]))
 """
 
-from bq import embeddings, exceptions, kernels, measures, testing
+from bq import embeddings, exceptions, kernels, measures, pg, testing
 from bq.design import AdaptiveResult, adaptive_integrate, integral_variance, select_points
-from bq.fitting import FitResult, fit_hyperparameters, integrate_fitted
+from bq.fitting import (
+    FitResult,
+    fit_feature_scale_and_noise,
+    fit_hyperparameters,
+    integrate_fitted,
+)
 from bq.integrate import integrate
 from bq.posterior import IntegralPosterior
 
@@ -27,12 +32,14 @@ __all__ = [
     "adaptive_integrate",
     "embeddings",
     "exceptions",
+    "fit_feature_scale_and_noise",
     "fit_hyperparameters",
     "integral_variance",
     "integrate",
     "integrate_fitted",
     "kernels",
     "measures",
+    "pg",
     "select_points",
     "testing",
 ]

@@ -18,7 +18,7 @@ from bq.integrate import _kernel_like, _outputs, integrate
 from bq.measures import Measure
 from bq.posterior import IntegralPosterior
 
-__all__ = ["FitResult", "fit_hyperparameters", "integrate_fitted"]
+__all__ = ["FitResult", "fit_feature_scale_and_noise", "fit_hyperparameters", "integrate_fitted"]
 
 
 @dataclass(frozen=True)
@@ -181,3 +181,46 @@ def integrate_fitted(
     fit = fit_hyperparameters(kernel, x, y, **fit_kwargs)
     with torch.no_grad():
         return integrate(fit.kernel, measure, x, y, noise=fit.noise, prior_mean=fit.prior_mean)
+
+
+def fit_feature_scale_and_noise(
+    features: Tensor,
+    y: Tensor,
+    *,
+    ratios: Tensor | None = None,
+) -> tuple[Tensor, Tensor]:
+    r"""Empirical Bayes for a kernel with explicit features: output scale and noise-to-signal ratio.
+
+    For :math:`y_j = \Phi w_j + \varepsilon_j`, :math:`w_j \sim \mathcal{N}(0, s^2 I)`,
+    :math:`\varepsilon_j \sim \mathcal{N}(0, s^2 \rho I)` (the kernel :math:`s^2 \Phi \Phi^\top`,
+    noise :math:`s^2 \rho`), the marginal likelihood is maximised over :math:`\rho` on a log grid,
+    with :math:`s^2` profiled out in closed form. Everything goes through one SVD of
+    :math:`\Phi`, so thousands of independent problems are fitted at once.
+
+    The posterior mean of an integral depends on :math:`\rho` only, so pass ``noise=rho`` to
+    :func:`bq.integrate` with the unit-scale kernel and multiply the covariance by :math:`s^2`.
+
+    Args:
+        features: ``batch x M x r`` features :math:`\Phi`.
+        y: ``batch x M x d`` observations (the ``d`` outputs share the hyperparameters).
+        ratios: grid of candidate :math:`\rho` (default: 61 values from 1e-8 to 1e4).
+
+    Returns:
+        ``(rho, scale)``: the fitted ratio and output scale :math:`s^2`, each ``batch``-shaped.
+    """
+    if ratios is None:
+        ratios = torch.logspace(-8, 4, 61, dtype=features.dtype, device=features.device)
+    m, d = y.shape[-2], y.shape[-1]
+    left, sing, _ = torch.linalg.svd(features, full_matrices=False)  # batch x M x k, batch x k
+    lam = sing.square()
+    proj2 = (left.mT @ y).square().sum(-1)  # batch x k: squared projections, summed over outputs
+    rest = (y.square().sum((-2, -1)) - proj2.sum(-1)).clamp_min(0.0)  # outside the span
+    k = lam.shape[-1]
+    rho = ratios.reshape(-1, *([1] * lam.dim()))  # G x 1 ... x 1
+    denom = lam.unsqueeze(0) + rho  # G x batch x k
+    quad = (proj2 / denom).sum(-1) + rest / rho[..., 0]  # G x batch
+    scale = (quad / (m * d)).clamp_min(torch.finfo(features.dtype).tiny)
+    log_det = d * (denom.log().sum(-1) + (m - k) * rho[..., 0].log())
+    neg_log_lik = 0.5 * (m * d * scale.log() + log_det)
+    best = neg_log_lik.argmin(0, keepdim=True)  # 1 x batch
+    return ratios[best[0]], scale.gather(0, best)[0]

@@ -1,4 +1,4 @@
-"""The task interface: a batched, seeded Markov decision process with a finite horizon."""
+"""The task interface: a batched, seeded episodic MDP."""
 
 from __future__ import annotations
 
@@ -12,14 +12,35 @@ class Task(abc.ABC):
     """An episodic MDP stepped for many paths at once.
 
     Subclasses implement :meth:`reset` and :meth:`step`; all randomness comes from the generator.
+    ``maximize`` says whether the rewards are rewards (``True``) or costs to minimise (``False``).
     """
 
     #: number of steps per path
-    horizon: int
+    horizon: int = 1
+    #: dimensions of a state and of an action
+    state_dim: int = 1
+    action_dim: int = 1
+    #: whether returns are to be maximised (rewards) or minimised (costs)
+    maximize: bool = True
 
     @abc.abstractmethod
-    def reset(self, num_paths: int, generator: torch.Generator | None = None) -> Tensor:
-        """Initial states, ``num_paths x S``."""
+    def reset(self, shape: tuple[int, ...], generator: torch.Generator | None = None) -> Tensor:
+        """Initial states, ``*shape x S``."""
+
+    def expected_return(self, policy) -> Tensor:
+        """Exact expected return, differentiable in the policy's parameters (optional)."""
+        raise NotImplementedError(f"{type(self).__name__} has no exact expected return.")
+
+    def gradient(self, policy) -> Tensor:
+        """Exact gradient of :meth:`expected_return` with respect to ``policy.theta``."""
+        params = list(policy.parameters())
+        grads = torch.autograd.grad(self.expected_return(policy), params, allow_unused=True)
+        return torch.cat(
+            [
+                (torch.zeros_like(p) if g is None else g).reshape(-1)
+                for g, p in zip(grads, params, strict=True)
+            ]
+        )
 
     @abc.abstractmethod
     def step(

@@ -1,0 +1,23 @@
+"""Bayesian policy gradient: gradient estimators as Bayesian quadrature (Models 1 and 2).
+
+The policy gradient :math:`\\nabla_\\theta \\eta = \\int R(\\xi) \\nabla_\\theta \\Pr(\\xi;
+\\theta) d\\xi` is an integral; :class:`Model1` and :class:`Model2` are :func:`bq.integrate`
+with Fisher kernels, and :class:`MonteCarlo` is the likelihood-ratio estimator on the same paths.
+This package speaks to policies and tasks only through score and return tensors.
+"""
+
+from bq.pg.estimators import GradientEstimator, Model1, Model2, MonteCarlo, RewardNoise
+from bq.pg.fisher import empirical_fisher, sherman_morrison_inverse, stepwise_fisher
+from bq.pg.posterior import GradientPosterior
+
+__all__ = [
+    "GradientEstimator",
+    "GradientPosterior",
+    "Model1",
+    "Model2",
+    "MonteCarlo",
+    "RewardNoise",
+    "empirical_fisher",
+    "sherman_morrison_inverse",
+    "stepwise_fisher",
+]

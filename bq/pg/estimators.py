@@ -1,0 +1,213 @@
+"""Policy-gradient estimators: Bayesian quadrature (Models 1 and 2) and Monte Carlo.
+
+Each is ``estimate(scores, returns) -> GradientPosterior`` on the same sample of paths; Models 1
+and 2 are :func:`bq.integrate` with a Fisher kernel and a score measure (seed paper, Table 1).
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from bq._validation import as_tensor, check_spd
+from bq.exceptions import InputDataError
+from bq.fitting import fit_feature_scale_and_noise
+from bq.integrate import integrate
+from bq.kernels import FisherKernel, QuadraticFisherKernel
+from bq.measures import ScoreGradientMeasure, ScoreMeasure
+from bq.pg._checks import check_paths
+from bq.pg.fisher import empirical_fisher
+from bq.pg.posterior import GradientPosterior
+
+__all__ = ["GradientEstimator", "Model1", "Model2", "MonteCarlo", "RewardNoise"]
+
+
+@dataclass(frozen=True)
+class RewardNoise:
+    r"""I.i.d. Gaussian noise of variance ``variance`` on each of ``horizon`` rewards of a path.
+
+    The return then has variance :math:`T \sigma_r^2`: Model 2 adds :math:`T \sigma_r^2 I` to its
+    kernel matrix; Model 1 adds :math:`T \sigma_r^2 \, \mathrm{diag}(u_{ij}^2)_i` for gradient
+    component :math:`j` (the noise of :math:`R_i u_{ij}`; journal 6.2.1 and footnote 15).
+    """
+
+    variance: float
+    horizon: int
+
+    def __post_init__(self):
+        if self.variance < 0 or self.horizon < 1:
+            raise InputDataError(
+                f"Expected RewardNoise(variance >= 0, horizon >= 1), got ({self.variance}, "
+                f"{self.horizon})."
+            )
+
+    @property
+    def return_variance(self) -> float:
+        return self.horizon * self.variance
+
+
+class GradientEstimator(abc.ABC):
+    """Estimates :math:`\\nabla_\\theta \\eta` from path scores and returns."""
+
+    @abc.abstractmethod
+    def estimate(self, scores: Tensor, returns: Tensor, **kwargs) -> GradientPosterior:
+        """``batch x M x n`` scores and ``batch x M`` returns -> :class:`GradientPosterior`."""
+
+
+class MonteCarlo(GradientEstimator):
+    r"""The likelihood-ratio estimator :math:`\frac1M \sum_i R_i u_i`.
+
+    Its covariance is the sample covariance of :math:`R_i u_i` divided by :math:`M`.
+
+    Args:
+        fisher: optional Fisher information, kept on the posterior for natural steps.
+    """
+
+    def __init__(self, fisher: Tensor | None = None) -> None:
+        self.fisher = fisher
+
+    def estimate(self, scores, returns, *, fisher: Tensor | None = None) -> GradientPosterior:
+        scores, returns = check_paths(scores, returns)
+        m = scores.shape[-2]
+        terms = returns.unsqueeze(-1) * scores  # batch x M x n
+        mean = terms.mean(-2)
+        if m > 1:
+            centred = terms - mean.unsqueeze(-2)
+            cov = centred.mT @ centred / ((m - 1) * m)
+        else:
+            cov = torch.full((*mean.shape, mean.shape[-1]), torch.inf, dtype=mean.dtype)
+        fisher = fisher if fisher is not None else self.fisher
+        return GradientPosterior(mean, cov, fisher, m)
+
+
+class _BayesianEstimator(GradientEstimator):
+    """Shared plumbing of Models 1 and 2: the Fisher matrix, the noise, the checks.
+
+    Noise: by default (``noise=None``) an output scale and the noise-to-signal ratio are fitted
+    per problem by marginal likelihood (:func:`bq.fit_feature_scale_and_noise`); a number or a
+    per-path tensor fixes the noise of a unit-scale prior instead (the papers' model). With a
+    :class:`RewardNoise` the prior has unit scale and the return noise is added to ``noise``
+    (:attr:`floor_noise` when ``noise`` is not given).
+    """
+
+    #: noise kept under a known reward noise, and the smallest fitted ratio
+    floor_noise: float = 1e-8
+
+    def __init__(
+        self, fisher: Tensor | None = None, noise=None, reward_noise: RewardNoise | None = None
+    ) -> None:
+        self.fisher = None if fisher is None else check_spd(as_tensor(fisher, "fisher"), "fisher")
+        self.noise = noise
+        self.reward_noise = reward_noise
+
+    def _fisher(self, scores: Tensor, fisher: Tensor | None) -> Tensor:
+        fisher = fisher if fisher is not None else self.fisher
+        if fisher is None:
+            fisher = empirical_fisher(scores)
+        else:
+            fisher = check_spd(as_tensor(fisher, "fisher", dtype=scores.dtype), "fisher")
+        if fisher.shape[-1] != scores.shape[-1]:
+            raise InputDataError(
+                f"Expected a {scores.shape[-1]} x {scores.shape[-1]} `fisher` for scores with "
+                f"n = {scores.shape[-1]}, got {tuple(fisher.shape)}."
+            )
+        return fisher
+
+    def _fixed_noise(self, scores: Tensor, noise) -> Tensor:
+        noise = as_tensor(noise, "noise", dtype=scores.dtype)
+        if (noise < 0).any():
+            raise InputDataError(f"`noise` must be non-negative, got {noise.min().item():.3g}.")
+        if noise.dim() > 0 and noise.shape[-1] != scores.shape[-2]:
+            raise InputDataError(
+                f"Expected `noise` as a number or `batch x {scores.shape[-2]}` per-path "
+                f"variances, got {tuple(noise.shape)}."
+            )
+        return noise
+
+    def _integrate(self, kernel, measure, scores, values, noise, reward_variance):
+        """``bq.integrate`` with the fitted or fixed noise; returns (mean, covariance)."""
+        noise = noise if noise is not None else self.noise
+        if noise is None and self.reward_noise is None:
+            outputs = values if values.dim() == scores.dim() else values.unsqueeze(-1)
+            rho, scale = fit_feature_scale_and_noise(kernel.features(scores), outputs)
+            rho = rho.clamp_min(self.floor_noise)
+            per_path = rho.unsqueeze(-1).expand(*rho.shape, scores.shape[-2])
+            post = integrate(kernel, measure, scores, values, noise=per_path)
+            return post.mean, post.covariance * scale[..., None, None]
+        fixed = self._fixed_noise(scores, self.floor_noise if noise is None else noise)
+        if reward_variance is not None:
+            fixed = reward_variance(fixed)
+        post = integrate(kernel, measure, scores, values, noise=fixed)
+        return post.mean, post.covariance
+
+
+class Model1(_BayesianEstimator):
+    r"""BPG Model 1: a vector-valued GP on :math:`f(\xi) = R(\xi) u(\xi)`, quadratic Fisher kernel.
+
+    The ``n`` gradient components are independent GPs with kernel
+    :math:`(1 + u^\top G^{-1} u')^2`, integrated against the path law (score measure):
+    :math:`Z = 1 + u_i^\top G^{-1} u_i` and :math:`Z_0 = 1 + n`. The posterior covariance is
+    diagonal (one variance per component; equal unless the noise differs per component).
+
+    Args:
+        fisher: ``batch x n x n`` Fisher information; when omitted, each call estimates it from
+            its own scores (:func:`bq.pg.empirical_fisher`) unless given ``fisher=``.
+        noise: ``None`` (default) fits the prior's scale and the noise ratio by marginal
+            likelihood; a number or ``batch x M`` tensor fixes the noise of a unit-scale prior.
+        reward_noise: a :class:`RewardNoise` for noisy rewards: per component ``j``,
+            :math:`T \sigma_r^2 u_{ij}^2` is added to the noise of path ``i``.
+    """
+
+    def estimate(self, scores, returns, *, fisher=None, noise=None) -> GradientPosterior:
+        scores, returns = check_paths(scores, returns)
+        fisher = self._fisher(scores, fisher)
+        values = returns.unsqueeze(-1) * scores  # batch x M x n: one output per component
+
+        def reward_variance(base: Tensor) -> Tensor:
+            base = base.unsqueeze(-1) if base.dim() > 0 else base
+            return base + self.reward_noise.return_variance * scores.square()  # batch x M x n
+
+        mean, cov = self._integrate(
+            QuadraticFisherKernel(fisher),
+            ScoreMeasure(fisher),
+            scores,
+            values,
+            noise,
+            reward_variance if self.reward_noise is not None else None,
+        )
+        return GradientPosterior(mean, cov, fisher, scores.shape[-2])
+
+
+class Model2(_BayesianEstimator):
+    r"""BPG Model 2: a scalar GP on the return :math:`R(\xi)` with the Fisher kernel.
+
+    The return is integrated against the gradient measure :math:`\nabla_\theta \Pr(\xi; \theta)`
+    with kernel :math:`u^\top G^{-1} u'`: :math:`Z = U`, :math:`Z_0 = G`, and the posterior
+    covariance is :math:`G - U^\top C U` (times the fitted scale).
+
+    Args:
+        fisher: ``batch x n x n`` Fisher information (estimated from the scores when omitted).
+        noise: ``None`` (default, fitted by marginal likelihood) or a fixed noise, as in
+            :class:`Model1`.
+        reward_noise: a :class:`RewardNoise`, adding :math:`T \sigma_r^2 I`.
+    """
+
+    def estimate(self, scores, returns, *, fisher=None, noise=None) -> GradientPosterior:
+        scores, returns = check_paths(scores, returns)
+        fisher = self._fisher(scores, fisher)
+
+        def reward_variance(base: Tensor) -> Tensor:
+            return base + self.reward_noise.return_variance
+
+        mean, cov = self._integrate(
+            FisherKernel(fisher),
+            ScoreGradientMeasure(fisher),
+            scores,
+            returns,
+            noise,
+            reward_variance if self.reward_noise is not None else None,
+        )
+        return GradientPosterior(mean, cov, fisher, scores.shape[-2])

@@ -1,0 +1,69 @@
+"""The posterior of a policy gradient."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+
+class GradientPosterior:
+    r"""Gaussian belief about the gradient :math:`\nabla_\theta \eta(\theta)`.
+
+    Args:
+        mean: ``batch x n`` posterior mean.
+        covariance: ``batch x n x n`` posterior covariance.
+        fisher: ``batch x n x n`` Fisher information used for the natural gradient, if known.
+        num_paths: the number of paths the estimate used.
+    """
+
+    def __init__(
+        self,
+        mean: Tensor,
+        covariance: Tensor,
+        fisher: Tensor | None = None,
+        num_paths: int | None = None,
+    ) -> None:
+        self.mean = mean
+        self.covariance = covariance
+        self.fisher = fisher
+        self.num_paths = num_paths
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        return self.mean.shape[:-1]
+
+    @property
+    def variance(self) -> Tensor:
+        return self.covariance.diagonal(dim1=-2, dim2=-1).clamp_min(0.0)
+
+    @property
+    def stddev(self) -> Tensor:
+        return self.variance.sqrt()
+
+    @property
+    def natural(self) -> GradientPosterior:
+        r"""The natural gradient :math:`G^{-1} g`, with covariance :math:`G^{-1} \Sigma G^{-1}`."""
+        if self.fisher is None:
+            raise ValueError(
+                "This gradient posterior has no Fisher information for a natural step."
+            )
+        chol = torch.linalg.cholesky(self.fisher)
+        mean = torch.cholesky_solve(self.mean.unsqueeze(-1), chol).squeeze(-1)
+        half = torch.cholesky_solve(self.covariance, chol)
+        cov = torch.cholesky_solve(half.mT, chol)
+        return GradientPosterior(mean, 0.5 * (cov + cov.mT), self.fisher, self.num_paths)
+
+    def sample(self, sample_shape=(), generator: torch.Generator | None = None) -> Tensor:
+        """Draws of the gradient, ``sample_shape x batch x n``."""
+        evals, evecs = torch.linalg.eigh(self.covariance)
+        root = evecs * evals.clamp_min(0).sqrt().unsqueeze(-2)
+        eps = torch.randn(
+            (*sample_shape, *self.mean.shape, 1),
+            dtype=self.mean.dtype,
+            device=self.mean.device,
+            generator=generator,
+        )
+        return self.mean + (root @ eps).squeeze(-1)
+
+    def __repr__(self) -> str:
+        return f"GradientPosterior(batch_shape={tuple(self.batch_shape)}, n={self.mean.shape[-1]})"

@@ -1,0 +1,203 @@
+"""Models 1 and 2 and Monte Carlo: against Algorithm 1 written out densely, batches, errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import bq
+import policies
+import tasks
+from bq.exceptions import InputDataError, UnsupportedError
+
+F64 = torch.float64
+
+
+def algorithm_1(u: np.ndarray, r: np.ndarray, g: np.ndarray, noise: np.ndarray):
+    """Journal Algorithm 1, dense and in numpy: both models' posterior moments."""
+    n = u.shape[1]
+    g_inv = np.linalg.inv(g)
+    lin = u @ g_inv @ u.T
+    k1, k2 = (1 + lin) ** 2, lin
+    c1, c2 = np.linalg.inv(k1 + noise), np.linalg.inv(k2 + noise)
+    b = 1 + np.einsum("ij,jk,ik->i", u, g_inv, u)
+    y = (r[:, None] * u).T  # n x M
+    mean1, cov1 = y @ c1 @ b, (1 + n - b @ c1 @ b) * np.eye(n)
+    big_b = u.T  # n x M
+    mean2, cov2 = big_b @ c2 @ r, g - big_b @ c2 @ big_b.T
+    return mean1, cov1, mean2, cov2
+
+
+def random_problem(m=12, n=3, seed=0):
+    rng = np.random.default_rng(seed)
+    u = rng.normal(size=(m, n)) * rng.uniform(0.5, 2.0, size=n)
+    r = rng.normal(size=m) + u @ rng.normal(size=n)
+    a = rng.normal(size=(n, n))
+    g = a @ a.T + n * np.eye(n)
+    return u, r, g
+
+
+@pytest.mark.parametrize(("m", "noise"), [(12, 1e-2), (12, 1e-6), (4, 1e-3), (30, 0.5)])
+def test_models_equal_dense_algorithm_1(m, noise):
+    u, r, g = random_problem(m=m)
+    mean1, cov1, mean2, cov2 = algorithm_1(u, r, g, noise * np.eye(m))
+    U, R, G = (torch.tensor(v) for v in (u, r, g))
+    post1 = bq.pg.Model1(G, noise=noise).estimate(U, R)
+    post2 = bq.pg.Model2(G, noise=noise).estimate(U, R)
+    np.testing.assert_allclose(post1.mean, mean1, rtol=1e-8, atol=1e-8 * np.abs(mean1).max())
+    # covariances: to 1e-8 of the prior's scale (Z0 = 1 + n, G), below which the dense
+    # reference itself loses digits to cancellation in Z0 - Z^T C Z
+    np.testing.assert_allclose(post1.covariance, cov1, rtol=1e-8, atol=1e-8 * (1 + u.shape[1]))
+    np.testing.assert_allclose(post2.mean, mean2, rtol=1e-8, atol=1e-8 * np.abs(mean2).max())
+    np.testing.assert_allclose(post2.covariance, cov2, rtol=1e-8, atol=1e-8 * np.abs(g).max())
+
+
+def test_models_equal_dense_algorithm_1_on_held_out_lqr_paths():
+    task, policy = tasks.LQR(), policies.LinearGaussianPolicy(-0.3, 0.8)
+    paths = tasks.rollout(task, policy, 40, generator=torch.Generator().manual_seed(99))
+    G = task.fisher_information(policy).detach()
+    u, r, g = paths.scores.numpy(), paths.returns.numpy(), G.numpy()
+    per_path = np.linspace(0.01, 0.1, 40)
+    mean1, cov1, mean2, cov2 = algorithm_1(u, r, g, np.diag(per_path))
+    noise = torch.tensor(per_path)
+    post1 = bq.pg.Model1(G, noise=noise).estimate(paths.scores, paths.returns)
+    post2 = bq.pg.Model2(G, noise=noise).estimate(paths.scores, paths.returns)
+    np.testing.assert_allclose(post1.mean, mean1, rtol=1e-7)
+    np.testing.assert_allclose(post1.covariance, cov1, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(post2.mean, mean2, rtol=1e-7)
+    np.testing.assert_allclose(post2.covariance, cov2, rtol=1e-6, atol=1e-7)
+
+
+def test_monte_carlo_is_the_likelihood_ratio_estimator():
+    u, r, _ = random_problem(m=9)
+    post = bq.pg.MonteCarlo().estimate(torch.tensor(u), torch.tensor(r))
+    terms = r[:, None] * u
+    np.testing.assert_allclose(post.mean, terms.mean(0), rtol=1e-12)
+    np.testing.assert_allclose(post.covariance, np.cov(terms.T) / 9, rtol=1e-10)
+
+
+def test_natural_gradient():
+    u, r, g = random_problem()
+    U, R, G = (torch.tensor(v) for v in (u, r, g))
+    post = bq.pg.Model2(G, noise=1e-3).estimate(U, R)
+    natural = post.natural
+    g_inv = np.linalg.inv(g)
+    np.testing.assert_allclose(natural.mean, g_inv @ post.mean.numpy(), rtol=1e-10)
+    np.testing.assert_allclose(
+        natural.covariance, g_inv @ post.covariance.numpy() @ g_inv, rtol=1e-8, atol=1e-12
+    )
+    with pytest.raises(ValueError, match="no Fisher"):
+        _ = bq.pg.MonteCarlo().estimate(U, R).natural
+
+
+@pytest.mark.parametrize("estimator", [bq.pg.Model1, bq.pg.Model2, bq.pg.MonteCarlo])
+def test_batch_equals_loop(estimator):
+    task, policy = tasks.LQR(), policies.LinearGaussianPolicy(-0.2, 1.0)
+    paths = tasks.rollout(
+        task, policy, 15, generator=torch.Generator().manual_seed(0), batch_shape=(4,)
+    )
+    G = task.fisher_information(policy).detach()
+    est = estimator(G) if estimator is not bq.pg.MonteCarlo else estimator()
+    batched = est.estimate(paths.scores, paths.returns)
+    assert batched.mean.shape == (4, 2) and batched.covariance.shape == (4, 2, 2)
+    for b in range(4):
+        single = est.estimate(paths.scores[b], paths.returns[b])
+        torch.testing.assert_close(batched.mean[b], single.mean)
+        torch.testing.assert_close(batched.covariance[b], single.covariance)
+
+
+def test_fitted_noise_is_exact_when_the_integrand_is_in_the_span():
+    """Bandit with r(a) = a^2: R u lies in the quadratic features, so Model 1 is exact."""
+    policy = policies.GaussianBanditPolicy(0.0, 1.0)
+    paths = tasks.rollout(
+        tasks.Bandit.quadratic(),
+        policy,
+        10,
+        generator=torch.Generator().manual_seed(0),
+        batch_shape=(50,),
+    )
+    post = bq.pg.Model1(policy.fisher_information()).estimate(paths.scores, paths.returns)
+    torch.testing.assert_close(
+        post.mean, torch.tensor([0.0, 2.0], dtype=F64).expand(50, 2), atol=1e-3, rtol=0
+    )
+
+
+def test_fit_feature_scale_and_noise_recovers_a_known_ratio():
+    gen = torch.Generator().manual_seed(0)
+    phi = torch.randn(200, 2000, 4, dtype=F64, generator=gen)
+    w = torch.randn(200, 4, 3, dtype=F64, generator=gen) * 2.0  # scale s^2 = 4
+    y = phi @ w + torch.randn(200, 2000, 3, dtype=F64, generator=gen) * 0.5  # noise 0.25
+    rho, scale = bq.fit_feature_scale_and_noise(phi, y, ratios=torch.logspace(-4, 2, 121))
+    assert rho.shape == (200,) and scale.shape == (200,)
+    assert (rho.log().mean() - torch.log(torch.tensor(0.25 / 4))).abs() < 0.1
+    assert (scale.log().mean() - torch.log(torch.tensor(4.0))).abs() < 0.15
+
+
+def test_reward_noise_models():
+    u, r, g = random_problem(m=10, n=2)
+    U, R, G = (torch.tensor(v) for v in (u, r, g))
+    noisy = bq.pg.RewardNoise(variance=0.5, horizon=20)
+    post2 = bq.pg.Model2(G, noise=1e-3, reward_noise=noisy).estimate(U, R)
+    plain2 = bq.pg.Model2(G, noise=1e-3 + 10.0).estimate(U, R)
+    torch.testing.assert_close(post2.mean, plain2.mean)
+    post1 = bq.pg.Model1(G, noise=1e-3, reward_noise=noisy).estimate(U, R)
+    for j in range(2):  # component j has noise 1e-3 + T sigma_r^2 u_ij^2
+        noise_j = 1e-3 + 10.0 * U[:, j] ** 2
+        alone = bq.integrate(
+            bq.kernels.QuadraticFisherKernel(G),
+            bq.measures.ScoreMeasure(G),
+            U,
+            R * U[:, j],
+            noise=noise_j,
+        )
+        assert post1.mean[j].item() == pytest.approx(alone.mean.item(), rel=1e-10)
+        assert post1.covariance[j, j].item() == pytest.approx(alone.variance.item(), rel=1e-8)
+    with pytest.raises(InputDataError, match="RewardNoise"):
+        bq.pg.RewardNoise(variance=-1.0, horizon=20)
+
+
+def test_fisher_defaults_to_the_empirical_estimate():
+    u, r, _ = random_problem(m=25)
+    U, R = torch.tensor(u), torch.tensor(r)
+    post = bq.pg.Model2(noise=1e-2).estimate(U, R)
+    ref = bq.pg.Model2(bq.pg.empirical_fisher(U), noise=1e-2).estimate(U, R)
+    torch.testing.assert_close(post.mean, ref.mean)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"returns": torch.zeros(5)}, "Expected `returns` of shape `batch x 6`"),
+        ({"scores": torch.full((6, 2), float("nan"))}, "`scores` must be finite"),
+        ({"returns": torch.tensor([1.0, 2, 3, 4, 5, float("inf")])}, "`returns` must be finite"),
+        ({"scores": torch.zeros(0, 2), "returns": torch.zeros(0)}, "empty sample"),
+        ({"fisher": torch.tensor([[1.0, 2.0], [2.0, 1.0]])}, "positive definite"),
+        ({"fisher": torch.eye(3)}, r"2 x 2 `fisher` for scores with n = 2, got \(3, 3\)"),
+        ({"noise": -1.0}, "non-negative"),
+    ],
+)
+def test_bad_inputs(kwargs, match):
+    args = {
+        "scores": torch.randn(6, 2, dtype=F64),
+        "returns": torch.randn(6, dtype=F64),
+        "fisher": torch.eye(2, dtype=F64),
+        "noise": 1e-3,
+    }
+    args.update(kwargs)
+    with pytest.raises(InputDataError, match=match):
+        bq.pg.Model2(noise=args.pop("noise")).estimate(
+            args.pop("scores"), args.pop("returns"), **args
+        )
+
+
+def test_quadratic_fisher_kernel_under_the_gradient_measure_is_unsupported():
+    G = torch.eye(2, dtype=F64)
+    with pytest.raises(UnsupportedError, match="third moments"):
+        bq.integrate(
+            bq.kernels.QuadraticFisherKernel(G),
+            bq.measures.ScoreGradientMeasure(G),
+            torch.randn(5, 2, dtype=F64),
+            torch.randn(5, dtype=F64),
+            noise=1e-3,
+        )

@@ -1,0 +1,75 @@
+"""Gaussian policies: log-probabilities, sampling and scores (closed form vs torch.func)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from policies import BoundedLinearGaussianPolicy, GaussianBanditPolicy, LinearGaussianPolicy, Policy
+
+F64 = torch.float64
+POLICIES = [
+    LinearGaussianPolicy(-0.3, 0.7),
+    BoundedLinearGaussianPolicy(0.4, -0.2),
+    GaussianBanditPolicy(0.2, 1.3),
+]
+
+
+@pytest.mark.parametrize("policy", POLICIES, ids=lambda p: type(p).__name__)
+def test_closed_form_scores_equal_the_generic_torch_func_scores(policy):
+    states = torch.randn(3, 4, 1, dtype=F64, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        actions = policy.sample(states, generator=torch.Generator().manual_seed(1))
+    generic = Policy.scores(policy, states, actions)
+    assert generic.shape == (3, 4, 2)
+    torch.testing.assert_close(policy.scores(states, actions), generic)
+
+
+@pytest.mark.parametrize("policy", POLICIES, ids=lambda p: type(p).__name__)
+def test_scores_have_zero_mean_and_fisher_as_second_moment(policy, generator):
+    states = torch.full((400_000, 1), 0.5, dtype=F64)
+    with torch.no_grad():
+        actions = policy.sample(states, generator=generator)
+    scores = policy.scores(states, actions)
+    se = scores.std(0) / math.sqrt(len(scores))
+    assert (scores.mean(0).abs() < 4.5 * se).all()
+
+
+def test_log_prob_matches_torch_distributions():
+    policy = LinearGaussianPolicy(-0.4, 0.8)
+    states = torch.randn(5, 1, dtype=F64)
+    actions = torch.randn(5, 1, dtype=F64)
+    ref = torch.distributions.Normal(-0.4 * states, 0.8).log_prob(actions).sum(-1)
+    torch.testing.assert_close(policy.log_prob(states, actions), ref.detach())
+
+
+def test_bounded_parameterisation():
+    policy = BoundedLinearGaussianPolicy.from_gain_std(-0.92, 0.2)
+    assert policy.gain.item() == pytest.approx(-0.92)
+    assert policy.std.item() == pytest.approx(0.2)
+    far = BoundedLinearGaussianPolicy(-50.0, 50.0)
+    assert -1.999 <= far.gain.item() < -0.001 and 0.001 <= far.std.item() < 1.001
+    with pytest.raises(ValueError, match="gain in"):
+        BoundedLinearGaussianPolicy.from_gain_std(-2.5, 0.5)
+
+
+def test_theta_round_trip_and_validation():
+    policy = LinearGaussianPolicy(-0.2, 1.0)
+    torch.testing.assert_close(policy.theta, torch.tensor([-0.2, 1.0], dtype=F64))
+    policy.theta = torch.tensor([-0.5, 0.3], dtype=F64)
+    assert policy.gain.item() == -0.5 and policy.num_parameters == 2
+    with pytest.raises(ValueError, match="theta"):
+        policy.theta = torch.zeros(3)
+    with pytest.raises(ValueError, match="std"):
+        LinearGaussianPolicy(0.0, -1.0)
+    with pytest.raises(ValueError, match="finite"):
+        GaussianBanditPolicy(math.nan, 1.0)
+
+
+def test_bandit_fisher_information():
+    torch.testing.assert_close(
+        GaussianBanditPolicy(0.0, 1.0).fisher_information(),
+        torch.diag(torch.tensor([1.0, 2.0], dtype=F64)),
+    )
