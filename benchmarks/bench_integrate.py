@@ -21,8 +21,10 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import gpytorch
 import numpy as np
@@ -129,13 +131,16 @@ def bench(n: int, d: int) -> dict:
 
 def print_environment() -> None:
     print(f"torch {torch.__version__}, numpy {np.__version__}, scipy {scipy.__version__}")
-    print(f"torch.get_num_threads() = {torch.get_num_threads()}")
+    print(f"torch.get_num_threads() = {torch.get_num_threads()}, os.cpu_count() = {os.cpu_count()}")
+    # Other processes on the machine skew the timings (torch's intra-op threads especially).
+    print("load average (1, 5, 15 min): " + ", ".join(f"{v:.2f}" for v in os.getloadavg()))
     try:
         from threadpoolctl import threadpool_info
     except ImportError:
         return
     for pool in threadpool_info():
-        print(f"{pool['internal_api']} ({pool['prefix']}): {pool['num_threads']} threads")
+        where = "/".join(Path(pool["filepath"]).parts[-3:-1])
+        print(f"{pool['internal_api']} ({where}): {pool['num_threads']} threads")
 
 
 def main(sizes: list[int], dims: list[int]) -> None:
@@ -150,7 +155,7 @@ def main(sizes: list[int], dims: list[int]) -> None:
     print("|---|---|---|---|---|---|")
     for row in rows:
         print(
-            f"| {row['d']} | {row['n']} | {row['t_bq']:.4f} | {row['t_np']:.4f} "
+            f"| {row['d']} | {row['n']} | {row['t_bq']:.4g} | {row['t_np']:.4g} "
             f"| {row['t_bq'] / row['t_np']:.2f} | {row['diff']:.1e} |"
         )
 

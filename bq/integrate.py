@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 
+import gpytorch
 import torch
 from gpytorch.kernels import Kernel
 from gpytorch.lazy import LazyEvaluatedKernelTensor
@@ -113,8 +114,22 @@ def _dense_posterior(kernel, measure, x, noise_diag, noise_full, resid):
     """``Z^T C (y - f0)`` and ``Z0 - Z^T C Z`` through a Cholesky factor of ``K + Sigma``."""
     z = kernel_mean(kernel, measure, x)  # batch x M x m
     z0 = initial_variance(kernel, measure)  # batch x m x m
-    gram = kernel(x).to_dense().unsqueeze(-3)  # batch x 1 x M x M
-    gram = gram + (noise_full if noise_full is not None else torch.diag_embed(noise_diag))
+    with gpytorch.settings.lazily_evaluate_kernels(False):
+        gram = kernel(x).to_dense().unsqueeze(-3)  # batch x 1 x M x M
+    diag = gram.diagonal(dim1=-2, dim2=-1)
+    if (
+        noise_full is None
+        and not gram.requires_grad
+        and torch.broadcast_shapes(diag.shape, noise_diag.shape) == diag.shape
+    ):
+        diag.add_(noise_diag)  # in place: a fresh M x M buffer is costly at large M
+    elif noise_full is None:
+        shape = torch.broadcast_shapes(diag.shape, noise_diag.shape)
+        gram = torch.diagonal_scatter(
+            gram.expand(*shape, gram.shape[-1]), diag + noise_diag, dim1=-2, dim2=-1
+        )
+    else:
+        gram = gram + noise_full
     chol = _linalg.cholesky(gram)  # batch x d' x M x M
     w = torch.linalg.solve_triangular(chol, z.unsqueeze(-3), upper=False)  # batch x d' x M x m
     r = torch.linalg.solve_triangular(chol, resid, upper=False)  # batch x d x M x 1
@@ -127,6 +142,9 @@ def _low_rank_features(kernel, measure, x, noise_diag):
     positive diagonal; otherwise ``None``."""
     if noise_diag is None or not bool((noise_diag > 0).all()):
         return None
+    mean_features = feature_mean(kernel, measure)  # None for kernels without features: no work
+    if mean_features is None:
+        return None
     op = kernel(x)
     if isinstance(op, LazyEvaluatedKernelTensor):
         op = op.evaluate_kernel()
@@ -134,9 +152,6 @@ def _low_rank_features(kernel, measure, x, noise_diag):
         return None
     root = op.root.to_dense()
     if root.shape[-1] >= root.shape[-2]:
-        return None
-    mean_features = feature_mean(kernel, measure)
-    if mean_features is None:
         return None
     return root, mean_features.to(root)
 
