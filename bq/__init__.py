@@ -16,6 +16,7 @@ from bq import embeddings, exceptions, kernels, measures, pg, testing
 from bq.design import AdaptiveResult, adaptive_integrate, integral_variance, select_points
 from bq.fitting import (
     FitResult,
+    fit_feature_scale,
     fit_feature_scale_and_noise,
     fit_hyperparameters,
     integrate_fitted,
@@ -32,6 +33,7 @@ __all__ = [
     "adaptive_integrate",
     "embeddings",
     "exceptions",
+    "fit_feature_scale",
     "fit_feature_scale_and_noise",
     "fit_hyperparameters",
     "integral_variance",

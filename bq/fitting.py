@@ -18,7 +18,13 @@ from bq.integrate import _kernel_like, _outputs, integrate
 from bq.measures import Measure
 from bq.posterior import IntegralPosterior
 
-__all__ = ["FitResult", "fit_feature_scale_and_noise", "fit_hyperparameters", "integrate_fitted"]
+__all__ = [
+    "FitResult",
+    "fit_feature_scale",
+    "fit_feature_scale_and_noise",
+    "fit_hyperparameters",
+    "integrate_fitted",
+]
 
 
 @dataclass(frozen=True)
@@ -224,3 +230,44 @@ def fit_feature_scale_and_noise(
     neg_log_lik = 0.5 * (m * d * scale.log() + log_det)
     best = neg_log_lik.argmin(0, keepdim=True)  # 1 x batch
     return ratios[best[0]], scale.gather(0, best)[0]
+
+
+def fit_feature_scale(
+    features: Tensor,
+    y: Tensor,
+    noise: Tensor,
+    *,
+    scales: Tensor | None = None,
+) -> Tensor:
+    r"""Empirical Bayes output scale of an explicit-feature kernel under a known diagonal noise.
+
+    For :math:`y_j = \Phi w_j + \varepsilon_j`, :math:`w_j \sim \mathcal{N}(0, s^2 I)`,
+    :math:`\varepsilon_j \sim \mathcal{N}(0, D_j)` with known :math:`D_j`, the marginal likelihood
+    is maximised over :math:`s^2` on a log grid, through one eigen-decomposition of
+    :math:`\Phi^\top D_j^{-1} \Phi` per output.
+
+    Args:
+        features: ``batch x M x r`` features :math:`\Phi`.
+        y: ``batch x M x d`` observations.
+        noise: ``batch x d' x M`` positive variances (``d'`` is 1 or ``d``).
+        scales: candidate :math:`s^2` (default: 81 values from 1e-6 to 1e10).
+
+    Returns:
+        The fitted :math:`s^2`, ``batch``-shaped.
+    """
+    if scales is None:
+        scales = torch.logspace(-6, 10, 81, dtype=features.dtype, device=features.device)
+    yt = y.mT.unsqueeze(-1)  # batch x d x M x 1
+    inv = 1.0 / noise.unsqueeze(-1)  # batch x d' x M x 1
+    phi = features.unsqueeze(-3)  # batch x 1 x M x r
+    precision = phi.mT @ (inv * phi)  # batch x d' x r x r
+    lam, vecs = torch.linalg.eigh(precision)
+    lam = lam.clamp_min(0.0)
+    b = vecs.mT @ (phi.mT @ (inv * yt))  # batch x d x r x 1
+    b2 = b.squeeze(-1).square()  # batch x d x r
+    base = (yt.square() * inv).sum((-2, -1))  # batch x d
+    s = scales.reshape(-1, *([1] * lam.dim()))  # G x 1 ... x 1 (broadcasts with lam)
+    log_det = torch.log1p(s * lam).sum(-1)  # G x batch x d'
+    quad = base - (s[..., 0] * (b2 / (1 + s * lam)).sum(-1))  # G x batch x d
+    neg_log_lik = 0.5 * (log_det.expand_as(quad) + quad).sum(-1)  # G x batch
+    return scales[neg_log_lik.argmin(0)]

@@ -49,7 +49,9 @@ def integrate(
             (:math:`\sigma^2 I`); ``batch x M`` per-sample variances; for ``d`` outputs,
             ``batch x M x d`` per-sample and per-output variances; a ``batch x M x M`` matrix
             shared by the outputs (write it ``batch x 1 x M x M`` when ``d = M``); or
-            ``batch x d x M x M``, one matrix per output.
+            ``batch x d x M x M``, one matrix per output. A tensor shaped exactly like ``y``
+            (or like ``y`` without its output axis) is always read as variances, even when a
+            batch size happens to equal ``M``.
         prior_mean: ``None`` (zero mean), a constant (a number, or a ``d`` tensor of per-output
             constants) whose integral is the constant times the measure's mass, or a pair
             ``(f0, rho0)`` of the prior mean at ``x`` (shaped like ``y``) and its known integral
@@ -236,15 +238,19 @@ def _prior_mean(prior_mean, Y: Tensor, output_shape: torch.Size, measure: Measur
 def _noise(noise, Y: Tensor, m: int, output_shape: torch.Size):
     """Normalise ``noise`` to a diagonal ``batch x d' x M`` or a full ``batch x d' x M x M``.
 
-    Layouts are tried in this order (the first match wins where shapes coincide): a number;
-    ``M x d`` per-sample-and-output variances (with outputs); ``d' x M x M`` per-output matrices
-    (with outputs); an ``M x M`` matrix; ``M`` per-sample variances.
+    Layouts are tried in this order (the first match wins where shapes coincide): a number; a
+    tensor shaped exactly like ``y`` without its output axis (per sample) or exactly like ``y``
+    (per sample and output); then by trailing shape, ``M x d`` per-sample-and-output variances
+    (with outputs), ``d' x M x M`` per-output matrices (with outputs), an ``M x M`` matrix, ``M``
+    per-sample variances.
     """
     noise = check_finite(as_tensor(noise, "noise", dtype=Y.dtype, device=Y.device), "noise")
     d, multi = Y.shape[-1], len(output_shape) == 1
     tail = tuple(noise.shape[-3:])
     if noise.dim() == 0:
         diag, full = noise.reshape(1, 1).expand(1, m), None
+    elif noise.shape == Y.shape[:-1]:  # exactly `batch x M`: per sample, whatever M is
+        diag, full = noise.unsqueeze(-2), None
     elif multi and tail[-2:] == (m, d):
         diag, full = noise.mT, None
     elif multi and noise.dim() >= 3 and tail[0] in (1, d) and tail[1:] == (m, m):

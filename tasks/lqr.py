@@ -15,10 +15,12 @@ class LQR(Task):
         x_0 \sim \mathcal{N}(m_0, v_0), \quad x_{t+1} = c_1 x_t + c_2 a_t + c_3 + n_t, \quad
         n_t \sim \mathcal{N}(0, c_4^2), \quad r_t = x_t^2 + \rho a_t^2,
 
-    with return :math:`R = \sum_{t=0}^{T-1} r_t`, a cost to minimise. The defaults are the
-    journal's: :math:`m_0 = 0.3`, :math:`v_0 = 0.001`, :math:`c_1 = c_2 = 1`, :math:`c_3 = 0`,
-    :math:`c_4^2 = 0.01`, :math:`\rho = 0.1`, :math:`T = 20`. The coefficients may be tensors with
-    a batch shape (e.g. a batch of fitted models).
+    with return :math:`R = \sum_{t=0}^{T-1} r_t`, a cost to minimise (optionally observed with
+    i.i.d. noise :math:`\mathcal{N}(0, \sigma_r^2)` on each reward, ``reward_noise_variance``).
+    The defaults are the journal's: :math:`m_0 = 0.3`, :math:`v_0 = 0.001`,
+    :math:`c_1 = c_2 = 1`, :math:`c_3 = 0`, :math:`c_4^2 = 0.01`, :math:`\rho = 0.1`,
+    :math:`T = 20`.
+    The coefficients may be tensors with a batch shape (e.g. a batch of fitted models).
 
     For a linear-Gaussian policy :math:`a \sim \mathcal{N}(\lambda x, \sigma^2)` every quantity of
     interest follows from the first two moments of :math:`x_t`, so :meth:`expected_return`
@@ -37,6 +39,7 @@ class LQR(Task):
         offset=0.0,
         noise_variance=0.01,
         action_cost=0.1,
+        reward_noise_variance=0.0,
         horizon: int = 20,
     ) -> None:
         if horizon < 1:
@@ -48,8 +51,15 @@ class LQR(Task):
         self.initial_mean, self.initial_variance = t(initial_mean), t(initial_variance)
         self.state_coef, self.action_coef, self.offset = t(state_coef), t(action_coef), t(offset)
         self.noise_variance, self.action_cost = t(noise_variance), t(action_cost)
-        if (self.initial_variance < 0).any() or (self.noise_variance < 0).any():
-            raise ValueError("Expected non-negative `initial_variance` and `noise_variance`.")
+        self.reward_noise_variance = t(reward_noise_variance)
+        if any(
+            (v < 0).any()
+            for v in (self.initial_variance, self.noise_variance, self.reward_noise_variance)
+        ):
+            raise ValueError(
+                "Expected non-negative `initial_variance`, `noise_variance` and "
+                "`reward_noise_variance`."
+            )
         self.horizon = horizon
 
     # --- simulation -----------------------------------------------------------------------------
@@ -59,6 +69,9 @@ class LQR(Task):
 
     def step(self, states, actions, generator=None):
         rewards = (states.square() + self.action_cost * actions.square()).sum(-1)
+        if (self.reward_noise_variance > 0).any():
+            eps = torch.randn(rewards.shape, dtype=rewards.dtype, generator=generator)
+            rewards = rewards + self.reward_noise_variance.sqrt() * eps
         noise = torch.randn(states.shape, dtype=states.dtype, generator=generator)
         nxt = (
             self.state_coef * states

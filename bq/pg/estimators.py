@@ -14,7 +14,7 @@ from torch import Tensor
 
 from bq._validation import as_tensor, check_spd
 from bq.exceptions import InputDataError
-from bq.fitting import fit_feature_scale_and_noise
+from bq.fitting import fit_feature_scale, fit_feature_scale_and_noise
 from bq.integrate import integrate
 from bq.kernels import FisherKernel, QuadraticFisherKernel
 from bq.measures import ScoreGradientMeasure, ScoreMeasure
@@ -89,8 +89,9 @@ class _BayesianEstimator(GradientEstimator):
     Noise: by default (``noise=None``) an output scale and the noise-to-signal ratio are fitted
     per problem by marginal likelihood (:func:`bq.fit_feature_scale_and_noise`); a number or a
     per-path tensor fixes the noise of a unit-scale prior instead (the papers' model). With a
-    :class:`RewardNoise` the prior has unit scale and the return noise is added to ``noise``
-    (:attr:`floor_noise` when ``noise`` is not given).
+    :class:`RewardNoise` the known return noise is added to ``noise`` (:attr:`floor_noise` when
+    ``noise`` is not given) and the prior's output scale is fitted by marginal likelihood
+    (:func:`bq.fit_feature_scale`): a unit-scale prior would shrink the gradient towards zero.
     """
 
     #: noise kept under a known reward noise, and the smallest fitted ratio
@@ -138,10 +139,21 @@ class _BayesianEstimator(GradientEstimator):
             post = integrate(kernel, measure, scores, values, noise=per_path)
             return post.mean, post.covariance * scale[..., None, None]
         fixed = self._fixed_noise(scores, self.floor_noise if noise is None else noise)
-        if reward_variance is not None:
-            fixed = reward_variance(fixed)
-        post = integrate(kernel, measure, scores, values, noise=fixed)
-        return post.mean, post.covariance
+        if reward_variance is None:
+            post = integrate(kernel, measure, scores, values, noise=fixed)
+            return post.mean, post.covariance
+        # known return noise: the prior's output scale is fitted by marginal likelihood
+        total = reward_variance(fixed)
+        outputs = values if values.dim() == scores.dim() else values.unsqueeze(-1)
+        if total.dim() == scores.dim():  # per path and output: batch x M x d
+            diag, scale_shape = total.mT, (..., None, None)
+        else:  # per path, shared by the outputs: batch x 1 x M
+            total = total.expand(scores.shape[:-1])
+            diag, scale_shape = total.unsqueeze(-2), (..., None)
+        scale = fit_feature_scale(kernel.features(scores), outputs, diag)
+        ratio = total / scale[scale_shape]
+        post = integrate(kernel, measure, scores, values, noise=ratio)
+        return post.mean, post.covariance * scale[..., None, None]
 
 
 class Model1(_BayesianEstimator):

@@ -156,6 +156,21 @@ def test_scalar_per_sample_and_matrix_noise_agree():
         torch.testing.assert_close(other.variance, a.variance)
 
 
+def test_per_sample_noise_of_a_batch_as_large_as_the_sample():
+    """A `batch x M` noise with batch == M is read as variances, not as an M x M matrix."""
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(6, 6, 2, dtype=F64, generator=gen)
+    y = torch.sin(x).sum(-1)
+    noise = torch.rand(6, 6, dtype=F64, generator=gen) * 0.1
+    kernel, measure = rbf([0.8, 1.1]), GaussianMeasure(torch.zeros(2, dtype=F64), 1.0)
+    post = bq.integrate(kernel, measure, x, y, noise=noise)
+    for b in range(6):
+        single = bq.integrate(kernel, measure, x[b], y[b], noise=noise[b])
+        assert post.mean[b].item() == pytest.approx(single.mean.item(), rel=1e-10)
+    multi = bq.integrate(kernel, measure, x, torch.stack([y, y], -1), noise=noise)
+    torch.testing.assert_close(multi.mean[:, 0], post.mean)
+
+
 def test_correlated_noise_matrix_matches_dense_reference():
     kernel, measure, x, y = setup_multi(d=1)
     y = y[:, 0]

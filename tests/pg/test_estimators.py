@@ -135,26 +135,44 @@ def test_fit_feature_scale_and_noise_recovers_a_known_ratio():
 
 
 def test_reward_noise_models():
+    """Known return noise (Model 2: T s_r^2 I; Model 1: T s_r^2 u_ij^2 per component j) with the
+    prior's output scale fitted by marginal likelihood."""
     u, r, g = random_problem(m=10, n=2)
     U, R, G = (torch.tensor(v) for v in (u, r, g))
     noisy = bq.pg.RewardNoise(variance=0.5, horizon=20)
+
     post2 = bq.pg.Model2(G, noise=1e-3, reward_noise=noisy).estimate(U, R)
-    plain2 = bq.pg.Model2(G, noise=1e-3 + 10.0).estimate(U, R)
-    torch.testing.assert_close(post2.mean, plain2.mean)
+    kernel2 = bq.kernels.FisherKernel(G)
+    total2 = torch.full((10,), 1e-3 + 10.0, dtype=F64)
+    s2 = bq.fit_feature_scale(kernel2.features(U), R.unsqueeze(-1), total2.unsqueeze(0))
+    alone2 = bq.integrate(kernel2, bq.measures.ScoreGradientMeasure(G), U, R, noise=total2 / s2)
+    torch.testing.assert_close(post2.mean, alone2.mean)
+    torch.testing.assert_close(post2.covariance, alone2.covariance * s2)
+
     post1 = bq.pg.Model1(G, noise=1e-3, reward_noise=noisy).estimate(U, R)
-    for j in range(2):  # component j has noise 1e-3 + T sigma_r^2 u_ij^2
-        noise_j = 1e-3 + 10.0 * U[:, j] ** 2
+    kernel1 = bq.kernels.QuadraticFisherKernel(G)
+    total1 = 1e-3 + 10.0 * U**2  # M x n
+    s1 = bq.fit_feature_scale(kernel1.features(U), R.unsqueeze(-1) * U, total1.mT)
+    for j in range(2):
         alone = bq.integrate(
-            bq.kernels.QuadraticFisherKernel(G),
-            bq.measures.ScoreMeasure(G),
-            U,
-            R * U[:, j],
-            noise=noise_j,
+            kernel1, bq.measures.ScoreMeasure(G), U, R * U[:, j], noise=total1[:, j] / s1
         )
         assert post1.mean[j].item() == pytest.approx(alone.mean.item(), rel=1e-10)
-        assert post1.covariance[j, j].item() == pytest.approx(alone.variance.item(), rel=1e-8)
+        assert post1.covariance[j, j].item() == pytest.approx(
+            s1.item() * alone.variance.item(), rel=1e-8
+        )
     with pytest.raises(InputDataError, match="RewardNoise"):
         bq.pg.RewardNoise(variance=-1.0, horizon=20)
+
+
+def test_fit_feature_scale_recovers_a_known_scale():
+    gen = torch.Generator().manual_seed(3)
+    phi = torch.randn(100, 500, 3, dtype=F64, generator=gen)
+    noise = torch.rand(100, 1, 500, dtype=F64, generator=gen) + 0.5
+    w = torch.randn(100, 3, 2, dtype=F64, generator=gen) * 3.0  # s^2 = 9
+    y = phi @ w + torch.randn(100, 500, 2, dtype=F64, generator=gen) * noise.mT.sqrt()
+    scale = bq.fit_feature_scale(phi, y, noise, scales=torch.logspace(-2, 3, 201))
+    assert (scale.log().mean() - torch.log(torch.tensor(9.0))).abs() < 0.2
 
 
 def test_fisher_defaults_to_the_empirical_estimate():
