@@ -1,4 +1,4 @@
-"""Every ```python block of docs/*.md runs (each page in its own process, blocks in order)."""
+"""Every ```python block of README.md and docs/*.md runs (a process per page, blocks in order)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PAGES = sorted((ROOT / "docs").glob("*.md"))
+PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 
 
 @pytest.mark.parametrize("page", PAGES, ids=[p.name for p in PAGES])
