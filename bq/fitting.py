@@ -200,8 +200,9 @@ def fit_feature_scale_and_noise(
     For :math:`y_j = \Phi w_j + \varepsilon_j`, :math:`w_j \sim \mathcal{N}(0, s^2 I)`,
     :math:`\varepsilon_j \sim \mathcal{N}(0, s^2 \rho I)` (the kernel :math:`s^2 \Phi \Phi^\top`,
     noise :math:`s^2 \rho`), the marginal likelihood is maximised over :math:`\rho` on a log grid,
-    with :math:`s^2` profiled out in closed form. Everything goes through one SVD of
-    :math:`\Phi`, so thousands of independent problems are fitted at once.
+    with :math:`s^2` profiled out in closed form. Everything goes through one eigen-decomposition
+    of the ``r x r`` matrix :math:`\Phi^\top \Phi`, so thousands of independent problems are
+    fitted at once.
 
     The posterior mean of an integral depends on :math:`\rho` only, so pass ``noise=rho`` to
     :func:`bq.integrate` with the unit-scale kernel and multiply the covariance by :math:`s^2`.
@@ -217,16 +218,21 @@ def fit_feature_scale_and_noise(
     if ratios is None:
         ratios = torch.logspace(-8, 4, 61, dtype=features.dtype, device=features.device)
     m, d = y.shape[-2], y.shape[-1]
-    left, sing, _ = torch.linalg.svd(features, full_matrices=False)  # batch x M x k, batch x k
-    lam = sing.square()
-    proj2 = (left.mT @ y).square().sum(-1)  # batch x k: squared projections, summed over outputs
+    # eigen-decomposition of the r x r Gram matrix: the squared singular values of Phi and the
+    # projections of y on its left singular vectors, at a fraction of an SVD's cost
+    lam, vecs = torch.linalg.eigh(features.mT @ features)  # batch x r
+    b = vecs.mT @ (features.mT @ y)  # batch x r x d
+    tol = lam.amax(-1, keepdim=True) * (features.shape[-2] * torch.finfo(lam.dtype).eps)
+    kept = lam > tol
+    proj2 = torch.where(kept, b.square().sum(-1) / torch.where(kept, lam, 1.0), 0.0)
+    lam = torch.where(kept, lam, 0.0)
     rest = (y.square().sum((-2, -1)) - proj2.sum(-1)).clamp_min(0.0)  # outside the span
-    k = lam.shape[-1]
+    rank_deficit = m - lam.shape[-1]  # zero eigenvalues make up for it when M < r
     rho = ratios.reshape(-1, *([1] * lam.dim()))  # G x 1 ... x 1
-    denom = lam.unsqueeze(0) + rho  # G x batch x k
+    denom = lam.unsqueeze(0) + rho  # G x batch x r
     quad = (proj2 / denom).sum(-1) + rest / rho[..., 0]  # G x batch
     scale = (quad / (m * d)).clamp_min(torch.finfo(features.dtype).tiny)
-    log_det = d * (denom.log().sum(-1) + (m - k) * rho[..., 0].log())
+    log_det = d * (denom.log().sum(-1) + rank_deficit * rho[..., 0].log())
     neg_log_lik = 0.5 * (m * d * scale.log() + log_det)
     best = neg_log_lik.argmin(0, keepdim=True)  # 1 x batch
     return ratios[best[0]], scale.gather(0, best)[0]

@@ -30,29 +30,52 @@ class Policy(nn.Module, abc.ABC):
 
     @property
     def num_parameters(self) -> int:
-        """``n``, the length of :math:`\\theta`."""
-        return sum(p.numel() for p in self.parameters())
+        """``n``, the length of :math:`\\theta` (per policy of a batch)."""
+        batch = self.batch_shape.numel()
+        return sum(p.numel() for p in self.parameters()) // batch
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        """Leading shape of a batch of policies (``()`` for one policy)."""
+        return torch.Size()
 
     @property
     def theta(self) -> Tensor:
-        """The parameters flattened into one ``n`` vector (a detached copy)."""
-        return nn.utils.parameters_to_vector(self.parameters()).detach().clone()
+        """The parameters as a ``batch x n`` tensor (a detached copy), in ``parameters()`` order.
+
+        For one policy (``batch_shape = ()``) the parameters are flattened into an ``n`` vector;
+        for a batch, each parameter holds one scalar per policy.
+        """
+        if not self.batch_shape:
+            return nn.utils.parameters_to_vector(self.parameters()).detach().clone()
+        return torch.stack([p.detach() for p in self.parameters()], -1).clone()
 
     @theta.setter
     def theta(self, value: Tensor) -> None:
-        value = torch.as_tensor(value, dtype=self.theta.dtype)
-        if value.shape != (self.num_parameters,):
+        current = self.theta
+        value = torch.as_tensor(value, dtype=current.dtype, device=current.device)
+        if value.shape != current.shape:
             raise ValueError(
-                f"Expected `theta` of shape ({self.num_parameters},), got {tuple(value.shape)}."
+                f"Expected `theta` of shape {tuple(current.shape)}, got {tuple(value.shape)}."
             )
         with torch.no_grad():
-            nn.utils.vector_to_parameters(value, self.parameters())
+            if not self.batch_shape:
+                nn.utils.vector_to_parameters(value, self.parameters())
+            else:
+                for i, p in enumerate(self.parameters()):
+                    p.copy_(value[..., i])
 
     def scores(self, states: Tensor, actions: Tensor) -> Tensor:
         """Per-step scores :math:`\\nabla_\\theta \\log \\mu(a \\mid x; \\theta)`: ``... x n``.
 
-        The entries follow the order of ``parameters()`` (the order of :attr:`theta`).
+        The entries follow the order of ``parameters()`` (the order of :attr:`theta`). This
+        generic version handles one policy (``batch_shape = ()``); policies with a batch of
+        parameters override it in closed form.
         """
+        if self.batch_shape:
+            raise NotImplementedError(
+                f"{type(self).__name__} has a batch of parameters; override `scores` for it."
+            )
         params = {name: p.detach() for name, p in self.named_parameters()}
         batch = states.shape[:-1]
         flat_s = states.reshape(-1, states.shape[-1])

@@ -8,6 +8,17 @@ import torch
 from torch import Tensor
 
 
+def _jacobian(value: Tensor, policy) -> Tensor:
+    """Derivatives of ``value`` (one entry per policy of a batch) in each policy's own theta:
+    ``batch x n`` (``n`` for one policy)."""
+    params = list(policy.parameters())
+    grads = torch.autograd.grad(value.sum(), params, retain_graph=True, allow_unused=True)
+    grads = [torch.zeros_like(p) if g is None else g for g, p in zip(grads, params, strict=True)]
+    if getattr(policy, "batch_shape", torch.Size()):
+        return torch.stack(grads, -1)
+    return torch.cat([g.reshape(-1) for g in grads])
+
+
 class Task(abc.ABC):
     """An episodic MDP stepped for many paths at once.
 
@@ -33,14 +44,7 @@ class Task(abc.ABC):
 
     def gradient(self, policy) -> Tensor:
         """Exact gradient of :meth:`expected_return` with respect to ``policy.theta``."""
-        params = list(policy.parameters())
-        grads = torch.autograd.grad(self.expected_return(policy), params, allow_unused=True)
-        return torch.cat(
-            [
-                (torch.zeros_like(p) if g is None else g).reshape(-1)
-                for g, p in zip(grads, params, strict=True)
-            ]
-        )
+        return _jacobian(self.expected_return(policy), policy)
 
     @abc.abstractmethod
     def step(

@@ -5,7 +5,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from tasks.base import Task
+from tasks._random import standard_normal
+from tasks.base import Task, _jacobian
 
 
 class LQR(Task):
@@ -64,15 +65,15 @@ class LQR(Task):
 
     # --- simulation -----------------------------------------------------------------------------
     def reset(self, shape, generator=None) -> Tensor:
-        eps = torch.randn((*shape, 1), dtype=torch.float64, generator=generator)
+        eps = standard_normal((*shape, 1), self.initial_mean, generator)
         return self.initial_mean + self.initial_variance.sqrt() * eps
 
     def step(self, states, actions, generator=None):
         rewards = (states.square() + self.action_cost * actions.square()).sum(-1)
         if (self.reward_noise_variance > 0).any():
-            eps = torch.randn(rewards.shape, dtype=rewards.dtype, generator=generator)
+            eps = standard_normal(rewards.shape, rewards, generator)
             rewards = rewards + self.reward_noise_variance.sqrt() * eps
-        noise = torch.randn(states.shape, dtype=states.dtype, generator=generator)
+        noise = standard_normal(states.shape, states, generator)
         nxt = (
             self.state_coef * states
             + self.action_coef * actions
@@ -123,19 +124,7 @@ class LQR(Task):
         g_natural = torch.diag_embed(
             torch.stack([second.sum(-1) / var, 2 * self.horizon / var + 0 * second.sum(-1)], -1)
         )
-        params = list(policy.parameters())
-        rows = []
-        for value in (gain, std):
-            grads = torch.autograd.grad(value, params, retain_graph=True, allow_unused=True)
-            rows.append(
-                torch.cat(
-                    [
-                        (torch.zeros_like(p) if g is None else g).reshape(-1)
-                        for g, p in zip(grads, params, strict=True)
-                    ]
-                )
-            )
-        jac = torch.stack(rows)  # 2 x n
+        jac = torch.stack([_jacobian(gain, policy), _jacobian(std, policy)], -2)  # batch x 2 x n
         return jac.mT @ g_natural @ jac
 
 

@@ -15,18 +15,26 @@ class Paths:
     """Sampled paths, ``batch x M`` of them, each ``T`` steps long.
 
     Attributes:
-        states: ``batch x M x T x S`` states before each action.
+        visited: ``batch x M x (T + 1) x S`` states, the last one after the last action.
         actions: ``batch x M x T x A``.
         rewards: ``batch x M x T`` (costs for a task that minimises).
-        next_states: ``batch x M x T x S`` states after each action.
         step_scores: ``batch x M x T x n`` per-step scores ``grad log mu(a_t | x_t)``.
     """
 
-    states: Tensor
+    visited: Tensor
     actions: Tensor
     rewards: Tensor
-    next_states: Tensor
     step_scores: Tensor
+
+    @property
+    def states(self) -> Tensor:
+        """``batch x M x T x S`` states before each action."""
+        return self.visited[..., :-1, :]
+
+    @property
+    def next_states(self) -> Tensor:
+        """``batch x M x T x S`` states after each action."""
+        return self.visited[..., 1:, :]
 
     @property
     def returns(self) -> Tensor:
@@ -42,24 +50,14 @@ class Paths:
     def num_paths(self) -> int:
         return self.rewards.shape[-2]
 
-    def __getitem__(self, index) -> Paths:
-        """Select paths along the leading dimensions (e.g. ``paths[..., :10]`` on the M axis is
-        not supported by plain slicing; use :meth:`first`)."""
-        return Paths(*(t[index] for t in self._tensors()))
-
     def first(self, num_paths: int) -> Paths:
         """The first ``num_paths`` paths of each batch entry."""
         return Paths(
-            *(
-                t[..., :num_paths, :, :]
-                if t.dim() == self.rewards.dim() + 1
-                else t[..., :num_paths, :]
-                for t in self._tensors()
-            )
+            self.visited[..., :num_paths, :, :],
+            self.actions[..., :num_paths, :, :],
+            self.rewards[..., :num_paths, :],
+            self.step_scores[..., :num_paths, :, :],
         )
-
-    def _tensors(self):
-        return (self.states, self.actions, self.rewards, self.next_states, self.step_scores)
 
 
 def rollout(
@@ -68,7 +66,7 @@ def rollout(
     num_paths: int,
     *,
     generator: torch.Generator | None = None,
-    batch_shape: tuple[int, ...] = (),
+    batch_shape: tuple[int, ...] | None = None,
 ) -> Paths:
     """Sample ``batch_shape x num_paths`` paths of ``task`` under ``policy``.
 
@@ -77,25 +75,32 @@ def rollout(
         policy: a :class:`~policies.Policy` (anything with ``sample``, ``scores``).
         num_paths: ``M``, paths per batch entry.
         generator: the source of all randomness (policy and task).
-        batch_shape: independent repetitions, e.g. ``(10_000,)`` runs of an experiment.
+        batch_shape: independent repetitions, e.g. ``(10_000,)`` runs of an experiment; by
+            default the policy's ``batch_shape`` (one set of paths per policy of a batch).
 
     Returns:
         :class:`Paths` with per-step scores computed by ``policy.scores``.
     """
     if num_paths < 1:
         raise ValueError(f"Expected `num_paths` >= 1, got {num_paths}.")
+    if batch_shape is None:
+        batch_shape = tuple(getattr(policy, "batch_shape", ()))
     shape = (*batch_shape, num_paths)
-    states, actions, rewards, nexts = [], [], [], []
     with torch.no_grad():
         state = task.reset(shape, generator=generator)
-        for _ in range(task.horizon):
+        # time-major buffers: each step writes one contiguous block
+        visited = state.new_empty((task.horizon + 1, *shape, state.shape[-1]))
+        visited[0] = state
+        actions, rewards = None, None
+        for t in range(task.horizon):
             action = policy.sample(state, generator=generator)
-            nxt, reward = task.step(state, action, generator=generator)
-            states.append(state)
-            actions.append(action)
-            rewards.append(reward)
-            nexts.append(nxt)
-            state = nxt
-    states_t, actions_t = torch.stack(states, -2), torch.stack(actions, -2)
-    step_scores = policy.scores(states_t, actions_t).detach()
-    return Paths(states_t, actions_t, torch.stack(rewards, -1), torch.stack(nexts, -2), step_scores)
+            state, reward = task.step(state, action, generator=generator)
+            if actions is None:
+                actions = action.new_empty((task.horizon, *shape, action.shape[-1]))
+                rewards = reward.new_empty((task.horizon, *shape))
+            visited[t + 1] = state
+            actions[t] = action
+            rewards[t] = reward
+    visited, actions = visited.movedim(0, -2), actions.movedim(0, -2)
+    step_scores = policy.scores(visited[..., :-1, :], actions).detach()
+    return Paths(visited, actions, rewards.movedim(0, -1), step_scores)

@@ -8,16 +8,39 @@ This package speaks to policies and tasks only through score and return tensors.
 
 from bq.pg.estimators import GradientEstimator, Model1, Model2, MonteCarlo, RewardNoise
 from bq.pg.fisher import empirical_fisher, sherman_morrison_inverse, stepwise_fisher
+from bq.pg.optimize import AdaptiveSampleSize, History, PathBatch, optimize
 from bq.pg.posterior import GradientPosterior
+from bq.pg.updates import (
+    ConstantSchedule,
+    Conventional,
+    HarmonicSchedule,
+    Natural,
+    Schedule,
+    SignalToNoise,
+    UpdateRule,
+    VarianceScaled,
+)
 
 __all__ = [
+    "AdaptiveSampleSize",
+    "ConstantSchedule",
+    "Conventional",
     "GradientEstimator",
     "GradientPosterior",
+    "HarmonicSchedule",
+    "History",
     "Model1",
     "Model2",
     "MonteCarlo",
+    "Natural",
+    "PathBatch",
     "RewardNoise",
+    "Schedule",
+    "SignalToNoise",
+    "UpdateRule",
+    "VarianceScaled",
     "empirical_fisher",
+    "optimize",
     "sherman_morrison_inverse",
     "stepwise_fisher",
 ]

@@ -129,7 +129,7 @@ class _BayesianEstimator(GradientEstimator):
         return noise
 
     def _integrate(self, kernel, measure, scores, values, noise, reward_variance):
-        """``bq.integrate`` with the fitted or fixed noise; returns (mean, covariance)."""
+        """``bq.integrate`` with the fitted or fixed noise: (mean, covariance, prior scale)."""
         noise = noise if noise is not None else self.noise
         if noise is None and self.reward_noise is None:
             outputs = values if values.dim() == scores.dim() else values.unsqueeze(-1)
@@ -137,11 +137,11 @@ class _BayesianEstimator(GradientEstimator):
             rho = rho.clamp_min(self.floor_noise)
             per_path = rho.unsqueeze(-1).expand(*rho.shape, scores.shape[-2])
             post = integrate(kernel, measure, scores, values, noise=per_path)
-            return post.mean, post.covariance * scale[..., None, None]
+            return post.mean, post.covariance * scale[..., None, None], scale
         fixed = self._fixed_noise(scores, self.floor_noise if noise is None else noise)
         if reward_variance is None:
             post = integrate(kernel, measure, scores, values, noise=fixed)
-            return post.mean, post.covariance
+            return post.mean, post.covariance, torch.ones(scores.shape[:-2], dtype=scores.dtype)
         # known return noise: the prior's output scale is fitted by marginal likelihood
         total = reward_variance(fixed)
         outputs = values if values.dim() == scores.dim() else values.unsqueeze(-1)
@@ -153,7 +153,7 @@ class _BayesianEstimator(GradientEstimator):
         scale = fit_feature_scale(kernel.features(scores), outputs, diag)
         ratio = total / scale[scale_shape]
         post = integrate(kernel, measure, scores, values, noise=ratio)
-        return post.mean, post.covariance * scale[..., None, None]
+        return post.mean, post.covariance * scale[..., None, None], scale
 
 
 class Model1(_BayesianEstimator):
@@ -182,7 +182,7 @@ class Model1(_BayesianEstimator):
             base = base.unsqueeze(-1) if base.dim() > 0 else base
             return base + self.reward_noise.return_variance * scores.square()  # batch x M x n
 
-        mean, cov = self._integrate(
+        mean, cov, scale = self._integrate(
             QuadraticFisherKernel(fisher),
             ScoreMeasure(fisher),
             scores,
@@ -190,7 +190,9 @@ class Model1(_BayesianEstimator):
             noise,
             reward_variance if self.reward_noise is not None else None,
         )
-        return GradientPosterior(mean, cov, fisher, scores.shape[-2])
+        n = scores.shape[-1]
+        prior = (scale * (1 + n)).unsqueeze(-1).expand(*scale.shape, n)  # Z0 = 1 + n
+        return GradientPosterior(mean, cov, fisher, scores.shape[-2], prior)
 
 
 class Model2(_BayesianEstimator):
@@ -214,7 +216,7 @@ class Model2(_BayesianEstimator):
         def reward_variance(base: Tensor) -> Tensor:
             return base + self.reward_noise.return_variance
 
-        mean, cov = self._integrate(
+        mean, cov, scale = self._integrate(
             FisherKernel(fisher),
             ScoreGradientMeasure(fisher),
             scores,
@@ -222,4 +224,5 @@ class Model2(_BayesianEstimator):
             noise,
             reward_variance if self.reward_noise is not None else None,
         )
-        return GradientPosterior(mean, cov, fisher, scores.shape[-2])
+        prior = scale.unsqueeze(-1) * fisher.diagonal(dim1=-2, dim2=-1)  # Z0 = G
+        return GradientPosterior(mean, cov, fisher, scores.shape[-2], prior)

@@ -14,6 +14,8 @@ class GradientPosterior:
         covariance: ``batch x n x n`` posterior covariance.
         fisher: ``batch x n x n`` Fisher information used for the natural gradient, if known.
         num_paths: the number of paths the estimate used.
+        prior_variance: ``batch x n`` prior variance of each gradient component (the scale the
+            posterior covariance shrinks from), when the estimator has a prior.
     """
 
     def __init__(
@@ -22,11 +24,13 @@ class GradientPosterior:
         covariance: Tensor,
         fisher: Tensor | None = None,
         num_paths: int | None = None,
+        prior_variance: Tensor | None = None,
     ) -> None:
         self.mean = mean
         self.covariance = covariance
         self.fisher = fisher
         self.num_paths = num_paths
+        self.prior_variance = prior_variance
 
     @property
     def batch_shape(self) -> torch.Size:
@@ -52,6 +56,17 @@ class GradientPosterior:
         half = torch.cholesky_solve(self.covariance, chol)
         cov = torch.cholesky_solve(half.mT, chol)
         return GradientPosterior(mean, 0.5 * (cov + cov.mT), self.fisher, self.num_paths)
+
+    def direction_confidence(self) -> Tensor:
+        r"""How sure the posterior is of the gradient's direction (``batch``).
+
+        :math:`z = \|m\|^2 / \sqrt{m^\top \Sigma m}` standardises the inner product of the
+        true gradient with the mean :math:`m`; :math:`\Phi(z)` is the posterior probability that
+        a step along the mean goes uphill.
+        """
+        m = self.mean.unsqueeze(-1)
+        spread = (m.mT @ self.covariance @ m)[..., 0, 0].clamp_min(1e-300).sqrt()
+        return self.mean.square().sum(-1) / spread
 
     def sample(self, sample_shape=(), generator: torch.Generator | None = None) -> Tensor:
         """Draws of the gradient, ``sample_shape x batch x n``."""

@@ -1,0 +1,192 @@
+"""Policy optimisation on the LQR: samplers, Fisher sources and the journal's algorithms.
+
+This module wires ``tasks.LQR``, ``policies.BoundedLinearGaussianPolicy`` and ``bq.pg`` together
+(the application layer). Each algorithm is an estimator, an update rule, a schedule, a Fisher
+source and initial learning rates; :func:`run` optimises a batch of independent runs at once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+import bq
+import policies
+import tasks
+
+#: the journal's optimum of the bounded LQR problem: lambda* ~ -0.92, sigma* = 0.001
+OPTIMUM = 0.3067
+SAMPLE_SIZES = (5, 10, 20, 40)
+
+#: journal Table 3: initial learning rates (k1, k2) per algorithm and sample size
+TABLE3_RATES = {
+    "MCPG": {5: (0.01, 0.05), 10: (0.05, 0.05), 20: (0.05, 0.10), 40: (0.05, 0.10)},
+    "BPG": {5: (0.01, 0.05), 10: (0.07, 0.10), 20: (0.15, 0.15), 40: (0.10, 0.30)},
+    "BPNG": {5: (0.010, 0.005), 10: (0.010, 0.005), 20: (0.015, 0.005), 40: (0.015, 0.005)},
+    "BPG-var": {5: (0.05, 0.05), 10: (0.10, 0.10), 20: (0.10, 0.15), 40: (0.15, 0.30)},
+}
+
+
+def policy_at(theta: Tensor) -> policies.BoundedLinearGaussianPolicy:
+    """The bounded linear-Gaussian policies of a ``batch x 2`` parameter tensor ``(k1, k2)``."""
+    return policies.BoundedLinearGaussianPolicy(theta[..., 0], theta[..., 1])
+
+
+def initial_parameters(runs: int, generator: torch.Generator) -> Tensor:
+    """Random initial ``(k1, k2) ~ N(0, I)`` per run: gain about -1 +- 0.45, std about 0.5."""
+    return torch.randn(runs, 2, dtype=torch.float64, generator=generator)
+
+
+@dataclass
+class LQRSampler:
+    """``bq.pg`` path sampler for the LQR under bounded linear-Gaussian policies."""
+
+    task: tasks.LQR = field(default_factory=tasks.LQR)
+
+    def __call__(self, theta: Tensor, num_paths: int, generator) -> bq.pg.PathBatch:
+        paths = tasks.rollout(self.task, policy_at(theta), num_paths, generator=generator)
+        return bq.pg.PathBatch(paths.scores, paths.returns, extras=paths)
+
+    def expected_cost(self, theta: Tensor) -> Tensor:
+        with torch.no_grad():
+            return self.task.expected_return(policy_at(theta))
+
+    def exact_fisher(self, theta: Tensor, batch: bq.pg.PathBatch) -> Tensor:
+        return self.task.fisher_information(policy_at(theta)).detach()
+
+    def monte_carlo_fisher(self, theta: Tensor, batch: bq.pg.PathBatch) -> Tensor:
+        """Per-step outer products of the scores of the same paths (unbiased, low variance)."""
+        fisher = bq.pg.stepwise_fisher(batch.extras.step_scores)
+        eye = torch.eye(fisher.shape[-1], dtype=fisher.dtype)
+        return fisher + 1e-9 * fisher.diagonal(dim1=-2, dim2=-1).mean(-1)[..., None, None] * eye
+
+    def model_fisher(self, theta: Tensor, batch: bq.pg.PathBatch) -> Tensor:
+        """Maximum-likelihood dynamics fitted to the same paths, then the exact formula."""
+        model = tasks.fit_lqr(batch.extras, self.task)
+        return model.fisher_information(policy_at(theta)).detach()
+
+
+@dataclass(frozen=True)
+class Algorithm:
+    """A policy-gradient algorithm: how the gradient is estimated and how the step is taken."""
+
+    name: str
+    estimator: str = "model1"  # model1 | model2 | mc
+    update: bq.pg.UpdateRule = bq.pg.Conventional()
+    schedule: bq.pg.Schedule = bq.pg.HarmonicSchedule()
+    fisher: str = "exact"  # exact | mc | ml
+    rates_from: str | None = None  # the Table 3 row that gives its learning rates
+    adaptive: bq.pg.AdaptiveSampleSize | None = None
+
+    def make_estimator(self) -> bq.pg.GradientEstimator:
+        return {"model1": bq.pg.Model1, "model2": bq.pg.Model2, "mc": bq.pg.MonteCarlo}[
+            self.estimator
+        ]()
+
+
+ALGORITHMS = {
+    "MCPG": Algorithm("MCPG", estimator="mc", rates_from="MCPG"),
+    "BPG": Algorithm("BPG", rates_from="BPG"),
+    "BPNG": Algorithm(
+        "BPNG",
+        update=bq.pg.Natural(scale_by_determinant=True),
+        schedule=bq.pg.ConstantSchedule(),
+        rates_from="BPNG",
+    ),
+    "BPG-MC": Algorithm("BPG-MC", fisher="mc", rates_from="BPG"),
+    "BPG-ML": Algorithm("BPG-ML", fisher="ml", rates_from="BPG"),
+    "BPNG-MC": Algorithm(
+        "BPNG-MC",
+        update=bq.pg.Natural(scale_by_determinant=True),
+        schedule=bq.pg.ConstantSchedule(),
+        fisher="mc",
+        rates_from="BPNG",
+    ),
+    "BPNG-ML": Algorithm(
+        "BPNG-ML",
+        update=bq.pg.Natural(scale_by_determinant=True),
+        schedule=bq.pg.ConstantSchedule(),
+        fisher="ml",
+        rates_from="BPNG",
+    ),
+    "BPG-var": Algorithm("BPG-var", update=bq.pg.VarianceScaled(), rates_from="BPG-var"),
+    "BPG-snr": Algorithm("BPG-snr", update=bq.pg.SignalToNoise(), rates_from="BPG"),
+    "BPG-adaptive": Algorithm(
+        "BPG-adaptive", rates_from="BPG", adaptive=bq.pg.AdaptiveSampleSize()
+    ),
+}
+
+
+def fisher_source(sampler: LQRSampler, algorithm: Algorithm, estimator):
+    if isinstance(estimator, bq.pg.MonteCarlo):
+        return sampler.exact_fisher  # only kept for natural steps
+    return {
+        "exact": sampler.exact_fisher,
+        "mc": sampler.monte_carlo_fisher,
+        "ml": sampler.model_fisher,
+    }[algorithm.fisher]
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """One algorithm at one sample size over ``runs`` independent runs."""
+
+    algorithm: str = "BPG"
+    sample_size: int = 10
+    runs: int = 1000
+    num_updates: int = 100
+    seed: int = 0
+    learning_rate: tuple[float, float] | None = None  # default: Table 3
+
+
+def learning_rate(algorithm: Algorithm, sample_size: int) -> tuple[float, float]:
+    """Table 3's rates (the nearest tabulated sample size for other sizes)."""
+    table = TABLE3_RATES[algorithm.rates_from or algorithm.name]
+    nearest = min(table, key=lambda m: abs(m - sample_size))
+    return table[nearest]
+
+
+def run(
+    config: RunConfig,
+    *,
+    rates: Tensor | None = None,
+    checkpoint=None,
+    checkpoint_every: int = 10,
+    resume: bool = False,
+    callback=None,
+) -> bq.pg.History:
+    """Optimise ``config.runs`` independent LQR policies with one algorithm.
+
+    ``rates`` (``runs x 2``) overrides the learning rates per run (used by the grid search).
+    """
+    algorithm = ALGORITHMS[config.algorithm]
+    sampler = LQRSampler()
+    estimator = algorithm.make_estimator()
+    generator = torch.Generator().manual_seed(config.seed)
+    theta0 = initial_parameters(config.runs, generator)
+    if rates is None:
+        rates = torch.tensor(
+            config.learning_rate or learning_rate(algorithm, config.sample_size),
+            dtype=torch.float64,
+        )
+    size = algorithm.adaptive if algorithm.adaptive is not None else config.sample_size
+    return bq.pg.optimize(
+        sampler,
+        estimator,
+        theta0,
+        num_updates=config.num_updates,
+        sample_size=size,
+        learning_rate=rates,
+        schedule=algorithm.schedule,
+        update=algorithm.update,
+        fisher=fisher_source(sampler, algorithm, estimator),
+        maximize=False,
+        evaluate=sampler.expected_cost,
+        generator=generator,
+        checkpoint=checkpoint,
+        checkpoint_every=checkpoint_every,
+        resume=resume,
+        callback=callback,
+    )
