@@ -1,4 +1,4 @@
-"""The Bayesian-quadrature demo: Bayes-Hermite quadrature against Monte Carlo on one sample."""
+"""The demos: policy optimisation on the LQR (the main job) and a quadrature example."""
 
 from __future__ import annotations
 
@@ -9,8 +9,83 @@ import torch
 from torch import Tensor
 
 import bq
+from bpg import training
 
 
+# --- the main job: Bayesian policy gradient against Monte Carlo on the same budget ---------------
+@dataclass(frozen=True)
+class PolicyDemoConfig:
+    """BPG and MCPG on the journal's LQR, same paths per update, same number of updates."""
+
+    sample_size: int = 10
+    num_updates: int = 100
+    runs: int = 500
+    seed: int = 0
+    algorithms: tuple[str, ...] = ("MCPG", "BPG", "BPNG")
+
+
+def run_policy_demo(config: PolicyDemoConfig = PolicyDemoConfig()) -> dict:
+    """Average exact expected cost along the way, per algorithm (Table 3 learning rates)."""
+    curves = {}
+    for name in config.algorithms:
+        history = training.run(
+            training.RunConfig(
+                algorithm=name,
+                sample_size=config.sample_size,
+                runs=config.runs,
+                num_updates=config.num_updates,
+                seed=config.seed,
+            )
+        )
+        costs = torch.stack(history.expected_return)
+        curves[name] = {
+            "mean": costs.mean(-1).tolist(),
+            "stderr": (costs.std(-1) / math.sqrt(config.runs)).tolist(),
+        }
+    return {
+        "config": vars(config) | {"algorithms": list(config.algorithms)},
+        "optimum": training.OPTIMUM,
+        "curves": curves,
+    }
+
+
+def format_policy_demo(out: dict) -> str:
+    cfg = out["config"]
+    marks = [u for u in (0, 10, 25, 50, cfg["num_updates"]) if u <= cfg["num_updates"]]
+    lines = [
+        f"LQR policy optimisation: {cfg['runs']} runs, {cfg['sample_size']} paths per update, "
+        f"{cfg['num_updates']} updates (optimum {out['optimum']})",
+        "average exact expected cost (+- standard error) after each number of updates:",
+        f"{'algorithm':>10}  " + "  ".join(f"{u:>15}" for u in marks),
+    ]
+    for name, curve in out["curves"].items():
+        cells = [f"{curve['mean'][u]:7.4f} +- {curve['stderr'][u]:.3f}" for u in marks]
+        lines.append(f"{name:>10}  " + "  ".join(f"{c:>15}" for c in cells))
+    return "\n".join(lines)
+
+
+def plot_policy_demo(out: dict, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name, curve in out["curves"].items():
+        ax.plot(curve["mean"], label=name)
+    ax.axhline(out["optimum"], color="black", linestyle=":", label="optimum")
+    ax.set_yscale("log")
+    ax.set_xlabel("number of updates")
+    ax.set_ylabel("average expected cost")
+    ax.set_title(f"LQR, M = {out['config']['sample_size']}, {out['config']['runs']} runs")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+# --- the quadrature demo --------------------------------------------------------------------------
 @dataclass(frozen=True)
 class DemoConfig:
     """Settings of the quadrature demo."""
@@ -42,8 +117,7 @@ def run(config: DemoConfig = DemoConfig()) -> list[dict]:
         generator = torch.Generator().manual_seed(config.seed + n)
         x = measure.sample(n, generator=generator)
         y = integrand(x)
-        kernel = bq.kernels.BayesHermiteKernel(dim=2)
-        post = bq.integrate_fitted(kernel, measure, x, y)
+        post = bq.integrate_fitted(bq.kernels.BayesHermiteKernel(dim=2), measure, x, y)
         rows.append(
             {
                 "n": n,
@@ -59,7 +133,7 @@ def run(config: DemoConfig = DemoConfig()) -> list[dict]:
 
 
 def format_table(rows: list[dict]) -> str:
-    """The demo's results as a plain-text table."""
+    """The quadrature demo's results as a plain-text table."""
     lines = [
         "Bayes-Hermite quadrature vs Monte Carlo: E[f(X)], X ~ N(0, diag"
         f"{rows[0]['variances']}), truth {rows[0]['truth']:.5f}",

@@ -133,12 +133,33 @@ def fisher_source(sampler: LQRSampler, algorithm: Algorithm, estimator):
 class RunConfig:
     """One algorithm at one sample size over ``runs`` independent runs."""
 
-    algorithm: str = "BPG"
+    algorithm: str | Algorithm = "BPG"
     sample_size: int = 10
     runs: int = 1000
     num_updates: int = 100
     seed: int = 0
     learning_rate: tuple[float, float] | None = None  # default: Table 3
+
+
+def build_algorithm(estimator: str, update: str, fisher: str) -> Algorithm:
+    """An algorithm from command-line choices (rates from the matching row of Table 3)."""
+    if estimator == "mc":
+        return Algorithm("MCPG", estimator="mc", rates_from="MCPG")
+    updates = {
+        "conventional": (bq.pg.Conventional(), bq.pg.HarmonicSchedule(), "BPG"),
+        "natural": (bq.pg.Natural(scale_by_determinant=True), bq.pg.ConstantSchedule(), "BPNG"),
+        "var": (bq.pg.VarianceScaled(), bq.pg.HarmonicSchedule(), "BPG-var"),
+        "snr": (bq.pg.SignalToNoise(), bq.pg.HarmonicSchedule(), "BPG"),
+    }
+    rule, schedule, row = updates[update]
+    return Algorithm(
+        f"{row}({estimator}, fisher={fisher})",
+        estimator=estimator,
+        update=rule,
+        schedule=schedule,
+        fisher=fisher,
+        rates_from=row,
+    )
 
 
 def learning_rate(algorithm: Algorithm, sample_size: int) -> tuple[float, float]:
@@ -161,7 +182,11 @@ def run(
 
     ``rates`` (``runs x 2``) overrides the learning rates per run (used by the grid search).
     """
-    algorithm = ALGORITHMS[config.algorithm]
+    algorithm = (
+        config.algorithm
+        if isinstance(config.algorithm, Algorithm)
+        else ALGORITHMS[config.algorithm]
+    )
     sampler = LQRSampler()
     estimator = algorithm.make_estimator()
     generator = torch.Generator().manual_seed(config.seed)

@@ -171,6 +171,7 @@ def optimize(
             raise FileNotFoundError(f"No checkpoint to resume from at {path}.")
         state = torch.load(path, weights_only=False)
         start, theta, history = state["update"], state["theta"], state["history"]
+        history.interrupted = False
         if generator is not None and state["generator"] is not None:
             generator.set_state(state["generator"])
     elif evaluate is not None:

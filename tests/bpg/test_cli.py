@@ -20,8 +20,8 @@ def test_true_integral_matches_monte_carlo():
     assert abs(values.mean().item() - demo.true_integral((1.0, 0.5))) < 4 * se
 
 
-def test_demo_prints_a_table_with_bq_beating_monte_carlo(capsys):
-    assert cli.main(["demo", "--sizes", "20", "40"]) == 0
+def test_quadrature_demo_prints_a_table_with_bq_beating_monte_carlo(capsys):
+    assert cli.main(["quadrature", "--sizes", "20", "40"]) == 0
     out = capsys.readouterr().out
     assert "Bayes-Hermite quadrature vs Monte Carlo" in out
     rows = demo.run(demo.DemoConfig(sample_sizes=(40,)))
@@ -29,25 +29,8 @@ def test_demo_prints_a_table_with_bq_beating_monte_carlo(capsys):
     assert abs(rows[0]["bq_mean"] - rows[0]["truth"]) < 3 * rows[0]["bq_std"] + 1e-3
 
 
-def test_no_command_runs_the_main_job(capsys, monkeypatch):
+def test_no_command_runs_the_main_job(monkeypatch):
     seen = {}
-    monkeypatch.setattr(
-        demo,
-        "run",
-        lambda config: (
-            (seen.setdefault("config", config) and [])
-            or [
-                {
-                    "n": 1,
-                    "variances": (1.0, 0.5),
-                    "truth": 0.0,
-                    "bq_mean": 0.0,
-                    "bq_std": 0.0,
-                    "mc_mean": 0.0,
-                    "mc_std": 0.0,
-                }
-            ]
-        ),
-    )
+    monkeypatch.setattr(cli, "_demo", lambda args: seen.setdefault("args", args) and 0)
     assert cli.main([]) == 0
-    assert seen["config"].sample_sizes == demo.DemoConfig().sample_sizes
+    assert seen["args"].command == "demo" and seen["args"].runs == 500

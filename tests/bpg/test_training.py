@@ -1,0 +1,106 @@
+"""The LQR training layer, `bpg train` (with a kill and a resume) and the demo."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+from bpg import cli, demo, optimization_experiments, training
+
+
+def test_algorithms_run_batched_and_improve():
+    for name in ("MCPG", "BPG", "BPNG", "BPG-var", "BPG-snr", "BPG-ML", "BPG-MC", "BPG-adaptive"):
+        history = training.run(
+            training.RunConfig(algorithm=name, sample_size=10, runs=40, num_updates=15, seed=1)
+        )
+        costs = torch.stack(history.expected_return)
+        assert costs.shape == (16, 40)
+        assert costs[-1].mean() < costs[0].mean() / 3, name
+
+
+def test_fisher_sources_agree_roughly():
+    sampler = training.LQRSampler()
+    theta = torch.zeros(1, 2, dtype=torch.float64)
+    batch = sampler(theta, 4000, torch.Generator().manual_seed(0))
+    exact = sampler.exact_fisher(theta, batch)
+    scale = exact.diagonal(dim1=-2, dim2=-1).sqrt()
+    for estimate in (sampler.monte_carlo_fisher(theta, batch), sampler.model_fisher(theta, batch)):
+        relative = (estimate - exact) / (scale.unsqueeze(-1) * scale.unsqueeze(-2))
+        assert relative.abs().max() < 0.1
+
+
+def test_figure_json_layout():
+    out = optimization_experiments.run(
+        optimization_experiments.FigureConfig(
+            figure="fig3", runs=20, num_updates=4, sample_sizes=(5, 10)
+        )
+    )
+    assert out["sample_sizes"] == [5, 10] and out["optimum"] == 0.3067
+    assert set(out["curves"]) == {"MCPG", "BPG", "BPNG"}
+    assert len(out["curves"]["BPG"]["10"]) == 5  # before update 0 and after updates 1..4
+    assert "| BPNG | 10 |" in optimization_experiments.format_summary(out, updates=(1, 4))
+
+
+def test_policy_demo_is_the_main_job(tmp_path, capsys):
+    assert cli.main(["demo", "--runs", "20", "--updates", "5", "--out", str(tmp_path)]) == 0
+    text = capsys.readouterr().out
+    assert "LQR policy optimisation" in text and "BPG" in text
+    assert (tmp_path / "demo.png").exists() and (tmp_path / "demo.json").exists()
+    assert demo.PolicyDemoConfig().algorithms == ("MCPG", "BPG", "BPNG")
+
+
+def _train(out, *extra):
+    args = [
+        sys.executable,
+        "-m",
+        "bpg",
+        "train",
+        "--runs",
+        "3000",
+        "--updates",
+        "40",
+        "--sample-size",
+        "10",
+        "--checkpoint-every",
+        "5",
+        "--seed",
+        "3",
+        "--out",
+        str(out),
+    ]
+    return [*args, *extra]
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="uses SIGKILL")
+def test_killed_train_resumes_to_the_same_result(tmp_path):
+    reference = subprocess.run(
+        _train(tmp_path / "ref"), capture_output=True, text=True, timeout=600
+    )
+    assert reference.returncode == 0, reference.stderr[-2000:]
+    run_dir = tmp_path / "killed"
+    process = subprocess.Popen(
+        _train(run_dir), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    checkpoint = run_dir / "checkpoint.pt"
+    deadline = time.monotonic() + 300
+    while not checkpoint.exists() and process.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.005)
+    os.kill(process.pid, signal.SIGKILL)
+    process.wait()
+    assert process.returncode == -signal.SIGKILL, "the run finished before it could be killed"
+    assert not (run_dir / "history.json").exists()
+    resumed = subprocess.run(
+        _train(run_dir, "--resume"), capture_output=True, text=True, timeout=600
+    )
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    ref = json.loads((tmp_path / "ref" / "history.json").read_text())
+    got = json.loads((run_dir / "history.json").read_text())
+    assert got["completed"] == ref["completed"] == 40
+    assert got["theta"] == ref["theta"] and got["expected_return"] == ref["expected_return"]

@@ -1,0 +1,142 @@
+"""Algorithm 2: update rules, schedules, the loop, adaptive sample sizes and checkpoints."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import bq
+import policies
+import tasks
+
+F64 = torch.float64
+
+
+def posterior(mean, cov, fisher=None, prior=None):
+    return bq.pg.GradientPosterior(
+        torch.tensor(mean, dtype=F64),
+        torch.tensor(cov, dtype=F64),
+        None if fisher is None else torch.tensor(fisher, dtype=F64),
+        prior_variance=None if prior is None else torch.tensor(prior, dtype=F64),
+    )
+
+
+def test_update_rules():
+    post = posterior([1.0, -2.0], [[0.5, 0.1], [0.1, 2.0]], fisher=[[2.0, 0.0], [0.0, 4.0]])
+    torch.testing.assert_close(bq.pg.Conventional().direction(post), post.mean)
+    torch.testing.assert_close(
+        bq.pg.Natural().direction(post), torch.tensor([0.5, -0.5], dtype=F64)
+    )
+    torch.testing.assert_close(
+        bq.pg.Natural(scale_by_determinant=True).direction(post),
+        8.0 * torch.tensor([0.5, -0.5], dtype=F64),
+    )
+    # BPG-var with the journal's unit-scale prior: [(1 + n) I - Cov] / (1 + n) times the mean
+    expected = (3 * torch.eye(2, dtype=F64) - post.covariance) @ post.mean / 3
+    torch.testing.assert_close(bq.pg.VarianceScaled().direction(post), expected)
+    scaled = posterior([1.0, -2.0], [[0.5, 0.1], [0.1, 2.0]], prior=[3.0, 3.0])
+    torch.testing.assert_close(bq.pg.VarianceScaled().direction(scaled), expected)
+    snr = bq.pg.SignalToNoise().direction(post)
+    torch.testing.assert_close(snr, torch.tensor([1.0 / 1.5, -2.0 * 4.0 / 6.0], dtype=F64))
+
+
+def test_schedules():
+    assert bq.pg.HarmonicSchedule()(0) == 1.0
+    assert bq.pg.HarmonicSchedule()(20) == pytest.approx(0.5)
+    assert bq.pg.ConstantSchedule()(99) == 1.0
+
+
+def test_direction_confidence():
+    sure = posterior([3.0, 0.0], [[0.01, 0.0], [0.0, 0.01]])
+    unsure = posterior([0.1, 0.0], [[1.0, 0.0], [0.0, 1.0]])
+    assert sure.direction_confidence() > 10 > unsure.direction_confidence()
+
+
+class BanditSampler:
+    """Gaussian bandit policies N(theta1, theta2^2) on r(a) = -(a - 2)^2."""
+
+    task = tasks.Bandit(
+        lambda a: -(a[..., 0] - 2.0).square(), lambda p: -((p.mean - 2.0).square() + p.std.square())
+    )
+
+    def policy(self, theta):
+        return policies.GaussianBanditPolicy(theta[..., 0], theta[..., 1])
+
+    def __call__(self, theta, num_paths, generator):
+        paths = tasks.rollout(self.task, self.policy(theta), num_paths, generator=generator)
+        return bq.pg.PathBatch(paths.scores, paths.returns, extras=paths)
+
+    def evaluate(self, theta):
+        with torch.no_grad():
+            return self.task.expected_return(self.policy(theta))
+
+    def fisher(self, theta, batch):
+        return self.policy(theta).fisher_information()
+
+
+def optimize(estimator=None, **kwargs):
+    sampler = BanditSampler()
+    args = dict(
+        num_updates=30,
+        sample_size=20,
+        learning_rate=torch.tensor([0.2, 0.02]),
+        fisher=sampler.fisher,
+        evaluate=sampler.evaluate,
+        generator=torch.Generator().manual_seed(0),
+    )
+    args.update(kwargs)
+    theta = torch.tensor([[0.0, 1.0]] * 8, dtype=F64)
+    return bq.pg.optimize(sampler, estimator or bq.pg.Model2(), theta, **args)
+
+
+@pytest.mark.parametrize("estimator", [bq.pg.Model1(), bq.pg.Model2(), bq.pg.MonteCarlo()])
+def test_ascent_moves_the_mean_to_the_optimum(estimator):
+    history = optimize(estimator)
+    returns = torch.stack(history.expected_return)
+    assert returns.shape == (31, 8) and history.completed == 30
+    assert (returns[-1] > returns[0] + 3.0).all()  # from -5 towards the optimum -std^2
+    assert (torch.stack(history.theta)[-1, :, 0] - 2.0).abs().max() < 0.3
+
+
+def test_descent_on_costs_goes_the_other_way():
+    history = optimize(maximize=False, num_updates=3, learning_rate=torch.tensor([0.05, 0.005]))
+    returns = torch.stack(history.expected_return)
+    assert (returns[-1] < returns[0]).all()
+
+
+def test_non_finite_parameters_are_reported():
+    with pytest.raises(FloatingPointError, match="lower the learning rate"):
+        optimize(learning_rate=torch.tensor([1e300, 1e300]), num_updates=3)
+
+
+def test_adaptive_sample_size_stops_when_the_direction_is_clear():
+    rule = bq.pg.AdaptiveSampleSize(initial=5, increment=5, max_paths=40, z=1.645)
+    history = optimize(sample_size=rule, num_updates=10)
+    used = torch.stack(history.num_paths)
+    assert used.shape == (10, 8) and (used >= 5).all() and (used <= 40).all()
+    assert used.double().mean() < 40  # far from the optimum the gradient's direction is clear
+
+
+def test_checkpoint_resume_continues_to_the_same_result(tmp_path):
+    full = optimize(num_updates=12)
+    checkpoint = tmp_path / "state.pt"
+
+    def interrupt(j, history):
+        if j == 6:  # killed during update 7; the last checkpoint is after update 4
+            raise KeyboardInterrupt
+
+    partial = optimize(
+        num_updates=12, checkpoint=checkpoint, checkpoint_every=4, callback=interrupt
+    )
+    assert partial.interrupted and partial.completed == 7
+    resumed = optimize(num_updates=12, checkpoint=checkpoint, resume=True)
+    assert resumed.completed == 12 and not resumed.interrupted
+    torch.testing.assert_close(torch.stack(resumed.theta), torch.stack(full.theta))
+    torch.testing.assert_close(
+        torch.stack(resumed.expected_return), torch.stack(full.expected_return)
+    )
+
+
+def test_resume_needs_a_checkpoint(tmp_path):
+    with pytest.raises(FileNotFoundError, match="No checkpoint"):
+        optimize(checkpoint=tmp_path / "missing.pt", resume=True)
