@@ -54,18 +54,29 @@ class LQRSampler:
             return self.task.expected_return(policy_at(theta))
 
     def exact_fisher(self, theta: Tensor, batch: bq.pg.PathBatch) -> Tensor:
-        return self.task.fisher_information(policy_at(theta)).detach()
+        return _regularised(self.task.fisher_information(policy_at(theta)).detach())
 
     def monte_carlo_fisher(self, theta: Tensor, batch: bq.pg.PathBatch) -> Tensor:
         """Per-step outer products of the scores of the same paths (unbiased, low variance)."""
-        fisher = bq.pg.stepwise_fisher(batch.extras.step_scores)
-        eye = torch.eye(fisher.shape[-1], dtype=fisher.dtype)
-        return fisher + 1e-9 * fisher.diagonal(dim1=-2, dim2=-1).mean(-1)[..., None, None] * eye
+        return _regularised(bq.pg.stepwise_fisher(batch.extras.step_scores))
 
     def model_fisher(self, theta: Tensor, batch: bq.pg.PathBatch) -> Tensor:
         """Maximum-likelihood dynamics fitted to the same paths, then the exact formula."""
         model = tasks.fit_lqr(batch.extras, self.task)
-        return model.fisher_information(policy_at(theta)).detach()
+        return _regularised(model.fisher_information(policy_at(theta)).detach())
+
+
+def _regularised(fisher: Tensor, relative: float = 1e-9) -> Tensor:
+    """Add ``relative`` times the largest diagonal entry to the diagonal.
+
+    Where the sigmoid parameterisation saturates (a learning rate too large sends ``k2`` far
+    out), a component of the Fisher information underflows to zero and the matrix is singular;
+    the gradient in that direction vanishes as well, so a tiny ridge changes nothing else.
+    """
+    diag = fisher.diagonal(dim1=-2, dim2=-1)
+    ridge = relative * diag.amax(-1).clamp_min(torch.finfo(fisher.dtype).tiny)
+    eye = torch.eye(fisher.shape[-1], dtype=fisher.dtype, device=fisher.device)
+    return fisher + ridge[..., None, None] * eye
 
 
 @dataclass(frozen=True)

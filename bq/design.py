@@ -46,7 +46,7 @@ def integral_variance(
         raise UnsupportedError("integral_variance supports scalar measures only.")
     x = _points(x, "x", measure)
     candidates = _points(candidates, "candidates", measure, like=x)
-    kernel = _kernel_like(kernel, candidates)
+    kernel = _kernel_like(kernel, candidates, warn=False)
     measure = measure.to(dtype=candidates.dtype, device=candidates.device)
     z0 = initial_variance(kernel, measure).reshape(())
     zc = kernel_mean(kernel, measure, candidates).squeeze(-1)  # N
@@ -198,11 +198,10 @@ def adaptive_integrate(
             result = fit_hyperparameters(kernel, x, y, initialize=not fitted, max_iter=100)
             fitted = True
             current_noise = max(float(result.noise), noise)
-            prior_mean = None
         else:
-            current_noise, prior_mean = noise, None
+            current_noise = noise
         with torch.no_grad():
-            posterior = integrate(kernel, measure, x, y, noise=current_noise, prior_mean=prior_mean)
+            posterior = integrate(kernel, measure, x, y, noise=current_noise)
         std = float(posterior.stddev)
         history.append({"num_evaluations": x.shape[0], "mean": float(posterior.mean), "std": std})
         if callback is not None:

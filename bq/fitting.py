@@ -110,7 +110,7 @@ def fit_hyperparameters(
     Y, _ = _outputs(y, x)
     if x.shape[-2] < 2:
         raise InputDataError(f"Fitting hyperparameters needs at least 2 points, got {x.shape[-2]}.")
-    if _kernel_like(kernel, x) is not kernel:
+    if _kernel_like(kernel, x, warn=False) is not kernel:
         kernel.to(dtype=x.dtype, device=x.device)
     train_y = Y.mT  # d x M: one batch entry per output, all sharing the kernel
     y_var = float(train_y.var().clamp_min(1e-12))
@@ -121,7 +121,7 @@ def fit_hyperparameters(
         noise_constraint=GreaterThan(min_noise * y_var)
     ).to(x)
     if noise is not None:
-        noise_t = torch.as_tensor(noise, dtype=x.dtype)
+        noise_t = torch.as_tensor(noise, dtype=x.dtype, device=x.device)
         if noise_t < 0:
             raise InputDataError(f"`noise` must be non-negative, got {float(noise_t)}.")
         likelihood = gpytorch.likelihoods.GaussianLikelihood(noise_constraint=GreaterThan(0.0)).to(
@@ -215,8 +215,12 @@ def fit_feature_scale_and_noise(
     Returns:
         ``(rho, scale)``: the fitted ratio and output scale :math:`s^2`, each ``batch``-shaped.
     """
+    if features.dtype != torch.float64:  # the Gram matrix squares Phi's condition number
+        rho, scale = fit_feature_scale_and_noise(features.double(), y.double(), ratios=ratios)
+        return rho.to(features.dtype), scale.to(features.dtype)
     if ratios is None:
         ratios = torch.logspace(-8, 4, 61, dtype=features.dtype, device=features.device)
+    ratios = ratios.to(features)
     m, d = y.shape[-2], y.shape[-1]
     # eigen-decomposition of the r x r Gram matrix: the squared singular values of Phi and the
     # projections of y on its left singular vectors, at a fraction of an SVD's cost
@@ -261,8 +265,13 @@ def fit_feature_scale(
     Returns:
         The fitted :math:`s^2`, ``batch``-shaped.
     """
+    if features.dtype != torch.float64:
+        return fit_feature_scale(features.double(), y.double(), noise.double(), scales=scales).to(
+            features.dtype
+        )
     if scales is None:
         scales = torch.logspace(-6, 10, 81, dtype=features.dtype, device=features.device)
+    scales = scales.to(features)
     yt = y.mT.unsqueeze(-1)  # batch x d x M x 1
     inv = 1.0 / noise.unsqueeze(-1)  # batch x d' x M x 1
     phi = features.unsqueeze(-3)  # batch x 1 x M x r

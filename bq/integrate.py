@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import warnings
 
 import gpytorch
 import torch
@@ -89,15 +90,19 @@ def integrate(
     measure = measure.to(dtype=x.dtype, device=x.device)
     kernel = _kernel_like(kernel, x)
 
+    f0, rho0 = _prior_mean(prior_mean, Y, output_shape, measure)
+    noise_diag, noise_full = _noise(noise, Y, num_points, output_shape)
+    noise_batch = noise_diag.shape[:-2] if noise_full is None else noise_full.shape[:-3]
     batch = broadcast_batch(
         x.shape[:-2],
         Y.shape[:-2],
         measure.batch_shape,
         kernel.batch_shape,
-        names=("x", "y", "measure", "kernel"),
+        noise_batch,
+        f0.shape[:-2] if f0.dim() > 2 else (),
+        rho0.shape[:-2] if rho0.dim() > 2 else (),
+        names=("x", "y", "measure", "kernel", "noise", "prior_mean[0]", "prior_mean[1]"),
     )
-    f0, rho0 = _prior_mean(prior_mean, Y, output_shape, measure)
-    noise_diag, noise_full = _noise(noise, Y, num_points, output_shape)
     resid = (Y - f0).mT.unsqueeze(-1)  # batch x d x M x 1
 
     features = _low_rank_features(kernel, measure, x, noise_diag)
@@ -164,6 +169,9 @@ def _weight_space_posterior(phi, a, noise_diag, resid):
     With ``S = Phi^T D^-1 Phi``: ``Z^T C y = a^T (I + S)^-1 Phi^T D^-1 y`` and
     ``Z0 - Z^T C Z = a^T (I + S)^-1 a``, in ``O(M r^2)`` and without cancellation for tiny noise.
     """
+    if phi.dtype != torch.float64:  # r is small: work in double precision, return in phi's dtype
+        out = _weight_space_posterior(phi.double(), a.double(), noise_diag.double(), resid.double())
+        return tuple(t.to(phi.dtype) for t in out)
     scaled = phi.unsqueeze(-3) / noise_diag.sqrt().unsqueeze(-1)  # batch x d' x M x r
     eye = torch.eye(phi.shape[-1], dtype=phi.dtype, device=phi.device)
     chol = _linalg.cholesky(eye + scaled.mT @ scaled, name="weight-space precision")
@@ -176,18 +184,21 @@ def _weight_space_posterior(phi, a, noise_diag, resid):
 def _outputs(y: Tensor, x: Tensor) -> tuple[Tensor, torch.Size]:
     """Bring ``y`` to ``batch x M x d`` and remember whether it had an output axis."""
     m = x.shape[-2]
-    if y.dim() >= 1 and y.shape[-1] == m and (y.dim() == 1 or y.dim() == x.dim() - 1):
-        return y.unsqueeze(-1), torch.Size()
+    if y.dim() >= 1 and y.shape[-1] == m and (y.dim() < x.dim() or y.shape[-2] != m):
+        return y.unsqueeze(-1), torch.Size()  # batch x M: one output (batches broadcast)
     if y.dim() >= 2 and y.shape[-2] == m:
-        return y, torch.Size([y.shape[-1]])
+        return y, torch.Size([y.shape[-1]])  # batch x M x d (a square y is read this way)
     raise InputDataError(
         f"Expected `y` of shape `batch x {m}` (one output) or `batch x {m} x d` to match `x` "
         f"{tuple(x.shape)}, got {tuple(y.shape)}."
     )
 
 
-def _kernel_like(kernel: Kernel, x: Tensor) -> Kernel:
-    """The kernel with hyperparameters in ``x``'s dtype and device (a copy only if they differ)."""
+def _kernel_like(kernel: Kernel, x: Tensor, *, warn: bool = True) -> Kernel:
+    """The kernel with hyperparameters in ``x``'s dtype and device (a copy only if they differ).
+
+    With ``warn``, say so when the copy cuts the kernel's parameters off from autograd.
+    """
     if not isinstance(kernel, Kernel):
         raise InputDataError(
             f"Expected `kernel` to be a gpytorch Kernel, got {type(kernel).__name__}."
@@ -196,6 +207,14 @@ def _kernel_like(kernel: Kernel, x: Tensor) -> Kernel:
     floating = [t for t in tensors if t.is_floating_point()]
     if all(t.dtype == x.dtype and t.device == x.device for t in floating):
         return kernel
+    if warn and torch.is_grad_enabled() and any(p.requires_grad for p in kernel.parameters()):
+        warnings.warn(
+            f"The kernel's hyperparameters are {floating[0].dtype} but the data are {x.dtype}: "
+            "a converted copy is used, so gradients do not reach the kernel. Convert it first "
+            "(e.g. `kernel.double()`) to differentiate through the integral.",
+            UserWarning,
+            stacklevel=3,
+        )
     return copy.deepcopy(kernel).to(dtype=x.dtype, device=x.device)
 
 
@@ -224,7 +243,9 @@ def _prior_mean(prior_mean, Y: Tensor, output_shape: torch.Size, measure: Measur
                 f"{tuple(rho0.shape)}."
             ) from exc
         return f0, rho0
-    const = check_finite(as_tensor(prior_mean, "prior_mean", dtype=Y.dtype), "prior_mean")
+    const = check_finite(
+        as_tensor(prior_mean, "prior_mean", dtype=Y.dtype, device=Y.device), "prior_mean"
+    )
     if const.dim() > 1 or (const.dim() == 1 and const.shape[0] not in (1, d)):
         raise InputDataError(
             f"Expected a constant `prior_mean`: a number or a tensor of {d} per-output constants, "

@@ -15,7 +15,7 @@ from torch import Tensor
 from bq.embeddings import initial_variance, kernel_mean
 from bq.measures import Measure
 
-__all__ = ["EmbeddingCheck", "check_embedding"]
+__all__ = ["EmbeddingCheck", "check_embedding", "gaussian_bandit_scores"]
 
 
 @dataclass(frozen=True)
@@ -122,3 +122,13 @@ def check_embedding(
             f"Monte Carlo: {result}"
         )
     return result
+
+
+def gaussian_bandit_scores(num_samples: int, generator: torch.Generator | None = None) -> Tensor:
+    """Scores ``[a, a^2 - 1]`` of ``a ~ N(0, 1)`` with parameters (mean, std) at (0, 1).
+
+    A non-Gaussian law with ``E[u] = 0`` and ``E[u u^T] = diag(1, 2)``: a sampler for checking
+    Fisher-kernel embeddings (``ScoreMeasure(fisher, sampler=gaussian_bandit_scores)``).
+    """
+    a = torch.randn(num_samples, 1, dtype=torch.float64, generator=generator)
+    return torch.cat([a, a.square() - 1], dim=-1)

@@ -42,6 +42,11 @@ def _normal_log_prob(actions: Tensor, mean: Tensor, std: Tensor) -> Tensor:
 def _normal_scores(actions: Tensor, mean: Tensor, std: Tensor) -> tuple[Tensor, Tensor]:
     """Derivatives of the log-density of ``N(mean, std^2)`` in its mean and its std (scalar
     actions): ``eps / std`` and ``(eps^2 - 1) / std``, each ``...`` (the action axis dropped)."""
+    if actions.shape[-1] != 1 or mean.shape[-1] != 1:
+        raise ValueError(
+            f"These Gaussian policies have scalar states and actions; got actions of shape "
+            f"{tuple(actions.shape)} for a mean of shape {tuple(mean.shape)}."
+        )
     std = std.detach()
     eps = (actions - mean.detach()) / std
     return (eps / std)[..., 0], ((eps.square() - 1) / std)[..., 0]

@@ -24,6 +24,7 @@ import torch
 from torch import Tensor
 
 from bq.embeddings.registry import Embedding, register_embedding, register_unsupported
+from bq.exceptions import InputDataError
 from bq.kernels.fisher import FisherKernel, QuadraticFisherKernel
 from bq.measures.score import ScoreGradientMeasure, ScoreMeasure
 
@@ -37,26 +38,20 @@ def _whitened_moment(kernel: FisherKernel, measure: ScoreMeasure, like: Tensor) 
 
 def _check_dims(kernel: FisherKernel, measure: ScoreMeasure) -> None:
     if kernel.num_parameters != measure.dim:
-        from bq.exceptions import InputDataError
-
         raise InputDataError(
             f"The kernel's Fisher matrix is {kernel.num_parameters} x {kernel.num_parameters} but "
             f"the measure's is {measure.dim} x {measure.dim}."
         )
 
 
-def bandit_scores(num_samples: int, generator: torch.Generator | None = None) -> Tensor:
-    """Scores ``[a, a^2 - 1]`` of ``a ~ N(0, 1)`` (parameters: mean, std); ``G = diag(1, 2)``."""
-    a = torch.randn(num_samples, 1, dtype=torch.float64, generator=generator)
-    return torch.cat([a, a.square() - 1], dim=-1)
-
-
 def _bandit_examples(kernel_cls, measure_cls):
+    from bq.testing import gaussian_bandit_scores  # examples only: keeps the import lazy
+
     fisher = torch.diag(torch.tensor([1.0, 2.0], dtype=torch.float64))
     other = torch.tensor([[2.0, 0.3], [0.3, 1.0]], dtype=torch.float64)
     return [
-        (kernel_cls(fisher), measure_cls(fisher, sampler=bandit_scores)),
-        (kernel_cls(other), measure_cls(fisher, sampler=bandit_scores)),
+        (kernel_cls(fisher), measure_cls(fisher, sampler=gaussian_bandit_scores)),
+        (kernel_cls(other), measure_cls(fisher, sampler=gaussian_bandit_scores)),
     ]
 
 

@@ -20,8 +20,8 @@ class GaussianMeasure(Measure):
         mean: ``batch x D`` mean :math:`\mu`.
         covariance: the covariance :math:`\Sigma` (not a standard deviation): a ``batch x D x D``
             symmetric positive definite matrix, a ``batch x D`` tensor of variances (diagonal
-            covariance; it has no more dimensions than ``mean``), or a positive number
-            (:math:`\sigma^2 I`).
+            covariance), or a positive number (:math:`\sigma^2 I`). A tensor whose last two
+            dimensions are ``D x D`` is always read as full covariance matrices.
 
     Example:
         >>> import torch
@@ -35,14 +35,16 @@ class GaussianMeasure(Measure):
         if mean.dim() == 0:
             mean = mean.unsqueeze(0)
         cov = as_tensor(covariance, "covariance", dtype=mean.dtype, device=mean.device)
-        if cov.dim() == 0:
+        scalar = cov.dim() == 0
+        if scalar:
             check_positive(cov, "covariance")
             cov = cov.expand(mean.shape).clone()
-        if 0 < cov.dim() <= mean.dim():
+        d = mean.shape[-1]
+        if scalar or cov.dim() == 1 or cov.shape[-2:] != (d, d):
             if cov.shape[-1] != mean.shape[-1]:
                 raise InputDataError(
-                    f"Expected a diagonal `covariance` of shape `... x {mean.shape[-1]}` to match "
-                    f"`mean` {tuple(mean.shape)}, got {tuple(cov.shape)}."
+                    f"Expected `covariance` of shape `... x {d}` (variances) or `... x {d} x {d}` "
+                    f"(matrices) to match `mean` {tuple(mean.shape)}, got {tuple(cov.shape)}."
                 )
             check_positive(cov, "covariance")
             self._diagonal = True
@@ -58,9 +60,15 @@ class GaussianMeasure(Measure):
             self._diagonal = False
         self.mean = mean
         self.covariance = cov
-        self._batch_shape = torch.broadcast_shapes(
-            mean.shape[:-1], cov.shape[:-1] if self._diagonal else cov.shape[:-2]
-        )
+        try:
+            self._batch_shape = torch.broadcast_shapes(
+                mean.shape[:-1], cov.shape[:-1] if self._diagonal else cov.shape[:-2]
+            )
+        except RuntimeError as exc:
+            raise InputDataError(
+                f"The batch shapes of `mean` {tuple(mean.shape)} and `covariance` "
+                f"{tuple(cov.shape)} do not broadcast."
+            ) from exc
 
     # --- properties -----------------------------------------------------------------------------
     @property

@@ -38,7 +38,7 @@ class RewardNoise:
     horizon: int
 
     def __post_init__(self):
-        if self.variance < 0 or self.horizon < 1:
+        if not self.variance >= 0 or self.horizon < 1:  # rejects NaN too
             raise InputDataError(
                 f"Expected RewardNoise(variance >= 0, horizon >= 1), got ({self.variance}, "
                 f"{self.horizon})."
@@ -78,7 +78,9 @@ class MonteCarlo(GradientEstimator):
             centred = terms - mean.unsqueeze(-2)
             cov = centred.mT @ centred / ((m - 1) * m)
         else:
-            cov = torch.full((*mean.shape, mean.shape[-1]), torch.inf, dtype=mean.dtype)
+            cov = torch.full(
+                (*mean.shape, mean.shape[-1]), torch.inf, dtype=mean.dtype, device=mean.device
+            )
         fisher = fisher if fisher is not None else self.fisher
         return GradientPosterior(mean, cov, fisher, m)
 
@@ -108,8 +110,17 @@ class _BayesianEstimator(GradientEstimator):
         fisher = fisher if fisher is not None else self.fisher
         if fisher is None:
             fisher = empirical_fisher(scores)
+            _, info = torch.linalg.cholesky_ex(fisher)
+            if (info > 0).any():
+                raise InputDataError(
+                    f"The empirical Fisher information of `scores` ({scores.shape[-2]} paths, "
+                    f"n = {scores.shape[-1]}) is singular; give `fisher=` or more paths than "
+                    "parameters."
+                )
         else:
-            fisher = check_spd(as_tensor(fisher, "fisher", dtype=scores.dtype), "fisher")
+            fisher = check_spd(
+                as_tensor(fisher, "fisher", dtype=scores.dtype, device=scores.device), "fisher"
+            )
         if fisher.shape[-1] != scores.shape[-1]:
             raise InputDataError(
                 f"Expected a {scores.shape[-1]} x {scores.shape[-1]} `fisher` for scores with "
@@ -118,7 +129,7 @@ class _BayesianEstimator(GradientEstimator):
         return fisher
 
     def _fixed_noise(self, scores: Tensor, noise) -> Tensor:
-        noise = as_tensor(noise, "noise", dtype=scores.dtype)
+        noise = as_tensor(noise, "noise", dtype=scores.dtype, device=scores.device)
         if (noise < 0).any():
             raise InputDataError(f"`noise` must be non-negative, got {noise.min().item():.3g}.")
         if noise.dim() > 0 and noise.shape[-1] != scores.shape[-2]:

@@ -56,7 +56,7 @@ def sherman_morrison_inverse(
     m, n = scores.shape[-2:]
     if step_sizes is None:
         step_sizes = 1.0 / torch.arange(2, m + 2, dtype=scores.dtype, device=scores.device)
-    step_sizes = torch.as_tensor(step_sizes, dtype=scores.dtype)
+    step_sizes = torch.as_tensor(step_sizes, dtype=scores.dtype, device=scores.device)
     if step_sizes.shape != (m,) or not ((step_sizes > 0) & (step_sizes < 1)).all():
         raise ValueError(f"Expected {m} `step_sizes` in (0, 1), got {tuple(step_sizes.shape)}.")
     inv = initial_inverse

@@ -332,7 +332,8 @@ def test_float32_kernel_does_not_change_the_users_module():
     kernel = gpytorch.kernels.RBFKernel()  # float32
     measure = GaussianMeasure(torch.zeros(1, dtype=F64), 1.0)
     x = design(5, 1)
-    bq.integrate(kernel, measure, x, x[:, 0], noise=1e-4)
+    with pytest.warns(UserWarning, match="converted copy"):
+        bq.integrate(kernel, measure, x, x[:, 0], noise=1e-4)
     assert kernel.raw_lengthscale.dtype == torch.float32
 
 
@@ -448,3 +449,41 @@ def test_posterior_does_not_depend_on_the_order_of_the_points(points, seed, log_
     b = bq.integrate(kernel, MEASURE, x[perm], y[perm], noise=noise[perm])
     assert b.mean.item() == pytest.approx(a.mean.item(), rel=1e-6, abs=1e-9)
     assert b.variance.item() == pytest.approx(a.variance.item(), rel=1e-6, abs=1e-9)
+
+
+def test_a_batch_of_integrands_on_shared_points():
+    x = torch.linspace(-2, 2, 6, dtype=F64).unsqueeze(-1)
+    ys = torch.stack([x[:, 0] ** b for b in range(3)])  # 3 integrands, 6 points each
+    kernel, measure = rbf([1.0]), GaussianMeasure(torch.zeros(1, dtype=F64), 1.0)
+    post = bq.integrate(kernel, measure, x, ys, noise=1e-6)
+    assert post.mean.shape == (3,)
+    for b in range(3):
+        single = bq.integrate(kernel, measure, x, ys[b], noise=1e-6)
+        assert post.mean[b].item() == pytest.approx(single.mean.item(), rel=1e-10)
+
+
+def test_batch_dimensions_only_in_the_noise_or_the_prior_mean():
+    x = design(6, 1)
+    kernel, measure = rbf([1.0]), GaussianMeasure(torch.zeros(1, dtype=F64), 1.0)
+    noise = torch.rand(3, 6, dtype=F64, generator=torch.Generator().manual_seed(0)) * 0.1
+    post = bq.integrate(kernel, measure, x, x[:, 0], noise=noise)
+    assert post.mean.shape == (3,)
+    for b in range(3):
+        single = bq.integrate(kernel, measure, x, x[:, 0], noise=noise[b])
+        assert post.mean[b].item() == pytest.approx(single.mean.item(), rel=1e-10)
+    f0 = torch.linspace(0, 1, 3, dtype=F64).reshape(3, 1).expand(3, 6)
+    shifted = bq.integrate(
+        kernel, measure, x, x[:, 0], noise=1e-4, prior_mean=(f0, torch.zeros(3, dtype=F64))
+    )
+    assert shifted.mean.shape == (3,)
+
+
+def test_gradients_do_not_reach_a_kernel_of_another_dtype_and_say_so():
+    kernel = gpytorch.kernels.RBFKernel()  # float32 parameters that require gradients
+    measure = GaussianMeasure(torch.zeros(1, dtype=F64), 1.0)
+    x = design(5, 1)
+    with pytest.warns(UserWarning, match="gradients do not reach the kernel"):
+        bq.integrate(kernel, measure, x, x[:, 0], noise=1e-4)
+    kernel = kernel.double()
+    bq.integrate(kernel, measure, x, x[:, 0], noise=1e-4).variance.backward()
+    assert kernel.raw_lengthscale.grad is not None

@@ -76,7 +76,8 @@ def test_python_numbers_become_float64_and_tensors_keep_their_dtype():
         (torch.tensor([1.0, -0.1]), "positive"),
         (torch.tensor([1.0, float("nan")]), "finite"),
         (torch.ones(3), "match"),
-        (torch.ones(2, 3, 3), "full `covariance`"),
+        (torch.ones(2, 2), "positive definite"),  # D x D: always a matrix
+        (torch.ones(2, 3, 3), r"`covariance` of shape `\.\.\. x 2` \(variances\)"),
         (-1.0, "positive"),
     ],
 )
@@ -153,3 +154,11 @@ def test_base_class_defaults_raise_unsupported():
     with pytest.raises(UnsupportedError, match="Points does not provide marginals"):
         Points().marginal([0])
     assert Points().factorizes([[0]]) is False
+
+
+def test_a_shared_full_covariance_with_a_batch_of_means():
+    cov = torch.tensor([[1.0, 0.9], [0.9, 1.0]], dtype=F64)
+    measure = GaussianMeasure(torch.zeros(2, 2, dtype=F64), cov)
+    assert not measure.is_diagonal and measure.batch_shape == (2,)
+    with pytest.raises(InputDataError, match="do not broadcast"):
+        GaussianMeasure(torch.zeros(3, 2, dtype=F64), torch.ones(4, 2, dtype=F64))

@@ -219,3 +219,25 @@ def test_quadratic_fisher_kernel_under_the_gradient_measure_is_unsupported():
             torch.randn(5, dtype=F64),
             noise=1e-3,
         )
+
+
+@pytest.mark.parametrize("estimator", [bq.pg.Model1, bq.pg.Model2])
+def test_float32_agrees_with_float64(estimator):
+    policy = policies.GaussianBanditPolicy(0.0, 1.0)
+    paths = tasks.rollout(
+        tasks.Bandit.quadratic(),
+        policy,
+        10,
+        generator=torch.Generator().manual_seed(0),
+        batch_shape=(200,),
+    )
+    G = policy.fisher_information()
+    ref = estimator(G).estimate(paths.scores, paths.returns).mean
+    low = estimator(G.float()).estimate(paths.scores.float(), paths.returns.float()).mean
+    assert low.dtype == torch.float32
+    torch.testing.assert_close(low.double(), ref, rtol=1e-3, atol=1e-3)
+
+
+def test_singular_empirical_fisher_is_reported():
+    with pytest.raises(InputDataError, match="empirical Fisher information of `scores`"):
+        bq.pg.Model2().estimate(torch.randn(1, 2, dtype=F64), torch.randn(1, dtype=F64))

@@ -73,3 +73,28 @@ def test_bandit_fisher_information():
         GaussianBanditPolicy(0.0, 1.0).fisher_information(),
         torch.diag(torch.tensor([1.0, 2.0], dtype=F64)),
     )
+
+
+def test_a_batch_of_policies_equals_a_loop():
+    gains, stds = (
+        torch.tensor([-0.3, -0.8, -1.2], dtype=F64),
+        torch.tensor([0.5, 1.0, 0.2], dtype=F64),
+    )
+    batch = LinearGaussianPolicy(gains, stds)
+    assert batch.batch_shape == (3,) and batch.theta.shape == (3, 2) and batch.num_parameters == 2
+    states = torch.randn(3, 7, 1, dtype=F64, generator=torch.Generator().manual_seed(0))
+    actions = torch.randn(3, 7, 1, dtype=F64, generator=torch.Generator().manual_seed(1))
+    scores = batch.scores(states, actions)
+    for b in range(3):
+        one = LinearGaussianPolicy(gains[b].item(), stds[b].item())
+        torch.testing.assert_close(scores[b], one.scores(states[b], actions[b]))
+        torch.testing.assert_close(
+            batch.log_prob(states, actions)[b].detach(),
+            one.log_prob(states[b], actions[b]).detach(),
+        )
+    batch.theta = torch.zeros(3, 2, dtype=F64) + torch.tensor([-0.1, 0.3], dtype=F64)
+    torch.testing.assert_close(batch.std.detach(), torch.full((3,), 0.3, dtype=F64))
+    with pytest.raises(NotImplementedError, match="override `scores`"):
+        Policy.scores(batch, states, actions)
+    with pytest.raises(ValueError, match="scalar states and actions"):
+        batch.scores(torch.zeros(3, 7, 2, dtype=F64), torch.zeros(3, 7, 2, dtype=F64))
