@@ -164,6 +164,25 @@ def _reproduce_gradient(args: argparse.Namespace, out_dir: Path) -> dict:
     return out
 
 
+def _tune(args: argparse.Namespace) -> int:
+    from bpg import optimization_experiments as opt
+    from bpg import tuning
+
+    start = time.perf_counter()
+    config = tuning.TuneConfig(runs_per_point=args.runs_per_point)
+    out = tuning.tune(
+        config,
+        progress=lambda name, m, best: print(
+            f"  {name} M={m}: rates {best['rates']}, cost {best['final_cost']:.4f}", flush=True
+        ),
+    )
+    out["evaluation"] = tuning.evaluate(out["best"], runs=args.runs)
+    print(opt.format_summary(out["evaluation"]))
+    out["elapsed_seconds"] = time.perf_counter() - start
+    _write_json(out, Path(args.json))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="bpg", description="Bayesian quadrature and Bayesian policy gradient."
@@ -228,6 +247,21 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--checkpoint-every", type=int, default=10, help="updates (10)")
     train.add_argument("--resume", action="store_true", help="continue from the checkpoint")
     train.set_defaults(handler=_train)
+
+    tune = commands.add_parser(
+        "tune", help="best initial learning rates of each algorithm on one common grid"
+    )
+    tune.add_argument(
+        "--runs-per-point", type=int, default=160, help="runs per grid point (160; 25 points)"
+    )
+    tune.add_argument(
+        "--runs",
+        type=int,
+        default=10_000,
+        help="runs of the evaluation at the chosen rates (10000)",
+    )
+    tune.add_argument("--json", default="results/tune.json", help="output (results/tune.json)")
+    tune.set_defaults(handler=_tune)
 
     rep = commands.add_parser("reproduce", help="reproduce a table or figure of the journal paper")
     rep.add_argument(

@@ -84,7 +84,7 @@ class Algorithm:
     """A policy-gradient algorithm: how the gradient is estimated and how the step is taken."""
 
     name: str
-    estimator: str = "model1"  # model1 | model2 | mc
+    estimator: type[bq.pg.GradientEstimator] = bq.pg.Model1
     update: bq.pg.UpdateRule = bq.pg.Conventional()
     schedule: bq.pg.Schedule = bq.pg.HarmonicSchedule()
     fisher: str = "exact"  # exact | mc | ml
@@ -92,13 +92,11 @@ class Algorithm:
     adaptive: bq.pg.AdaptiveSampleSize | None = None
 
     def make_estimator(self) -> bq.pg.GradientEstimator:
-        return {"model1": bq.pg.Model1, "model2": bq.pg.Model2, "mc": bq.pg.MonteCarlo}[
-            self.estimator
-        ]()
+        return self.estimator()
 
 
 ALGORITHMS = {
-    "MCPG": Algorithm("MCPG", estimator="mc", rates_from="MCPG"),
+    "MCPG": Algorithm("MCPG", estimator=bq.pg.MonteCarlo, rates_from="MCPG"),
     "BPG": Algorithm("BPG", rates_from="BPG"),
     "BPNG": Algorithm(
         "BPNG",
@@ -155,7 +153,7 @@ class RunConfig:
 def build_algorithm(estimator: str, update: str, fisher: str) -> Algorithm:
     """An algorithm from command-line choices (rates from the matching row of Table 3)."""
     if estimator == "mc":
-        return Algorithm("MCPG", estimator="mc", rates_from="MCPG")
+        return Algorithm("MCPG", estimator=bq.pg.MonteCarlo, rates_from="MCPG")
     updates = {
         "conventional": (bq.pg.Conventional(), bq.pg.HarmonicSchedule(), "BPG"),
         "natural": (bq.pg.Natural(scale_by_determinant=True), bq.pg.ConstantSchedule(), "BPNG"),
@@ -165,7 +163,7 @@ def build_algorithm(estimator: str, update: str, fisher: str) -> Algorithm:
     rule, schedule, row = updates[update]
     return Algorithm(
         f"{row}({estimator}, fisher={fisher})",
-        estimator=estimator,
+        estimator={"model1": bq.pg.Model1, "model2": bq.pg.Model2}[estimator],
         update=rule,
         schedule=schedule,
         fisher=fisher,

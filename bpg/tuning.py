@@ -16,7 +16,7 @@ import torch
 
 from bpg import training
 
-GRID = (0.003, 0.01, 0.03, 0.1, 0.3)
+GRID = (0.001, 0.003, 0.01, 0.03, 0.1, 0.3, 1.0)
 
 
 @dataclass(frozen=True)
@@ -24,7 +24,7 @@ class TuneConfig:
     algorithms: tuple[str, ...] = ("MCPG", "BPG", "BPNG", "BPG-var", "BPG-snr")
     sample_sizes: tuple[int, ...] = training.SAMPLE_SIZES
     grid: tuple[float, ...] = GRID
-    runs_per_point: int = 400
+    runs_per_point: int = 100
     num_updates: int = 100
     seed: int = 12345
 
@@ -62,3 +62,39 @@ def tune(config: TuneConfig = TuneConfig(), progress=None) -> dict:
             if progress is not None:
                 progress(name, m, best[name][str(m)])
     return {"config": vars(config) | {"grid": list(config.grid)}, "best": best, "table": table}
+
+
+def evaluate(
+    best: dict, runs: int = 10_000, num_updates: int = 100, seed: int = 0, progress=None
+) -> dict:
+    """Rerun every algorithm at its tuned rates on the evaluation seed: figure-style curves."""
+    curves, stderr = {}, {}
+    for name, by_m in best.items():
+        curves[name], stderr[name] = {}, {}
+        for m, choice in by_m.items():
+            history = training.run(
+                training.RunConfig(
+                    algorithm=name,
+                    sample_size=int(m),
+                    runs=runs,
+                    num_updates=num_updates,
+                    seed=seed,
+                    learning_rate=tuple(choice["rates"]),
+                )
+            )
+            costs = torch.stack(history.expected_return)
+            curves[name][m] = costs.mean(-1).tolist()
+            stderr[name][m] = (costs.std(-1) / math.sqrt(runs)).tolist()
+            if progress is not None:
+                progress(name, m)
+    sizes = sorted({int(m) for by_m in best.values() for m in by_m})
+    paths = {name: {m: float(m) for m in by_m} for name, by_m in best.items()}
+    return {
+        "figure": "tuned",
+        "sample_sizes": sizes,
+        "optimum": training.OPTIMUM,
+        "runs": runs,
+        "curves": curves,
+        "stderr": stderr,
+        "paths_per_update": paths,
+    }
