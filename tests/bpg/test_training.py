@@ -104,3 +104,24 @@ def test_killed_train_resumes_to_the_same_result(tmp_path):
     got = json.loads((run_dir / "history.json").read_text())
     assert got["completed"] == ref["completed"] == 40
     assert got["theta"] == ref["theta"] and got["expected_return"] == ref["expected_return"]
+
+
+def test_tuning_picks_a_grid_point_and_evaluates_it():
+    from bpg import tuning
+
+    out = tuning.tune(
+        tuning.TuneConfig(
+            algorithms=("MCPG", "BPG"),
+            sample_sizes=(5,),
+            grid=(0.001, 0.05),
+            runs_per_point=20,
+            num_updates=10,
+        )
+    )
+    best = out["best"]["BPG"]["5"]
+    assert best["rates"] in ([0.001, 0.001], [0.001, 0.05], [0.05, 0.001], [0.05, 0.05])
+    assert best["final_cost"] == min(out["table"]["BPG"]["5"].values())
+    evaluation = tuning.evaluate(out["best"], runs=20, num_updates=10)
+    assert (
+        set(evaluation["curves"]) == {"MCPG", "BPG"} and len(evaluation["curves"]["BPG"]["5"]) == 11
+    )
