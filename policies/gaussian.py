@@ -65,7 +65,21 @@ class _ScalarParameterPolicy(Policy):
             raise ValueError(f"Expected parameters of one common shape, got {sorted(shapes)}.")
 
 
-class LinearGaussianPolicy(_ScalarParameterPolicy):
+class _LinearGaussian(_ScalarParameterPolicy):
+    """:math:`a \\sim \\mathcal{N}(\\lambda x, \\sigma^2)` for subclasses that define ``gain``
+    and ``std`` (as parameters or as functions of them)."""
+
+    def log_prob(self, states: Tensor, actions: Tensor) -> Tensor:
+        return _normal_log_prob(
+            actions, _align(self.gain, states) * states, _align(self.std, states)
+        )
+
+    def sample(self, states: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        eps = standard_normal(states.shape, states, generator)
+        return _align(self.gain, states) * states + _align(self.std, states) * eps
+
+
+class LinearGaussianPolicy(_LinearGaussian):
     r"""Linear-Gaussian state feedback :math:`a \sim \mathcal{N}(\lambda x, \sigma^2)`.
 
     :math:`\theta = (\lambda, \sigma)`: the gain and the standard deviation (journal 6.2).
@@ -86,15 +100,6 @@ class LinearGaussianPolicy(_ScalarParameterPolicy):
         self.std = _parameter(std, "std", positive=True)
         self._check_shapes()
 
-    def log_prob(self, states: Tensor, actions: Tensor) -> Tensor:
-        return _normal_log_prob(
-            actions, _align(self.gain, states) * states, _align(self.std, states)
-        )
-
-    def sample(self, states: Tensor, generator: torch.Generator | None = None) -> Tensor:
-        eps = standard_normal(states.shape, states, generator)
-        return _align(self.gain, states) * states + _align(self.std, states) * eps
-
     def scores(self, states: Tensor, actions: Tensor) -> Tensor:
         """Closed-form scores ``(eps x / std, (eps^2 - 1) / std)`` (same as the generic ones)."""
         d_mean, d_std = _normal_scores(
@@ -103,7 +108,7 @@ class LinearGaussianPolicy(_ScalarParameterPolicy):
         return torch.stack([d_mean * states[..., 0], d_std], -1)
 
 
-class BoundedLinearGaussianPolicy(_ScalarParameterPolicy):
+class BoundedLinearGaussianPolicy(_LinearGaussian):
     r"""The linear-Gaussian policy with the journal's sigmoid parameterisation (section 6.2.2).
 
     .. math::
@@ -141,15 +146,6 @@ class BoundedLinearGaussianPolicy(_ScalarParameterPolicy):
     @property
     def std(self) -> Tensor:
         return 0.001 + torch.sigmoid(-self.k2)
-
-    def log_prob(self, states: Tensor, actions: Tensor) -> Tensor:
-        return _normal_log_prob(
-            actions, _align(self.gain, states) * states, _align(self.std, states)
-        )
-
-    def sample(self, states: Tensor, generator: torch.Generator | None = None) -> Tensor:
-        eps = standard_normal(states.shape, states, generator)
-        return _align(self.gain, states) * states + _align(self.std, states) * eps
 
     def scores(self, states: Tensor, actions: Tensor) -> Tensor:
         """Closed-form scores through the chain rule of the sigmoid parameterisation."""
