@@ -205,7 +205,11 @@ def run(
             config.learning_rate or learning_rate(algorithm, config.sample_size),
             dtype=torch.float64,
         )
-    size = algorithm.adaptive if algorithm.adaptive is not None else config.sample_size
+    size = config.sample_size
+    if algorithm.adaptive is not None:  # the sample size is the budget cap of each update
+        step = max(2, size // 4)
+        size = bq.pg.AdaptiveSampleSize(initial=min(step, size), increment=step,
+                                        max_paths=size, z=algorithm.adaptive.z)
     return bq.pg.optimize(
         sampler,
         estimator,

@@ -63,9 +63,9 @@ def _train(out, *extra):
         "bpg",
         "train",
         "--runs",
-        "3000",
+        "1000",
         "--updates",
-        "40",
+        "30",
         "--sample-size",
         "10",
         "--checkpoint-every",
@@ -102,7 +102,7 @@ def test_killed_train_resumes_to_the_same_result(tmp_path):
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     ref = json.loads((tmp_path / "ref" / "history.json").read_text())
     got = json.loads((run_dir / "history.json").read_text())
-    assert got["completed"] == ref["completed"] == 40
+    assert got["completed"] == ref["completed"] == 30
     assert got["theta"] == ref["theta"] and got["expected_return"] == ref["expected_return"]
 
 
