@@ -208,8 +208,9 @@ def run(
     size = config.sample_size
     if algorithm.adaptive is not None:  # the sample size is the budget cap of each update
         step = max(2, size // 4)
-        size = bq.pg.AdaptiveSampleSize(initial=min(step, size), increment=step,
-                                        max_paths=size, z=algorithm.adaptive.z)
+        size = bq.pg.AdaptiveSampleSize(
+            initial=min(step, size), increment=step, max_paths=size, z=algorithm.adaptive.z
+        )
     return bq.pg.optimize(
         sampler,
         estimator,
