@@ -1,4 +1,4 @@
-"""Random draws for sampling actions."""
+"""Standard normal draws for sampling actions and simulating tasks."""
 
 from __future__ import annotations
 

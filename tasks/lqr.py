@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from tasks._random import standard_normal
+from policies._random import standard_normal  # one source of draws for both packages
 from tasks.base import Task, _jacobian
 
 
