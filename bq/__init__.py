@@ -4,7 +4,7 @@ The integral :math:`\\rho = \\int f \\, d\\nu` gets a Gaussian posterior from a 
 and the closed-form kernel embeddings of ``(kernel, measure)`` (see ``docs/mathematics.md``).
 
 >>> import torch, gpytorch, bq
->>> nu = bq.measures.GaussianMeasure(torch.zeros(2), torch.eye(2, dtype=torch.float64))
+>>> nu = bq.measures.GaussianMeasure(torch.zeros(2, dtype=torch.float64), torch.eye(2))
 >>> kernel = gpytorch.kernels.ScaleKernel(gpytorch.kernels.RBFKernel(ard_num_dims=2))
 >>> x = nu.sample(20, generator=torch.Generator().manual_seed(0))
 >>> post = bq.integrate(kernel.double(), nu, x, x.square().sum(-1), noise=1e-8)
