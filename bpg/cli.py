@@ -252,7 +252,7 @@ def build_parser() -> argparse.ArgumentParser:
         "tune", help="best initial learning rates of each algorithm on one common grid"
     )
     tune.add_argument(
-        "--runs-per-point", type=int, default=160, help="runs per grid point (160; 25 points)"
+        "--runs-per-point", type=int, default=160, help="runs per grid point (160; 49 points)"
     )
     tune.add_argument(
         "--runs",

@@ -7,7 +7,7 @@ source and initial learning rates; :func:`run` optimises a batch of independent 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
 from torch import Tensor
@@ -95,36 +95,26 @@ class Algorithm:
         return self.estimator()
 
 
+_BPNG = Algorithm(
+    "BPNG",
+    update=bq.pg.Natural(scale_by_determinant=True),
+    schedule=bq.pg.ConstantSchedule(),
+    rates_from="BPNG",
+)
+_BPG = Algorithm("BPG", rates_from="BPG")
+
 ALGORITHMS = {
     "MCPG": Algorithm("MCPG", estimator=bq.pg.MonteCarlo, rates_from="MCPG"),
-    "BPG": Algorithm("BPG", rates_from="BPG"),
-    "BPNG": Algorithm(
-        "BPNG",
-        update=bq.pg.Natural(scale_by_determinant=True),
-        schedule=bq.pg.ConstantSchedule(),
-        rates_from="BPNG",
-    ),
-    "BPG-MC": Algorithm("BPG-MC", fisher="mc", rates_from="BPG"),
-    "BPG-ML": Algorithm("BPG-ML", fisher="ml", rates_from="BPG"),
-    "BPNG-MC": Algorithm(
-        "BPNG-MC",
-        update=bq.pg.Natural(scale_by_determinant=True),
-        schedule=bq.pg.ConstantSchedule(),
-        fisher="mc",
-        rates_from="BPNG",
-    ),
-    "BPNG-ML": Algorithm(
-        "BPNG-ML",
-        update=bq.pg.Natural(scale_by_determinant=True),
-        schedule=bq.pg.ConstantSchedule(),
-        fisher="ml",
-        rates_from="BPNG",
-    ),
+    "BPG": _BPG,
+    "BPNG": _BPNG,
+    # the same algorithms with the Fisher information estimated from the paths (journal Fig. 4)
+    "BPG-MC": replace(_BPG, name="BPG-MC", fisher="mc"),
+    "BPG-ML": replace(_BPG, name="BPG-ML", fisher="ml"),
+    "BPNG-MC": replace(_BPNG, name="BPNG-MC", fisher="mc"),
+    "BPNG-ML": replace(_BPNG, name="BPNG-ML", fisher="ml"),
     "BPG-var": Algorithm("BPG-var", update=bq.pg.VarianceScaled(), rates_from="BPG-var"),
     "BPG-snr": Algorithm("BPG-snr", update=bq.pg.SignalToNoise(), rates_from="BPG"),
-    "BPG-adaptive": Algorithm(
-        "BPG-adaptive", rates_from="BPG", adaptive=bq.pg.AdaptiveSampleSize()
-    ),
+    "BPG-adaptive": replace(_BPG, name="BPG-adaptive", adaptive=bq.pg.AdaptiveSampleSize()),
 }
 
 
@@ -153,21 +143,15 @@ class RunConfig:
 def build_algorithm(estimator: str, update: str, fisher: str) -> Algorithm:
     """An algorithm from command-line choices (rates from the matching row of Table 3)."""
     if estimator == "mc":
-        return Algorithm("MCPG", estimator=bq.pg.MonteCarlo, rates_from="MCPG")
-    updates = {
-        "conventional": (bq.pg.Conventional(), bq.pg.HarmonicSchedule(), "BPG"),
-        "natural": (bq.pg.Natural(scale_by_determinant=True), bq.pg.ConstantSchedule(), "BPNG"),
-        "var": (bq.pg.VarianceScaled(), bq.pg.HarmonicSchedule(), "BPG-var"),
-        "snr": (bq.pg.SignalToNoise(), bq.pg.HarmonicSchedule(), "BPG"),
-    }
-    rule, schedule, row = updates[update]
-    return Algorithm(
-        f"{row}({estimator}, fisher={fisher})",
+        return ALGORITHMS["MCPG"]
+    base = ALGORITHMS[
+        {"conventional": "BPG", "natural": "BPNG", "var": "BPG-var", "snr": "BPG-snr"}[update]
+    ]
+    return replace(
+        base,
+        name=f"{base.name}({estimator}, fisher={fisher})",
         estimator={"model1": bq.pg.Model1, "model2": bq.pg.Model2}[estimator],
-        update=rule,
-        schedule=schedule,
         fisher=fisher,
-        rates_from=row,
     )
 
 

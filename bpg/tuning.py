@@ -24,7 +24,7 @@ class TuneConfig:
     algorithms: tuple[str, ...] = ("MCPG", "BPG", "BPNG", "BPG-var", "BPG-snr")
     sample_sizes: tuple[int, ...] = training.SAMPLE_SIZES
     grid: tuple[float, ...] = GRID
-    runs_per_point: int = 100
+    runs_per_point: int = 160
     num_updates: int = 100
     seed: int = 12345
 
