@@ -94,3 +94,45 @@ def broadcast_batch(*shapes: Sequence[int], names: Sequence[str]) -> torch.Size:
     except RuntimeError as exc:
         described = ", ".join(f"`{n}` {tuple(s)}" for n, s in zip(names, shapes, strict=True))
         raise InputDataError(f"Batch shapes do not broadcast: {described}.") from exc
+
+
+def check_int(value, name: str, *, minimum: int | None = None) -> int:
+    """Return ``value`` as an ``int``; raise unless it is an integer (not a bool) ``>= minimum``.
+
+    Integral floats (``10.0``) and 0-d integer tensors are accepted; ``10.5``, ``True``, strings and
+    NaN are not.
+    """
+    if isinstance(value, Tensor) and value.dim() == 0 and not value.is_floating_point():
+        value = int(value.item())
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise InputDataError(
+            f"Expected `{name}` to be an integer, got {type(value).__name__} {value!r}."
+        )
+    if isinstance(value, float):
+        if not (value == value and abs(value) != float("inf") and value.is_integer()):
+            raise InputDataError(f"Expected `{name}` to be an integer, got {value!r}.")
+        value = int(value)
+    if minimum is not None and value < minimum:
+        raise InputDataError(f"Expected `{name}` >= {minimum}, got {value}.")
+    return value
+
+
+def check_real(value, name: str, *, minimum: float | None = None, strict: bool = False) -> float:
+    """Return ``value`` as a finite ``float``; raise unless it is a real number in range.
+
+    ``minimum`` bounds it from below (``strict=True``: ``value > minimum``). Bools, strings,
+    NaN and infinities are rejected; 0-d tensors are accepted.
+    """
+    if isinstance(value, Tensor) and value.dim() == 0:
+        value = value.item()
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise InputDataError(
+            f"Expected `{name}` to be a real number, got {type(value).__name__} {value!r}."
+        )
+    value = float(value)
+    if value != value or abs(value) == float("inf"):
+        raise InputDataError(f"Expected `{name}` to be finite, got {value!r}.")
+    if minimum is not None and (value <= minimum if strict else value < minimum):
+        relation = ">" if strict else ">="
+        raise InputDataError(f"Expected `{name}` {relation} {minimum}, got {value!r}.")
+    return value

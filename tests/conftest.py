@@ -1,9 +1,24 @@
-"""Shared fixtures: seeded generators, dtypes."""
+"""Shared fixtures: every test starts from the same global random state; seeded generators."""
 
 from __future__ import annotations
 
+import random
+
+import numpy as np
 import pytest
 import torch
+
+
+@pytest.fixture(autouse=True)
+def _seed_everything():
+    """Seed torch, numpy and ``random`` before each test, so that no test passes by luck.
+
+    Tests should still draw through explicit generators; this makes a forgotten one deterministic.
+    """
+    random.seed(0)
+    np.random.seed(0)
+    torch.manual_seed(0)
+    yield
 
 
 @pytest.fixture
