@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Sequence
 
 import torch
@@ -104,6 +105,10 @@ def check_int(value, name: str, *, minimum: int | None = None) -> int:
     """
     if isinstance(value, Tensor) and value.dim() == 0 and not value.is_floating_point():
         value = int(value.item())
+    if isinstance(value, bool | numbers.Integral) and not isinstance(value, bool):
+        value = int(value)
+    elif isinstance(value, numbers.Real) and not isinstance(value, bool):
+        value = float(value)
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise InputDataError(
             f"Expected `{name}` to be an integer, got {type(value).__name__} {value!r}."
@@ -125,6 +130,8 @@ def check_real(value, name: str, *, minimum: float | None = None, strict: bool =
     """
     if isinstance(value, Tensor) and value.dim() == 0:
         value = value.item()
+    if isinstance(value, numbers.Real) and not isinstance(value, bool):
+        value = float(value)
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise InputDataError(
             f"Expected `{name}` to be a real number, got {type(value).__name__} {value!r}."
