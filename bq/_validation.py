@@ -105,7 +105,7 @@ def check_int(value, name: str, *, minimum: int | None = None) -> int:
     """
     if isinstance(value, Tensor) and value.dim() == 0 and not value.is_floating_point():
         value = int(value.item())
-    if isinstance(value, bool | numbers.Integral) and not isinstance(value, bool):
+    if isinstance(value, numbers.Integral) and not isinstance(value, bool):
         value = int(value)
     elif isinstance(value, numbers.Real) and not isinstance(value, bool):
         value = float(value)
