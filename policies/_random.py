@@ -5,6 +5,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from policies._checks import check_generator
+
 
 def standard_normal(shape, like: Tensor, generator: torch.Generator | None = None) -> Tensor:
     """Standard normal draws in ``like``'s dtype and device.
@@ -13,5 +15,6 @@ def standard_normal(shape, like: Tensor, generator: torch.Generator | None = Non
     four to five times faster in float32, and a 24-bit normal draw is far finer than any Monte
     Carlo error it feeds (its tails are cut only beyond about 5.8 standard deviations).
     """
+    check_generator(generator)
     dtype = torch.float32 if like.dtype == torch.float64 else like.dtype
     return torch.randn(shape, dtype=dtype, device=like.device, generator=generator).to(like.dtype)

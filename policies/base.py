@@ -8,6 +8,9 @@ import torch
 from torch import Tensor, nn
 from torch.func import functional_call, grad, vmap
 
+from bq._validation import as_tensor, check_finite
+from bq.exceptions import InputDataError
+
 
 class Policy(nn.Module, abc.ABC):
     """A stochastic policy :math:`\\mu(a \\mid x; \\theta)`; ``theta`` are its torch parameters.
@@ -53,17 +56,44 @@ class Policy(nn.Module, abc.ABC):
     @theta.setter
     def theta(self, value: Tensor) -> None:
         current = self.theta
-        value = torch.as_tensor(value, dtype=current.dtype, device=current.device)
+        value = as_tensor(value, "theta", dtype=current.dtype, device=current.device)
         if value.shape != current.shape:
-            raise ValueError(
+            raise InputDataError(
                 f"Expected `theta` of shape {tuple(current.shape)}, got {tuple(value.shape)}."
             )
+        check_finite(value, "theta")
+        pieces = self._split(value)
+        for name, piece in pieces.items():
+            self._check_parameter(name, piece, f"theta ({name})")
         with torch.no_grad():
-            if not self.batch_shape:
-                nn.utils.vector_to_parameters(value, self.parameters())
-            else:
-                for i, p in enumerate(self.parameters()):
-                    p.copy_(value[..., i])
+            for p, piece in zip(self.parameters(), pieces.values(), strict=True):
+                p.copy_(piece.reshape(p.shape))
+
+    def _split(self, theta: Tensor) -> dict[str, Tensor]:
+        """``theta`` cut into one tensor per named parameter (each in its parameter's shape)."""
+        if self.batch_shape:
+            return {name: theta[..., i] for i, (name, _) in enumerate(self.named_parameters())}
+        pieces, offset = {}, 0
+        for name, p in self.named_parameters():
+            pieces[name] = theta[offset : offset + p.numel()].reshape(p.shape)
+            offset += p.numel()
+        return pieces
+
+    def _check_parameter(self, name: str, value: Tensor, label: str) -> None:
+        """Raise :class:`~bq.exceptions.InputDataError` (naming ``label``) if ``value`` is not
+        allowed for parameter ``name``; finiteness is checked already. Override for constraints
+        such as a positive standard deviation."""
+
+    def check_parameters(self, name: str = "policy") -> None:
+        """Raise :class:`~bq.exceptions.InputDataError` if a parameter is NaN, infinite or out of
+        its range (e.g. a standard deviation set to a negative value in place).
+
+        Args:
+            name: how the policy is named in the message (the argument it was passed as).
+        """
+        for key, p in self.named_parameters():
+            check_finite(p.detach(), f"{name}.{key}")
+            self._check_parameter(key, p.detach(), f"{name}.{key}")
 
     def scores(self, states: Tensor, actions: Tensor) -> Tensor:
         """Per-step scores :math:`\\nabla_\\theta \\log \\mu(a \\mid x; \\theta)`: ``... x n``.

@@ -12,26 +12,47 @@ import math
 import torch
 from torch import Tensor, nn
 
+from bq._validation import as_tensor, broadcast_batch, check_positive
+from bq.exceptions import InputDataError
+from policies._checks import align, real_tensor
 from policies._random import standard_normal
 from policies.base import Policy
 
 _LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 
 
-def _parameter(value, name: str, positive: bool = False) -> nn.Parameter:
-    tensor = value if isinstance(value, Tensor) else torch.as_tensor(value, dtype=torch.float64)
-    if not tensor.is_floating_point():
-        tensor = tensor.to(torch.float64)
-    if not torch.isfinite(tensor).all():
-        raise ValueError(f"Expected `{name}` to be finite, got {value!r}.")
-    if positive and (tensor <= 0).any():
-        raise ValueError(f"Expected `{name}` > 0, got {tensor.min().item()}.")
-    return nn.Parameter(tensor.detach().clone())
+def _parameters(values: dict[str, object], positive: tuple[str, ...] = ()) -> list[nn.Parameter]:
+    """Validated parameters of one common dtype, device and (broadcast) batch shape.
+
+    Numbers take the dtype and device of the tensors among ``values`` (float64 when there are
+    none); each value must be finite, those named in ``positive`` strictly positive.
+    """
+    tensors = [v for v in values.values() if isinstance(v, Tensor) and v.is_floating_point()]
+    dtype = tensors[0].dtype if tensors else torch.float64
+    for t in tensors[1:]:
+        dtype = torch.promote_types(dtype, t.dtype)
+    device = next((v.device for v in values.values() if isinstance(v, Tensor)), None)
+    checked = {
+        name: real_tensor(value, name, dtype=dtype, device=device) for name, value in values.items()
+    }
+    for name in positive:
+        check_positive(checked[name], name)
+    shape = broadcast_batch(*(t.shape for t in checked.values()), names=list(checked))
+    return [nn.Parameter(t.detach().expand(shape).clone()) for t in checked.values()]
 
 
-def _align(param: Tensor, like: Tensor) -> Tensor:
+def _align(param: Tensor, like: Tensor, name: str = "states") -> Tensor:
     """``batch`` parameters reshaped to broadcast against ``batch x ... x A`` tensors."""
-    return param.reshape(*param.shape, *([1] * (like.dim() - param.dim())))
+    return align(param, like, name)
+
+
+def _check_scalar(tensor: Tensor, name: str) -> Tensor:
+    if tensor.dim() < 1 or tensor.shape[-1] != 1:
+        raise InputDataError(
+            f"These Gaussian policies have scalar states and actions: expected `{name}` of shape "
+            f"`... x 1`, got {tuple(tensor.shape)}."
+        )
+    return tensor
 
 
 def _normal_log_prob(actions: Tensor, mean: Tensor, std: Tensor) -> Tensor:
@@ -42,27 +63,55 @@ def _normal_log_prob(actions: Tensor, mean: Tensor, std: Tensor) -> Tensor:
 def _normal_scores(actions: Tensor, mean: Tensor, std: Tensor) -> tuple[Tensor, Tensor]:
     """Derivatives of the log-density of ``N(mean, std^2)`` in its mean and its std (scalar
     actions): ``eps / std`` and ``(eps^2 - 1) / std``, each ``...`` (the action axis dropped)."""
-    if actions.shape[-1] != 1 or mean.shape[-1] != 1:
-        raise ValueError(
-            f"These Gaussian policies have scalar states and actions; got actions of shape "
-            f"{tuple(actions.shape)} for a mean of shape {tuple(mean.shape)}."
-        )
+    _check_scalar(actions, "actions")
     std = std.detach()
     eps = (actions - mean.detach()) / std
     return (eps / std)[..., 0], ((eps.square() - 1) / std)[..., 0]
 
 
 class _ScalarParameterPolicy(Policy):
-    """A policy whose parameters all have one common ``batch_shape`` (scalars per policy)."""
+    """A policy whose parameters all have one common ``batch_shape`` (scalars per policy).
+
+    Assigning to a parameter (``policy.std = 0.5``) validates the value and copies it into the
+    parameter in place; its shape must be the policy's ``batch_shape`` (or broadcast to it).
+    """
+
+    #: parameters that must be strictly positive
+    _positive: tuple[str, ...] = ()
 
     @property
     def batch_shape(self) -> torch.Size:
         return next(iter(self.parameters())).shape
 
-    def _check_shapes(self) -> None:
-        shapes = {p.shape for p in self.parameters()}
-        if len(shapes) != 1:
-            raise ValueError(f"Expected parameters of one common shape, got {sorted(shapes)}.")
+    def __setattr__(self, name: str, value) -> None:
+        params = self.__dict__.get("_parameters")
+        if params is None or name not in params or params[name] is None:
+            super().__setattr__(name, value)
+            return
+        current = params[name]
+        tensor = real_tensor(value, name, dtype=current.dtype, device=current.device)
+        self._check_parameter(name, tensor, name)
+        if broadcast_batch(tensor.shape, current.shape, names=[name, "batch_shape"]) != (
+            current.shape
+        ):
+            raise InputDataError(
+                f"Expected `{name}` of the policy's batch shape {tuple(current.shape)}, got "
+                f"{tuple(tensor.shape)}."
+            )
+        with torch.no_grad():
+            current.copy_(tensor.detach().expand(current.shape))
+
+    def _check_parameter(self, name: str, value: Tensor, label: str) -> None:
+        if name in self._positive:
+            check_positive(value, label)
+
+    def _inputs(self, states, actions=None) -> tuple[Tensor, Tensor | None]:
+        """``states`` (and ``actions``) as floating tensors, checked to be ``... x 1``."""
+        like = next(iter(self.parameters()))
+        states = _check_scalar(as_tensor(states, "states", device=like.device), "states")
+        if actions is not None:
+            actions = _check_scalar(as_tensor(actions, "actions", device=like.device), "actions")
+        return states, actions
 
 
 class _LinearGaussian(_ScalarParameterPolicy):
@@ -70,11 +119,13 @@ class _LinearGaussian(_ScalarParameterPolicy):
     and ``std`` (as parameters or as functions of them)."""
 
     def log_prob(self, states: Tensor, actions: Tensor) -> Tensor:
+        states, actions = self._inputs(states, actions)
         return _normal_log_prob(
             actions, _align(self.gain, states) * states, _align(self.std, states)
         )
 
     def sample(self, states: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        states, _ = self._inputs(states)
         eps = standard_normal(states.shape, states, generator)
         return _align(self.gain, states) * states + _align(self.std, states) * eps
 
@@ -86,7 +137,12 @@ class LinearGaussianPolicy(_LinearGaussian):
 
     Args:
         gain: the feedback gain :math:`\lambda` (a number, or a ``batch`` tensor).
-        std: the standard deviation :math:`\sigma > 0`, of the same shape.
+        std: the standard deviation :math:`\sigma > 0` (a number, or a tensor that broadcasts
+            with ``gain``).
+
+    Raises:
+        InputDataError: a value is not a finite real number or tensor, ``std`` is not positive,
+            or the two shapes do not broadcast.
 
     Example:
         >>> policy = LinearGaussianPolicy(gain=-0.2, std=1.0)
@@ -94,14 +150,15 @@ class LinearGaussianPolicy(_LinearGaussian):
         tensor([-0.2000,  1.0000], dtype=torch.float64)
     """
 
+    _positive = ("std",)
+
     def __init__(self, gain=-0.2, std=1.0) -> None:
         super().__init__()
-        self.gain = _parameter(gain, "gain")
-        self.std = _parameter(std, "std", positive=True)
-        self._check_shapes()
+        self.gain, self.std = _parameters({"gain": gain, "std": std}, positive=("std",))
 
     def scores(self, states: Tensor, actions: Tensor) -> Tensor:
         """Closed-form scores ``(eps x / std, (eps^2 - 1) / std)`` (same as the generic ones)."""
+        states, actions = self._inputs(states, actions)
         d_mean, d_std = _normal_scores(
             actions, _align(self.gain, states) * states, _align(self.std, states)
         )
@@ -119,24 +176,27 @@ class BoundedLinearGaussianPolicy(_LinearGaussian):
     :math:`\sigma \in (0.001, 1.001)`. :math:`\theta = (k_1, k_2)`.
 
     Args:
-        k1, k2: the unconstrained parameters (numbers, or ``batch`` tensors).
+        k1, k2: the unconstrained parameters (finite numbers, or tensors that broadcast).
     """
 
     def __init__(self, k1=0.0, k2=0.0) -> None:
         super().__init__()
-        self.k1 = _parameter(k1, "k1")
-        self.k2 = _parameter(k2, "k2")
-        self._check_shapes()
+        self.k1, self.k2 = _parameters({"k1": k1, "k2": k2})
 
     @classmethod
-    def from_gain_std(cls, gain: float, std: float) -> BoundedLinearGaussianPolicy:
-        """The parameters that give ``gain`` in (-1.999, -0.001) and ``std`` in (0.001, 1.001)."""
-        if not -1.999 < gain < -0.001 or not 0.001 < std < 1.001:
-            raise ValueError(
-                f"Expected gain in (-1.999, -0.001) and std in (0.001, 1.001), got {gain}, {std}."
-            )
-        k1 = math.log(1.998 / (gain + 1.999) - 1)
-        k2 = math.log(1.0 / (std - 0.001) - 1)
+    def from_gain_std(cls, gain, std) -> BoundedLinearGaussianPolicy:
+        """The parameters that give ``gain`` in (-1.999, -0.001) and ``std`` in (0.001, 1.001)
+        (numbers, or tensors that broadcast)."""
+        k = {}
+        for name, value, low, high in (("gain", gain, -1.999, -0.001), ("std", std, 0.001, 1.001)):
+            tensor = real_tensor(value, name)
+            if not ((tensor > low) & (tensor < high)).all():
+                raise InputDataError(
+                    f"Expected `{name}` in ({low}, {high}), got {tensor.detach().tolist()}."
+                )
+            k[name] = tensor.detach()
+        k1 = torch.log(1.998 / (k["gain"] + 1.999) - 1)
+        k2 = torch.log(1.0 / (k["std"] - 0.001) - 1)
         return cls(k1, k2)
 
     @property
@@ -149,6 +209,7 @@ class BoundedLinearGaussianPolicy(_LinearGaussian):
 
     def scores(self, states: Tensor, actions: Tensor) -> Tensor:
         """Closed-form scores through the chain rule of the sigmoid parameterisation."""
+        states, actions = self._inputs(states, actions)
         d_mean, d_std = _normal_scores(
             actions, _align(self.gain, states) * states, _align(self.std, states)
         )
@@ -167,29 +228,49 @@ class GaussianBanditPolicy(_ScalarParameterPolicy):
 
     Args:
         mean: :math:`\theta_1`.
-        std: :math:`\theta_2 > 0`.
+        std: :math:`\theta_2 > 0` (a number, or a tensor that broadcasts with ``mean``).
     """
+
+    _positive = ("std",)
 
     def __init__(self, mean=0.0, std=1.0) -> None:
         super().__init__()
-        self.mean = _parameter(mean, "mean")
-        self.std = _parameter(std, "std", positive=True)
-        self._check_shapes()
+        self.mean, self.std = _parameters({"mean": mean, "std": std}, positive=("std",))
+
+    def _states(self, states) -> Tensor:
+        like = self.mean
+        states = as_tensor(states, "states", device=like.device)
+        if states.dim() < 1:
+            raise InputDataError(
+                f"Expected `states` of shape `... x S`, got {tuple(states.shape)}."
+            )
+        return states
 
     def log_prob(self, states: Tensor, actions: Tensor) -> Tensor:
-        return _normal_log_prob(actions, _align(self.mean, actions), _align(self.std, actions))
+        actions = _check_scalar(as_tensor(actions, "actions"), "actions")
+        return _normal_log_prob(
+            actions, _align(self.mean, actions, "actions"), _align(self.std, actions, "actions")
+        )
 
     def sample(self, states: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        states = self._states(states)
         eps = standard_normal((*states.shape[:-1], 1), states, generator)
-        return _align(self.mean, eps) + _align(self.std, eps) * eps
+        return _align(self.mean, eps, "states") + _align(self.std, eps, "states") * eps
 
     def scores(self, states: Tensor, actions: Tensor) -> Tensor:
         """Closed-form scores ``(eps / std, (eps^2 - 1) / std)``."""
+        actions = _check_scalar(as_tensor(actions, "actions"), "actions")
         return torch.stack(
-            _normal_scores(actions, _align(self.mean, actions), _align(self.std, actions)), -1
+            _normal_scores(
+                actions,
+                _align(self.mean, actions, "actions"),
+                _align(self.std, actions, "actions"),
+            ),
+            -1,
         )
 
     def fisher_information(self) -> Tensor:
         """Exact Fisher information ``diag(1, 2) / std^2`` (``batch x 2 x 2``)."""
+        self.check_parameters("policy")
         var = self.std.detach().square()
         return torch.diag_embed(torch.stack([1 / var, 2 / var], -1))

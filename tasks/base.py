@@ -7,6 +7,29 @@ import abc
 import torch
 from torch import Tensor
 
+from bq._validation import broadcast_batch
+from bq.exceptions import UnsupportedError
+from policies.base import Policy
+
+
+def _check_policy(policy, task: Task, method: str, needs: tuple[str, ...] = ()) -> Policy:
+    """Raise unless ``policy`` is a :class:`~policies.Policy` with the attributes ``needs``,
+    valid parameters and a batch shape that broadcasts with ``task``'s."""
+    if not isinstance(policy, Policy):
+        raise UnsupportedError(
+            f"Expected `policy` to be a policies.Policy, got {type(policy).__name__}."
+        )
+    missing = [a for a in needs if not hasattr(policy, a)]
+    if missing:
+        raise UnsupportedError(
+            f"{type(task).__name__}.{method} needs a `policy` with "
+            f"{', '.join(f'`{a}`' for a in needs)}, got {type(policy).__name__} without "
+            f"{', '.join(f'`{a}`' for a in missing)}."
+        )
+    policy.check_parameters("policy")
+    broadcast_batch(task.batch_shape, policy.batch_shape, names=["task", "policy"])
+    return policy
+
 
 def _jacobian(value: Tensor, policy) -> Tensor:
     """Derivatives of ``value`` (one entry per policy of a batch) in each policy's own theta:
@@ -34,6 +57,11 @@ class Task(abc.ABC):
     #: whether returns are to be maximised (rewards) or minimised (costs)
     maximize: bool = True
 
+    @property
+    def batch_shape(self) -> torch.Size:
+        """Leading shape of a batch of tasks (``()`` for one task), e.g. of fitted models."""
+        return torch.Size()
+
     @abc.abstractmethod
     def reset(self, shape: tuple[int, ...], generator: torch.Generator | None = None) -> Tensor:
         """Initial states, ``*shape x S``."""
@@ -44,6 +72,7 @@ class Task(abc.ABC):
 
     def gradient(self, policy) -> Tensor:
         """Exact gradient of :meth:`expected_return` with respect to ``policy.theta``."""
+        _check_policy(policy, self, "gradient")
         return _jacobian(self.expected_return(policy), policy)
 
     @abc.abstractmethod

@@ -5,8 +5,24 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from bq._validation import broadcast_batch, check_finite, check_int, check_positive
+from bq.exceptions import InputDataError, UnsupportedError
+from policies._checks import align, check_generator, check_shape, real_tensor
 from policies._random import standard_normal  # one source of draws for both packages
-from tasks.base import Task, _jacobian
+from tasks.base import Task, _check_policy, _jacobian
+from tasks.rollout import Paths
+
+#: the coefficients of the system, and whether each must be non-negative
+_COEFFICIENTS = {
+    "initial_mean": False,
+    "initial_variance": True,
+    "state_coef": False,
+    "action_coef": False,
+    "offset": False,
+    "noise_variance": True,
+    "action_cost": True,
+    "reward_noise_variance": True,
+}
 
 
 class LQR(Task):
@@ -43,48 +59,82 @@ class LQR(Task):
         reward_noise_variance=0.0,
         horizon: int = 20,
     ) -> None:
-        if horizon < 1:
-            raise ValueError(f"Expected `horizon` >= 1, got {horizon}.")
-
-        def t(v):
-            return torch.as_tensor(v, dtype=torch.float64)
-
-        self.initial_mean, self.initial_variance = t(initial_mean), t(initial_variance)
-        self.state_coef, self.action_coef, self.offset = t(state_coef), t(action_coef), t(offset)
-        self.noise_variance, self.action_cost = t(noise_variance), t(action_cost)
-        self.reward_noise_variance = t(reward_noise_variance)
-        if any(
-            (v < 0).any()
-            for v in (self.initial_variance, self.noise_variance, self.reward_noise_variance)
-        ):
-            raise ValueError(
-                "Expected non-negative `initial_variance`, `noise_variance` and "
-                "`reward_noise_variance`."
-            )
+        self._ready = False
+        self.initial_mean, self.initial_variance = initial_mean, initial_variance
+        self.state_coef, self.action_coef, self.offset = state_coef, action_coef, offset
+        self.noise_variance, self.action_cost = noise_variance, action_cost
+        self.reward_noise_variance = reward_noise_variance
         self.horizon = horizon
+        self._ready = True
+        self._check_batch()
+
+    def __setattr__(self, name: str, value) -> None:
+        """Coefficients are validated (finite float64 tensors; variances and the action cost
+        non-negative) and their batch shapes must broadcast; ``horizon`` is an integer >= 1."""
+        if name in _COEFFICIENTS:
+            value = real_tensor(value, name, dtype=torch.float64)
+            if _COEFFICIENTS[name]:
+                check_positive(value, name, strict=False)
+        elif name == "horizon":
+            value = check_int(value, "horizon", minimum=1)
+        super().__setattr__(name, value)
+        if name in _COEFFICIENTS and self.__dict__.get("_ready"):
+            self._check_batch()
+
+    def _check_batch(self) -> torch.Size:
+        return broadcast_batch(
+            *(getattr(self, k).shape for k in _COEFFICIENTS), names=list(_COEFFICIENTS)
+        )
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        """The broadcast shape of the coefficients (``()`` for one system)."""
+        return self._check_batch()
 
     # --- simulation -----------------------------------------------------------------------------
     def reset(self, shape, generator=None) -> Tensor:
+        check_generator(generator)
+        shape = check_shape(shape, "shape")
         eps = standard_normal((*shape, 1), self.initial_mean, generator)
-        return self.initial_mean + self.initial_variance.sqrt() * eps
+        return (
+            align(self.initial_mean, eps, "shape")
+            + align(self.initial_variance.sqrt(), eps, "shape") * eps
+        )
 
     def step(self, states, actions, generator=None):
-        rewards = (states.square() + self.action_cost * actions.square()).sum(-1)
+        check_generator(generator)
+        if self.batch_shape:  # a batch of systems: one per leading entry of the states
+
+            def c(name: str, like: Tensor) -> Tensor:
+                return align(getattr(self, name), like, "states")
+        else:
+
+            def c(name: str, like: Tensor) -> Tensor:
+                return getattr(self, name)
+
+        rewards = (states.square() + c("action_cost", states) * actions.square()).sum(-1)
         if (self.reward_noise_variance > 0).any():
             eps = standard_normal(rewards.shape, rewards, generator)
-            rewards = rewards + self.reward_noise_variance.sqrt() * eps
+            rewards = rewards + c("reward_noise_variance", rewards).sqrt() * eps
         noise = standard_normal(states.shape, states, generator)
         nxt = (
-            self.state_coef * states
-            + self.action_coef * actions
-            + self.offset
-            + self.noise_variance.sqrt() * noise
+            c("state_coef", states) * states
+            + c("action_coef", states) * actions
+            + c("offset", states)
+            + c("noise_variance", states).sqrt() * noise
         )
         return nxt, rewards
 
     # --- exact quantities -----------------------------------------------------------------------
     def state_moments(self, gain: Tensor, std: Tensor) -> tuple[Tensor, Tensor]:
-        """``E[x_t]``, ``E[x_t^2]`` (``... x T``, ``t < T``) under ``a ~ N(gain x, std^2)``."""
+        """``E[x_t]``, ``E[x_t^2]`` (``... x T``, ``t < T``) under ``a ~ N(gain x, std^2)``.
+
+        ``gain`` and ``std`` are finite (``std >= 0``) numbers or tensors whose shapes broadcast
+        with each other and with the task's :attr:`batch_shape`.
+        """
+        gain, std = real_tensor(gain, "gain"), real_tensor(std, "std")
+        check_positive(std, "std", strict=False)
+        broadcast_batch(self.batch_shape, gain.shape, std.shape, names=["task", "gain", "std"])
         closed = self.state_coef + self.action_coef * gain
         mean = self.initial_mean + 0 * closed
         second = self.initial_variance + self.initial_mean.square() + 0 * closed
@@ -103,7 +153,14 @@ class LQR(Task):
         return torch.stack(means, -1), torch.stack(seconds, -1)
 
     def expected_return(self, policy) -> Tensor:
-        """Exact expected cost of a linear-Gaussian policy (with ``gain`` and ``std``)."""
+        """Exact expected cost of a linear-Gaussian policy (with ``gain`` and ``std``).
+
+        Raises:
+            UnsupportedError: ``policy`` is not a linear-Gaussian :class:`~policies.Policy`.
+            InputDataError: its parameters are not finite or out of range, or its batch shape
+                does not broadcast with the task's.
+        """
+        _check_policy(policy, self, "expected_return", ("gain", "std"))
         gain, std = policy.gain, policy.std
         _, second = self.state_moments(gain, std)
         per_step = second + self.action_cost * (
@@ -117,7 +174,12 @@ class LQR(Task):
         In :math:`(\lambda, \sigma)`: :math:`G = \mathrm{diag}(\sum_t E[x_t^2] / \sigma^2,
         2T / \sigma^2)` (the cross terms vanish); other parameterisations follow by the chain
         rule through the Jacobian of :math:`(\lambda, \sigma)` in :math:`\theta`.
+
+        Raises:
+            UnsupportedError: ``policy`` is not a linear-Gaussian :class:`~policies.Policy`.
+            InputDataError: as :meth:`expected_return`.
         """
+        _check_policy(policy, self, "fisher_information", ("gain", "std"))
         gain, std = policy.gain, policy.std
         _, second = self.state_moments(gain.detach(), std.detach())
         var = std.detach().square()
@@ -143,6 +205,25 @@ def fit_lqr(paths, template: LQR | None = None) -> LQR:
     Returns:
         An :class:`LQR` whose coefficients have the paths' batch shape.
     """
+    if not isinstance(paths, Paths):
+        raise UnsupportedError(f"Expected `paths` to be tasks.Paths, got {type(paths).__name__}.")
+    if template is not None and not isinstance(template, LQR):
+        raise UnsupportedError(
+            f"Expected `template` to be a tasks.LQR or None, got {type(template).__name__}."
+        )
+    if paths.visited.shape[-1] != 1 or paths.actions.shape[-1] != 1:
+        raise InputDataError(
+            f"Expected `paths` of a scalar LQR (states and actions `... x 1`), got states "
+            f"{tuple(paths.visited.shape)} and actions {tuple(paths.actions.shape)}."
+        )
+    transitions = paths.actions.shape[-3] * paths.actions.shape[-2]
+    if transitions < 3:
+        raise InputDataError(
+            f"Expected `paths` with at least 3 transitions per batch entry to fit the 3 "
+            f"coefficients, got {transitions}."
+        )
+    check_finite(paths.visited, "paths.visited")
+    check_finite(paths.actions, "paths.actions")
     template = template or LQR()
     x = paths.states[..., 0].flatten(-2)  # batch x (M T)
     a = paths.actions[..., 0].flatten(-2)

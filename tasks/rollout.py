@@ -7,6 +7,10 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from bq._validation import broadcast_batch, check_int
+from bq.exceptions import InputDataError, UnsupportedError
+from policies._checks import check_generator, check_shape
+from policies.base import Policy
 from tasks.base import Task
 
 
@@ -25,6 +29,30 @@ class Paths:
     actions: Tensor
     rewards: Tensor
     step_scores: Tensor
+
+    def __post_init__(self) -> None:
+        fields = {
+            "visited": (self.visited, 3, "batch x M x (T + 1) x S"),
+            "actions": (self.actions, 3, "batch x M x T x A"),
+            "rewards": (self.rewards, 2, "batch x M x T"),
+            "step_scores": (self.step_scores, 3, "batch x M x T x n"),
+        }
+        for name, (value, ndim, layout) in fields.items():
+            if not isinstance(value, Tensor) or value.dim() < ndim:
+                got = tuple(value.shape) if isinstance(value, Tensor) else type(value).__name__
+                raise InputDataError(f"Expected `{name}` of shape `{layout}`, got {got}.")
+        lead = self.rewards.shape  # batch x M x T
+        expected = {
+            "visited": (*lead[:-1], lead[-1] + 1),
+            "actions": lead,
+            "step_scores": lead,
+        }
+        for name, shape in expected.items():
+            if getattr(self, name).shape[:-1] != shape:
+                raise InputDataError(
+                    f"Expected `{name}` of shape {fields[name][2]} with `batch x M x T` = "
+                    f"{tuple(lead)} as `rewards`, got {tuple(getattr(self, name).shape)}."
+                )
 
     @property
     def states(self) -> Tensor:
@@ -52,6 +80,11 @@ class Paths:
 
     def first(self, num_paths: int) -> Paths:
         """The first ``num_paths`` paths of each batch entry."""
+        num_paths = check_int(num_paths, "num_paths", minimum=1)
+        if num_paths > self.num_paths:
+            raise InputDataError(
+                f"Expected `num_paths` <= {self.num_paths} (the paths there are), got {num_paths}."
+            )
         return Paths(
             self.visited[..., :num_paths, :, :],
             self.actions[..., :num_paths, :, :],
@@ -72,7 +105,7 @@ def rollout(
 
     Args:
         task: a :class:`~tasks.Task`.
-        policy: a :class:`~policies.Policy` (anything with ``sample``, ``scores``).
+        policy: a :class:`~policies.Policy`.
         num_paths: ``M``, paths per batch entry.
         generator: the source of all randomness (policy and task).
         batch_shape: independent repetitions, e.g. ``(10_000,)`` runs of an experiment; by
@@ -80,12 +113,16 @@ def rollout(
 
     Returns:
         :class:`Paths` with per-step scores computed by ``policy.scores``.
+
+    Raises:
+        UnsupportedError: ``task`` is not a :class:`~tasks.Task`, ``policy`` not a
+            :class:`~policies.Policy`, or ``generator`` not a ``torch.Generator``.
+        InputDataError: ``num_paths`` is not an integer >= 1, ``batch_shape`` not a tuple of
+            integers, the policy's parameters are not finite or out of range, the batch shapes of
+            the policy and the task do not fit ``batch_shape``, or the task or the policy give
+            states, actions or rewards of the wrong shape.
     """
-    if num_paths < 1:
-        raise ValueError(f"Expected `num_paths` >= 1, got {num_paths}.")
-    if batch_shape is None:
-        batch_shape = tuple(getattr(policy, "batch_shape", ()))
-    shape = (*batch_shape, num_paths)
+    shape = _check_rollout(task, policy, num_paths, generator, batch_shape)
     with torch.no_grad():
         state = task.reset(shape, generator=generator)
         # time-major buffers: each step writes one contiguous block
@@ -98,9 +135,59 @@ def rollout(
             if actions is None:
                 actions = action.new_empty((task.horizon, *shape, action.shape[-1]))
                 rewards = reward.new_empty((task.horizon, *shape))
+            if t == 0:
+                _check_step(shape, state, action, reward, visited)
             visited[t + 1] = state
             actions[t] = action
             rewards[t] = reward
     visited, actions = visited.movedim(0, -2), actions.movedim(0, -2)
     step_scores = policy.scores(visited[..., :-1, :], actions).detach()
     return Paths(visited, actions, rewards.movedim(0, -1), step_scores)
+
+
+def _check_rollout(task, policy, num_paths, generator, batch_shape) -> tuple[int, ...]:
+    """Validate the arguments of :func:`rollout`; return the shape ``batch x M`` of its paths."""
+    if not isinstance(task, Task):
+        raise UnsupportedError(f"Expected `task` to be a tasks.Task, got {type(task).__name__}.")
+    if not isinstance(policy, Policy):
+        raise UnsupportedError(
+            f"Expected `policy` to be a policies.Policy, got {type(policy).__name__}."
+        )
+    num_paths = check_int(num_paths, "num_paths", minimum=1)
+    check_generator(generator)
+    check_int(task.horizon, "task.horizon", minimum=1)
+    policy.check_parameters("policy")
+    parts = {"policy": tuple(policy.batch_shape), "task": tuple(task.batch_shape)}
+    if batch_shape is None:
+        present = {k: v for k, v in parts.items() if v}
+        batch_shape = broadcast_batch(*present.values(), names=list(present)) if present else ()
+    batch_shape = check_shape(batch_shape, "batch_shape")
+    for name, part in parts.items():
+        # parameters are aligned with the leading dimensions: () or as many as batch_shape
+        if part and (
+            len(part) != len(batch_shape)
+            or any(p not in (1, b) for p, b in zip(part, batch_shape, strict=True))
+        ):
+            raise InputDataError(
+                f"The batch shape {part} of `{name}` does not fit `batch_shape` "
+                f"{batch_shape}: it must be () or broadcast to it, dimension by dimension."
+            )
+    return (*batch_shape, num_paths)
+
+
+def _check_step(shape, state: Tensor, action: Tensor, reward: Tensor, visited: Tensor) -> None:
+    """The first step's states, actions and rewards must have the paths' shape."""
+    checks = (
+        ("policy", "actions", action, lambda v: v.dim() > len(shape) and v.shape[:-1] == shape),
+        ("task", "states", state, lambda v: v.shape == visited.shape[1:]),
+        ("task", "rewards", reward, lambda v: v.shape == shape),
+    )
+    for who, what, value, fits in checks:
+        if not isinstance(value, Tensor) or not value.is_floating_point():
+            raise InputDataError(
+                f"`{who}` gave {what} as {type(value).__name__}; expected a floating tensor."
+            )
+        if not fits(value):
+            raise InputDataError(
+                f"`{who}` gave {what} of shape {tuple(value.shape)} for paths of shape {shape}."
+            )

@@ -12,6 +12,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from bq._validation import check_int, check_real
+from bq.exceptions import InputDataError, UnsupportedError
 from bq.pg.posterior import GradientPosterior
 
 __all__ = [
@@ -27,7 +29,7 @@ __all__ = [
 
 
 class Schedule(abc.ABC):
-    """The factor ``beta_j / beta_0`` of update ``j``."""
+    """The factor ``beta_j / beta_0`` of update ``j`` (a finite number >= 0, for ``j >= 0``)."""
 
     @abc.abstractmethod
     def __call__(self, j: int) -> float: ...
@@ -35,11 +37,24 @@ class Schedule(abc.ABC):
 
 @dataclass(frozen=True)
 class HarmonicSchedule(Schedule):
-    """``beta_j = beta_0 * offset / (offset + j)`` (the journal's, with ``offset = 20``)."""
+    """``beta_j = beta_0 * offset / (offset + j)`` (the journal's, with ``offset = 20``).
+
+    Args:
+        offset: a finite number > 0, so that the denominator never vanishes for ``j >= 0``.
+
+    Raises:
+        InputDataError: ``offset`` is not a finite number > 0; at a call, ``j`` is not an
+            integer >= 0.
+    """
 
     offset: float = 20.0
 
+    def __post_init__(self) -> None:
+        offset = check_real(self.offset, "offset", minimum=0, strict=True)
+        object.__setattr__(self, "offset", offset)
+
     def __call__(self, j: int) -> float:
+        j = check_int(j, "j", minimum=0)
         return self.offset / (self.offset + j)
 
 
@@ -48,11 +63,24 @@ class ConstantSchedule(Schedule):
     """``beta_j = beta_0``."""
 
     def __call__(self, j: int) -> float:
+        check_int(j, "j", minimum=0)
         return 1.0
 
 
+def _check_posterior(posterior) -> GradientPosterior:
+    if not isinstance(posterior, GradientPosterior):
+        raise UnsupportedError(
+            f"Expected `posterior` to be a bq.pg.GradientPosterior, got {type(posterior).__name__}."
+        )
+    return posterior
+
+
 class UpdateRule(abc.ABC):
-    """Maps a gradient posterior to a step direction (``batch x n``)."""
+    """Maps a gradient posterior to a step direction (``batch x n``).
+
+    Raises (every rule):
+        UnsupportedError: ``posterior`` is not a :class:`~bq.pg.GradientPosterior`.
+    """
 
     @abc.abstractmethod
     def direction(self, posterior: GradientPosterior) -> Tensor: ...
@@ -63,7 +91,7 @@ class Conventional(UpdateRule):
     """The posterior mean of the gradient (BPG, and MCPG with the Monte Carlo estimator)."""
 
     def direction(self, posterior: GradientPosterior) -> Tensor:
-        return posterior.mean
+        return _check_posterior(posterior).mean
 
 
 @dataclass(frozen=True)
@@ -77,7 +105,19 @@ class Natural(UpdateRule):
 
     scale_by_determinant: bool = False
 
+    def __post_init__(self) -> None:
+        if not isinstance(self.scale_by_determinant, bool):
+            raise InputDataError(
+                f"Expected `scale_by_determinant` to be a bool, got "
+                f"{type(self.scale_by_determinant).__name__} {self.scale_by_determinant!r}."
+            )
+
     def direction(self, posterior: GradientPosterior) -> Tensor:
+        if _check_posterior(posterior).fisher is None:
+            raise UnsupportedError(
+                "The natural update needs a `posterior` with a Fisher information; give the "
+                "estimator a `fisher` (or a Fisher source to `bq.pg.optimize`)."
+            )
         step = posterior.natural.mean
         if self.scale_by_determinant:
             step = step * torch.linalg.det(posterior.fisher).unsqueeze(-1)
@@ -95,7 +135,7 @@ class VarianceScaled(UpdateRule):
     """
 
     def direction(self, posterior: GradientPosterior) -> Tensor:
-        n = posterior.mean.shape[-1]
+        n = _check_posterior(posterior).mean.shape[-1]
         prior = posterior.prior_variance
         if prior is None:
             prior = torch.full(posterior.mean.shape, 1.0 + n, dtype=posterior.mean.dtype)
@@ -116,5 +156,5 @@ class SignalToNoise(UpdateRule):
     """
 
     def direction(self, posterior: GradientPosterior) -> Tensor:
-        m2 = posterior.mean.square()
+        m2 = _check_posterior(posterior).mean.square()
         return posterior.mean * m2 / (m2 + posterior.variance).clamp_min(1e-300)

@@ -7,6 +7,7 @@ import math
 import pytest
 import torch
 
+from bq.exceptions import InputDataError
 from policies import BoundedLinearGaussianPolicy, GaussianBanditPolicy, LinearGaussianPolicy, Policy
 
 F64 = torch.float64
@@ -51,7 +52,7 @@ def test_bounded_parameterisation():
     assert policy.std.item() == pytest.approx(0.2)
     far = BoundedLinearGaussianPolicy(-50.0, 50.0)
     assert -1.999 <= far.gain.item() < -0.001 and 0.001 <= far.std.item() < 1.001
-    with pytest.raises(ValueError, match="gain in"):
+    with pytest.raises(InputDataError, match="`gain` in"):
         BoundedLinearGaussianPolicy.from_gain_std(-2.5, 0.5)
 
 

@@ -1,0 +1,51 @@
+"""Argument checks shared by policies and tasks (on top of :mod:`bq._validation`)."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from bq._validation import as_tensor, check_finite, check_int
+from bq.exceptions import InputDataError, UnsupportedError
+
+
+def real_tensor(value, name: str, *, dtype: torch.dtype | None = None, device=None) -> Tensor:
+    """A finite floating tensor from a number, a list or a tensor; booleans are refused."""
+    if isinstance(value, bool) or (isinstance(value, Tensor) and value.dtype == torch.bool):
+        raise InputDataError(f"Expected `{name}` to be a real number or tensor, got {value!r}.")
+    return check_finite(as_tensor(value, name, dtype=dtype, device=device), name)
+
+
+def check_generator(generator, name: str = "generator") -> None:
+    """Raise unless ``generator`` is a ``torch.Generator`` or ``None``."""
+    if generator is not None and not isinstance(generator, torch.Generator):
+        raise UnsupportedError(
+            f"Expected `{name}` to be a torch.Generator or None, got {type(generator).__name__}."
+        )
+
+
+def check_shape(shape, name: str) -> tuple[int, ...]:
+    """A tuple of non-negative integer sizes (a ``torch.Size``, tuple or list of ints)."""
+    if isinstance(shape, Tensor) or not isinstance(shape, tuple | list | torch.Size):
+        raise InputDataError(
+            f"Expected `{name}` to be a tuple of integers, got {type(shape).__name__} {shape!r}."
+        )
+    return tuple(check_int(s, f"{name}[{i}]", minimum=0) for i, s in enumerate(shape))
+
+
+def align(param: Tensor, like: Tensor, name: str) -> Tensor:
+    """``batch`` parameters reshaped to broadcast against ``batch x ...`` tensors (left-aligned).
+
+    Raises unless ``like``'s leading dimensions match ``param``'s batch shape (sizes equal, or 1).
+    """
+    if param.dim() == 0:
+        return param
+    lead = like.shape[: param.dim()]
+    if like.dim() < param.dim() or any(
+        p != q and p != 1 and q != 1 for p, q in zip(param.shape, lead, strict=True)
+    ):
+        raise InputDataError(
+            f"Expected `{name}` with leading batch dimensions {tuple(param.shape)} (the batch "
+            f"shape of its parameters), got shape {tuple(like.shape)}."
+        )
+    return param.reshape(*param.shape, *([1] * (like.dim() - param.dim())))
