@@ -52,28 +52,92 @@ def check_min_dim(tensor: Tensor, name: str, ndim: int, layout: str) -> Tensor:
     return tensor
 
 
-def check_spd(matrix: Tensor, name: str) -> Tensor:
-    """Raise unless ``matrix`` (``... x n x n``) is symmetric positive definite."""
-    if matrix.dim() < 2 or matrix.shape[-1] != matrix.shape[-2]:
+#: numerically singular: a reciprocal condition number below this many ``size * eps``
+RCOND_FACTOR = 10.0
+
+
+def rcond_tolerance(dtype: torch.dtype, size: int) -> float:
+    """The reciprocal condition number below which a matrix counts as singular.
+
+    ``RCOND_FACTOR * size * eps``: ``size`` is the largest dimension that round-off accumulates
+    over (``n`` for an ``n x n`` matrix; ``max(M, n)`` for a Gram matrix of ``M`` rows).
+    """
+    return RCOND_FACTOR * max(int(size), 1) * torch.finfo(dtype).eps
+
+
+def relative_eigenvalues(eigenvalues: Tensor, size: int) -> tuple[Tensor, Tensor]:
+    """Eigenvalues relative to the largest one in magnitude, and which of them are numerically zero.
+
+    Args:
+        eigenvalues: ``batch x r`` eigenvalues of a symmetric matrix.
+        size: the dimension round-off accumulates over (see :func:`rcond_tolerance`).
+
+    Returns:
+        ``(ratio, zero)``: ``eigenvalues / max |eigenvalues|`` (0 where the matrix is 0) and a
+        mask of the eigenvalues with ``ratio <= rcond_tolerance``, negative ones included. A zero
+        matrix has every eigenvalue numerically zero.
+    """
+    top = eigenvalues.abs().amax(-1, keepdim=True)
+    ratio = torch.where(top > 0, eigenvalues / torch.where(top > 0, top, 1.0), 0.0)
+    return ratio, ratio <= rcond_tolerance(eigenvalues.dtype, size)
+
+
+def spd_defect(matrix: Tensor, *, size: int | None = None) -> str | None:
+    """Why a symmetric ``... x n x n`` matrix is not numerically positive definite, or ``None``.
+
+    The test is relative to the matrix's scale and invariant to rescaling its coordinates: the
+    matrix is scaled to unit diagonal (``D^-1/2 A D^-1/2``), and its smallest eigenvalue, relative
+    to the largest, must exceed :func:`rcond_tolerance`. A matrix that a Cholesky factorisation
+    happens to accept with tiny pivots (a rank-deficient empirical Fisher information, say) is
+    reported as singular.
+
+    Args:
+        matrix: a symmetric ``... x n x n`` matrix with finite entries.
+        size: dimension for the tolerance; ``n`` by default (never less).
+    """
+    n = matrix.shape[-1]
+    size = n if size is None else max(int(size), n)
+    diag = matrix.diagonal(dim1=-2, dim2=-1)
+    if (diag < 0).any():
+        return f"a negative diagonal entry of {diag.min().item():.3g}"
+    if (diag == 0).any():
+        return "a zero diagonal entry (singular)"
+    root = diag.sqrt()
+    scaled = matrix / (root.unsqueeze(-1) * root.unsqueeze(-2))
+    eig = torch.linalg.eigvalsh(0.5 * (scaled + scaled.mT))
+    if (eig[..., 0] <= 0).any():
+        low = torch.linalg.eigvalsh(matrix)[..., 0].min().item()
+        return f"a smallest eigenvalue of {low:.3g}"
+    ratio, zero = relative_eigenvalues(eig, size)
+    if zero.any():
+        return (
+            f"a reciprocal condition number (of its unit-diagonal scaling) of "
+            f"{ratio[..., 0].min().item():.3g}, at or below {rcond_tolerance(eig.dtype, size):.3g}:"
+            " it is singular to working precision"
+        )
+    return None
+
+
+def check_spd(matrix: Tensor, name: str, *, size: int | None = None) -> Tensor:
+    """Raise unless ``matrix`` (``... x n x n``) is symmetric positive definite, relative to its
+    scale (see :func:`spd_defect`; ``size`` widens the tolerance for accumulated round-off)."""
+    if matrix.dim() < 2 or matrix.shape[-1] != matrix.shape[-2] or matrix.shape[-1] == 0:
         raise InputDataError(
-            f"Expected `{name}` to be a square matrix `... x n x n`, got shape "
+            f"Expected `{name}` to be a square matrix `... x n x n` with n >= 1, got shape "
             f"{tuple(matrix.shape)}."
         )
     check_finite(matrix, name)
-    scale = matrix.diagonal(dim1=-2, dim2=-1).abs().amax(-1, keepdim=True).unsqueeze(-1)
-    tol = 1e3 * torch.finfo(matrix.dtype).eps * scale.clamp_min(1.0)
+    scale = matrix.abs().amax((-2, -1), keepdim=True)
+    tol = 1e3 * torch.finfo(matrix.dtype).eps * scale
     asym = (matrix - matrix.mT).abs()
     if (asym > tol).any():
         raise InputDataError(
             f"`{name}` must be symmetric, got a largest asymmetry |A - A^T| of "
             f"{asym.max().item():.3g}."
         )
-    _, info = torch.linalg.cholesky_ex(0.5 * (matrix + matrix.mT))
-    if (info > 0).any():
-        eig = torch.linalg.eigvalsh(0.5 * (matrix + matrix.mT)).min().item()
-        raise InputDataError(
-            f"`{name}` must be positive definite, got a smallest eigenvalue of {eig:.3g}."
-        )
+    defect = spd_defect(0.5 * (matrix + matrix.mT), size=size)
+    if defect is not None:
+        raise InputDataError(f"`{name}` must be symmetric positive definite, got {defect}.")
     return matrix
 
 

@@ -12,13 +12,19 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from bq._validation import as_tensor, check_spd
+from bq._validation import check_int, check_real, spd_defect
 from bq.exceptions import InputDataError
 from bq.fitting import fit_feature_scale, fit_feature_scale_and_noise
 from bq.integrate import integrate
 from bq.kernels import FisherKernel, QuadraticFisherKernel
 from bq.measures import ScoreGradientMeasure, ScoreMeasure
-from bq.pg._checks import check_paths
+from bq.pg._checks import (
+    check_fisher,
+    check_noise_value,
+    check_paths,
+    match_fisher,
+    match_noise,
+)
 from bq.pg.fisher import empirical_fisher
 from bq.pg.posterior import GradientPosterior
 
@@ -38,11 +44,10 @@ class RewardNoise:
     horizon: int
 
     def __post_init__(self):
-        if not self.variance >= 0 or self.horizon < 1:  # rejects NaN too
-            raise InputDataError(
-                f"Expected RewardNoise(variance >= 0, horizon >= 1), got ({self.variance}, "
-                f"{self.horizon})."
-            )
+        variance = check_real(self.variance, "RewardNoise.variance", minimum=0.0)
+        horizon = check_int(self.horizon, "RewardNoise.horizon", minimum=1)
+        object.__setattr__(self, "variance", variance)
+        object.__setattr__(self, "horizon", horizon)
 
     @property
     def return_variance(self) -> float:
@@ -63,14 +68,20 @@ class MonteCarlo(GradientEstimator):
     Its covariance is the sample covariance of :math:`R_i u_i` divided by :math:`M`.
 
     Args:
-        fisher: optional Fisher information, kept on the posterior for natural steps.
+        fisher: optional ``batch x n x n`` Fisher information (symmetric positive definite),
+            kept on the posterior for natural steps; ``estimate(fisher=...)`` overrides it.
     """
 
     def __init__(self, fisher: Tensor | None = None) -> None:
-        self.fisher = fisher
+        self.fisher = None if fisher is None else check_fisher(fisher)
 
     def estimate(self, scores, returns, *, fisher: Tensor | None = None) -> GradientPosterior:
         scores, returns = check_paths(scores, returns)
+        if fisher is not None:
+            fisher = check_fisher(fisher, like=scores)
+        fisher = fisher if fisher is not None else self.fisher
+        if fisher is not None:
+            fisher = match_fisher(fisher, scores)
         m = scores.shape[-2]
         terms = returns.unsqueeze(-1) * scores  # batch x M x n
         mean = terms.mean(-2)
@@ -81,7 +92,6 @@ class MonteCarlo(GradientEstimator):
             cov = torch.full(
                 (*mean.shape, mean.shape[-1]), torch.inf, dtype=mean.dtype, device=mean.device
             )
-        fisher = fisher if fisher is not None else self.fisher
         return GradientPosterior(mean, cov, fisher, m)
 
 
@@ -102,46 +112,40 @@ class _BayesianEstimator(GradientEstimator):
     def __init__(
         self, fisher: Tensor | None = None, noise=None, reward_noise: RewardNoise | None = None
     ) -> None:
-        self.fisher = None if fisher is None else check_spd(as_tensor(fisher, "fisher"), "fisher")
-        self.noise = noise
+        if reward_noise is not None and not isinstance(reward_noise, RewardNoise):
+            raise InputDataError(
+                f"Expected `reward_noise` to be a RewardNoise or None, got "
+                f"{type(reward_noise).__name__}."
+            )
+        self.fisher = None if fisher is None else check_fisher(fisher)
+        self.noise = check_noise_value(noise)
         self.reward_noise = reward_noise
 
-    def _fisher(self, scores: Tensor, fisher: Tensor | None) -> Tensor:
+    def _check(self, scores, returns, fisher, noise) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Validate every argument of ``estimate`` before any work: scores, returns, the Fisher
+        matrix (given, or estimated from the scores), and a fixed noise."""
+        scores, returns = check_paths(scores, returns)
+        if fisher is not None:
+            fisher = check_fisher(fisher, like=scores)
         fisher = fisher if fisher is not None else self.fisher
         if fisher is None:
             fisher = empirical_fisher(scores)
-            _, info = torch.linalg.cholesky_ex(fisher)
-            if (info > 0).any():
+            m, n = scores.shape[-2:]
+            defect = spd_defect(fisher, size=max(m, n))
+            if defect is not None:
                 raise InputDataError(
-                    f"The empirical Fisher information of `scores` ({scores.shape[-2]} paths, "
-                    f"n = {scores.shape[-1]}) is singular; give `fisher=` or more paths than "
+                    f"The empirical Fisher information of `scores` ({m} paths, n = {n}) is not "
+                    f"positive definite ({defect}); give `fisher=`, or more distinct paths than "
                     "parameters."
                 )
-        else:
-            fisher = check_spd(
-                as_tensor(fisher, "fisher", dtype=scores.dtype, device=scores.device), "fisher"
-            )
-        if fisher.shape[-1] != scores.shape[-1]:
-            raise InputDataError(
-                f"Expected a {scores.shape[-1]} x {scores.shape[-1]} `fisher` for scores with "
-                f"n = {scores.shape[-1]}, got {tuple(fisher.shape)}."
-            )
-        return fisher
-
-    def _fixed_noise(self, scores: Tensor, noise) -> Tensor:
-        noise = as_tensor(noise, "noise", dtype=scores.dtype, device=scores.device)
-        if (noise < 0).any():
-            raise InputDataError(f"`noise` must be non-negative, got {noise.min().item():.3g}.")
-        if noise.dim() > 0 and noise.shape[-1] != scores.shape[-2]:
-            raise InputDataError(
-                f"Expected `noise` as a number or `batch x {scores.shape[-2]}` per-path "
-                f"variances, got {tuple(noise.shape)}."
-            )
-        return noise
+        fisher = match_fisher(fisher, scores)
+        noise = noise if noise is not None else self.noise
+        if noise is not None:
+            noise = match_noise(noise, scores)
+        return scores, returns, fisher, noise
 
     def _integrate(self, kernel, measure, scores, values, noise, reward_variance):
         """``bq.integrate`` with the fitted or fixed noise: (mean, covariance, prior scale)."""
-        noise = noise if noise is not None else self.noise
         if noise is None and self.reward_noise is None:
             outputs = values if values.dim() == scores.dim() else values.unsqueeze(-1)
             rho, scale = fit_feature_scale_and_noise(kernel.features(scores), outputs)
@@ -149,7 +153,7 @@ class _BayesianEstimator(GradientEstimator):
             per_path = rho.unsqueeze(-1).expand(*rho.shape, scores.shape[-2])
             post = integrate(kernel, measure, scores, values, noise=per_path)
             return post.mean, post.covariance * scale[..., None, None], scale
-        fixed = self._fixed_noise(scores, self.floor_noise if noise is None else noise)
+        fixed = match_noise(self.floor_noise if noise is None else noise, scores)
         if reward_variance is None:
             post = integrate(kernel, measure, scores, values, noise=fixed)
             return post.mean, post.covariance, torch.ones(scores.shape[:-2], dtype=scores.dtype)
@@ -185,8 +189,7 @@ class Model1(_BayesianEstimator):
     """
 
     def estimate(self, scores, returns, *, fisher=None, noise=None) -> GradientPosterior:
-        scores, returns = check_paths(scores, returns)
-        fisher = self._fisher(scores, fisher)
+        scores, returns, fisher, noise = self._check(scores, returns, fisher, noise)
         values = returns.unsqueeze(-1) * scores  # batch x M x n: one output per component
 
         def reward_variance(base: Tensor) -> Tensor:
@@ -221,8 +224,7 @@ class Model2(_BayesianEstimator):
     """
 
     def estimate(self, scores, returns, *, fisher=None, noise=None) -> GradientPosterior:
-        scores, returns = check_paths(scores, returns)
-        fisher = self._fisher(scores, fisher)
+        scores, returns, fisher, noise = self._check(scores, returns, fisher, noise)
 
         def reward_variance(base: Tensor) -> Tensor:
             return base + self.reward_noise.return_variance

@@ -5,7 +5,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from bq.pg._checks import check_scores
+from bq._validation import check_finite
+from bq.exceptions import InputDataError
+from bq.pg._checks import check_fisher, check_scores, match_fisher, real_tensor
 
 
 def empirical_fisher(scores: Tensor) -> Tensor:
@@ -22,9 +24,11 @@ def stepwise_fisher(step_scores: Tensor) -> Tensor:
     The cross terms :math:`u_{it} u_{is}^\\top` (:math:`s \\ne t`) of :math:`u_i u_i^\\top` have
     zero mean, so dropping them leaves an unbiased estimate of lower variance.
     """
-    if step_scores.dim() < 3:
-        raise ValueError(
-            f"Expected `step_scores` of shape `batch x M x T x n`, got {tuple(step_scores.shape)}."
+    step_scores = check_finite(real_tensor(step_scores, "step_scores"), "step_scores")
+    if step_scores.dim() < 3 or 0 in step_scores.shape[-3:]:
+        raise InputDataError(
+            "Expected `step_scores` of shape `batch x M x T x n` with M, T, n >= 1, got "
+            f"{tuple(step_scores.shape)}."
         )
     flat = step_scores.flatten(-3, -2)  # batch x (M T) x n
     return flat.mT @ flat / step_scores.shape[-3]
@@ -56,13 +60,22 @@ def sherman_morrison_inverse(
     m, n = scores.shape[-2:]
     if step_sizes is None:
         step_sizes = 1.0 / torch.arange(2, m + 2, dtype=scores.dtype, device=scores.device)
-    step_sizes = torch.as_tensor(step_sizes, dtype=scores.dtype, device=scores.device)
-    if step_sizes.shape != (m,) or not ((step_sizes > 0) & (step_sizes < 1)).all():
-        raise ValueError(f"Expected {m} `step_sizes` in (0, 1), got {tuple(step_sizes.shape)}.")
-    inv = initial_inverse
-    if inv is None:
+    step_sizes = real_tensor(step_sizes, "step_sizes", like=scores)
+    if step_sizes.shape != (m,):
+        raise InputDataError(
+            f"Expected {m} `step_sizes` (one per path), got shape {tuple(step_sizes.shape)}."
+        )
+    if not ((step_sizes > 0) & (step_sizes < 1)).all():  # rejects NaN too
+        raise InputDataError(f"Expected `step_sizes` in (0, 1), got {step_sizes.tolist()}.")
+    if initial_inverse is None:
         inv = torch.eye(n, dtype=scores.dtype, device=scores.device).expand(
             *scores.shape[:-2], n, n
+        )
+    else:
+        inv = match_fisher(
+            check_fisher(initial_inverse, "initial_inverse", like=scores),
+            scores,
+            "initial_inverse",
         )
     for i in range(m):
         u = scores[..., i, :].unsqueeze(-1)  # batch x n x 1

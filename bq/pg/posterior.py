@@ -5,6 +5,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from bq._validation import spd_defect
+from bq.exceptions import InputDataError, NumericalError
+
 
 class GradientPosterior:
     r"""Gaussian belief about the gradient :math:`\nabla_\theta \eta(\theta)`.
@@ -48,10 +51,30 @@ class GradientPosterior:
     def natural(self) -> GradientPosterior:
         r"""The natural gradient :math:`G^{-1} g`, with covariance :math:`G^{-1} \Sigma G^{-1}`."""
         if self.fisher is None:
-            raise ValueError(
-                "This gradient posterior has no Fisher information for a natural step."
+            raise InputDataError(
+                "This gradient posterior has no Fisher information (`fisher`) for a natural "
+                "step; give the estimator `fisher=`."
             )
-        chol = torch.linalg.cholesky(self.fisher)
+        fisher = self.fisher
+        n = self.mean.shape[-1]
+        if fisher.dim() < 2 or fisher.shape[-2:] != (n, n):
+            raise InputDataError(
+                f"Expected the posterior's `fisher` of shape `batch x {n} x {n}`, got "
+                f"{tuple(fisher.shape)}."
+            )
+        fisher = fisher.to(self.mean)
+        if not torch.isfinite(fisher).all():
+            defect = "non-finite entries"
+        else:
+            defect = spd_defect(0.5 * (fisher + fisher.mT))
+        if defect is None:
+            chol, info = torch.linalg.cholesky_ex(fisher)
+            if (info > 0).any():
+                defect = "a failed Cholesky factorisation"
+        if defect is not None:
+            raise NumericalError(
+                f"Cannot take the natural gradient: the Fisher information `fisher` has {defect}."
+            )
         mean = torch.cholesky_solve(self.mean.unsqueeze(-1), chol).squeeze(-1)
         half = torch.cholesky_solve(self.covariance, chol)
         cov = torch.cholesky_solve(half.mT, chol)

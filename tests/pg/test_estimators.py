@@ -192,7 +192,7 @@ def test_fisher_defaults_to_the_empirical_estimate():
         ({"scores": torch.zeros(0, 2), "returns": torch.zeros(0)}, "empty sample"),
         ({"fisher": torch.tensor([[1.0, 2.0], [2.0, 1.0]])}, "positive definite"),
         ({"fisher": torch.eye(3)}, r"2 x 2 `fisher` for scores with n = 2, got \(3, 3\)"),
-        ({"noise": -1.0}, "non-negative"),
+        ({"noise": -1.0}, r"`noise` >= 0"),
     ],
 )
 def test_bad_inputs(kwargs, match):
@@ -238,6 +238,43 @@ def test_float32_agrees_with_float64(estimator):
     torch.testing.assert_close(low.double(), ref, rtol=1e-3, atol=1e-3)
 
 
-def test_singular_empirical_fisher_is_reported():
+@pytest.mark.parametrize("estimator", [bq.pg.Model1, bq.pg.Model2])
+@pytest.mark.parametrize(("m", "n"), [(1, 2), (2, 3), (3, 5)])
+def test_singular_empirical_fisher_is_reported(estimator, m, n):
+    """Fewer paths than parameters: the empirical Fisher information has rank M < n, whatever
+    Cholesky makes of its round-off."""
+    gen = torch.Generator().manual_seed(0)
+    scores = torch.randn(m, n, dtype=F64, generator=gen)
+    returns = torch.randn(m, dtype=F64, generator=gen)
     with pytest.raises(InputDataError, match="empirical Fisher information of `scores`"):
-        bq.pg.Model2().estimate(torch.randn(1, 2, dtype=F64), torch.randn(1, dtype=F64))
+        estimator().estimate(scores, returns)
+
+
+def test_duplicated_paths_give_a_singular_empirical_fisher():
+    """Many copies of fewer distinct paths than parameters: singular relative to its scale."""
+    gen = torch.Generator().manual_seed(0)
+    distinct = torch.randn(2, 3, dtype=F64, generator=gen) * torch.tensor([1e-3, 1.0, 1e3])
+    scores = distinct.repeat(500, 1)
+    with pytest.raises(InputDataError, match="empirical Fisher information of `scores`"):
+        bq.pg.Model2().estimate(scores, torch.ones(1000, dtype=F64))
+
+
+def test_badly_scaled_but_regular_fisher_is_accepted():
+    """The singularity test is invariant to the units of the parameters."""
+    gen = torch.Generator().manual_seed(0)
+    scores = torch.randn(50, 2, dtype=F64, generator=gen) * torch.tensor([1e-7, 1e7])
+    returns = torch.randn(50, dtype=F64, generator=gen)
+    post = bq.pg.Model2(noise=1e-3).estimate(scores, returns)
+    assert torch.isfinite(post.mean).all()
+
+
+def test_natural_step_of_monte_carlo_with_a_singular_fisher_is_rejected():
+    singular = torch.tensor([[1.0, 1.0], [1.0, 1.0]], dtype=F64)
+    with pytest.raises(InputDataError, match="`fisher`"):
+        bq.pg.MonteCarlo(fisher=singular)
+    scores = torch.randn(6, 2, dtype=F64, generator=torch.Generator().manual_seed(0))
+    with pytest.raises(InputDataError, match="`fisher`"):
+        bq.pg.MonteCarlo().estimate(scores, torch.ones(6, dtype=F64), fisher=singular)
+    post = bq.pg.GradientPosterior(torch.ones(2, dtype=F64), torch.eye(2, dtype=F64), singular)
+    with pytest.raises(bq.exceptions.NumericalError, match="`fisher`"):
+        _ = post.natural
