@@ -15,9 +15,12 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from bq.pg.estimators import GradientEstimator
+from bq._validation import broadcast_batch, check_finite, check_int, check_positive, check_real
+from bq.exceptions import InputDataError, UnsupportedError
+from bq.pg._checks import check_paths, real_tensor
+from bq.pg.estimators import GradientEstimator, MonteCarlo
 from bq.pg.posterior import GradientPosterior
-from bq.pg.updates import Conventional, HarmonicSchedule, Schedule, UpdateRule
+from bq.pg.updates import Conventional, HarmonicSchedule, Natural, Schedule, UpdateRule
 
 __all__ = ["AdaptiveSampleSize", "History", "PathBatch", "optimize"]
 
@@ -35,6 +38,9 @@ class PathBatch:
     scores: Tensor
     returns: Tensor
     extras: object = None
+
+    def __post_init__(self) -> None:
+        self.scores, self.returns = check_paths(self.scores, self.returns)
 
     def cat(self, other: PathBatch) -> PathBatch:
         """Both batches' paths side by side (``extras`` are dropped)."""
@@ -54,12 +60,31 @@ class AdaptiveSampleSize:
 
     Confident means :meth:`GradientPosterior.direction_confidence` at least ``z``: with the
     default 1.645 the posterior gives at least 95 % to a step along its mean going uphill.
+
+    Raises:
+        InputDataError: ``initial``, ``increment`` or ``max_paths`` is not an integer >= 1,
+            ``max_paths < initial``, or ``z`` is not a finite number >= 0.
     """
 
     initial: int = 5
     increment: int = 5
     max_paths: int = 40
     z: float = 1.645
+
+    def __post_init__(self) -> None:
+        checked = {
+            "initial": check_int(self.initial, "initial", minimum=1),
+            "increment": check_int(self.increment, "increment", minimum=1),
+            "max_paths": check_int(self.max_paths, "max_paths", minimum=1),
+            "z": check_real(self.z, "z", minimum=0.0),
+        }
+        if checked["max_paths"] < checked["initial"]:
+            raise InputDataError(
+                f"Expected `max_paths` >= `initial` = {checked['initial']}, got "
+                f"{checked['max_paths']}."
+            )
+        for name, value in checked.items():
+            object.__setattr__(self, name, value)
 
 
 @dataclass
@@ -108,6 +133,100 @@ def _save(path: Path, j: int, theta: Tensor, history: History, generator) -> Non
     tmp = path.with_name(path.name + ".tmp")
     torch.save(state, tmp)
     tmp.replace(path)  # atomic: a kill never leaves a half-written checkpoint
+
+
+def _check_callable(value, name: str, optional: bool = True) -> None:
+    if (value is None and not optional) or (value is not None and not callable(value)):
+        raise UnsupportedError(
+            f"Expected `{name}` to be a callable{' or None' if optional else ''}, got "
+            f"{type(value).__name__}."
+        )
+
+
+def _check_arguments(
+    sampler,
+    estimator,
+    theta,
+    num_updates,
+    sample_size,
+    learning_rate,
+    schedule,
+    update,
+    fisher,
+    maximize,
+    evaluate,
+    generator,
+    checkpoint_every,
+    resume,
+    callback,
+):
+    """Validate the arguments of :func:`optimize` before any work is done.
+
+    Returns ``theta`` (a detached copy), the learning rates expanded to its shape, and the
+    checked ``num_updates``, ``sample_size`` and ``checkpoint_every``.
+    """
+    _check_callable(sampler, "sampler", optional=False)
+    if not isinstance(estimator, GradientEstimator):
+        raise UnsupportedError(
+            f"Expected `estimator` to be a bq.pg.GradientEstimator, got {type(estimator).__name__}."
+        )
+    theta = _check_theta(theta)
+    num_updates = check_int(num_updates, "num_updates", minimum=0)
+    if not isinstance(sample_size, AdaptiveSampleSize):
+        sample_size = check_int(sample_size, "sample_size", minimum=1)
+    rate = check_positive(
+        real_tensor(learning_rate, "learning_rate", like=theta), "learning_rate", strict=False
+    )
+    if broadcast_batch(rate.shape, theta.shape, names=("learning_rate", "theta")) != theta.shape:
+        raise InputDataError(
+            f"Expected `learning_rate` as a number, an `n` = {theta.shape[-1]} tensor or "
+            f"{tuple(theta.shape)} like `theta`, got {tuple(rate.shape)}."
+        )
+    rate = rate.expand(theta.shape)
+    _check_callable(schedule, "schedule", optional=False)
+    for j in range(num_updates):  # a schedule is a cheap function of j: check all its values
+        try:
+            factor = schedule(j)
+        except ArithmeticError as exc:
+            raise InputDataError(f"`schedule` failed at update {j}: {exc}.") from exc
+        check_real(factor, f"schedule({j})", minimum=0.0)
+    if not isinstance(update, UpdateRule):
+        raise UnsupportedError(
+            f"Expected `update` to be a bq.pg.UpdateRule, got {type(update).__name__}."
+        )
+    _check_callable(fisher, "fisher")
+    if (
+        isinstance(update, Natural)
+        and fisher is None
+        and isinstance(estimator, MonteCarlo)
+        and estimator.fisher is None
+    ):
+        raise UnsupportedError(
+            "The natural `update` needs a Fisher information: give `fisher=` (a Fisher source) or "
+            "a MonteCarlo estimator built with one."
+        )
+    if not isinstance(maximize, bool):
+        raise InputDataError(f"Expected `maximize` to be a bool, got {maximize!r}.")
+    _check_callable(evaluate, "evaluate")
+    if generator is not None and not isinstance(generator, torch.Generator):
+        raise UnsupportedError(
+            f"Expected `generator` to be a torch.Generator or None, got {type(generator).__name__}."
+        )
+    checkpoint_every = check_int(checkpoint_every, "checkpoint_every", minimum=1)
+    if not isinstance(resume, bool):
+        raise InputDataError(f"Expected `resume` to be a bool, got {resume!r}.")
+    _check_callable(callback, "callback")
+    return theta, rate, num_updates, sample_size, checkpoint_every
+
+
+def _check_theta(theta) -> Tensor:
+    """``theta`` as a detached ``batch x n`` floating copy with finite entries and ``n >= 1``."""
+    theta = check_finite(real_tensor(theta, "theta"), "theta").detach().clone()
+    if theta.dim() < 1 or theta.shape[-1] == 0:
+        raise InputDataError(
+            f"Expected `theta` of shape `batch x n` with n >= 1, got {tuple(theta.shape)}."
+        )
+    return theta
 
 
 def optimize(
@@ -159,10 +278,23 @@ def optimize(
         The :class:`History`. A ``KeyboardInterrupt`` ends the loop early with
         ``history.interrupted = True`` (and a checkpoint), keeping what was done.
     """
-    theta = theta.detach().clone()
-    if theta.dim() < 1:
-        raise ValueError(f"Expected `theta` of shape `batch x n`, got {tuple(theta.shape)}.")
-    rate = torch.as_tensor(learning_rate, dtype=theta.dtype).expand(theta.shape)
+    theta, rate, num_updates, sample_size, checkpoint_every = _check_arguments(
+        sampler,
+        estimator,
+        theta,
+        num_updates,
+        sample_size,
+        learning_rate,
+        schedule,
+        update,
+        fisher,
+        maximize,
+        evaluate,
+        generator,
+        checkpoint_every,
+        resume,
+        callback,
+    )
     sign = 1.0 if maximize else -1.0
     path = Path(checkpoint) if checkpoint is not None else None
     history, start = History(), 0
@@ -236,6 +368,22 @@ def _estimate(sampler, estimator, theta, sample_size, fisher, generator):
 
 
 def _posterior(estimator, theta, batch: PathBatch, fisher) -> GradientPosterior:
+    _check_batch(batch, theta)
     if fisher is None:
         return estimator.estimate(batch.scores, batch.returns)
     return estimator.estimate(batch.scores, batch.returns, fisher=fisher(theta, batch))
+
+
+def _check_batch(batch, theta: Tensor) -> None:
+    """What the sampler returned must be a :class:`PathBatch` of ``batch x M x n`` scores for
+    the ``batch x n`` parameters: one set of paths per run, one score entry per parameter."""
+    if not isinstance(batch, PathBatch):
+        raise UnsupportedError(
+            f"Expected `sampler` to return a bq.pg.PathBatch, got {type(batch).__name__}."
+        )
+    if batch.scores.shape[:-2] != theta.shape[:-1] or batch.scores.shape[-1] != theta.shape[-1]:
+        raise InputDataError(
+            f"`sampler` returned scores of shape {tuple(batch.scores.shape)} for `theta` of shape "
+            f"{tuple(theta.shape)}; expected `batch x M x n` = {tuple(theta.shape[:-1])} x M x "
+            f"{theta.shape[-1]}."
+        )

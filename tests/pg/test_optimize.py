@@ -106,7 +106,7 @@ def test_descent_on_costs_goes_the_other_way():
 
 def test_non_finite_parameters_are_reported():
     with pytest.raises(FloatingPointError, match="lower the learning rate"):
-        optimize(learning_rate=torch.tensor([1e300, 1e300]), num_updates=3)
+        optimize(learning_rate=torch.tensor([1e308, 0.0], dtype=F64), num_updates=3)
 
 
 def test_adaptive_sample_size_stops_when_the_direction_is_clear():
