@@ -1,30 +1,154 @@
-"""``bpg``: the command line. Arguments are parsed here and nowhere else."""
+"""``bpg``: the command line. Arguments are parsed here and nowhere else.
+
+Every failure ends with one line on stderr, ``bpg: error: ...``, and exit status 2 for bad input
+(a bad option or value, an option that does not apply, a missing or foreign checkpoint, an
+unwritable output path, the library's ``InputDataError``/``UnsupportedError``) or 1 for anything
+else (a numerical failure, an error while writing). Ctrl-C exits with status 130; ``bpg train``
+then says how to resume. Progress bars go to stderr.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
+import shlex
 import sys
+import tempfile
 import time
+import warnings
 from pathlib import Path
 
+#: torch's intra-op threads for every command (``--threads``). One thread: on the project's
+#: 2-core machine ``bpg demo`` took the same wall time with one thread as with two (6.2 s
+#: against 6.1 s) and two thirds of the CPU time (6.2 s against 9.4 s), and a second thread
+#: only competes with other work when the machine is busy.
+DEFAULT_THREADS = 1
 
-def _write_json(out: dict, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(out, indent=2))
-    print(f"wrote {path}")
+
+class UsageError(Exception):
+    """A command line that cannot run: exit status 2, one line naming the option."""
 
 
+class _Parser(argparse.ArgumentParser):
+    """``argparse`` with one-line errors: ``bpg: error: ...`` and exit status 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"bpg: error: {_one_line(message)}\n")
+
+
+def _one_line(text: object) -> str:
+    return " ".join(str(text).split())
+
+
+# --- values checked by the parser ----------------------------------------------------------------
+def _integer(minimum: int, maximum: int | None = None):
+    def parse(text: str) -> int:
+        bound = f">= {minimum}" if maximum is None else f"in [{minimum}, {maximum}]"
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer {bound}, got {text!r}") from None
+        if value < minimum or (maximum is not None and value > maximum):
+            raise argparse.ArgumentTypeError(f"expected an integer {bound}, got {text!r}")
+        return value
+
+    return parse
+
+
+def _real(minimum: float = 0.0, strict: bool = True):
+    def parse(text: str) -> float:
+        bound = f"{'>' if strict else '>='} {minimum:g}"
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number {bound}, got {text!r}") from None
+        if not math.isfinite(value) or value < minimum or (strict and value == minimum):
+            raise argparse.ArgumentTypeError(f"expected a finite number {bound}, got {text!r}")
+        return value
+
+    return parse
+
+
+_positive = _integer(1)
+_seed = _integer(0, 2**63 - 1)
+
+
+# --- output paths, checked before any work --------------------------------------------------------
+def _writable_folder(path: Path, option: str) -> Path:
+    if path.exists() and not path.is_dir():
+        raise UsageError(f"argument {option}: {path} exists and is not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as exc:
+        reason = exc.strerror or exc
+        raise UsageError(f"argument {option}: cannot write to {path}: {reason}") from exc
+    return path
+
+
+def _writable_file(path: Path, option: str) -> Path:
+    if path.is_dir():
+        raise UsageError(f"argument {option}: {path} is a folder, not a file")
+    _writable_folder(path.parent, option)
+    return path
+
+
+def _write_json(out: dict, path: Path, compact: bool = False) -> None:
+    """Write atomically (a temporary file, then ``os.replace``) and say what was written."""
+    text = json.dumps(out, separators=(",", ":")) if compact else json.dumps(out, indent=2)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    print(f"wrote {path} ({_size(path.stat().st_size)})")
+
+
+def _size(n: int) -> str:
+    if n < 1000:
+        return f"{n} bytes"
+    return f"{n / 1e3:.1f} kB" if n < 1e6 else f"{n / 1e6:.1f} MB"
+
+
+class _Progress:
+    """A tqdm bar on stderr, fed by ``progress(done, total, label)`` callbacks."""
+
+    def __init__(self, unit: str = "step") -> None:
+        self.unit, self.bar = unit, None
+
+    def __call__(self, done: int, total: int, label: str = "") -> None:
+        from tqdm import tqdm
+
+        if self.bar is None:
+            self.bar = tqdm(total=total, unit=self.unit, file=sys.stderr, dynamic_ncols=True)
+        self.bar.total = total
+        if label:
+            self.bar.set_description(label, refresh=False)
+        self.bar.update(done - self.bar.n)
+
+    def __enter__(self) -> _Progress:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+# --- the commands ------------------------------------------------------------------------------
 def _demo(args: argparse.Namespace) -> int:
     from bpg import demo
 
     config = demo.PolicyDemoConfig(
         sample_size=args.sample_size, num_updates=args.updates, runs=args.runs, seed=args.seed
     )
-    out = demo.run_policy_demo(config)
+    with _Progress("update") as progress:
+        out = demo.run_policy_demo(config, progress=progress)
     print(demo.format_policy_demo(out))
     out_dir = Path(args.out)
-    out_dir.mkdir(parents=True, exist_ok=True)
     demo.plot_policy_demo(out, str(out_dir / "demo.png"))
     print(f"wrote {out_dir / 'demo.png'}")
     _write_json(out, out_dir / "demo.json")
@@ -35,55 +159,97 @@ def _quadrature(args: argparse.Namespace) -> int:
     from bpg import demo
 
     config = demo.DemoConfig(sample_sizes=tuple(args.sizes), seed=args.seed)
-    print(demo.format_table(demo.run(config)))
+    with _Progress("size") as progress:
+        rows = demo.run(config, progress=progress)
+    print(demo.format_table(rows))
     return 0
 
 
-def _train(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
+def _train_fingerprint(args: argparse.Namespace, rates) -> dict:
+    """The options that decide what a training run computes (stored in its checkpoint)."""
+    return {
+        "task": args.task,
+        "estimator": args.estimator,
+        "update": args.update,
+        "fisher": None if args.estimator == "mc" else (args.fisher or "exact"),
+        "sample_size": args.sample_size,
+        "runs": args.runs,
+        "seed": args.seed,
+        "learning_rate": list(rates),
+    }
 
+
+def _train(args: argparse.Namespace) -> int:
     from bpg import training
 
-    algorithm = training.build_algorithm(args.estimator, args.update, args.fisher)
+    algorithm = training.build_algorithm(args.estimator, args.update, args.fisher or "exact")
+    rates = tuple(args.learning_rate or training.learning_rate(algorithm, args.sample_size))
     config = training.RunConfig(
         algorithm=algorithm,
         sample_size=args.sample_size,
         runs=args.runs,
         num_updates=args.updates,
         seed=args.seed,
-        learning_rate=tuple(args.learning_rate) if args.learning_rate else None,
+        learning_rate=rates,
     )
     out_dir = Path(args.out)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    checkpoint = Path(args.checkpoint) if args.checkpoint else out_dir / "checkpoint.pt"
-    bar = tqdm(total=args.updates, desc=algorithm.name, unit="update")
+    checkpoint = _checkpoint_path(args)
+    fingerprint = _train_fingerprint(args, rates)
+    bar = None
 
     def progress(j, history):
+        nonlocal bar
+        if bar is None:  # created on the first update: a refused resume draws no bar
+            from tqdm import tqdm
+
+            bar = tqdm(total=args.updates, initial=j, desc=algorithm.name, unit="update")
         bar.n = j + 1
-        bar.set_postfix(cost=f"{history.expected_return[-1].mean().item():.4f}")
+        bar.set_postfix(cost=f"{history.expected_return[-1].mean().item():.4f}", refresh=False)
         bar.refresh()
 
-    history = training.run(
-        config,
-        checkpoint=checkpoint,
-        checkpoint_every=args.checkpoint_every,
-        resume=args.resume,
-        callback=progress,
-    )
-    bar.close()
+    try:
+        history = training.run(
+            config,
+            checkpoint=checkpoint,
+            checkpoint_every=args.checkpoint_every,
+            resume=args.resume,
+            callback=progress,
+            fingerprint=fingerprint,
+        )
+    finally:
+        if bar is not None:
+            bar.close()
+    if history.interrupted:
+        command = shlex.join(["bpg", *args.argv, *([] if args.resume else ["--resume"])])
+        print(
+            f"bpg: interrupted after {history.completed} of {args.updates} updates; checkpoint "
+            f"{checkpoint}; resume with: {command}",
+            file=sys.stderr,
+        )
+        return 130
     record = {
         "algorithm": algorithm.name,
-        "config": {k: v for k, v in vars(args).items() if k != "handler"},
-    } | history.to_dict()
-    _write_json(record, out_dir / "history.json")
+        "config": fingerprint
+        | {
+            "updates": args.updates,
+            "checkpoint": str(checkpoint),
+            "checkpoint_every": args.checkpoint_every,
+            "resumed": args.resume,
+            "per_run": args.per_run,
+        },
+    } | training.summarize(history, per_run=args.per_run)
+    _write_json(record, out_dir / "history.json", compact=True)
     _plot_history(history, algorithm.name, out_dir / "learning_curve.png")
     costs = history.expected_return
     print(
         f"expected cost: {costs[0].mean().item():.4f} -> {costs[-1].mean().item():.4f} "
         f"after {history.completed} updates (optimum {training.OPTIMUM})"
-        + (" [interrupted]" if history.interrupted else "")
     )
-    return 130 if history.interrupted else 0
+    return 0
+
+
+def _checkpoint_path(args: argparse.Namespace) -> Path:
+    return Path(args.checkpoint) if args.checkpoint else Path(args.out) / "checkpoint.pt"
 
 
 def _plot_history(history, name: str, path: Path) -> None:
@@ -112,25 +278,23 @@ def _plot_history(history, name: str, path: Path) -> None:
 
 def _reproduce(args: argparse.Namespace) -> int:
     out_dir = Path(args.out)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    json_path = Path(args.json) if args.json else out_dir / f"{args.experiment}.json"
+    json_path = _json_path(args)
     start = time.perf_counter()
-    if args.experiment in ("fig3", "fig4", "fig5"):
-        from bpg import optimization_experiments as opt
+    with _Progress() as progress:
+        if args.experiment in ("fig3", "fig4", "fig5"):
+            from bpg import optimization_experiments as opt
 
-        config = opt.FigureConfig(figure=args.experiment, runs=args.runs, seed=args.seed)
-        out = opt.run(
-            config,
-            progress=lambda name, m: print(
-                f"  {name} M={m}: {time.perf_counter() - start:.0f} s", flush=True
-            ),
-        )
+            config = opt.FigureConfig(figure=args.experiment, runs=args.runs, seed=args.seed)
+            out = opt.run(config, progress=progress)
+        else:
+            out = _reproduce_gradient(args, progress)
+    if args.experiment in ("fig3", "fig4", "fig5"):
         print(opt.format_summary(out))
         if not args.no_plot:
             opt.plot(out, str(out_dir / f"{args.experiment}.png"))
             print(f"wrote {out_dir / (args.experiment + '.png')}")
     else:
-        out = _reproduce_gradient(args, out_dir)
+        _report_gradient(args, out, out_dir)
     elapsed = time.perf_counter() - start
     out["elapsed_seconds"] = elapsed
     _write_json(out, json_path)
@@ -138,30 +302,38 @@ def _reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
-def _reproduce_gradient(args: argparse.Namespace, out_dir: Path) -> dict:
+def _json_path(args: argparse.Namespace) -> Path:
+    return Path(args.json) if args.json else Path(args.out) / f"{args.experiment}.json"
+
+
+def _reproduce_gradient(args: argparse.Namespace, progress) -> dict:
     from bpg import gradient_experiments as exp
 
     if args.experiment == "table2":
-        out = exp.table2(exp.Table2Config(runs=args.runs, seed=args.seed))
-        print(exp.format_table2(out))
-        return out
+        return exp.table2(exp.Table2Config(runs=args.runs, seed=args.seed), progress)
     if args.experiment == "fig1":
-        out = exp.figure1(exp.Figure1Config(runs=args.runs, seed=args.seed))
+        return exp.figure1(exp.Figure1Config(runs=args.runs, seed=args.seed), progress)
+    noise = 1.0 if args.reward_noise is None else args.reward_noise
+    config = exp.Figure1Config(runs=args.runs, seed=args.seed, reward_noise_variance=noise)
+    return exp.noisy_rewards(config, progress)
+
+
+def _report_gradient(args: argparse.Namespace, out: dict, out_dir: Path) -> None:
+    from bpg import gradient_experiments as exp
+
+    if args.experiment == "table2":
+        print(exp.format_table2(out))
+    elif args.experiment == "fig1":
         print(exp.format_figure1(out))
         if not args.no_plot:
             exp.plot_figure1(out, str(out_dir / "fig1.png"))
             print(f"wrote {out_dir / 'fig1.png'}")
-        return out
-    config = exp.Figure1Config(
-        runs=args.runs, seed=args.seed, reward_noise_variance=args.reward_noise
-    )
-    out = exp.noisy_rewards(config)
-    print("noisy rewards:\n" + exp.format_figure1(out["noisy"]))
-    print("noiseless rewards:\n" + exp.format_figure1(out["noiseless"]))
-    if not args.no_plot:
-        exp.plot_figure1(out["noisy"], str(out_dir / "noisy.png"), reference=out["noiseless"])
-        print(f"wrote {out_dir / 'noisy.png'}")
-    return out
+    else:
+        print("noisy rewards:\n" + exp.format_figure1(out["noisy"]))
+        print("noiseless rewards:\n" + exp.format_figure1(out["noiseless"]))
+        if not args.no_plot:
+            exp.plot_figure1(out["noisy"], str(out_dir / "noisy.png"), reference=out["noiseless"])
+            print(f"wrote {out_dir / 'noisy.png'}")
 
 
 def _tune(args: argparse.Namespace) -> int:
@@ -170,47 +342,106 @@ def _tune(args: argparse.Namespace) -> int:
 
     start = time.perf_counter()
     config = tuning.TuneConfig(runs_per_point=args.runs_per_point)
-    out = tuning.tune(
-        config,
-        progress=lambda name, m, best: print(
-            f"  {name} M={m}: rates {best['rates']}, cost {best['final_cost']:.4f}", flush=True
-        ),
-    )
-    out["evaluation"] = tuning.evaluate(out["best"], runs=args.runs)
+    with _Progress("update") as progress:
+        out = tuning.tune(config, progress=progress)
+    for name, by_m in out["best"].items():
+        for m, best in by_m.items():
+            print(f"  {name} M={m}: rates {best['rates']}, cost {best['final_cost']:.4f}")
+    with _Progress("update") as progress:
+        out["evaluation"] = tuning.evaluate(out["best"], runs=args.runs, progress=progress)
     print(opt.format_summary(out["evaluation"]))
     out["elapsed_seconds"] = time.perf_counter() - start
     _write_json(out, Path(args.json))
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="bpg", description="Bayesian quadrature and Bayesian policy gradient."
-    )
-    commands = parser.add_subparsers(dest="command")
+# --- checks that need more than one option, before any work ------------------------------------
+def _check(args: argparse.Namespace) -> None:
+    if args.command == "train":
+        _check_train(args)
+    elif args.command == "demo":
+        _writable_folder(Path(args.out), "--out")
+    elif args.command == "reproduce":
+        _check_reproduce(args)
+    elif args.command == "tune":
+        _writable_file(Path(args.json), "--json")
 
-    demo = commands.add_parser(
-        "demo", help="the main job: BPG against MCPG on the LQR, same budget"
+
+def _check_train(args: argparse.Namespace) -> None:
+    if args.estimator == "mc":
+        if args.update != "conventional":
+            raise UsageError(
+                f"argument --update: {args.update} does not apply to --estimator mc "
+                "(Monte Carlo policy gradient takes conventional steps)"
+            )
+        if args.fisher is not None:
+            raise UsageError(
+                "argument --fisher: does not apply to --estimator mc "
+                "(Monte Carlo policy gradient uses no Fisher information)"
+            )
+    checkpoint = _checkpoint_path(args)
+    if args.resume and not checkpoint.is_file():
+        raise UsageError(
+            f"argument --resume: no checkpoint at {checkpoint} (run without --resume first"
+            + ("" if args.checkpoint else ", or name one with --checkpoint")
+            + ")"
+        )
+    _writable_folder(Path(args.out), "--out")
+    _writable_file(checkpoint, "--checkpoint" if args.checkpoint else "--out")
+
+
+def _check_reproduce(args: argparse.Namespace) -> None:
+    if args.reward_noise is not None and args.experiment != "noisy":
+        raise UsageError(
+            f"argument --reward-noise: applies to `reproduce noisy` only, not {args.experiment}"
+        )
+    if args.no_plot and args.experiment == "table2":
+        raise UsageError("argument --no-plot: does not apply to `reproduce table2` (no figure)")
+    _writable_folder(Path(args.out), "--out")
+    _writable_file(_json_path(args), "--json" if args.json else "--out")
+
+
+# --- the parser --------------------------------------------------------------------------------
+def _threads_option(parser: argparse.ArgumentParser, default) -> None:
+    parser.add_argument(
+        "--threads",
+        type=_positive,
+        default=default,
+        metavar="N",
+        help=f"torch intra-op threads (default {DEFAULT_THREADS}, chosen by measurement)",
     )
-    demo.add_argument("--sample-size", type=int, default=10, help="paths per update (10)")
-    demo.add_argument("--updates", type=int, default=100, help="policy updates (100)")
-    demo.add_argument("--runs", type=int, default=500, help="independent runs (500)")
-    demo.add_argument("--seed", type=int, default=0, help="random seed (0)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="bpg", description="Bayesian quadrature and Bayesian policy gradient.")
+    _threads_option(parser, DEFAULT_THREADS)
+    commands = parser.add_subparsers(dest="command", parser_class=_Parser)
+
+    def command(name: str, help: str) -> argparse.ArgumentParser:
+        sub = commands.add_parser(name, help=help)
+        _threads_option(sub, argparse.SUPPRESS)  # also accepted after the command
+        return sub
+
+    demo = command("demo", "the main job: BPG against MCPG on the LQR, same budget")
+    demo.add_argument("--sample-size", type=_integer(2), default=10, help="paths per update (10)")
+    demo.add_argument("--updates", type=_positive, default=100, help="policy updates (100)")
+    demo.add_argument("--runs", type=_integer(2), default=500, help="independent runs (500)")
+    demo.add_argument("--seed", type=_seed, default=0, help="random seed (0)")
     demo.add_argument("--out", default="results", help="folder for the plot and JSON (results)")
     demo.set_defaults(handler=_demo)
 
-    quad = commands.add_parser("quadrature", help="BQ against Monte Carlo on a test integral")
+    quad = command("quadrature", "BQ against Monte Carlo on a test integral")
     quad.add_argument(
         "--sizes",
-        type=int,
+        type=_integer(2),
         nargs="+",
         default=[10, 20, 40, 80],
-        help="numbers of function evaluations (default: 10 20 40 80)",
+        help="numbers of function evaluations, each at least 2 (default: 10 20 40 80)",
     )
-    quad.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    quad.add_argument("--seed", type=_seed, default=0, help="random seed (default: 0)")
     quad.set_defaults(handler=_quadrature)
 
-    train = commands.add_parser("train", help="optimise an LQR policy (journal Algorithm 2)")
+    train = command("train", "optimise an LQR policy (journal Algorithm 2)")
     train.add_argument("--task", choices=["lqr"], default="lqr", help="the task (lqr)")
     train.add_argument(
         "--estimator",
@@ -222,61 +453,75 @@ def build_parser() -> argparse.ArgumentParser:
         "--update",
         choices=["conventional", "natural", "var", "snr"],
         default="conventional",
-        help="update rule (conventional)",
+        help="update rule (conventional; Monte Carlo takes conventional steps only)",
     )
     train.add_argument(
         "--fisher",
         choices=["exact", "mc", "ml"],
-        default="exact",
-        help="Fisher information: exact, Monte Carlo or model-based (exact)",
+        default=None,
+        help="Fisher information of Models 1 and 2: exact, Monte Carlo or model-based (exact)",
     )
-    train.add_argument("--sample-size", type=int, default=10, help="paths per update (10)")
-    train.add_argument("--updates", type=int, default=100, help="policy updates (100)")
-    train.add_argument("--runs", type=int, default=1, help="independent runs, batched (1)")
-    train.add_argument("--seed", type=int, default=0, help="random seed (0)")
+    train.add_argument("--sample-size", type=_integer(2), default=10, help="paths per update (10)")
+    train.add_argument("--updates", type=_positive, default=100, help="policy updates (100)")
+    train.add_argument("--runs", type=_positive, default=1, help="independent runs, batched (1)")
+    train.add_argument("--seed", type=_seed, default=0, help="random seed (0)")
     train.add_argument(
         "--learning-rate",
-        type=float,
+        type=_real(),
         nargs=2,
         default=None,
         metavar=("K1", "K2"),
-        help="initial learning rates (default: the journal's Table 3)",
+        help="initial learning rates, positive (default: the journal's Table 3)",
     )
     train.add_argument("--out", default="results/train", help="output folder (results/train)")
     train.add_argument("--checkpoint", default=None, help="checkpoint file (OUT/checkpoint.pt)")
-    train.add_argument("--checkpoint-every", type=int, default=10, help="updates (10)")
-    train.add_argument("--resume", action="store_true", help="continue from the checkpoint")
+    train.add_argument(
+        "--checkpoint-every", type=_positive, default=10, help="updates between checkpoints (10)"
+    )
+    train.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from the checkpoint (written by a run with the same options)",
+    )
+    train.add_argument(
+        "--per-run",
+        action="store_true",
+        help="also store every run's parameters and gradients in history.json (large)",
+    )
     train.set_defaults(handler=_train)
 
-    tune = commands.add_parser(
-        "tune", help="best initial learning rates of each algorithm on one common grid"
-    )
+    tune = command("tune", "best initial learning rates of each algorithm on one common grid")
     tune.add_argument(
-        "--runs-per-point", type=int, default=160, help="runs per grid point (160; 49 points)"
+        "--runs-per-point",
+        type=_integer(2),
+        default=160,
+        help="runs per grid point (160; 49 points)",
     )
     tune.add_argument(
         "--runs",
-        type=int,
+        type=_integer(2),
         default=10_000,
         help="runs of the evaluation at the chosen rates (10000)",
     )
     tune.add_argument("--json", default="results/tune.json", help="output (results/tune.json)")
     tune.set_defaults(handler=_tune)
 
-    rep = commands.add_parser("reproduce", help="reproduce a table or figure of the journal paper")
+    rep = command("reproduce", "reproduce a table or figure of the journal paper")
     rep.add_argument(
         "experiment",
         choices=["table2", "fig1", "noisy", "fig3", "fig4", "fig5"],
         help="table2: bandit; fig1: LQR gradient errors; noisy: fig1 with noisy "
         "rewards (journal Figure 2); fig3-5: policy optimisation",
     )
-    rep.add_argument("--runs", type=int, default=10_000, help="independent runs (default 10000)")
-    rep.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    rep.add_argument(
+        "--runs", type=_integer(2), default=10_000, help="independent runs (default 10000)"
+    )
+    rep.add_argument("--seed", type=_seed, default=0, help="random seed (default: 0)")
     rep.add_argument(
         "--reward-noise",
-        type=float,
-        default=1.0,
-        help="reward noise variance for `noisy` (default: 1)",
+        type=_real(),
+        default=None,
+        help="reward noise variance, positive, for `noisy` only (default: 1)",
     )
     rep.add_argument("--out", default="results", help="folder for figures and JSON (results/)")
     rep.add_argument("--json", default=None, help="path of the JSON of numbers")
@@ -285,17 +530,51 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _fail(message: object, status: int) -> int:
+    print(f"bpg: error: {_one_line(message) or 'unknown error'}", file=sys.stderr)
+    return status
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    print(f"bpg: warning: {_one_line(message)}", file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run ``bpg`` with ``argv`` (default ``sys.argv[1:]``) and return its exit status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
-    args = parser.parse_args(argv)
-    if args.command is None:  # the main job on built-in defaults
-        args = parser.parse_args(["demo"])
-    for name in ("runs", "updates", "sample_size", "checkpoint_every"):
-        if getattr(args, name, 1) < 1:
-            parser.error(
-                f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}"
-            )
-    return args.handler(args)
+    try:
+        args = parser.parse_args(argv)
+        if args.command is None:  # the main job on built-in defaults
+            args = parser.parse_args([*argv, "demo"])
+    except SystemExit as exit_:  # --help, or a parser error already printed
+        return exit_.code if isinstance(exit_.code, int) else 0
+    args.argv = argv
+    try:
+        _check(args)
+    except UsageError as exc:
+        return _fail(exc, 2)
+    import torch
+
+    from bq.exceptions import BQError, InputDataError, UnsupportedError
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(args.threads)
+    try:
+        with warnings.catch_warnings():
+            warnings.showwarning = _show_warning
+            return args.handler(args)
+    except KeyboardInterrupt:
+        print("bpg: interrupted", file=sys.stderr)
+        return 130
+    except (UsageError, InputDataError, UnsupportedError) as exc:
+        return _fail(exc, 2)
+    except (BQError, FloatingPointError) as exc:
+        return _fail(exc, 1)
+    except Exception as exc:
+        return _fail(f"{type(exc).__name__}: {exc}", 1)
+    finally:
+        torch.set_num_threads(threads)
 
 
 if __name__ == "__main__":

@@ -24,10 +24,15 @@ class PolicyDemoConfig:
     algorithms: tuple[str, ...] = ("MCPG", "BPG", "BPNG")
 
 
-def run_policy_demo(config: PolicyDemoConfig = PolicyDemoConfig()) -> dict:
-    """Average exact expected cost along the way, per algorithm (Table 3 learning rates)."""
+def run_policy_demo(config: PolicyDemoConfig = PolicyDemoConfig(), progress=None) -> dict:
+    """Average exact expected cost along the way, per algorithm (Table 3 learning rates).
+
+    ``progress(done, total, label)`` is called after every update of every algorithm.
+    """
     curves = {}
-    for name in config.algorithms:
+    total = len(config.algorithms) * config.num_updates
+    for i, name in enumerate(config.algorithms):
+        callback = training.progress_callback(progress, i * config.num_updates, total, name)
         history = training.run(
             training.RunConfig(
                 algorithm=name,
@@ -35,7 +40,8 @@ def run_policy_demo(config: PolicyDemoConfig = PolicyDemoConfig()) -> dict:
                 runs=config.runs,
                 num_updates=config.num_updates,
                 seed=config.seed,
-            )
+            ),
+            callback=callback,
         )
         costs = torch.stack(history.expected_return)
         curves[name] = {
@@ -106,14 +112,19 @@ def true_integral(variances: tuple[float, float]) -> float:
     return math.exp(-2 * s2) / math.sqrt(1 + s1)
 
 
-def run(config: DemoConfig = DemoConfig()) -> list[dict]:
-    """Integrate :func:`integrand` by BQ and by Monte Carlo on the same points, per sample size."""
+def run(config: DemoConfig = DemoConfig(), progress=None) -> list[dict]:
+    """Integrate :func:`integrand` by BQ and by Monte Carlo on the same points, per sample size.
+
+    ``progress(done, total, label)`` is called after each sample size.
+    """
     measure = bq.measures.GaussianMeasure(
         torch.zeros(2, dtype=torch.float64), torch.tensor(config.variances, dtype=torch.float64)
     )
     truth = true_integral(config.variances)
     rows = []
-    for n in config.sample_sizes:
+    for i, n in enumerate(config.sample_sizes):
+        if progress is not None:
+            progress(i, len(config.sample_sizes), f"N={n}")
         generator = torch.Generator().manual_seed(config.seed + n)
         x = measure.sample(n, generator=generator)
         y = integrand(x)
@@ -129,6 +140,8 @@ def run(config: DemoConfig = DemoConfig()) -> list[dict]:
                 "mc_std": (y.std() / math.sqrt(n)).item(),
             }
         )
+    if progress is not None:
+        progress(len(config.sample_sizes), len(config.sample_sizes), "done")
     return rows
 
 

@@ -63,8 +63,12 @@ class Table2Config:
     seed: int = 0
 
 
-def table2(config: Table2Config = Table2Config()) -> dict:
-    """Mean and standard deviation over runs of each estimate, for both bandit rewards."""
+def table2(config: Table2Config = Table2Config(), progress=None) -> dict:
+    """Mean and standard deviation over runs of each estimate, for both bandit rewards.
+
+    ``progress(done, total, label)`` is called after each reward and sample size.
+    """
+    total, done = 2 * len(config.sample_sizes), 0
     policy = policies.GaussianBanditPolicy(0.0, 1.0)
     fisher = policy.fisher_information()
     generator = torch.Generator().manual_seed(config.seed)
@@ -75,6 +79,8 @@ def table2(config: Table2Config = Table2Config()) -> dict:
     ):
         rows = {"exact": task.gradient(policy).tolist()}
         for m in config.sample_sizes:
+            if progress is not None:
+                progress(done, total, f"{name}, M={m}")
             paths = tasks.rollout(task, policy, m, generator=generator, batch_shape=(config.runs,))
             for label, estimator in _estimators(fisher).items():
                 means = estimator.estimate(paths.scores, paths.returns).mean  # runs x n
@@ -82,7 +88,10 @@ def table2(config: Table2Config = Table2Config()) -> dict:
                     "mean": means.mean(0).tolist(),
                     "std": means.std(0).tolist(),
                 }
+            done += 1
         results[name] = rows
+    if progress is not None:
+        progress(done, total, "done")
     return {
         "config": vars(config) | {"sample_sizes": list(config.sample_sizes)},
         "results": results,
@@ -159,12 +168,15 @@ def _errors(estimate: Tensor, truth: Tensor) -> tuple[Tensor, Tensor]:
     return sq, torch.rad2deg(torch.arccos(cos.clamp(-1.0, 1.0)))
 
 
-def figure1(config: Figure1Config = Figure1Config()) -> dict:
+def figure1(config: Figure1Config = Figure1Config(), progress=None) -> dict:
     """MSE and mean absolute angular error of MC and BQ (Models 1 and 2) on the LQR.
 
     For each run, ``max(sample_sizes)`` paths are drawn and each sample size uses the first ``M``
     of them, so the estimators and the sample sizes share paths, as in the journal.
+    ``progress(done, total, label)`` is called after each chunk of runs and sample size.
     """
+    total = math.ceil(config.runs / config.chunk) * len(config.sample_sizes)
+    done = 0
     noisy = config.reward_noise_variance > 0
     task = tasks.LQR(reward_noise_variance=config.reward_noise_variance)
     policy = policies.LinearGaussianPolicy(config.gain, config.std)
@@ -179,10 +191,15 @@ def figure1(config: Figure1Config = Figure1Config()) -> dict:
             task, policy, max(config.sample_sizes), generator=generator, batch_shape=(size,)
         )
         for m in config.sample_sizes:
+            if progress is not None:
+                progress(done, total, f"M={m}")
             sub = paths.first(m)
             for label, estimator in estimators.items():
                 est = estimator.estimate(sub.scores, sub.returns).mean
                 acc.add((label, m), *_errors(est, truth))
+            done += 1
+    if progress is not None:
+        progress(done, total, "done")
     curves = {
         label: {str(m): acc.summary((label, m)) for m in config.sample_sizes}
         for label in estimators
@@ -262,8 +279,23 @@ def plot_figure1(out: dict, path: str, reference: dict | None = None) -> None:
     plt.close(fig)
 
 
-def noisy_rewards(config: Figure1Config = Figure1Config(reward_noise_variance=1.0)) -> dict:
-    """The journal's Figure 2: BQ estimates with noisy rewards beside those without noise."""
-    noiseless = figure1(Figure1Config(**(vars(config) | {"reward_noise_variance": 0.0})))
-    noisy = figure1(config)
+def noisy_rewards(
+    config: Figure1Config = Figure1Config(reward_noise_variance=1.0), progress=None
+) -> dict:
+    """The journal's Figure 2: BQ estimates with noisy rewards beside those without noise.
+
+    ``progress(done, total, label)`` counts the steps of both :func:`figure1` runs together.
+    """
+
+    def part(offset: int, what: str):
+        if progress is None:
+            return None
+        return lambda done, total, label: progress(
+            offset * total + done, 2 * total, f"{what}, {label}"
+        )
+
+    noiseless = figure1(
+        Figure1Config(**(vars(config) | {"reward_noise_variance": 0.0})), part(0, "noiseless")
+    )
+    noisy = figure1(config, part(1, "noisy"))
     return {"noisy": noisy, "noiseless": noiseless}

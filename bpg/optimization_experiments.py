@@ -36,12 +36,16 @@ def run(config: FigureConfig, progress=None) -> dict:
 
     Returns the JSON layout ``{"sample_sizes", "optimum", "curves": {alg: {"M": [...]}},
     "stderr": {alg: {"M": [...]}}, "paths": {alg: {"M": mean paths per update}}}``.
+    ``progress(done, total, label)`` is called after every update of every optimisation.
     """
     algorithms = config.algorithms or FIGURES[config.figure]
     curves, stderr, paths = {}, {}, {}
+    total = len(algorithms) * len(config.sample_sizes) * config.num_updates
+    done = 0
     for name in algorithms:
         curves[name], stderr[name], paths[name] = {}, {}, {}
         for m in config.sample_sizes:
+            callback = training.progress_callback(progress, done, total, f"{name} M={m}")
             history = training.run(
                 training.RunConfig(
                     algorithm=name,
@@ -49,14 +53,14 @@ def run(config: FigureConfig, progress=None) -> dict:
                     runs=config.runs,
                     num_updates=config.num_updates,
                     seed=config.seed,
-                )
+                ),
+                callback=callback,
             )
+            done += config.num_updates
             costs = torch.stack(history.expected_return)  # (N + 1) x runs
             curves[name][str(m)] = costs.mean(-1).tolist()
             stderr[name][str(m)] = (costs.std(-1) / math.sqrt(config.runs)).tolist()
             paths[name][str(m)] = torch.stack(history.num_paths).double().mean().item()
-            if progress is not None:
-                progress(name, m)
     return {
         "figure": config.figure,
         "sample_sizes": list(config.sample_sizes),

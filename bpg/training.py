@@ -7,6 +7,7 @@ source and initial learning rates; :func:`run` optimises a batch of independent 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 
 import torch
@@ -15,6 +16,7 @@ from torch import Tensor
 import bq
 import policies
 import tasks
+from bq.exceptions import InputDataError, UnsupportedError
 
 #: the journal's optimum of the bounded LQR problem: lambda* ~ -0.92, sigma* = 0.001
 OPTIMUM = 0.3067
@@ -140,17 +142,38 @@ class RunConfig:
     learning_rate: tuple[float, float] | None = None  # default: Table 3
 
 
-def build_algorithm(estimator: str, update: str, fisher: str) -> Algorithm:
-    """An algorithm from command-line choices (rates from the matching row of Table 3)."""
+ESTIMATORS = {"model1": bq.pg.Model1, "model2": bq.pg.Model2, "mc": bq.pg.MonteCarlo}
+UPDATES = {"conventional": "BPG", "natural": "BPNG", "var": "BPG-var", "snr": "BPG-snr"}
+FISHER_SOURCES = ("exact", "mc", "ml")
+
+
+def build_algorithm(
+    estimator: str, update: str = "conventional", fisher: str = "exact"
+) -> Algorithm:
+    """An algorithm from command-line choices (rates from the matching row of Table 3).
+
+    Monte Carlo (``estimator="mc"``) is the journal's MCPG: conventional steps and no Fisher
+    information; any other ``update`` with it raises :class:`~bq.exceptions.UnsupportedError`.
+    """
+    for name, value, choices in (
+        ("estimator", estimator, ESTIMATORS),
+        ("update", update, UPDATES),
+        ("fisher", fisher, FISHER_SOURCES),
+    ):
+        if value not in choices:
+            raise InputDataError(f"Expected `{name}` to be one of {list(choices)}, got {value!r}.")
     if estimator == "mc":
+        if update != "conventional":
+            raise UnsupportedError(
+                f"`update`={update!r} does not apply to `estimator`='mc': Monte Carlo policy "
+                "gradient (MCPG) takes conventional steps."
+            )
         return ALGORITHMS["MCPG"]
-    base = ALGORITHMS[
-        {"conventional": "BPG", "natural": "BPNG", "var": "BPG-var", "snr": "BPG-snr"}[update]
-    ]
+    base = ALGORITHMS[UPDATES[update]]
     return replace(
         base,
         name=f"{base.name}({estimator}, fisher={fisher})",
-        estimator={"model1": bq.pg.Model1, "model2": bq.pg.Model2}[estimator],
+        estimator=ESTIMATORS[estimator],
         fisher=fisher,
     )
 
@@ -170,10 +193,14 @@ def run(
     checkpoint_every: int = 10,
     resume: bool = False,
     callback=None,
+    fingerprint: dict | None = None,
 ) -> bq.pg.History:
     """Optimise ``config.runs`` independent LQR policies with one algorithm.
 
     ``rates`` (``runs x 2``) overrides the learning rates per run (used by the grid search).
+    ``fingerprint`` describes the run in a checkpoint (by default :func:`fingerprint_of`); a
+    resume from a checkpoint with another description raises
+    :class:`~bq.exceptions.InputDataError`.
     """
     algorithm = (
         config.algorithm
@@ -211,5 +238,65 @@ def run(
         checkpoint=checkpoint,
         checkpoint_every=checkpoint_every,
         resume=resume,
+        fingerprint=fingerprint if fingerprint is not None else fingerprint_of(config, rates),
         callback=callback,
     )
+
+
+def fingerprint_of(config: RunConfig, rates: Tensor) -> dict:
+    """What a checkpoint of :func:`run` records of its configuration (plain values)."""
+    algorithm = config.algorithm
+    if isinstance(algorithm, Algorithm):
+        algorithm = algorithm.name
+    rates = rates.detach().cpu()
+    return {
+        "algorithm": algorithm,
+        "sample_size": config.sample_size,
+        "runs": config.runs,
+        "seed": config.seed,
+        "learning_rate": rates.tolist() if rates.numel() <= 8 else f"{rates.numel()} per-run rates",
+    }
+
+
+def progress_callback(progress, done: int, total: int, label: str):
+    """A per-update ``callback`` for :func:`run` that reports ``progress(done, total, label)``
+    (``done`` updates before this run); ``None`` without ``progress``."""
+    if progress is None:
+        return None
+    progress(done, total, label)
+    return lambda j, _: progress(done + j + 1, total, label)
+
+
+QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
+
+
+def summarize(history: bq.pg.History, per_run: bool = False) -> dict:
+    """A compact record of a batched run: per update, statistics across the runs.
+
+    For each recorded quantity (``theta``, ``expected_return``, ``gradient_mean``,
+    ``gradient_covariance``, ``num_paths``) of shape ``T x runs x ...``: the ``mean``, its
+    standard error ``stderr`` and the :data:`QUANTILES` across runs, each ``T x ...``. With
+    ``per_run=True`` the full arrays (``History.to_dict``) are added under ``"per_run"``.
+    """
+    out: dict = {"completed": history.completed, "interrupted": history.interrupted}
+    stats = {}
+    for name, values in history.stacked().items():
+        values = values.double().flatten(1, -1 - _event_dims(name))  # T x runs x event
+        runs = values.shape[1]
+        stderr = values.std(1) / math.sqrt(runs) if runs > 1 else torch.zeros_like(values[:, 0])
+        q = torch.tensor(QUANTILES, dtype=torch.float64)
+        stats[name] = {
+            "mean": values.mean(1).tolist(),
+            "stderr": stderr.tolist(),
+            "quantiles": torch.quantile(values, q, dim=1).movedim(0, 1).tolist(),
+        }
+        out["runs"] = runs
+    out["quantiles"] = list(QUANTILES)
+    out["summary"] = stats
+    if per_run:
+        out["per_run"] = history.to_dict()
+    return out
+
+
+def _event_dims(name: str) -> int:
+    return {"theta": 1, "gradient_mean": 1, "gradient_covariance": 2}.get(name, 0)

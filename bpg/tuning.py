@@ -30,13 +30,19 @@ class TuneConfig:
 
 
 def tune(config: TuneConfig = TuneConfig(), progress=None) -> dict:
-    """The best grid point per algorithm and sample size, with every point's final cost."""
+    """The best grid point per algorithm and sample size, with every point's final cost.
+
+    ``progress(done, total, label)`` is called after every update of every optimisation.
+    """
     points = list(itertools.product(config.grid, config.grid))
     rates = torch.tensor(points, dtype=torch.float64).repeat_interleave(config.runs_per_point, 0)
     best, table = {}, {}
+    total = len(config.algorithms) * len(config.sample_sizes) * config.num_updates
+    done = 0
     for name in config.algorithms:
         best[name], table[name] = {}, {}
         for m in config.sample_sizes:
+            callback = training.progress_callback(progress, done, total, f"tune {name} M={m}")
             history = training.run(
                 training.RunConfig(
                     algorithm=name,
@@ -46,7 +52,9 @@ def tune(config: TuneConfig = TuneConfig(), progress=None) -> dict:
                     seed=config.seed,
                 ),
                 rates=rates,
+                callback=callback,
             )
+            done += config.num_updates
             final = history.expected_return[-1].reshape(len(points), config.runs_per_point)
             means = final.mean(-1)
             means = torch.where(torch.isfinite(means), means, torch.inf)
@@ -59,19 +67,23 @@ def tune(config: TuneConfig = TuneConfig(), progress=None) -> dict:
             table[name][str(m)] = {
                 f"{a:g},{b:g}": v for (a, b), v in zip(points, means.tolist(), strict=True)
             }
-            if progress is not None:
-                progress(name, m, best[name][str(m)])
     return {"config": vars(config) | {"grid": list(config.grid)}, "best": best, "table": table}
 
 
 def evaluate(
     best: dict, runs: int = 10_000, num_updates: int = 100, seed: int = 0, progress=None
 ) -> dict:
-    """Rerun every algorithm at its tuned rates on the evaluation seed: figure-style curves."""
+    """Rerun every algorithm at its tuned rates on the evaluation seed: figure-style curves.
+
+    ``progress(done, total, label)`` is called after every update of every optimisation.
+    """
     curves, stderr = {}, {}
+    total = sum(len(by_m) for by_m in best.values()) * num_updates
+    done = 0
     for name, by_m in best.items():
         curves[name], stderr[name] = {}, {}
         for m, choice in by_m.items():
+            callback = training.progress_callback(progress, done, total, f"evaluate {name} M={m}")
             history = training.run(
                 training.RunConfig(
                     algorithm=name,
@@ -80,13 +92,13 @@ def evaluate(
                     num_updates=num_updates,
                     seed=seed,
                     learning_rate=tuple(choice["rates"]),
-                )
+                ),
+                callback=callback,
             )
+            done += num_updates
             costs = torch.stack(history.expected_return)
             curves[name][m] = costs.mean(-1).tolist()
             stderr[name][m] = (costs.std(-1) / math.sqrt(runs)).tolist()
-            if progress is not None:
-                progress(name, m)
     sizes = sorted({int(m) for by_m in best.values() for m in by_m})
     paths = {name: {m: float(m) for m in by_m} for name, by_m in best.items()}
     return {

@@ -8,6 +8,10 @@ a policy family.
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import json
+import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -123,16 +127,161 @@ class History:
         }
 
 
-def _save(path: Path, j: int, theta: Tensor, history: History, generator) -> None:
+# --- checkpoints ----------------------------------------------------------------------------------
+#: the first entry of every checkpoint: what wrote it and in which layout
+_CHECKPOINT_FORMAT = "bq.pg.optimize checkpoint, version 2"
+_HISTORY_FIELDS = ("theta", "expected_return", "gradient_mean", "gradient_covariance", "num_paths")
+
+
+class CheckpointNotFoundError(InputDataError, FileNotFoundError):
+    """``resume=True`` with no checkpoint file to resume from."""
+
+
+@dataclass
+class _Snapshot:
+    """The loop's random state after its last completed update (what a checkpoint resumes)."""
+
+    update: int
+    generator: Tensor | None
+    torch_rng: Tensor
+
+    @classmethod
+    def take(cls, update: int, generator: torch.Generator | None) -> _Snapshot:
+        state = None if generator is None else generator.get_state()
+        return cls(update, state, torch.get_rng_state())
+
+    def restore(self, generator: torch.Generator | None) -> None:
+        if generator is not None and self.generator is not None:
+            generator.set_state(self.generator)
+        torch.set_rng_state(self.torch_rng)
+
+
+def _one_line(text: object) -> str:
+    lines = str(text).strip().splitlines()
+    return lines[0].strip() if lines else ""
+
+
+def _plain(fingerprint: dict | None) -> dict:
+    """The caller's configuration as plain JSON values (tuples become lists)."""
+    if fingerprint is None:
+        return {}
+    if not isinstance(fingerprint, dict):
+        raise InputDataError(
+            f"Expected `fingerprint` to be a dict, got {type(fingerprint).__name__}."
+        )
+    try:
+        return json.loads(json.dumps(fingerprint, allow_nan=False))
+    except (TypeError, ValueError) as exc:
+        raise InputDataError(
+            f"Expected `fingerprint` to hold plain JSON values, got {fingerprint!r}."
+        ) from exc
+
+
+def _describe(obj: object) -> object:
+    """A stable description: a dataclass by its fields, a function by its name, a tensor by its
+    values (or hash), anything else by its type (never by an address that changes per process)."""
+    if obj is None or isinstance(obj, (bool, int, float, str)):
+        return obj
+    if isinstance(obj, Tensor):
+        return _digest(obj)
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        fields = ", ".join(
+            f"{f.name}={_describe(getattr(obj, f.name))}" for f in dataclasses.fields(obj)
+        )
+        return f"{type(obj).__qualname__}({fields})"
+    if callable(obj) and hasattr(obj, "__qualname__"):
+        return obj.__qualname__
+    return type(obj).__qualname__
+
+
+def _digest(tensor: Tensor) -> object:
+    """A small tensor's values, or a large one's shape and hash."""
+    tensor = tensor.detach().cpu().contiguous()
+    if tensor.numel() <= 8:
+        return tensor.tolist()
+    digest = hashlib.sha256(tensor.numpy().tobytes()).hexdigest()[:16]
+    return f"{tuple(tensor.shape)} tensor, sha256 {digest}"
+
+
+def _loop_fingerprint(**parts: object) -> dict:
+    return {name: _describe(value) for name, value in parts.items()}
+
+
+def _mismatches(stored: dict, current: dict) -> list[str]:
+    return [
+        f"{key}={stored.get(key, '(unset)')}, not {current.get(key, '(unset)')}"
+        for key in dict.fromkeys([*current, *stored])
+        if stored.get(key) != current.get(key)
+    ]
+
+
+def _save(path: Path, snapshot: _Snapshot, history: History, fingerprint: dict) -> None:
+    """Write the state after update ``snapshot.update`` atomically (temporary file, then
+    ``os.replace``): a kill during the write leaves the previous checkpoint whole."""
     state = {
-        "update": j,
-        "theta": theta,
-        "history": history,
-        "generator": None if generator is None else generator.get_state(),
+        "format": _CHECKPOINT_FORMAT,
+        "update": snapshot.update,
+        "history": {name: list(getattr(history, name)) for name in _HISTORY_FIELDS},
+        "generator": snapshot.generator,
+        "torch_rng": snapshot.torch_rng,
+        "fingerprint": fingerprint,
     }
     tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
-    tmp.replace(path)  # atomic: a kill never leaves a half-written checkpoint
+    try:
+        with open(tmp, "wb") as file:
+            torch.save(state, file)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _load(path: Path | None, fingerprint: dict, num_updates: int) -> tuple[_Snapshot, History]:
+    """The checkpoint at ``path``, checked against this run's configuration."""
+    if path is None:
+        raise CheckpointNotFoundError(
+            "No checkpoint to resume from: `resume=True` needs a `checkpoint` path."
+        )
+    if not path.is_file():
+        raise CheckpointNotFoundError(f"No checkpoint to resume from at {path}.")
+    try:
+        state = torch.load(path, weights_only=True)
+    except Exception as exc:  # truncated, corrupted or not a torch file at all
+        reason = _one_line(exc).split(". ")[0][:120]
+        raise InputDataError(
+            f"Checkpoint {path} cannot be read (truncated or corrupted): {reason}"
+        ) from exc
+    if not isinstance(state, dict) or state.get("format") != _CHECKPOINT_FORMAT:
+        raise InputDataError(f"{path} is not a checkpoint written by `bq.pg.optimize`.")
+    try:
+        stored, done = state["fingerprint"], state["update"]
+        history = History(**{name: list(state["history"][name]) for name in _HISTORY_FIELDS})
+        snapshot = _Snapshot(done, state["generator"], state["torch_rng"])
+        consistent = isinstance(stored, dict) and history.completed == done
+        consistent = consistent and len(history.theta) == done + 1
+    except (KeyError, TypeError, AttributeError):
+        consistent = False
+    if not consistent:
+        raise InputDataError(f"Checkpoint {path} is incomplete or inconsistent (corrupted).")
+    for group in ("config", "loop"):  # the caller's names first: they say it best
+        wrong = _mismatches(stored.get(group, {}), fingerprint[group])
+        if wrong:
+            raise InputDataError(f"Checkpoint {path} was written by a run with {'; '.join(wrong)}.")
+    if done > num_updates:
+        raise InputDataError(
+            f"Checkpoint {path} holds {done} completed updates, more than "
+            f"`num_updates` = {num_updates}."
+        )
+    return snapshot, history
+
+
+def _truncate(history: History, done: int) -> None:
+    """Drop what an interrupted update had recorded, keeping ``done`` completed updates."""
+    del history.theta[done + 1 :]
+    del history.expected_return[done + 1 :]
+    for name in ("gradient_mean", "gradient_covariance", "num_paths"):
+        del getattr(history, name)[done:]
 
 
 def _check_callable(value, name: str, optional: bool = True) -> None:
@@ -246,6 +395,7 @@ def optimize(
     checkpoint: str | Path | None = None,
     checkpoint_every: int = 10,
     resume: bool = False,
+    fingerprint: dict | None = None,
     callback: Callable[[int, History], None] | None = None,
 ) -> History:
     r"""Policy-gradient ascent (or descent) with a gradient estimator: Algorithm 2.
@@ -270,13 +420,24 @@ def optimize(
         maximize: ascend (rewards) or descend (costs).
         evaluate: ``evaluate(theta) -> batch`` exact expected return, recorded in the history.
         generator: the source of all randomness.
-        checkpoint: file to save the state to every ``checkpoint_every`` updates (and when the
-            run is interrupted); with ``resume=True`` the run continues from it.
+        checkpoint: file to save the state to every ``checkpoint_every`` updates, after the
+            last update and when the run is interrupted, atomically; with ``resume=True`` the
+            run continues from it to exactly the result of an uninterrupted run (also to a
+            larger ``num_updates``).
+        resume: continue from ``checkpoint``; a missing, unreadable or foreign checkpoint (one
+            written with another configuration) raises :class:`~bq.exceptions.InputDataError`
+            naming the file and what differs.
+        fingerprint: the caller's description of the run (a dict of plain JSON values, e.g.
+            the seed and the names of the options), stored in the checkpoint and compared on
+            resume together with the loop's own (parameters' shape and initial values, sample
+            size, learning rates, schedule, update rule, estimator and Fisher source types).
         callback: called as ``callback(j, history)`` after update ``j``.
 
     Returns:
         The :class:`History`. A ``KeyboardInterrupt`` ends the loop early with
-        ``history.interrupted = True`` (and a checkpoint), keeping what was done.
+        ``history.interrupted = True``, keeping the updates that were completed, and writes a
+        checkpoint of the state after the last of them (every random state included), so that
+        resuming gives exactly the uninterrupted result.
     """
     theta, rate, num_updates, sample_size, checkpoint_every = _check_arguments(
         sampler,
@@ -297,22 +458,35 @@ def optimize(
     )
     sign = 1.0 if maximize else -1.0
     path = Path(checkpoint) if checkpoint is not None else None
-    history, start = History(), 0
+    fingerprint = {
+        "config": _plain(fingerprint),
+        "loop": _loop_fingerprint(
+            shape=list(theta.shape),
+            initial_theta=theta,
+            sampler=sampler,
+            estimator=estimator,
+            sample_size=sample_size,
+            learning_rate=rate,
+            schedule=schedule,
+            update=update,
+            fisher=fisher,
+            maximize=maximize,
+            evaluate=evaluate,
+            generator=generator is not None,
+        ),
+    }
     if resume:
-        if path is None or not path.exists():
-            raise FileNotFoundError(f"No checkpoint to resume from at {path}.")
-        state = torch.load(path, weights_only=False)
-        start, theta, history = state["update"], state["theta"], state["history"]
-        history.interrupted = False
-        if generator is not None and state["generator"] is not None:
-            generator.set_state(state["generator"])
-    elif evaluate is not None:
-        history.expected_return.append(evaluate(theta).detach())
-    if not history.theta:
+        snapshot, history = _load(path, fingerprint, num_updates)
+        snapshot.restore(generator)
+        theta = history.theta[-1].clone()
+    else:
+        history = History()
         history.theta.append(theta.clone())
-    j = start
+        if evaluate is not None:
+            history.expected_return.append(evaluate(theta).detach())
+        snapshot = _Snapshot.take(0, generator)
     try:
-        for j in range(start, num_updates):
+        for j in range(snapshot.update, num_updates):
             posterior, used = _estimate(sampler, estimator, theta, sample_size, fisher, generator)
             step = update.direction(posterior)
             theta = theta + sign * rate * schedule(j) * step
@@ -326,14 +500,18 @@ def optimize(
             history.num_paths.append(used)
             if evaluate is not None:
                 history.expected_return.append(evaluate(theta).detach())
+            snapshot = _Snapshot.take(j + 1, generator)  # update j is complete
             if path is not None and (j + 1) % checkpoint_every == 0:
-                _save(path, j + 1, theta, history, generator)
+                _save(path, snapshot, history, fingerprint)
             if callback is not None:
                 callback(j, history)
+        if path is not None and num_updates % checkpoint_every != 0:
+            _save(path, snapshot, history, fingerprint)  # the end, for a longer resumed run
     except KeyboardInterrupt:
+        _truncate(history, snapshot.update)  # an update cut short leaves no trace
         history.interrupted = True
         if path is not None:
-            _save(path, history.completed, history.theta[-1], history, generator)
+            _save(path, snapshot, history, fingerprint)
     return history
 
 

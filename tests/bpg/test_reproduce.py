@@ -30,8 +30,7 @@ def test_cli_writes_json_and_figure(tmp_path, capsys):
     data = json.loads((tmp_path / "fig1.json").read_text())
     assert data["config"]["runs"] == 50 and (tmp_path / "fig1.png").stat().st_size > 10_000
     assert "fig1:" in capsys.readouterr().out
-    with pytest.raises(SystemExit):
-        cli.main(["reproduce", "fig1", "--runs", "0"])
+    assert cli.main(["reproduce", "fig1", "--runs", "0"]) == 2
 
 
 # --- the acceptance criteria at full size (python -m pytest -m slow) ---------------------------

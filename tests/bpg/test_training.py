@@ -56,37 +56,21 @@ def test_policy_demo_is_the_main_job(tmp_path, capsys):
     assert demo.PolicyDemoConfig().algorithms == ("MCPG", "BPG", "BPNG")
 
 
-def _train(out, *extra):
-    args = [
-        sys.executable,
-        "-m",
-        "bpg",
-        "train",
-        "--runs",
-        "1000",
-        "--updates",
-        "30",
-        "--sample-size",
-        "10",
-        "--checkpoint-every",
-        "5",
-        "--seed",
-        "3",
-        "--out",
-        str(out),
-    ]
-    return [*args, *extra]
+def _train_args(out, *extra):
+    return [
+        "train", "--runs", "400", "--updates", "30", "--sample-size", "10",
+        "--checkpoint-every", "5", "--seed", "3", "--per-run", "--out", str(out), *extra,
+    ]  # fmt: skip
 
 
 @pytest.mark.skipif(sys.platform == "win32", reason="uses SIGKILL")
-def test_killed_train_resumes_to_the_same_result(tmp_path):
-    reference = subprocess.run(
-        _train(tmp_path / "ref"), capture_output=True, text=True, timeout=600
-    )
-    assert reference.returncode == 0, reference.stderr[-2000:]
+def test_killed_train_resumes_to_the_same_result(tmp_path, capsys):
+    assert cli.main(_train_args(tmp_path / "ref")) == 0
     run_dir = tmp_path / "killed"
     process = subprocess.Popen(
-        _train(run_dir), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        [sys.executable, "-m", "bpg", *_train_args(run_dir)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
     )
     checkpoint = run_dir / "checkpoint.pt"
     deadline = time.monotonic() + 300
@@ -96,14 +80,51 @@ def test_killed_train_resumes_to_the_same_result(tmp_path):
     process.wait()
     assert process.returncode == -signal.SIGKILL, "the run finished before it could be killed"
     assert not (run_dir / "history.json").exists()
-    resumed = subprocess.run(
-        _train(run_dir, "--resume"), capture_output=True, text=True, timeout=600
-    )
-    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert cli.main(_train_args(run_dir, "--resume")) == 0
     ref = json.loads((tmp_path / "ref" / "history.json").read_text())
     got = json.loads((run_dir / "history.json").read_text())
     assert got["completed"] == ref["completed"] == 30
-    assert got["theta"] == ref["theta"] and got["expected_return"] == ref["expected_return"]
+    assert got["per_run"] == ref["per_run"] and got["summary"] == ref["summary"]
+
+
+def test_train_writes_a_compact_history_and_says_so(tmp_path, capsys):
+    args = ["train", "--runs", "50", "--updates", "6", "--out", str(tmp_path)]
+    assert cli.main(args) == 0
+    out = capsys.readouterr().out
+    path = tmp_path / "history.json"
+    assert f"wrote {path} (" in out and "kB)" in out
+    record = json.loads(path.read_text())
+    assert "per_run" not in record and record["runs"] == 50 and record["completed"] == 6
+    costs = record["summary"]["expected_return"]
+    assert len(costs["mean"]) == 7 and len(costs["quantiles"][0]) == len(record["quantiles"])
+    theta = record["summary"]["theta"]
+    assert len(theta["mean"]) == 7 and len(theta["mean"][0]) == 2
+    assert record["config"] | {"learning_rate": None} == {
+        "task": "lqr",
+        "estimator": "model1",
+        "update": "conventional",
+        "fisher": "exact",
+        "sample_size": 10,
+        "runs": 50,
+        "seed": 0,
+        "learning_rate": None,
+        "updates": 6,
+        "checkpoint": str(tmp_path / "checkpoint.pt"),
+        "checkpoint_every": 10,
+        "resumed": False,
+        "per_run": False,
+    }
+    assert path.stat().st_size < 20_000
+
+
+def test_summary_statistics_are_those_of_the_runs():
+    history = training.run(training.RunConfig(runs=30, num_updates=3, seed=2))
+    summary = training.summarize(history, per_run=True)
+    costs = torch.stack(history.expected_return)
+    assert summary["summary"]["expected_return"]["mean"] == costs.mean(-1).tolist()
+    median = summary["summary"]["expected_return"]["quantiles"][1][2]
+    assert median == torch.quantile(costs[1], 0.5).item()
+    assert summary["per_run"]["theta"] == torch.stack(history.theta).tolist()
 
 
 def test_tuning_picks_a_grid_point_and_evaluates_it():
