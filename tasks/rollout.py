@@ -133,10 +133,9 @@ def rollout(
             action = policy.sample(state, generator=generator)
             state, reward = task.step(state, action, generator=generator)
             if actions is None:
+                _check_step(shape, state, action, reward, visited)
                 actions = action.new_empty((task.horizon, *shape, action.shape[-1]))
                 rewards = reward.new_empty((task.horizon, *shape))
-            if t == 0:
-                _check_step(shape, state, action, reward, visited)
             visited[t + 1] = state
             actions[t] = action
             rewards[t] = reward

@@ -99,3 +99,37 @@ def test_a_batch_of_policies_equals_a_loop():
         Policy.scores(batch, states, actions)
     with pytest.raises(ValueError, match="scalar states and actions"):
         batch.scores(torch.zeros(3, 7, 2, dtype=F64), torch.zeros(3, 7, 2, dtype=F64))
+
+
+def test_parameters_broadcast_to_one_batch_and_keep_the_dtype():
+    gains = torch.tensor([-0.3, -0.8, -1.2], dtype=F64)
+    batch = LinearGaussianPolicy(gains, 0.5)  # a number broadcasts to the batch
+    assert batch.batch_shape == (3,) and batch.std.dtype == F64
+    torch.testing.assert_close(batch.std.detach(), torch.full((3,), 0.5, dtype=F64))
+    with torch.no_grad():
+        batch.std[0] = 2.0  # each policy of the batch owns its parameters
+    assert batch.std[1].item() == 0.5
+    single = LinearGaussianPolicy(torch.tensor(-0.2, dtype=torch.float32), 1.0)
+    assert single.theta.dtype == torch.float32  # numbers follow the tensors' dtype
+    assert LinearGaussianPolicy().theta.dtype == F64  # float64 by default
+
+
+def test_assigning_a_parameter_validates_and_copies_in_place():
+    policy = GaussianBanditPolicy(torch.zeros(2, dtype=F64), 1.0)
+    std = policy.std
+    policy.std = 0.5  # broadcasts to the batch
+    assert policy.std is std  # an optimiser holding the parameter sees the new value
+    torch.testing.assert_close(policy.std.detach(), torch.full((2,), 0.5, dtype=F64))
+    policy.mean = torch.tensor([1.0, -1.0], dtype=F64)
+    torch.testing.assert_close(policy.theta, torch.tensor([[1.0, 0.5], [-1.0, 0.5]], dtype=F64))
+    with pytest.raises(InputDataError, match="`std`"):
+        policy.std = torch.tensor([0.5, -0.5], dtype=F64)
+    torch.testing.assert_close(policy.std.detach(), torch.full((2,), 0.5, dtype=F64))
+
+
+def test_from_gain_std_takes_batches():
+    gains, stds = torch.tensor([-0.5, -0.92], dtype=F64), torch.tensor([0.3, 0.01], dtype=F64)
+    policy = BoundedLinearGaussianPolicy.from_gain_std(gains, stds)
+    assert policy.batch_shape == (2,)
+    torch.testing.assert_close(policy.gain.detach(), gains)
+    torch.testing.assert_close(policy.std.detach(), stds)

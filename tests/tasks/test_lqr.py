@@ -9,6 +9,7 @@ import torch
 
 import policies
 import tasks
+from bq.exceptions import InputDataError
 
 F64 = torch.float64
 
@@ -107,3 +108,24 @@ def test_maximum_likelihood_model_recovers_the_dynamics():
     torch.testing.assert_close(
         model_fisher, task.fisher_information(policy).expand(2, 2, 2), rtol=0.05, atol=0.5
     )
+
+
+def test_a_batch_of_systems_rolls_out_one_system_per_batch_entry():
+    """Coefficients with a batch shape (e.g. fitted models) simulate one system per entry: the
+    Monte Carlo returns of each entry agree with that system's exact expected cost."""
+    task = tasks.LQR(state_coef=torch.tensor([1.0, 0.5], dtype=F64), horizon=10)
+    policy = policies.LinearGaussianPolicy(-0.2, 0.5)
+    paths = tasks.rollout(task, policy, 40_000, generator=torch.Generator().manual_seed(3))
+    assert task.batch_shape == (2,) and paths.returns.shape == (2, 40_000)
+    exact = task.expected_return(policy).detach()
+    assert exact.shape == (2,) and exact[0] > 1.5 * exact[1]  # the two systems differ
+    assert within(paths.returns.mT, exact, sigmas=4.0)
+
+
+def test_coefficients_are_float64_tensors_and_validated_when_assigned():
+    task = tasks.LQR(initial_mean=torch.tensor(0.3, dtype=torch.float32), horizon=20.0)
+    assert task.initial_mean.dtype == F64 and task.horizon == 20 and isinstance(task.horizon, int)
+    task.noise_variance = 0.02
+    assert task.noise_variance.dtype == F64 and task.noise_variance.item() == 0.02
+    with pytest.raises(InputDataError, match="`action_cost`"):
+        task.action_cost = -1.0
