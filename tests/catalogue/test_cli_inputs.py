@@ -1,0 +1,221 @@
+"""Bad command lines: each is rejected with one line, ``bpg: error: ...``, naming the option.
+
+Exit status 2 for bad input (checked before any work: the fixture below fails the test if an
+experiment starts), 1 for a failure while running (a numerical failure, an error while writing).
+No case prints a traceback.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from bpg import cli, demo, gradient_experiments, optimization_experiments, training, tuning
+
+# (command line, the text the one error line must contain); {file}, {dir} and {tmp} are paths
+# to an existing regular file, an existing folder and a fresh folder of the test
+BAD = {
+    # numbers checked by the parser
+    "train-runs-zero": (["train", "--runs", "0"], "argument --runs: expected an integer >= 1"),
+    "train-runs-negative": (["train", "--runs", "-3"], "argument --runs: expected an integer"),
+    "train-runs-fraction": (["train", "--runs", "2.5"], "argument --runs: expected an integer"),
+    "train-sample-size-fraction": (["train", "--sample-size", "2.5"], "argument --sample-size"),
+    "train-sample-size-one": (["train", "--sample-size", "1"], "argument --sample-size: expected"),
+    "train-updates-zero": (["train", "--updates", "0"], "argument --updates: expected"),
+    "train-updates-word": (["train", "--updates", "many"], "argument --updates: expected"),
+    "train-seed-negative": (["train", "--seed", "-1"], "argument --seed: expected an integer in"),
+    "train-seed-float": (["train", "--seed", "1e3"], "argument --seed"),
+    "train-rate-nan": (["train", "--learning-rate", "nan", "0.1"], "argument --learning-rate"),
+    "train-rate-inf": (["train", "--learning-rate", "0.1", "inf"], "argument --learning-rate"),
+    "train-rate-negative": (["train", "--learning-rate", "-0.1", "0.1"], "--learning-rate"),
+    "train-rate-zero": (["train", "--learning-rate", "0", "0.1"], "argument --learning-rate"),
+    "train-rate-one-value": (
+        ["train", "--learning-rate", "0.1"],
+        "argument --learning-rate: expected 2 arguments",
+    ),
+    "train-checkpoint-every-zero": (["train", "--checkpoint-every", "0"], "--checkpoint-every"),
+    "demo-runs-zero": (["demo", "--runs", "0"], "argument --runs: expected an integer >= 2"),
+    "demo-runs-one": (["demo", "--runs", "1"], "argument --runs: expected an integer >= 2"),
+    "demo-sample-size-negative": (["demo", "--sample-size", "-3"], "argument --sample-size"),
+    "demo-updates-fraction": (["demo", "--updates", "0.5"], "argument --updates"),
+    "quadrature-size-one": (["quadrature", "--sizes", "1"], "argument --sizes: expected"),
+    "quadrature-size-zero": (["quadrature", "--sizes", "10", "0"], "argument --sizes"),
+    "quadrature-no-sizes": (["quadrature", "--sizes"], "argument --sizes: expected at least one"),
+    "reproduce-runs-one": (["reproduce", "table2", "--runs", "1"], "argument --runs"),
+    "reproduce-runs-zero": (["reproduce", "fig1", "--runs", "0"], "argument --runs"),
+    "reproduce-noise-zero": (["reproduce", "noisy", "--reward-noise", "0"], "--reward-noise"),
+    "reproduce-noise-nan": (["reproduce", "noisy", "--reward-noise", "nan"], "--reward-noise"),
+    "reproduce-noise-negative": (["reproduce", "noisy", "--reward-noise", "-1"], "--reward-noise"),
+    "tune-runs-per-point-zero": (["tune", "--runs-per-point", "0"], "argument --runs-per-point"),
+    "tune-runs-one": (["tune", "--runs", "1"], "argument --runs: expected an integer >= 2"),
+    "threads-zero": (["--threads", "0", "demo"], "argument --threads: expected an integer >= 1"),
+    "threads-word": (["--threads", "two"], "argument --threads"),
+    "threads-after-command": (["demo", "--threads", "-1"], "argument --threads"),
+    # choices, unknown commands and options
+    "train-unknown-estimator": (["train", "--estimator", "model3"], "argument --estimator"),
+    "train-unknown-update": (["train", "--update", "newton"], "argument --update: invalid choice"),
+    "train-unknown-fisher": (["train", "--fisher", "magic"], "argument --fisher: invalid choice"),
+    "train-unknown-task": (["train", "--task", "cartpole"], "argument --task: invalid choice"),
+    "unknown-command": (["frobnicate"], "invalid choice: 'frobnicate'"),
+    "unknown-option": (["--bogus"], "unrecognized arguments: --bogus"),
+    "train-unknown-option": (["train", "--epochs", "3"], "unrecognized arguments: --epochs"),
+    "reproduce-without-experiment": (["reproduce"], "arguments are required: experiment"),
+    "reproduce-unknown-experiment": (["reproduce", "fig9"], "argument experiment"),
+    # options that do not apply to the combination
+    "mc-with-natural": (
+        ["train", "--estimator", "mc", "--update", "natural"],
+        "argument --update: natural does not apply to --estimator mc",
+    ),
+    "mc-with-var": (["train", "--estimator", "mc", "--update", "var"], "--estimator mc"),
+    "mc-with-fisher": (
+        ["train", "--estimator", "mc", "--fisher", "exact"],
+        "argument --fisher: does not apply to --estimator mc",
+    ),
+    "demo-checkpoint-every": (["demo", "--checkpoint-every", "5"], "--checkpoint-every"),
+    "demo-resume": (["demo", "--resume"], "unrecognized arguments: --resume"),
+    "reproduce-noise-not-noisy": (["reproduce", "fig1", "--reward-noise", "2"], "--reward-noise"),
+    "table2-no-plot": (["reproduce", "table2", "--no-plot"], "argument --no-plot"),
+    # missing files and checkpoints
+    "resume-without-checkpoint": (
+        ["train", "--resume", "--out", "{tmp}"],
+        "argument --resume: no checkpoint at {tmp}/checkpoint.pt",
+    ),
+    "resume-missing-checkpoint": (
+        ["train", "--resume", "--checkpoint", "{tmp}/missing.pt", "--out", "{tmp}"],
+        "argument --resume: no checkpoint at {tmp}/missing.pt",
+    ),
+    # output paths that cannot be written
+    "out-is-a-file": (["train", "--out", "{file}"], "argument --out: {file} exists and is not"),
+    "out-under-a-file": (["train", "--out", "{file}/sub"], "argument --out: cannot write to"),
+    "out-in-proc": (["train", "--out", "/proc/x"], "argument --out: cannot write to /proc/x"),
+    "demo-out-in-proc": (["demo", "--out", "/proc/x"], "argument --out: cannot write to /proc/x"),
+    "checkpoint-is-a-folder": (
+        ["train", "--checkpoint", "{dir}", "--out", "{tmp}"],
+        "argument --checkpoint: {dir} is a folder",
+    ),
+    "checkpoint-under-a-file": (
+        ["train", "--checkpoint", "{file}/state.pt", "--out", "{tmp}"],
+        "argument --checkpoint: {file} exists and is not a folder",
+    ),
+    "json-is-a-folder": (["reproduce", "fig1", "--json", "{dir}"], "argument --json: {dir} is"),
+    "json-in-proc": (["reproduce", "table2", "--json", "/proc/x/t.json"], "argument --json"),
+    "reproduce-out-is-a-file": (["reproduce", "fig3", "--out", "{file}"], "argument --out"),
+    "tune-json-under-a-file": (["tune", "--json", "{file}/tune.json"], "argument --json"),
+}
+
+
+@pytest.fixture
+def paths(tmp_path) -> dict[str, str]:
+    file = tmp_path / "a-file"
+    file.write_text("x")
+    folder = tmp_path / "a-folder"
+    folder.mkdir()
+    fresh = tmp_path / "fresh"
+    return {"file": str(file), "dir": str(folder), "tmp": str(fresh)}
+
+
+@pytest.fixture
+def no_work(monkeypatch):
+    """Every experiment the commands can start fails the test: bad input is caught before."""
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("work started before the input was checked")
+
+    for module, name in [
+        (training, "run"),
+        (demo, "run"),
+        (demo, "run_policy_demo"),
+        (gradient_experiments, "table2"),
+        (gradient_experiments, "figure1"),
+        (gradient_experiments, "noisy_rewards"),
+        (optimization_experiments, "run"),
+        (tuning, "tune"),
+    ]:
+        monkeypatch.setattr(module, name, forbidden)
+
+
+def _one_error_line(capsys, status: int, argv: list[str], code: int, after_work=False) -> str:
+    """The error line; the only line on stderr, or (``after_work``) the last, after the bars."""
+    captured = capsys.readouterr()
+    assert "Traceback" not in captured.err
+    lines = captured.err.strip().splitlines()
+    assert status == code, (argv, captured.err)
+    assert sum("bpg: error:" in line for line in lines) == 1, captured.err
+    assert lines[-1].startswith("bpg: error: "), captured.err
+    assert after_work or len(lines) == 1, captured.err
+    return lines[-1]
+
+
+@pytest.mark.parametrize(("argv", "expected"), list(BAD.values()), ids=list(BAD))
+def test_bad_command_line_is_one_error_line_with_status_2(argv, expected, paths, no_work, capsys):
+    argv = [a.format(**paths) for a in argv]
+    line = _one_error_line(capsys, cli.main(argv), argv, 2)
+    assert expected.format(**paths) in line
+
+
+@pytest.fixture
+def out(tmp_path) -> Path:
+    return tmp_path / "out"
+
+
+def test_foreign_checkpoint(out, capsys):
+    out.mkdir()
+    torch.save({"weights": torch.zeros(2)}, out / "checkpoint.pt")
+    line = _one_error_line(capsys, cli.main(["train", "--resume", "--out", str(out)]), [], 2)
+    assert f"{out / 'checkpoint.pt'} is not a checkpoint" in line
+
+
+def test_garbage_checkpoint(out, capsys):
+    out.mkdir()
+    (out / "state.pt").write_bytes(b"\x00garbage" * 10)
+    argv = ["train", "--resume", "--checkpoint", str(out / "state.pt"), "--out", str(out)]
+    line = _one_error_line(capsys, cli.main(argv), argv, 2)
+    assert f"Checkpoint {out / 'state.pt'} cannot be read (truncated or corrupted)" in line
+
+
+def test_numerical_failure_is_status_1(out, capsys):
+    argv = ["train", "--runs", "2", "--updates", "3", "--out", str(out)]
+    status = cli.main([*argv, "--learning-rate", "1e308", "1e308"])
+    line = _one_error_line(capsys, status, argv, 1, after_work=True)
+    assert "non-finite parameters; lower the learning rate" in line
+
+
+def test_error_while_writing_is_status_1(out, capsys, monkeypatch):
+    def full_disk(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(cli, "_plot_history", full_disk)
+    argv = ["train", "--runs", "2", "--updates", "2", "--out", str(out)]
+    line = _one_error_line(capsys, cli.main(argv), argv, 1, after_work=True)
+    assert line == "bpg: error: OSError: [Errno 28] No space left on device"
+
+
+@pytest.mark.parametrize(
+    ("argv", "expected"),
+    [
+        (
+            ["train", "--runs", "0"],
+            "bpg: error: argument --runs: expected an integer >= 1, got '0'",
+        ),
+        (
+            ["train", "--estimator", "mc", "--update", "natural"],
+            "bpg: error: argument --update: natural does not apply to --estimator mc",
+        ),
+    ],
+    ids=["bad-number", "bad-combination"],
+)
+def test_real_process(argv, expected):
+    done = subprocess.run(
+        [sys.executable, "-m", "bpg", *argv], capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 2 and done.stdout == ""
+    assert done.stderr.startswith(expected) and done.stderr.count("\n") == 1, done.stderr
+
+
+def test_help_is_not_an_error(capsys):
+    assert cli.main(["train", "--help"]) == 0
+    assert "--resume" in capsys.readouterr().out
