@@ -15,6 +15,11 @@ DEFAULT_DTYPE = torch.float64
 
 def as_tensor(value, name: str, *, dtype: torch.dtype | None = None, device=None) -> Tensor:
     """Convert ``value`` to a floating tensor; Python numbers and lists become float64."""
+    if isinstance(value, bool) or (
+        isinstance(value, Tensor) and (value.dtype == torch.bool or value.is_complex())
+    ):
+        kind = type(value).__name__ if isinstance(value, bool) else f"dtype {value.dtype}"
+        raise InputDataError(f"Expected `{name}` to be a real tensor or number, got {kind}.")
     if isinstance(value, Tensor):
         tensor = value
         if dtype is not None or device is not None:

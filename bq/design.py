@@ -10,11 +10,12 @@ from gpytorch.kernels import Kernel
 from torch import Tensor
 
 from bq import _linalg
-from bq._validation import as_tensor, check_finite
+from bq._validation import as_tensor, check_finite, check_int, check_real
 from bq.embeddings import initial_variance, kernel_mean
+from bq.embeddings.registry import check_pair
 from bq.exceptions import InputDataError, UnsupportedError
 from bq.fitting import fit_hyperparameters
-from bq.integrate import _kernel_like, integrate
+from bq.integrate import _check_kernel, _kernel_like, integrate
 from bq.measures import Measure, UniformMeasure
 from bq.posterior import IntegralPosterior
 
@@ -42,10 +43,10 @@ def integral_variance(
     Returns:
         ``N`` variances.
     """
-    if measure.num_components != 1:
-        raise UnsupportedError("integral_variance supports scalar measures only.")
+    _check_design_pair(kernel, measure, "integral_variance")
     x = _points(x, "x", measure)
-    candidates = _points(candidates, "candidates", measure, like=x)
+    candidates = _points(candidates, "candidates", measure, like=x, allow_empty=False)
+    noise = check_real(noise, "noise", minimum=0.0)
     kernel = _kernel_like(kernel, candidates, warn=False)
     measure = measure.to(dtype=candidates.dtype, device=candidates.device)
     z0 = initial_variance(kernel, measure).reshape(())
@@ -82,14 +83,29 @@ def select_points(
     default ``num_candidates`` draws from the measure's sampling law), then refined by gradient
     descent on the variance for ``refine_steps`` Adam steps (kept inside a box measure).
 
+    Args:
+        kernel: the GP kernel.
+        measure: a scalar measure.
+        x: ``M x D`` current design (``M`` may be 0).
+        num_points: how many points to add (an integer >= 1).
+        noise: noise variance of every evaluation (>= 0).
+        candidates: ``N x D`` candidate points (``N >= 1``); by default fresh draws of the measure.
+        num_candidates: how many draws when ``candidates`` is not given (>= 1).
+        refine_steps: Adam steps refining each chosen point (>= 0).
+        generator: random generator for the candidate draws.
+
     Returns:
         ``num_points x D`` points.
     """
+    _check_design_pair(kernel, measure, "select_points")
     x = _points(x, "x", measure)
     if candidates is not None:
-        candidates = _points(candidates, "candidates", measure, like=x)
-    if num_points < 1:
-        raise InputDataError(f"Expected `num_points` >= 1, got {num_points}.")
+        candidates = _points(candidates, "candidates", measure, like=x, allow_empty=False)
+    num_points = check_int(num_points, "num_points", minimum=1)
+    noise = check_real(noise, "noise", minimum=0.0)
+    num_candidates = check_int(num_candidates, "num_candidates", minimum=1)
+    refine_steps = check_int(refine_steps, "refine_steps", minimum=0)
+    _check_generator(generator)
     chosen = []
     design = x
     for _ in range(num_points):
@@ -106,14 +122,45 @@ def select_points(
     return torch.stack(chosen)
 
 
-def _points(value, name: str, measure: Measure, like: Tensor | None = None) -> Tensor:
+def _points(
+    value, name: str, measure: Measure, like: Tensor | None = None, allow_empty: bool = True
+) -> Tensor:
     """An ``N x D`` finite tensor (in ``like``'s dtype when given)."""
     points = check_finite(as_tensor(value, name, dtype=None if like is None else like.dtype), name)
     if points.dim() != 2 or points.shape[-1] != measure.dim:
         raise InputDataError(
             f"Expected `{name}` of shape `N x {measure.dim}`, got {tuple(points.shape)}."
         )
+    if not allow_empty and points.shape[0] == 0:
+        raise InputDataError(f"Expected `{name}` to hold at least one point, got shape (0, D).")
     return points
+
+
+def _check_design_pair(kernel, measure, caller: str) -> None:
+    """The kernel and a scalar measure without batch dimensions, with an embedding."""
+    _check_kernel(kernel)
+    if not isinstance(measure, Measure):
+        raise InputDataError(
+            f"Expected `measure` to be a bq Measure, got {type(measure).__name__}."
+        )
+    if measure.num_components != 1:
+        raise UnsupportedError(
+            f"{caller} supports scalar measures only, got `measure` {type(measure).__name__} "
+            f"with {measure.num_components} components."
+        )
+    if len(measure.batch_shape) or len(getattr(kernel, "batch_shape", ())):
+        raise UnsupportedError(
+            f"{caller} supports a kernel and a `measure` without batch dimensions, got "
+            f"{tuple(kernel.batch_shape)} and {tuple(measure.batch_shape)}."
+        )
+    check_pair(kernel, measure)
+
+
+def _check_generator(generator) -> None:
+    if generator is not None and not isinstance(generator, torch.Generator):
+        raise InputDataError(
+            f"Expected `generator` to be a torch.Generator or None, got {type(generator).__name__}."
+        )
 
 
 def _refine(kernel, measure, design, start, noise, steps):
@@ -182,13 +229,23 @@ def adaptive_integrate(
     Returns:
         An :class:`AdaptiveResult`.
     """
-    if budget < 1 or num_initial < 1:
+    if not callable(f):
+        raise InputDataError(f"Expected `f` to be a callable, got {type(f).__name__}.")
+    _check_design_pair(kernel, measure, "adaptive_integrate")
+    num_initial = check_int(num_initial, "num_initial", minimum=1)
+    budget = check_int(budget, "budget", minimum=1)
+    batch_size = check_int(batch_size, "batch_size", minimum=1)
+    if target_std is not None:
+        target_std = check_real(target_std, "target_std", minimum=0.0)
+    if not isinstance(fit, bool):
+        raise InputDataError(f"Expected `fit` to be a bool, got {fit!r}.")
+    noise = check_real(noise, "noise", minimum=0.0)
+    _check_generator(generator)
+    if callback is not None and not callable(callback):
         raise InputDataError(
-            f"Expected `budget` and `num_initial` >= 1, got {budget} and {num_initial}."
+            f"Expected `callback` to be a callable or None, got {type(callback).__name__}."
         )
     x = measure.sample(min(num_initial, budget), generator=generator)
-    if x.dim() != 2:
-        raise UnsupportedError("adaptive_integrate supports measures without batch dimensions.")
     y = _evaluate(f, x)
     history: list[dict] = []
     fitted = False

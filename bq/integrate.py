@@ -15,6 +15,7 @@ from torch import Tensor
 from bq import _linalg
 from bq._validation import as_tensor, broadcast_batch, check_finite
 from bq.embeddings import feature_mean, initial_variance, kernel_mean
+from bq.embeddings.registry import check_pair
 from bq.exceptions import InputDataError
 from bq.measures import Measure
 from bq.posterior import IntegralPosterior
@@ -87,6 +88,8 @@ def integrate(
         raise InputDataError("`x` is an empty sample (M = 0); give at least one point.")
     y = check_finite(as_tensor(y, "y", dtype=x.dtype, device=x.device), "y")
     Y, output_shape = _outputs(y, x)
+    _check_kernel(kernel)
+    check_pair(kernel, measure)  # a pair without a closed form fails before any work
     measure = measure.to(dtype=x.dtype, device=x.device)
     kernel = _kernel_like(kernel, x)
 
@@ -199,10 +202,7 @@ def _kernel_like(kernel: Kernel, x: Tensor, *, warn: bool = True) -> Kernel:
 
     With ``warn``, say so when the copy cuts the kernel's parameters off from autograd.
     """
-    if not isinstance(kernel, Kernel):
-        raise InputDataError(
-            f"Expected `kernel` to be a gpytorch Kernel, got {type(kernel).__name__}."
-        )
+    _check_kernel(kernel)
     tensors = [*kernel.parameters(), *kernel.buffers()]
     floating = [t for t in tensors if t.is_floating_point()]
     if all(t.dtype == x.dtype and t.device == x.device for t in floating):
@@ -216,6 +216,13 @@ def _kernel_like(kernel: Kernel, x: Tensor, *, warn: bool = True) -> Kernel:
             stacklevel=3,
         )
     return copy.deepcopy(kernel).to(dtype=x.dtype, device=x.device)
+
+
+def _check_kernel(kernel) -> None:
+    if not isinstance(kernel, Kernel):
+        raise InputDataError(
+            f"Expected `kernel` to be a gpytorch Kernel, got {type(kernel).__name__}."
+        )
 
 
 def _prior_mean(prior_mean, Y: Tensor, output_shape: torch.Size, measure: Measure):

@@ -5,6 +5,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from bq._validation import check_int, check_real
+from bq.exceptions import InputDataError
+
 __all__ = ["IntegralPosterior"]
 
 
@@ -108,9 +111,18 @@ class IntegralPosterior:
 
     # --- derived --------------------------------------------------------------------------------
     def confidence_interval(self, level: float = 0.95) -> tuple[Tensor, Tensor]:
-        """Equal-tailed marginal credible interval of each entry."""
-        if not 0.0 < level < 1.0:
-            raise ValueError(f"Expected `level` in (0, 1), got {level}.")
+        """Equal-tailed marginal credible interval of each entry.
+
+        Args:
+            level: the probability of the interval, in the open interval (0, 1).
+
+        Returns:
+            ``(lower, upper)``, each ``batch_shape + event_shape``.
+        """
+        value = check_real(level, "level")
+        if not 0.0 < value < 1.0:
+            raise InputDataError(f"Expected `level` in the open interval (0, 1), got {level!r}.")
+        level = value
         normal = torch.distributions.Normal(0.0, 1.0)
         z = float(normal.icdf(torch.tensor(0.5 + level / 2)))
         return self.mean - z * self.stddev, self.mean + z * self.stddev
@@ -120,8 +132,19 @@ class IntegralPosterior:
         sample_shape: torch.Size | tuple[int, ...] = (),
         generator: torch.Generator | None = None,
     ) -> Tensor:
-        """Draws of the integral, ``sample_shape + batch_shape + event_shape``."""
-        sample_shape = torch.Size(sample_shape)
+        """Draws of the integral, ``sample_shape + batch_shape + event_shape``.
+
+        Args:
+            sample_shape: the shape of the draws, a sequence of non-negative integers (or one
+                integer ``n`` for ``(n,)``).
+            generator: random generator.
+        """
+        sample_shape = _sample_shape(sample_shape)
+        if generator is not None and not isinstance(generator, torch.Generator):
+            raise InputDataError(
+                f"Expected `generator` to be a torch.Generator or None, got "
+                f"{type(generator).__name__}."
+            )
         cov = self.output_covariance
         eye = torch.eye(cov.shape[-1], dtype=self.dtype, device=self.device)
         scale = cov.diagonal(dim1=-2, dim2=-1).mean(-1).clamp_min(1e-300)[..., None, None]
@@ -143,3 +166,16 @@ class IntegralPosterior:
             f"IntegralPosterior(batch_shape={tuple(self.batch_shape)}, "
             f"event_shape={tuple(self.event_shape)})"
         )
+
+
+def _sample_shape(value) -> torch.Size:
+    """``sample_shape`` as a ``torch.Size`` of integers >= 0 (an integer ``n`` is ``(n,)``)."""
+    scalar = isinstance(value, Tensor) and value.dim() == 0
+    if scalar or not isinstance(value, Tensor | tuple | list):
+        value = (value,)
+    try:
+        return torch.Size([check_int(n, "sample_shape", minimum=0) for n in value])
+    except InputDataError as exc:
+        raise InputDataError(
+            f"Expected `sample_shape` to be a sequence of integers >= 0, got {value!r}."
+        ) from exc

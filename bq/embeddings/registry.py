@@ -14,11 +14,13 @@ import torch
 from gpytorch.kernels import Kernel
 from torch import Tensor
 
+from bq._validation import check_finite
 from bq.exceptions import InputDataError, UnsupportedError
 from bq.measures.base import Measure, normalize_dims
 
 __all__ = [
     "Embedding",
+    "check_pair",
     "feature_mean",
     "get_embedding",
     "initial_variance",
@@ -128,10 +130,7 @@ def supported_pairs() -> list[tuple[str, str]]:
 
 def get_embedding(kernel: Kernel, measure: Measure) -> Embedding:
     """The registered embedding for ``kernel`` under ``measure``, most specific first."""
-    if not isinstance(kernel, Kernel):
-        raise UnsupportedError(f"Expected a gpytorch Kernel, got {type(kernel).__name__}.")
-    if not isinstance(measure, Measure):
-        raise UnsupportedError(f"Expected a bq Measure, got {type(measure).__name__}.")
+    _check_types(kernel, measure)
     for kernel_cls in type(kernel).__mro__:
         for measure_cls in type(measure).__mro__:
             embedding = _REGISTRY.get((kernel_cls, measure_cls))
@@ -147,11 +146,23 @@ def get_embedding(kernel: Kernel, measure: Measure) -> Embedding:
     )
 
 
+def _check_types(kernel, measure) -> None:
+    if not isinstance(kernel, Kernel):
+        raise UnsupportedError(
+            f"Expected `kernel` to be a gpytorch Kernel, got {type(kernel).__name__}."
+        )
+    if not isinstance(measure, Measure):
+        raise UnsupportedError(
+            f"Expected `measure` to be a bq Measure, got {type(measure).__name__}."
+        )
+
+
 def _restrict(kernel: Kernel, measure: Measure, x: Tensor | None):
     """Apply the kernel's ``active_dims``: restrict x and push the measure forward onto them.
 
     Returns the restricted measure, the restricted inputs and the push-forward's mass factor.
     """
+    _check_types(kernel, measure)
     active = getattr(kernel, "active_dims", None)
     if active is None:
         return measure, x, None
@@ -165,12 +176,24 @@ def _restrict(kernel: Kernel, measure: Measure, x: Tensor | None):
     return sub, x, factor
 
 
+def check_pair(kernel: Kernel, measure: Measure) -> Embedding:
+    """The embedding that :func:`kernel_mean` and :func:`initial_variance` will use for the pair
+    (after the ``active_dims`` restriction); raises before any work if there is none."""
+    sub, _, _ = _restrict(kernel, measure, None)
+    return get_embedding(kernel, sub)
+
+
 def _check_inputs(measure: Measure, x: Tensor) -> None:
+    if not isinstance(x, Tensor):
+        raise InputDataError(f"Expected `x` to be a tensor, got {type(x).__name__}.")
     if x.dim() < 2 or x.shape[-1] != measure.dim:
         raise InputDataError(
             f"Expected `x` of shape `... x M x {measure.dim}` for a measure on R^{measure.dim}, "
             f"got shape {tuple(x.shape)}."
         )
+    if not x.is_floating_point():
+        raise InputDataError(f"Expected `x` to be floating point, got dtype {x.dtype}.")
+    check_finite(x, "x")
 
 
 def _mass_factor(factor: Tensor, measure: Measure, trailing: int) -> Tensor:
@@ -185,6 +208,7 @@ def _mass_factor(factor: Tensor, measure: Measure, trailing: int) -> Tensor:
 
 def kernel_mean(kernel: Kernel, measure: Measure, x: Tensor) -> Tensor:
     """:math:`Z(x) = \\int k(x, x') d\\nu(x')` at ``x`` (``... x M x D``): ``... x M x m``."""
+    _check_types(kernel, measure)
     _check_inputs(measure, x)
     sub, xs, factor = _restrict(kernel, measure, x)
     z = get_embedding(kernel, sub).kernel_mean(kernel, sub, xs)

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import abc
+import copy
 from collections.abc import Sequence
 
 import torch
 from torch import Tensor
 
-from bq.exceptions import UnsupportedError
+from bq._validation import check_int
+from bq.exceptions import InputDataError, UnsupportedError
 
 
 class Measure(abc.ABC):
@@ -19,7 +21,10 @@ class Measure(abc.ABC):
     has :math:`w = 1`; a box's Lebesgue measure has :math:`w` equal to the box's volume; a signed
     vector-valued measure (``event_shape = (m,)``) has vector weights.
 
-    Subclasses implement :meth:`sample` and the properties; everything else has a default.
+    Subclasses implement :meth:`sample` and the properties; everything else has a default. Every
+    method that builds a new measure from this one (:meth:`to`, :meth:`marginal`, ...) keeps the
+    measure's type and its other attributes (through :meth:`_replace`), so a subclass with its own
+    registered embedding keeps it.
     """
 
     #: shape of one value of the measure: ``()`` for a scalar measure, ``(m,)`` for ``m`` components
@@ -55,7 +60,20 @@ class Measure(abc.ABC):
 
     @abc.abstractmethod
     def sample(self, num_samples: int, generator: torch.Generator | None = None) -> Tensor:
-        """Draw ``num_samples`` points from the law :math:`P`: ``batch x num_samples x D``."""
+        """Draw ``num_samples`` points from the law :math:`P`: ``batch x num_samples x D``.
+
+        Implementations start with :meth:`_check_sample_args`.
+        """
+
+    def _check_sample_args(self, num_samples, generator) -> int:
+        """Validate the arguments of :meth:`sample`; return ``num_samples`` as an ``int``."""
+        num_samples = check_int(num_samples, "num_samples", minimum=0)
+        if generator is not None and not isinstance(generator, torch.Generator):
+            raise InputDataError(
+                f"Expected `generator` to be a torch.Generator or None, got "
+                f"{type(generator).__name__}."
+            )
+        return num_samples
 
     def weights(self, x: Tensor) -> Tensor:
         r"""Weights :math:`d\nu/dP` at ``x`` (``... x N x D``): shape ``... x N + event_shape``.
@@ -63,6 +81,7 @@ class Measure(abc.ABC):
         The default, a constant weight equal to :attr:`mass`, is right for every measure that is a
         multiple of the law it samples from.
         """
+        self._check_points(x)
         mass = self.mass.unsqueeze(len(self.batch_shape))  # batch x 1 (+ event)
         shape = x.shape[:-1] + torch.Size(self.event_shape)
         return mass.expand(torch.broadcast_shapes(shape, mass.shape))
@@ -84,13 +103,33 @@ class Measure(abc.ABC):
         """Whether the measure is a product of factors over the disjoint coordinate ``groups``."""
         return False
 
-    @abc.abstractmethod
     def to(self, dtype: torch.dtype | None = None, device=None) -> Measure:
-        """A copy of the measure with its tensors in ``dtype`` on ``device``."""
+        """A copy of the measure, of the same type, with its tensors in ``dtype`` on ``device``.
+
+        The default converts every tensor attribute (floating ones to ``dtype``, all to
+        ``device``) and copies the others, so a subclass's own state comes along.
+        """
+        if dtype is not None and not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+            raise InputDataError(f"Expected `dtype` to be a floating torch.dtype, got {dtype!r}.")
+        changes = {}
+        for key, value in vars(self).items():
+            if isinstance(value, Tensor):
+                target = dtype if (dtype is not None and value.is_floating_point()) else value.dtype
+                changes[key] = value.to(dtype=target, device=device or value.device)
+            elif isinstance(value, Measure):
+                changes[key] = value.to(dtype=dtype, device=device)
+        return self._replace(**changes)
+
+    def _replace(self, **attributes) -> Measure:
+        """A shallow copy of the measure (same type, same other attributes) with ``attributes``
+        set: how every method that derives a measure from this one builds it."""
+        out = copy.copy(self)
+        vars(out).update(attributes)
+        return out
 
     def _check_points(self, x: Tensor, name: str = "x") -> None:
-        from bq.exceptions import InputDataError
-
+        if not isinstance(x, Tensor):
+            raise InputDataError(f"Expected `{name}` to be a tensor, got {type(x).__name__}.")
         if x.dim() < 1 or x.shape[-1] != self.dim:
             raise InputDataError(
                 f"Expected `{name}` of shape `... x {self.dim}` for a measure on R^{self.dim}, "
@@ -100,12 +139,16 @@ class Measure(abc.ABC):
 
 def normalize_dims(dims: Sequence[int] | Tensor, dim: int, name: str = "dims") -> list[int]:
     """Turn ``dims`` into a list of distinct valid coordinate indices."""
-    from bq.exceptions import InputDataError
-
-    out = [int(d) for d in (dims.tolist() if isinstance(dims, Tensor) else dims)]
-    out = [d + dim if d < 0 else d for d in out]
-    if any(d < 0 or d >= dim for d in out) or len(set(out)) != len(out):
+    try:
+        raw = dims.reshape(-1).tolist() if isinstance(dims, Tensor) else list(dims)
+        out = [check_int(d, name) for d in raw]
+    except (TypeError, InputDataError) as exc:
         raise InputDataError(
-            f"Expected `{name}` to be distinct coordinates in [0, {dim}), got {out}."
+            f"Expected `{name}` to be a sequence of integer coordinates, got {dims!r}."
+        ) from exc
+    out = [d + dim if d < 0 else d for d in out]
+    if not out or any(d < 0 or d >= dim for d in out) or len(set(out)) != len(out):
+        raise InputDataError(
+            f"Expected `{name}` to be one or more distinct coordinates in [0, {dim}), got {out}."
         )
     return out

@@ -31,9 +31,18 @@ class GaussianMeasure(Measure):
     """
 
     def __init__(self, mean, covariance) -> None:
+        for value, name in ((mean, "mean"), (covariance, "covariance")):
+            if isinstance(value, bool):
+                raise InputDataError(
+                    f"Expected `{name}` to be a tensor or a number, got {value!r}."
+                )
         mean = check_finite(as_tensor(mean, "mean"), "mean")
         if mean.dim() == 0:
             mean = mean.unsqueeze(0)
+        if mean.shape[-1] == 0:
+            raise InputDataError(
+                f"Expected `mean` of shape `batch x D` with D >= 1, got {tuple(mean.shape)}."
+            )
         cov = as_tensor(covariance, "covariance", dtype=mean.dtype, device=mean.device)
         scalar = cov.dim() == 0
         if scalar:
@@ -61,9 +70,7 @@ class GaussianMeasure(Measure):
         self.mean = mean
         self.covariance = cov
         try:
-            self._batch_shape = torch.broadcast_shapes(
-                mean.shape[:-1], cov.shape[:-1] if self._diagonal else cov.shape[:-2]
-            )
+            self.batch_shape  # noqa: B018 (the shapes must broadcast)
         except RuntimeError as exc:
             raise InputDataError(
                 f"The batch shapes of `mean` {tuple(mean.shape)} and `covariance` "
@@ -82,7 +89,8 @@ class GaussianMeasure(Measure):
 
     @property
     def batch_shape(self) -> torch.Size:
-        return self._batch_shape
+        cov_batch = self.covariance.shape[:-1] if self._diagonal else self.covariance.shape[:-2]
+        return torch.broadcast_shapes(self.mean.shape[:-1], cov_batch)
 
     @property
     def dtype(self) -> torch.dtype:
@@ -110,6 +118,7 @@ class GaussianMeasure(Measure):
 
     # --- methods --------------------------------------------------------------------------------
     def sample(self, num_samples: int, generator: torch.Generator | None = None) -> Tensor:
+        num_samples = self._check_sample_args(num_samples, generator)
         shape = (*self.batch_shape, num_samples, self.dim)
         eps = torch.randn(shape, dtype=self.dtype, device=self.device, generator=generator)
         if self._diagonal:
@@ -135,9 +144,9 @@ class GaussianMeasure(Measure):
         idx = torch.tensor(normalize_dims(dims, self.dim), device=self.device)
         mean = self.mean.index_select(-1, idx)
         if self._diagonal:
-            return GaussianMeasure(mean, self.covariance.index_select(-1, idx))
+            return self._replace(mean=mean, covariance=self.covariance.index_select(-1, idx))
         cov = self.covariance.index_select(-1, idx).index_select(-2, idx)
-        return GaussianMeasure(mean, cov)
+        return self._replace(mean=mean, covariance=cov)
 
     def factorizes(self, groups: Sequence[Sequence[int]]) -> bool:
         if self._diagonal:
@@ -149,15 +158,7 @@ class GaussianMeasure(Measure):
         cross &= (owner.unsqueeze(0) >= 0) | (owner.unsqueeze(1) >= 0)
         return bool((self.covariance[..., cross.to(self.device)] == 0).all())
 
-    def to(self, dtype: torch.dtype | None = None, device=None) -> GaussianMeasure:
-        out = object.__new__(GaussianMeasure)
-        out.mean = self.mean.to(dtype=dtype or self.dtype, device=device or self.device)
-        out.covariance = self.covariance.to(dtype=dtype or self.dtype, device=device or self.device)
-        out._diagonal = self._diagonal
-        out._batch_shape = self._batch_shape
-        return out
-
     def __repr__(self) -> str:
         kind = "diagonal" if self._diagonal else "full"
         batch = tuple(self.batch_shape)
-        return f"GaussianMeasure(dim={self.dim}, covariance={kind}, batch_shape={batch})"
+        return f"{type(self).__name__}(dim={self.dim}, covariance={kind}, batch_shape={batch})"

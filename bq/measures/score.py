@@ -14,7 +14,7 @@ import torch
 from torch import Tensor
 
 from bq._validation import as_tensor, check_spd
-from bq.exceptions import UnsupportedError
+from bq.exceptions import InputDataError, UnsupportedError
 from bq.measures.base import Measure
 
 Sampler = Callable[[int, "torch.Generator | None"], Tensor]
@@ -30,6 +30,11 @@ class ScoreMeasure(Measure):
     """
 
     def __init__(self, fisher, sampler: Sampler | None = None) -> None:
+        if sampler is not None and not callable(sampler):
+            raise InputDataError(
+                f"Expected `sampler` to be a callable (num_samples, generator) -> scores or None, "
+                f"got {type(sampler).__name__}."
+            )
         self.fisher = check_spd(as_tensor(fisher, "fisher"), "fisher")
         self.sampler = sampler
 
@@ -54,18 +59,13 @@ class ScoreMeasure(Measure):
         return torch.ones(self.batch_shape, dtype=self.dtype, device=self.device)
 
     def sample(self, num_samples: int, generator: torch.Generator | None = None) -> Tensor:
+        num_samples = self._check_sample_args(num_samples, generator)
         if self.sampler is None:
             raise UnsupportedError(
                 f"{type(self).__name__} is known only through its moments; give it a `sampler` "
                 "or pass score samples to bq.testing.check_embedding(samples=...)."
             )
         return self.sampler(num_samples, generator).to(self.fisher)
-
-    def to(self, dtype: torch.dtype | None = None, device=None) -> ScoreMeasure:
-        out = object.__new__(type(self))
-        out.__dict__.update(self.__dict__)
-        out.fisher = self.fisher.to(dtype=dtype or self.dtype, device=device or self.device)
-        return out
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(n={self.dim}, batch_shape={tuple(self.batch_shape)})"
@@ -91,4 +91,5 @@ class ScoreGradientMeasure(ScoreMeasure):
         return torch.zeros((*self.batch_shape, self.dim), dtype=self.dtype, device=self.device)
 
     def weights(self, x: Tensor) -> Tensor:
+        self._check_points(x)
         return x

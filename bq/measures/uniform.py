@@ -7,7 +7,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from bq._validation import as_tensor, check_finite
+from bq._validation import as_tensor, broadcast_batch, check_finite
 from bq.exceptions import InputDataError
 from bq.measures.base import Measure, normalize_dims
 
@@ -41,6 +41,14 @@ class UniformMeasure(Measure):
                 f"`lower` and `upper` must have the same last dimension D, got shapes "
                 f"{tuple(lower.shape)} and {tuple(upper.shape)}."
             )
+        if lower.shape[-1] == 0:
+            raise InputDataError(
+                f"Expected `lower` and `upper` of shape `batch x D` with D >= 1, got "
+                f"{tuple(lower.shape)}."
+            )
+        batch = broadcast_batch(lower.shape[:-1], upper.shape[:-1], names=("lower", "upper"))
+        lower = lower.expand(*batch, lower.shape[-1])
+        upper = upper.expand(*batch, upper.shape[-1])
         if not (upper > lower).all():
             raise InputDataError(
                 f"Expected `upper` > `lower` in every coordinate, got lower={lower.tolist()} and "
@@ -77,6 +85,7 @@ class UniformMeasure(Measure):
         return torch.ones_like(self.volume) if self.normalized else self.volume
 
     def sample(self, num_samples: int, generator: torch.Generator | None = None) -> Tensor:
+        num_samples = self._check_sample_args(num_samples, generator)
         shape = (*self.batch_shape, num_samples, self.dim)
         u = torch.rand(shape, dtype=self.dtype, device=self.device, generator=generator)
         return self.lower.unsqueeze(-2) + u * (self.upper - self.lower).unsqueeze(-2)
@@ -90,22 +99,15 @@ class UniformMeasure(Measure):
 
     def marginal(self, dims: Sequence[int] | Tensor) -> UniformMeasure:
         idx = torch.tensor(normalize_dims(dims, self.dim), device=self.device)
-        return UniformMeasure(
-            self.lower.index_select(-1, idx), self.upper.index_select(-1, idx), self.normalized
+        return self._replace(
+            lower=self.lower.index_select(-1, idx), upper=self.upper.index_select(-1, idx)
         )
 
     def factorizes(self, groups: Sequence[Sequence[int]]) -> bool:
         return True
 
-    def to(self, dtype: torch.dtype | None = None, device=None) -> UniformMeasure:
-        out = object.__new__(UniformMeasure)
-        out.lower = self.lower.to(dtype=dtype or self.dtype, device=device or self.device)
-        out.upper = self.upper.to(dtype=dtype or self.dtype, device=device or self.device)
-        out.normalized = self.normalized
-        return out
-
     def __repr__(self) -> str:
         return (
-            f"UniformMeasure(dim={self.dim}, normalized={self.normalized}, "
+            f"{type(self).__name__}(dim={self.dim}, normalized={self.normalized}, "
             f"batch_shape={tuple(self.batch_shape)})"
         )

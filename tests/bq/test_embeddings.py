@@ -44,14 +44,38 @@ EXAMPLES = [
 ]
 
 
-@pytest.mark.parametrize(("kernel", "measure"), EXAMPLES)
-def test_registered_pairs_agree_with_monte_carlo(kernel, measure):
-    bq.testing.check_embedding(kernel, measure, num_samples=40_000)
-
-
 def test_every_registered_embedding_has_examples():
+    """The examples feed the contract suite (tests/bq/test_embedding_contract.py)."""
     missing = [repr(e) for e in registered_embeddings() if not e.examples()]
-    assert not missing, f"embeddings without examples for the generic check: {missing}"
+    assert not missing, f"embeddings without examples for the contract suite: {missing}"
+
+
+# --- the Monte Carlo check itself: right at every seed, and it catches a 5 % error -------------
+def _judge_at_seeds(kernel, measure, seeds):
+    from tests.bq.test_embedding_contract import wrong_forms
+
+    for seed in seeds:
+        check = bq.testing.check_embedding(
+            kernel, measure, generator=torch.Generator().manual_seed(seed), raise_on_failure=False
+        )
+        wrong_z, wrong_z0 = wrong_forms(check)
+        assert check.passed, f"seed {seed}: a correct closed form failed: {check}"
+        assert not wrong_z.passed, f"seed {seed}: 1.05 Z passed: {wrong_z}"
+        assert not wrong_z0.passed, f"seed {seed}: 1.05 Z0 passed: {wrong_z0}"
+
+
+def test_check_embedding_of_rbf_gaussian_is_right_at_every_seed():
+    # the points off the bulk of the measure made this correct closed form fail at 3 seeds in 20
+    kernel = rbf([0.8, 0.4], 2.5)
+    measure = GaussianMeasure(torch.ones(2, dtype=F64), [0.5, 2.0])
+    _judge_at_seeds(kernel, measure, range(3))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("kernel", "measure"), EXAMPLES)
+def test_check_embedding_is_right_at_20_seeds(kernel, measure):
+    """The seeded version of docs/scripts/embedding_check_power.py (200 seeds there)."""
+    _judge_at_seeds(kernel, measure, range(20))
 
 
 # --- Gaussian measures against the independent closed form -------------------------------------
@@ -255,8 +279,11 @@ def test_check_embedding_catches_a_wrong_closed_form():
     try:
         kernel = Wrong().double().requires_grad_(False)
         measure = GaussianMeasure(torch.zeros(1, dtype=F64), 1.0)
-        with pytest.raises(AssertionError, match="disagrees with Monte Carlo"):
-            bq.testing.check_embedding(kernel, measure)
+        for seed in range(2):
+            with pytest.raises(AssertionError, match="disagrees with Monte Carlo"):
+                bq.testing.check_embedding(
+                    kernel, measure, generator=torch.Generator().manual_seed(seed)
+                )
     finally:
         from bq.embeddings import registry
 

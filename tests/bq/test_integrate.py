@@ -487,3 +487,71 @@ def test_gradients_do_not_reach_a_kernel_of_another_dtype_and_say_so():
     kernel = kernel.double()
     bq.integrate(kernel, measure, x, x[:, 0], noise=1e-4).variance.backward()
     assert kernel.raw_lengthscale.grad is not None
+
+
+# --- a measure subclass with its own embedding (the recipe of docs/adding_a_kernel.md) ----------
+class ScaledGaussian(GaussianMeasure):
+    """``weight`` times N(mean, covariance): a subclass that changes the mass, so it registers its
+    own pair instead of inheriting the probability measure's."""
+
+    def __init__(self, mean, covariance, weight):
+        super().__init__(mean, covariance)
+        self.weight = torch.as_tensor(weight, dtype=self.dtype)
+
+    @property
+    def mass(self):
+        return self.weight * super().mass
+
+
+@register_embedding(gpytorch.kernels.RBFKernel, ScaledGaussian)
+class RBFScaledGaussian(Embedding):
+    # x and the measure arrive restricted to active_dims: delegate to the Gaussian's embedding
+    # object, not to bq.embeddings.kernel_mean, which would restrict them a second time
+    def kernel_mean(self, kernel, measure, x):
+        plain = GaussianMeasure(measure.mean, measure.covariance)
+        z = bq.embeddings.get_embedding(kernel, plain).kernel_mean(kernel, plain, x)
+        return measure.weight.to(x) * z
+
+    def initial_variance(self, kernel, measure):
+        plain = GaussianMeasure(measure.mean, measure.covariance)
+        z0 = bq.embeddings.get_embedding(kernel, plain).initial_variance(kernel, plain)
+        return measure.weight.to(z0).square() * z0
+
+    def examples(self):
+        kernel = gpytorch.kernels.RBFKernel(ard_num_dims=2).double()
+        kernel.lengthscale = torch.tensor([0.7, 1.2], dtype=F64)
+        return [(kernel, ScaledGaussian(torch.zeros(2, dtype=F64), [1.0, 0.5], 3.0))]
+
+
+def test_a_measure_subclass_keeps_its_type_and_embedding_through_to():
+    kernel, measure = RBFScaledGaussian().examples()[0]
+    kernel.requires_grad_(False)
+    moved = measure.to(torch.float32)
+    assert type(moved) is ScaledGaussian and moved.weight.dtype == torch.float32
+    assert type(moved.to(F64)) is ScaledGaussian and moved.to(F64).weight.item() == 3.0
+    assert type(measure.marginal([1])) is ScaledGaussian and measure.marginal([1]).weight == 3.0
+    assert bq.embeddings.get_embedding(kernel, moved).__class__ is RBFScaledGaussian
+    bq.testing.check_embedding(kernel, measure)
+
+    x = design(12, 2)
+    y = torch.sin(x).sum(-1)
+    plain = GaussianMeasure(measure.mean, measure.covariance)
+    reference = bq.integrate(kernel, plain, x, y, noise=1e-4)
+    # bq.integrate moves the measure to the data's dtype: the float32 run must use its own pair
+    for data_dtype in (F64, torch.float32):
+        post = bq.integrate(
+            kernel.to(data_dtype), measure, x.to(data_dtype), y.to(data_dtype), noise=1e-4
+        )
+        tol = {"rtol": 1e-9, "atol": 0} if data_dtype == F64 else {"rtol": 1e-3, "atol": 1e-4}
+        torch.testing.assert_close(post.mean.double(), 3.0 * reference.mean, **tol)
+        torch.testing.assert_close(post.variance.double(), 9.0 * reference.variance, **tol)
+    kernel.double()
+
+    # active_dims: the push-forward onto x_1 is a ScaledGaussian too (same weight, factor 1)
+    side = gpytorch.kernels.RBFKernel(active_dims=[1]).double().requires_grad_(False)
+    side.lengthscale = torch.tensor(0.9, dtype=F64)
+    on_side = bq.integrate(side, measure.to(torch.float32), x, y, noise=1e-4)
+    side_plain = bq.integrate(side, plain, x, y, noise=1e-4)
+    torch.testing.assert_close(on_side.mean, 3.0 * side_plain.mean, rtol=1e-9, atol=0)
+    torch.testing.assert_close(on_side.variance, 9.0 * side_plain.variance, rtol=1e-9, atol=0)
+    bq.testing.check_embedding(side, measure, num_samples=40_000)
