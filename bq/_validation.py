@@ -38,6 +38,20 @@ def as_tensor(value, name: str, *, dtype: torch.dtype | None = None, device=None
     return tensor
 
 
+def as_real_tensor(value, name: str, *, like: Tensor | None = None) -> Tensor:
+    """``value`` as a real floating tensor (in ``like``'s dtype and device); bools, strings and
+    complex numbers are rejected rather than converted."""
+    if isinstance(value, bool) or (isinstance(value, Tensor) and value.dtype == torch.bool):
+        raise InputDataError(f"Expected `{name}` to be a real tensor or number, got a bool.")
+    if isinstance(value, complex) or (isinstance(value, Tensor) and value.is_complex()):
+        raise InputDataError(f"Expected `{name}` to be real, got a complex value.")
+    if isinstance(value, str | bytes):
+        raise InputDataError(f"Expected `{name}` to be a tensor or a number, got str {value!r}.")
+    if like is None:
+        return as_tensor(value, name)
+    return as_tensor(value, name, dtype=like.dtype, device=like.device)
+
+
 def check_finite(tensor: Tensor, name: str) -> Tensor:
     """Raise if ``tensor`` holds NaN or infinite values."""
     if not torch.isfinite(tensor).all():

@@ -8,12 +8,31 @@ from dataclasses import dataclass
 
 import gpytorch
 import torch
-from gpytorch.constraints import GreaterThan
-from gpytorch.kernels import Kernel
+from gpytorch.constraints import GreaterThan, Positive
+from gpytorch.kernels import (
+    AdditiveKernel,
+    Kernel,
+    MaternKernel,
+    ProductKernel,
+    RBFKernel,
+    RQKernel,
+    ScaleKernel,
+)
+from linear_operator.utils.errors import NotPSDError
 from torch import Tensor
 
-from bq._validation import as_tensor, check_finite
-from bq.exceptions import InputDataError
+from bq._validation import (
+    as_real_tensor,
+    as_tensor,
+    broadcast_batch,
+    check_finite,
+    check_int,
+    check_positive,
+    check_real,
+    rcond_tolerance,
+    relative_eigenvalues,
+)
+from bq.exceptions import InputDataError, NumericalError, NumericalWarning
 from bq.integrate import _kernel_like, _outputs, integrate
 from bq.measures import Measure
 from bq.posterior import IntegralPosterior
@@ -55,12 +74,14 @@ class _GP(gpytorch.models.ExactGP):
         return gpytorch.distributions.MultivariateNormal(self.mean_module(x), self.covar_module(x))
 
 
-def _initialise(kernel: Kernel, x: Tensor, y: Tensor) -> None:
-    """Data-driven starting values: lengthscales from the spread of x, output scale from y."""
-    spread = x.std(-2).clamp_min(1e-3)  # D
+def _initialise(kernel: Kernel, x: Tensor, y: Tensor, constant_mean: bool) -> None:
+    """Data-driven starting values (in standardised units): lengthscales from the spread of x,
+    the output scale from the variance of y (its mean square under a zero prior mean)."""
+    spread = _spread(x, centre=True).clamp_min(1e-3)  # D
+    level = y.var() if constant_mean and y.numel() > 1 else y.square().mean()
     for module in kernel.modules():
         if isinstance(module, gpytorch.kernels.ScaleKernel):
-            module.outputscale = y.var().clamp_min(1e-6).item()
+            module.outputscale = level.clamp_min(1e-6).item()
         if getattr(module, "has_lengthscale", False):
             ell = module.lengthscale
             dims = module.active_dims
@@ -69,6 +90,282 @@ def _initialise(kernel: Kernel, x: Tensor, y: Tensor) -> None:
                 sub = sub.mean().reshape(1)
             if sub.shape[-1] == ell.shape[-1]:
                 module.lengthscale = sub.expand_as(ell).to(ell)
+
+
+# kernels whose value depends on x only through (x - x') / lengthscale: rescaling x rescales the
+# lengthscale and nothing else
+_LENGTHSCALE_KERNELS = (RBFKernel, MaternKernel, RQKernel)
+_CONTAINERS = (ScaleKernel, AdditiveKernel, ProductKernel)
+
+
+def _sorted_mean(values: Tensor, dim: int) -> Tensor:
+    """Mean along ``dim`` after sorting: exactly invariant to permuting the entries."""
+    return values.sort(dim).values.mean(dim)
+
+
+def _power_of_two(values: Tensor, dim: int) -> Tensor:
+    """A power of two near ``max |values|`` along ``dim`` (kept; 1 where all are 0): dividing
+    by it is exact and keeps squares from overflowing."""
+    top = values.abs().amax(dim, keepdim=True)
+    _, exponent = torch.frexp(top)
+    return torch.where(top > 0, torch.ldexp(torch.ones_like(top), exponent), 1.0)
+
+
+def _rms(values: Tensor, dim: int) -> Tensor:
+    """Root mean square along ``dim`` (sorted sums), safe from overflow and underflow."""
+    unit = _power_of_two(values, dim)
+    return unit.squeeze(dim) * _sorted_mean((values / unit).square(), dim).sqrt()
+
+
+def _spread(values: Tensor, *, centre: bool) -> Tensor:
+    """Per-column scale of ``M x k`` values, permutation invariant (sorted sums).
+
+    The standard deviation (``centre``) or the root mean square; a column with no spread
+    relative to its magnitude falls back on the root mean square, and a zero column on 1.
+    """
+    rms = _rms(values, 0)
+    if centre:
+        mean = _sorted_mean(values / 2, 0) * 2  # halved: no overflow near the largest float
+        std = _rms(values - mean, 0)
+        tiny = std <= rcond_tolerance(values.dtype, values.shape[0]) * rms
+        scale = torch.where(tiny, rms, std)
+    else:
+        scale = rms
+    return torch.where(scale > 0, scale, torch.ones_like(scale))
+
+
+def _lengthscale_modules(kernel: Kernel) -> list[Kernel] | None:
+    """The modules whose lengthscales carry the units of ``x``, or ``None`` when some part of
+    the kernel depends on ``x`` otherwise (a linear or a Fisher kernel, a prior, a bounded
+    constraint): then ``x`` is not rescaled."""
+    found = []
+    for module in kernel.modules():
+        if not isinstance(module, Kernel):
+            continue
+        if list(module.named_priors()):
+            return None
+        if isinstance(module, _LENGTHSCALE_KERNELS):
+            if type(module.raw_lengthscale_constraint) is not Positive:
+                return None
+            found.append(module)
+        elif not isinstance(module, _CONTAINERS):
+            return None
+    return found
+
+
+def _amplitude_modules(kernel: Kernel) -> list[ScaleKernel] | None:
+    """Output scales that, multiplied by ``c``, multiply the kernel by ``c`` (``None``: none)."""
+    if list(kernel.named_priors()):
+        return None
+    if isinstance(kernel, ScaleKernel):
+        return [kernel] if type(kernel.raw_outputscale_constraint) is Positive else None
+    if isinstance(kernel, AdditiveKernel):
+        parts = [_amplitude_modules(k) for k in kernel.kernels]
+        return None if any(p is None for p in parts) else [m for p in parts for m in p]
+    if isinstance(kernel, ProductKernel):
+        for k in kernel.kernels:
+            part = _amplitude_modules(k)
+            if part is not None:
+                return part
+    return None
+
+
+@dataclass
+class _Standardisation:
+    """``x = x' * x_scale`` (per dimension) and ``y = y' * y_scale + y_shift`` (per output)."""
+
+    x_scale: Tensor  # D
+    y_scale: Tensor  # 0-d
+    y_shift: Tensor  # d
+    lengthscales: list[Kernel]
+    amplitudes: list[ScaleKernel]
+
+    def lengthscale_factor(self, module: Kernel) -> Tensor:
+        dims = module.active_dims
+        sub = self.x_scale if dims is None else self.x_scale[dims]
+        ell = module.lengthscale
+        return sub if ell.shape[-1] == sub.shape[-1] else sub[:1]
+
+    def kernel_to_standard(self) -> None:
+        with torch.no_grad():
+            for module in self.lengthscales:
+                module.lengthscale = module.lengthscale / self.lengthscale_factor(module)
+            for module in self.amplitudes:
+                module.outputscale = module.outputscale / self.y_scale.square()
+
+    def lengthscales_to_user(self) -> None:
+        with torch.no_grad():
+            for module in self.lengthscales:
+                module.lengthscale = module.lengthscale * self.lengthscale_factor(module)
+
+    def amplitudes_to_user(self) -> None:
+        with torch.no_grad():
+            for module in self.amplitudes:
+                module.outputscale = module.outputscale * self.y_scale * self.y_scale
+
+
+def _standardisation(kernel: Kernel, x: Tensor, y: Tensor, constant_mean: bool) -> _Standardisation:
+    """Centring and scaling of ``x`` (``M x D``) and ``y`` (``M x d``), all permutation invariant.
+
+    ``x`` is scaled (never shifted: the kernels it applies to are stationary) by its standard
+    deviation per dimension when every lengthscale is one per dimension, by one common scale
+    otherwise. ``y`` is shifted by its mean only under a constant prior mean, and scaled (by its
+    standard deviation, or its root mean square under a zero mean) only when the kernel has an
+    output scale to absorb it.
+    """
+    one = torch.ones((), dtype=x.dtype, device=x.device)
+    lengthscales = _lengthscale_modules(kernel)
+    if lengthscales:
+        per_dim = _spread(x, centre=True)
+        ard = all(m.lengthscale.shape[-1] > 1 or x.shape[-1] == 1 for m in lengthscales)
+        x_scale = per_dim if ard else _rms(per_dim, 0).expand(x.shape[-1])
+    else:
+        lengthscales, x_scale = [], one.expand(x.shape[-1])
+    y_shift = _sorted_mean(y, 0) if constant_mean else torch.zeros_like(y[0])
+    amplitudes = _amplitude_modules(kernel)
+    if amplitudes:
+        spread = _spread(y.reshape(-1, 1) if not constant_mean else y, centre=constant_mean)
+        y_scale = _rms(spread, 0)
+    else:
+        amplitudes, y_scale = [], one
+    return _Standardisation(x_scale.clone(), y_scale, y_shift, lengthscales, amplitudes)
+
+
+def _check_fit_arguments(kernel, x, y, noise, min_noise, constant_mean, max_iter, initialize):
+    """Validate every argument of :func:`fit_hyperparameters` before any work."""
+    x = check_finite(as_tensor(x, "x"), "x")
+    if x.dim() == 1:
+        x = x.unsqueeze(-1)
+    if x.dim() != 2 or x.shape[-1] == 0:
+        raise InputDataError(
+            f"Expected `x` of shape `M x D` (D >= 1; no batch dimensions), got {tuple(x.shape)}."
+        )
+    y = check_finite(as_tensor(y, "y", dtype=x.dtype, device=x.device), "y")
+    Y, _ = _outputs(y, x)
+    if Y.dim() != 2 or Y.shape[-1] == 0:
+        raise InputDataError(
+            f"Expected `y` of shape `{x.shape[0]}` or `{x.shape[0]} x d` (no batch dimensions), "
+            f"got {tuple(y.shape)}."
+        )
+    if x.shape[-2] < 2:
+        raise InputDataError(
+            f"Fitting hyperparameters needs at least 2 points in `x`, got {x.shape[-2]}."
+        )
+    if noise is not None:
+        noise = check_real(noise, "noise", minimum=0.0)
+    min_noise = check_real(min_noise, "min_noise", minimum=0.0)
+    max_iter = check_int(max_iter, "max_iter", minimum=1)
+    for flag, name in ((constant_mean, "constant_mean"), (initialize, "initialize")):
+        if not isinstance(flag, bool):
+            raise InputDataError(f"Expected `{name}` to be a bool, got {type(flag).__name__}.")
+    if _kernel_like(kernel, x, warn=False) is not kernel:
+        kernel.to(dtype=x.dtype, device=x.device)
+    return x, Y, noise, min_noise, max_iter
+
+
+@dataclass
+class _StandardFit:
+    """A fit done in standardised units; the kernel's lengthscales are back in ``x``'s units,
+    its output scales still in standardised units."""
+
+    kernel: Kernel
+    std: _Standardisation
+    noise: Tensor  # standardised
+    prior_mean: Tensor | None  # standardised, d
+    log_marginal_likelihood: float  # in y's units
+
+
+def _fit(kernel, x, y, *, noise, min_noise, constant_mean, max_iter, initialize) -> _StandardFit:
+    x, Y, noise, min_noise, max_iter = _check_fit_arguments(
+        kernel, x, y, noise, min_noise, constant_mean, max_iter, initialize
+    )
+    std = _standardisation(kernel, x, Y, constant_mean)
+    xs = x / std.x_scale
+    train_y = ((Y - std.y_shift) / std.y_scale).mT  # d x M: one batch entry per output
+    if initialize:
+        _initialise(kernel, xs, train_y, constant_mean)
+    else:
+        std.kernel_to_standard()
+    y_var = float(train_y.var().clamp_min(1e-12)) if train_y.numel() > 1 else 1.0
+
+    if noise is not None:
+        likelihood = gpytorch.likelihoods.GaussianLikelihood(noise_constraint=GreaterThan(0.0))
+        likelihood = likelihood.to(x)
+        fixed = torch.as_tensor(noise, dtype=x.dtype, device=x.device) / std.y_scale.square()
+        likelihood.noise = fixed.clamp_min(1e-300)
+        likelihood.raw_noise.requires_grad_(False)
+    else:
+        likelihood = gpytorch.likelihoods.GaussianLikelihood(
+            noise_constraint=GreaterThan(min_noise * y_var)
+        ).to(x)
+        likelihood.noise = max(1e-3 * y_var, 2 * min_noise * y_var)
+    if constant_mean:
+        mean = gpytorch.means.ConstantMean(batch_shape=torch.Size([train_y.shape[0]])).to(x)
+        mean.constant.data = _sorted_mean(train_y, -1)
+    else:
+        mean = gpytorch.means.ZeroMean()
+    model = _GP(xs, train_y, likelihood, kernel, mean)
+    model.train()
+    likelihood.train()
+    mll = gpytorch.mlls.ExactMarginalLogLikelihood(likelihood, model)
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.LBFGS(params, lr=1.0, max_iter=max_iter, line_search_fn="strong_wolfe")
+
+    def closure():
+        optimizer.zero_grad()
+        with gpytorch.settings.max_cholesky_size(10_000):
+            loss = -mll(model(xs), train_y).sum()
+        loss.backward()
+        return loss
+
+    try:
+        with warnings.catch_warnings():
+            # the line search may probe hyperparameters whose kernel matrix needs jitter
+            warnings.filterwarnings("ignore", message="A not p.d., added jitter")
+            if params:
+                optimizer.step(closure)
+        with torch.no_grad(), gpytorch.settings.max_cholesky_size(10_000):
+            value = mll(model(xs), train_y).sum().item()
+    except (NotPSDError, RuntimeError) as exc:
+        raise NumericalError(
+            f"The marginal likelihood could not be evaluated while fitting `kernel` "
+            f"({type(kernel).__name__}) to `x` {tuple(x.shape)} and `y`: {exc}"
+        ) from exc
+    if not math.isfinite(value):
+        raise NumericalError(
+            "The marginal likelihood is not finite at the fitted hyperparameters of `kernel`."
+        )
+    std.lengthscales_to_user()
+    # log p(y) = log p(y') - M d log(y_scale); GPyTorch's value is per point, summed over outputs
+    value -= train_y.shape[0] * math.log(float(std.y_scale))
+    fitted_mean = mean.constant.detach().clone() if constant_mean else None
+    return _StandardFit(
+        kernel, std, likelihood.noise.detach().reshape(()).clone(), fitted_mean, value
+    )
+
+
+def _to_user_units(fit: _StandardFit, noise: float | None) -> FitResult:
+    """Move the output scales into ``y``'s units; say so when they overflow."""
+    std = fit.std
+    fit.std.amplitudes_to_user()
+    if noise is not None:
+        user_noise = torch.as_tensor(noise, dtype=fit.noise.dtype, device=fit.noise.device)
+    else:
+        user_noise = fit.noise * std.y_scale * std.y_scale
+    prior_mean = None if fit.prior_mean is None else std.y_shift + std.y_scale * fit.prior_mean
+    overflow = not torch.isfinite(user_noise) or any(
+        not torch.isfinite(m.outputscale).all() for m in std.amplitudes
+    )
+    if overflow:
+        warnings.warn(
+            f"The fitted output scale and noise, in the units of `y` squared, overflow "
+            f"{user_noise.dtype} (`y` has a scale of {float(std.y_scale):.3g}): they are inf. "
+            "The fit itself is done in standardised units: bq.integrate_fitted still gives a "
+            "finite posterior mean.",
+            NumericalWarning,
+            stacklevel=3,
+        )
+    return FitResult(fit.kernel, user_noise.clone(), prior_mean, fit.log_marginal_likelihood)
 
 
 def fit_hyperparameters(
@@ -87,80 +384,50 @@ def fit_hyperparameters(
     The outputs of a multi-output ``y`` share the kernel and the noise. The kernel is fitted in
     place (moved to ``x``'s dtype first); L-BFGS with a strong-Wolfe line search does the work.
 
+    The optimisation runs on standardised data, so that its result does not depend on the units:
+    ``x`` is divided by its standard deviation (per dimension when the lengthscales are, by one
+    common scale otherwise) when the kernel's lengthscales carry all of its dependence on ``x``
+    (``RBFKernel``, ``MaternKernel``, ``RQKernel`` under ``ScaleKernel``, sums and products), and
+    ``y`` is centred (under ``constant_mean``) and divided by its standard deviation (its root
+    mean square under a zero mean) when the kernel has an output scale to absorb it. The fitted
+    posterior is then equivariant to rescaling: fitting ``c * y`` multiplies the output scale and
+    the noise by ``c**2`` and the prior mean by ``c``, fitting ``a * x`` multiplies the
+    lengthscales by ``|a|`` (up to round-off in the optimiser's iterates). Kernels with priors or
+    bounded constraints are fitted in the units given. The returned hyperparameters are always in
+    the units of ``x`` and ``y``.
+
     Args:
         kernel: a GPyTorch kernel (typically ``ScaleKernel(RBFKernel(ard_num_dims=D))``).
-        x: ``M x D`` inputs.
+        x: ``M x D`` inputs (``M >= 2``).
         y: ``M`` or ``M x d`` observations.
-        noise: a fixed noise variance; ``None`` (default) fits it too.
-        min_noise: lower bound of a fitted noise, relative to the variance of ``y``.
+        noise: a fixed noise variance (``>= 0``, in the units of ``y`` squared); ``None``
+            (default) fits it too.
+        min_noise: lower bound of a fitted noise (``>= 0``), relative to the variance of ``y``.
         constant_mean: fit a constant prior mean per output instead of a zero mean.
-        max_iter: L-BFGS iterations.
+        max_iter: L-BFGS iterations (an integer ``>= 1``).
         initialize: start from data-driven lengthscales and output scale (recommended); ``False``
             starts from the kernel's current values.
 
     Returns:
-        A :class:`FitResult`.
+        A :class:`FitResult`. When ``|y|`` is so large (beyond about ``1e154`` in float64) that
+        the output scale or the noise in the units of ``y`` squared overflows, they are ``inf``
+        and a :class:`~bq.exceptions.NumericalWarning` says so.
+
+    Raises:
+        InputDataError: a bad argument, before any work.
+        NumericalError: the marginal likelihood cannot be evaluated (or is not finite).
     """
-    x = check_finite(as_tensor(x, "x"), "x")
-    if x.dim() == 1:
-        x = x.unsqueeze(-1)
-    if x.dim() != 2:
-        raise InputDataError(f"Expected `x` of shape `M x D`, got {tuple(x.shape)}.")
-    y = check_finite(as_tensor(y, "y", dtype=x.dtype, device=x.device), "y")
-    Y, _ = _outputs(y, x)
-    if x.shape[-2] < 2:
-        raise InputDataError(f"Fitting hyperparameters needs at least 2 points, got {x.shape[-2]}.")
-    if _kernel_like(kernel, x, warn=False) is not kernel:
-        kernel.to(dtype=x.dtype, device=x.device)
-    train_y = Y.mT  # d x M: one batch entry per output, all sharing the kernel
-    y_var = float(train_y.var().clamp_min(1e-12))
-    if initialize:
-        _initialise(kernel, x, train_y)
-
-    likelihood = gpytorch.likelihoods.GaussianLikelihood(
-        noise_constraint=GreaterThan(min_noise * y_var)
-    ).to(x)
-    if noise is not None:
-        noise_t = torch.as_tensor(noise, dtype=x.dtype, device=x.device)
-        if noise_t < 0:
-            raise InputDataError(f"`noise` must be non-negative, got {float(noise_t)}.")
-        likelihood = gpytorch.likelihoods.GaussianLikelihood(noise_constraint=GreaterThan(0.0)).to(
-            x
-        )
-        likelihood.noise = noise_t.clamp_min(1e-300)
-        likelihood.raw_noise.requires_grad_(False)
-    else:
-        likelihood.noise = max(1e-3 * y_var, 2 * min_noise * y_var)
-    if constant_mean:
-        mean = gpytorch.means.ConstantMean(batch_shape=torch.Size([train_y.shape[0]])).to(x)
-        mean.constant.data = train_y.mean(-1)
-    else:
-        mean = gpytorch.means.ZeroMean()
-    model = _GP(x, train_y, likelihood, kernel, mean)
-    model.train()
-    likelihood.train()
-    mll = gpytorch.mlls.ExactMarginalLogLikelihood(likelihood, model)
-    params = [p for p in model.parameters() if p.requires_grad]
-    optimizer = torch.optim.LBFGS(params, lr=1.0, max_iter=max_iter, line_search_fn="strong_wolfe")
-
-    def closure():
-        optimizer.zero_grad()
-        with gpytorch.settings.max_cholesky_size(10_000):
-            loss = -mll(model(x), train_y).sum()
-        loss.backward()
-        return loss
-
-    with warnings.catch_warnings():
-        # the line search may probe hyperparameters whose kernel matrix needs jitter
-        warnings.filterwarnings("ignore", message="A not p.d., added jitter")
-        optimizer.step(closure)
-    with torch.no_grad(), gpytorch.settings.max_cholesky_size(10_000):
-        value = mll(model(x), train_y).sum().item()
-    if not math.isfinite(value):
-        raise InputDataError("The marginal likelihood is not finite at the fitted hyperparameters.")
-    fitted_mean = mean.constant.detach().clone() if constant_mean else None
-    fitted_noise = noise_t if noise is not None else likelihood.noise.detach().reshape(())
-    return FitResult(kernel, fitted_noise.clone(), fitted_mean, value)
+    fit = _fit(
+        kernel,
+        x,
+        y,
+        noise=noise,
+        min_noise=min_noise,
+        constant_mean=constant_mean,
+        max_iter=max_iter,
+        initialize=initialize,
+    )
+    return _to_user_units(fit, None if noise is None else float(noise))
 
 
 def integrate_fitted(
@@ -173,7 +440,11 @@ def integrate_fitted(
     """Fit the hyperparameters by marginal likelihood, then :func:`bq.integrate` in one call.
 
     ``fit_kwargs`` go to :func:`fit_hyperparameters`. The fitted noise is passed to
-    :func:`bq.integrate` as ``noise`` and a fitted constant mean as ``prior_mean``.
+    :func:`bq.integrate` as ``noise`` and a fitted constant mean as ``prior_mean``. The integral
+    is computed on the standardised outputs and scaled back, so ``integrate_fitted(c * y)`` has
+    mean ``c`` times and standard deviation ``|c|`` times those of ``integrate_fitted(y)``, even
+    where ``c * y`` is too large for its square (the variance then overflows to ``inf``, with a
+    :class:`~bq.exceptions.NumericalWarning`; the mean stays right).
 
     Example:
         >>> import torch, gpytorch, bq
@@ -184,9 +455,115 @@ def integrate_fitted(
         >>> abs(float(post.mean) - 1.0) < 3 * float(post.stddev) + 1e-3
         True
     """
-    fit = fit_hyperparameters(kernel, x, y, **fit_kwargs)
+    unknown = set(fit_kwargs) - _FIT_OPTIONS
+    if unknown:
+        raise InputDataError(
+            f"Unknown keyword argument(s) {sorted(unknown)} for `fit_hyperparameters`; expected "
+            f"some of {sorted(_FIT_OPTIONS)}."
+        )
+    if not isinstance(measure, Measure):
+        raise InputDataError(
+            f"Expected `measure` to be a bq Measure, got {type(measure).__name__}."
+        )
+    options = {
+        "noise": None,
+        "min_noise": 1e-6,
+        "constant_mean": False,
+        "max_iter": 200,
+        "initialize": True,
+        **fit_kwargs,
+    }
+    x_checked, _, _, _, _ = _check_fit_arguments(kernel, x, y, *_option_tuple(options))
+    if x_checked.shape[-1] != measure.dim:
+        raise InputDataError(
+            f"Expected `x` of shape `M x {measure.dim}` for a measure on R^{measure.dim}, got "
+            f"shape {tuple(torch.as_tensor(x).shape)}."
+        )
+    fit = _fit(kernel, x, y, **options)
+    std = fit.std
+    y_t = as_tensor(y, "y", dtype=x_checked.dtype, device=x_checked.device)
     with torch.no_grad():
-        return integrate(fit.kernel, measure, x, y, noise=fit.noise, prior_mean=fit.prior_mean)
+        prior_mean = None
+        if fit.prior_mean is not None:
+            prior_mean = fit.prior_mean + std.y_shift / std.y_scale
+            if y_t.dim() == 1:
+                prior_mean = prior_mean.reshape(())
+        post = integrate(
+            fit.kernel, measure, x, y_t / std.y_scale, noise=fit.noise, prior_mean=prior_mean
+        )
+        mean = post._mean * std.y_scale
+        cov = post._cov * std.y_scale * std.y_scale
+    _to_user_units(fit, options["noise"])
+    if not torch.isfinite(cov).all():
+        warnings.warn(
+            f"The posterior variance of the integral overflows {cov.dtype} (`y` has a scale of "
+            f"{float(std.y_scale):.3g}): it is inf; the posterior mean is finite.",
+            NumericalWarning,
+            stacklevel=2,
+        )
+    return IntegralPosterior(mean, cov, post.output_shape, post.component_shape)
+
+
+_FIT_OPTIONS = frozenset({"noise", "min_noise", "constant_mean", "max_iter", "initialize"})
+
+
+def _option_tuple(options: dict) -> tuple:
+    return (
+        options["noise"],
+        options["min_noise"],
+        options["constant_mean"],
+        options["max_iter"],
+        options["initialize"],
+    )
+
+
+#: near-ties of a grid search: negative log likelihoods within this fraction of the likelihood's
+#: scale (``M d`` plus its largest magnitude) of the best one count as equal
+TIE_RTOL = 1e-9
+
+
+def _check_features(features, y, grid, grid_name: str) -> tuple[Tensor, Tensor, Tensor | None]:
+    """Validate ``batch x M x r`` features, ``batch x M x d`` observations and a grid."""
+    features = check_finite(as_real_tensor(features, "features"), "features")
+    if features.dim() < 2 or features.shape[-2] == 0 or features.shape[-1] == 0:
+        raise InputDataError(
+            "Expected `features` of shape `batch x M x r` with M, r >= 1, got "
+            f"{tuple(features.shape)}."
+        )
+    y = check_finite(as_real_tensor(y, "y", like=features), "y")
+    if y.dim() < 2 or y.shape[-2] != features.shape[-2] or y.shape[-1] == 0:
+        raise InputDataError(
+            f"Expected `y` of shape `batch x {features.shape[-2]} x d` (d >= 1) to match "
+            f"`features` {tuple(features.shape)}, got {tuple(y.shape)}."
+        )
+    broadcast_batch(features.shape[:-2], y.shape[:-2], names=("features", "y"))
+    if grid is not None:
+        grid = check_positive(as_real_tensor(grid, grid_name, like=features), grid_name)
+        if grid.dim() != 1 or grid.numel() == 0:
+            raise InputDataError(
+                f"Expected `{grid_name}` as a non-empty 1-d grid, got shape {tuple(grid.shape)}."
+            )
+    return features, y, grid
+
+
+def _standard_features(features: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
+    """Root mean squares of the features and of ``y`` per problem (``batch``; 1 where zero),
+    from sorted sums: the same for any order of the paths."""
+    unit_phi = _rms(features.flatten(-2), -1)
+    unit_y = _rms(y.flatten(-2), -1)
+    one = torch.ones((), dtype=features.dtype, device=features.device)
+    return torch.where(unit_phi > 0, unit_phi, one), torch.where(unit_y > 0, unit_y, one)
+
+
+def _near_best(neg_log_lik: Tensor, count: int, *, last: bool) -> Tensor:
+    """Index of the best grid point (axis 0), ties within :data:`TIE_RTOL` of the likelihood's
+    scale broken towards the first (``last=False``) or the last grid point."""
+    best = neg_log_lik.amin(0, keepdim=True)
+    tol = TIE_RTOL * (count + neg_log_lik.abs().amax(0, keepdim=True))
+    near = (neg_log_lik <= best + tol).to(torch.int8)  # G x batch
+    if last:
+        return neg_log_lik.shape[0] - 1 - near.flip(0).argmax(0)
+    return near.argmax(0)
 
 
 def fit_feature_scale_and_noise(
@@ -207,39 +584,74 @@ def fit_feature_scale_and_noise(
     The posterior mean of an integral depends on :math:`\rho` only, so pass ``noise=rho`` to
     :func:`bq.integrate` with the unit-scale kernel and multiply the covariance by :math:`s^2`.
 
+    The fit does not depend on units, and its answer is well defined on degenerate data:
+
+    * ``y`` and the features are divided by their root mean squares (per problem) first, and the
+      grid is relative to the features' mean square :math:`\bar\phi^2`: scaling ``y`` by ``c``
+      leaves :math:`\rho` unchanged and multiplies :math:`s^2` by ``c**2``; scaling the features
+      by ``a`` multiplies :math:`\rho` by ``a**2`` and divides :math:`s^2` by ``a**2``.
+    * Eigenvalues of :math:`\Phi^\top \Phi` below :func:`bq._validation.rcond_tolerance` of the
+      largest are exactly zero (fewer distinct paths than features, zero features), and so is a
+      residual of ``y`` outside the features' span below that fraction of :math:`\|y\|^2`.
+    * Grid points whose likelihoods agree to :data:`TIE_RTOL` of its scale are ties, broken
+      towards the smallest :math:`\rho` (the largest prior scale: the least confident posterior).
+      Zero features, for instance, leave the likelihood flat in :math:`\rho`.
+    * When ``y`` is identically zero, the likelihood is maximised by :math:`s^2 = 0`: the fit
+      returns ``scale = 0`` and the smallest :math:`\rho` (the posterior is the point mass at
+      zero, the limit of ``c * y`` as ``c -> 0``).
+
+    The result is deterministic and the same for any order of the paths.
+
     Args:
         features: ``batch x M x r`` features :math:`\Phi`.
         y: ``batch x M x d`` observations (the ``d`` outputs share the hyperparameters).
-        ratios: grid of candidate :math:`\rho` (default: 61 values from 1e-8 to 1e4).
+        ratios: grid of candidate :math:`\rho / \bar\phi^2`, positive (default: 61 values from
+            1e-8 to 1e4).
 
     Returns:
         ``(rho, scale)``: the fitted ratio and output scale :math:`s^2`, each ``batch``-shaped.
     """
+    features, y, ratios = _check_features(features, y, ratios, "ratios")
     if features.dtype != torch.float64:  # the Gram matrix squares Phi's condition number
         rho, scale = fit_feature_scale_and_noise(features.double(), y.double(), ratios=ratios)
         return rho.to(features.dtype), scale.to(features.dtype)
     if ratios is None:
         ratios = torch.logspace(-8, 4, 61, dtype=features.dtype, device=features.device)
-    ratios = ratios.to(features)
-    m, d = y.shape[-2], y.shape[-1]
+    grid = ratios.to(features).sort().values
+    batch = torch.broadcast_shapes(features.shape[:-2], y.shape[:-2])
+    features = features.expand(*batch, *features.shape[-2:])
+    y = y.expand(*batch, *y.shape[-2:])
+    m, r, d = features.shape[-2], features.shape[-1], y.shape[-1]
+    unit_phi, unit_y = _standard_features(features, y)
+    phi = features / unit_phi[..., None, None]
+    ys = y / unit_y[..., None, None]
     # eigen-decomposition of the r x r Gram matrix: the squared singular values of Phi and the
     # projections of y on its left singular vectors, at a fraction of an SVD's cost
-    lam, vecs = torch.linalg.eigh(features.mT @ features)  # batch x r
-    b = vecs.mT @ (features.mT @ y)  # batch x r x d
-    tol = lam.amax(-1, keepdim=True) * (features.shape[-2] * torch.finfo(lam.dtype).eps)
-    kept = lam > tol
-    proj2 = torch.where(kept, b.square().sum(-1) / torch.where(kept, lam, 1.0), 0.0)
+    lam, vecs = torch.linalg.eigh(phi.mT @ phi)  # batch x r
+    size = max(m, r)
+    kept = ~relative_eigenvalues(lam, size)[1]
+    safe = torch.where(kept, lam, 1.0)
+    b = vecs.mT @ (phi.mT @ ys)  # batch x r x d
+    coef = torch.where(kept.unsqueeze(-1), b / safe.unsqueeze(-1), 0.0)
+    resid = ys - phi @ (vecs @ coef)  # outside the span, computed directly (no cancellation)
+    total = ys.square().sum((-2, -1))
+    rest = resid.square().sum((-2, -1))
+    rest = torch.where(rest <= rcond_tolerance(lam.dtype, size) * total, 0.0, rest)
+    proj2 = torch.where(kept, b.square().sum(-1) / safe, 0.0)
     lam = torch.where(kept, lam, 0.0)
-    rest = (y.square().sum((-2, -1)) - proj2.sum(-1)).clamp_min(0.0)  # outside the span
-    rank_deficit = m - lam.shape[-1]  # zero eigenvalues make up for it when M < r
-    rho = ratios.reshape(-1, *([1] * lam.dim()))  # G x 1 ... x 1
+    missing = (m - kept.sum(-1)).clamp_min(0).to(lam.dtype)  # zero eigenvalues of Phi Phi^T
+    rho = grid.reshape(-1, *([1] * lam.dim()))  # G x 1 ... x 1
     denom = lam.unsqueeze(0) + rho  # G x batch x r
     quad = (proj2 / denom).sum(-1) + rest / rho[..., 0]  # G x batch
-    scale = (quad / (m * d)).clamp_min(torch.finfo(features.dtype).tiny)
-    log_det = d * (denom.log().sum(-1) + rank_deficit * rho[..., 0].log())
-    neg_log_lik = 0.5 * (m * d * scale.log() + log_det)
-    best = neg_log_lik.argmin(0, keepdim=True)  # 1 x batch
-    return ratios[best[0]], scale.gather(0, best)[0]
+    zero_y = total == 0
+    scale = quad / (m * d)
+    log_det = d * (torch.where(kept, denom.log(), 0.0).sum(-1) + missing * rho[..., 0].log())
+    safe_scale = torch.where(zero_y, 1.0, scale)
+    neg_log_lik = 0.5 * (m * d * safe_scale.log() + log_det)
+    best = _near_best(neg_log_lik, m * d, last=False)  # batch
+    best = torch.where(zero_y, 0, best)
+    fitted = torch.where(zero_y, 0.0, scale.gather(0, best.unsqueeze(0))[0])
+    return grid[best] * unit_phi.square(), fitted * (unit_y / unit_phi).square()
 
 
 def fit_feature_scale(
@@ -256,33 +668,61 @@ def fit_feature_scale(
     is maximised over :math:`s^2` on a log grid, through one eigen-decomposition of
     :math:`\Phi^\top D_j^{-1} \Phi` per output.
 
+    As in :func:`fit_feature_scale_and_noise`, the fit is done on standardised data (``y`` and
+    the noise's square root divided by the root mean square of ``y``, the features by theirs;
+    the grid is relative to :math:`\overline{y^2} / \bar\phi^2`), so scaling ``y`` by ``c`` and
+    the noise by ``c**2`` multiplies :math:`s^2` by ``c**2``; eigenvalues below a relative
+    threshold are zero; near-ties go to the largest :math:`s^2` (the least confident posterior).
+    When ``y`` is identically zero, the scale of the noise takes the place of ``y``'s.
+
     Args:
         features: ``batch x M x r`` features :math:`\Phi`.
         y: ``batch x M x d`` observations.
         noise: ``batch x d' x M`` positive variances (``d'`` is 1 or ``d``).
-        scales: candidate :math:`s^2` (default: 81 values from 1e-6 to 1e10).
+        scales: candidate :math:`s^2 \bar\phi^2 / \overline{y^2}`, positive (default: 81
+            values from 1e-6 to 1e10).
 
     Returns:
         The fitted :math:`s^2`, ``batch``-shaped.
     """
+    features, y, scales = _check_features(features, y, scales, "scales")
+    noise = check_positive(as_real_tensor(noise, "noise", like=features), "noise")
+    m, d = features.shape[-2], y.shape[-1]
+    if noise.dim() < 2 or noise.shape[-1] != m or noise.shape[-2] not in (1, d):
+        raise InputDataError(
+            f"Expected `noise` of shape `batch x 1 x {m}` or `batch x {d} x {m}` (variances per "
+            f"path, shared by the outputs or per output), got {tuple(noise.shape)}."
+        )
+    broadcast_batch(
+        features.shape[:-2], y.shape[:-2], noise.shape[:-2], names=("features", "y", "noise")
+    )
     if features.dtype != torch.float64:
         return fit_feature_scale(features.double(), y.double(), noise.double(), scales=scales).to(
             features.dtype
         )
     if scales is None:
         scales = torch.logspace(-6, 10, 81, dtype=features.dtype, device=features.device)
-    scales = scales.to(features)
-    yt = y.mT.unsqueeze(-1)  # batch x d x M x 1
-    inv = 1.0 / noise.unsqueeze(-1)  # batch x d' x M x 1
-    phi = features.unsqueeze(-3)  # batch x 1 x M x r
+    grid = scales.to(features).sort().values
+    batch = torch.broadcast_shapes(features.shape[:-2], y.shape[:-2], noise.shape[:-2])
+    features = features.expand(*batch, *features.shape[-2:])
+    y = y.expand(*batch, *y.shape[-2:])
+    noise = noise.expand(*batch, *noise.shape[-2:])
+    unit_phi, unit_y = _standard_features(features, y)
+    zero_y = y.eq(0).all(-1).all(-1)
+    noise_unit = _rms(noise.sqrt().flatten(-2), -1)  # noise is positive: never zero
+    unit_y = torch.where(zero_y, noise_unit, unit_y)
+    yt = (y / unit_y[..., None, None]).mT.unsqueeze(-1)  # batch x d x M x 1
+    inv = (unit_y.square()[..., None, None] / noise).unsqueeze(-1)  # batch x d' x M x 1
+    phi = (features / unit_phi[..., None, None]).unsqueeze(-3)  # batch x 1 x M x r
     precision = phi.mT @ (inv * phi)  # batch x d' x r x r
     lam, vecs = torch.linalg.eigh(precision)
-    lam = lam.clamp_min(0.0)
+    lam = torch.where(relative_eigenvalues(lam, max(m, phi.shape[-1]))[1], 0.0, lam)
     b = vecs.mT @ (phi.mT @ (inv * yt))  # batch x d x r x 1
     b2 = b.squeeze(-1).square()  # batch x d x r
     base = (yt.square() * inv).sum((-2, -1))  # batch x d
-    s = scales.reshape(-1, *([1] * lam.dim()))  # G x 1 ... x 1 (broadcasts with lam)
+    s = grid.reshape(-1, *([1] * lam.dim()))  # G x 1 ... x 1 (broadcasts with lam)
     log_det = torch.log1p(s * lam).sum(-1)  # G x batch x d'
     quad = base - (s[..., 0] * (b2 / (1 + s * lam)).sum(-1))  # G x batch x d
     neg_log_lik = 0.5 * (log_det.expand_as(quad) + quad).sum(-1)  # G x batch
-    return scales[neg_log_lik.argmin(0)]
+    best = _near_best(neg_log_lik, m * d, last=True)
+    return grid[best] * (unit_y / unit_phi).square()

@@ -70,5 +70,5 @@ def test_fit_rejects_bad_inputs():
         bq.fit_hyperparameters(kernel, torch.zeros(1, 1, dtype=F64), torch.zeros(1, dtype=F64))
     with pytest.raises(InputDataError, match="`y` must be finite"):
         bq.fit_hyperparameters(kernel, torch.zeros(3, 1), torch.tensor([0.0, math.nan, 1.0]))
-    with pytest.raises(InputDataError, match="`noise` must be non-negative"):
+    with pytest.raises(InputDataError, match=r"`noise` >= 0"):
         bq.fit_hyperparameters(kernel, torch.rand(3, 1), torch.rand(3), noise=-1.0)

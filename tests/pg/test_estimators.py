@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import bq
 import policies
@@ -278,3 +280,92 @@ def test_natural_step_of_monte_carlo_with_a_singular_fisher_is_rejected():
     post = bq.pg.GradientPosterior(torch.ones(2, dtype=F64), torch.eye(2, dtype=F64), singular)
     with pytest.raises(bq.exceptions.NumericalError, match="`fisher`"):
         _ = post.natural
+
+
+# --- degenerate samples: a well-defined answer with the default fitted noise -------------------
+
+DEGENERATE_KINDS = [
+    "random",
+    "duplicated",
+    "one_distinct",
+    "zero_scores",
+    "few_paths",
+    "zero_returns",
+]
+
+
+def degenerate_sample(kind: str, seed: int):
+    """Scores, returns and the Fisher matrix to give (``None``: estimated from the scores)."""
+    gen = torch.Generator().manual_seed(seed)
+    n = 2
+    G = torch.tensor([[2.0, 0.3], [0.3, 1.0]], dtype=F64)
+    scores = torch.randn(12, n, dtype=F64, generator=gen)
+    returns = torch.randn(12, dtype=F64, generator=gen) + scores @ torch.tensor(
+        [1.0, -0.5], dtype=F64
+    )
+    if kind == "random":
+        return scores, returns, None
+    if kind == "duplicated":  # 3 distinct paths, each 4 times: fewer than Model 1's 6 features
+        return scores[:3].repeat(4, 1), returns[:3].repeat(4), None
+    if kind == "one_distinct":
+        return scores[:1].repeat(6, 1), returns[:1].repeat(6), G
+    if kind == "zero_scores":
+        return torch.zeros_like(scores), returns, G
+    if kind == "few_paths":  # M < n
+        return scores[:1], returns[:1], G
+    if kind == "zero_returns":
+        return scores, torch.zeros_like(returns), None
+    raise AssertionError(kind)
+
+
+def _close(a: torch.Tensor, b: torch.Tensor, scale: float, rtol: float) -> None:
+    torch.testing.assert_close(a, b, rtol=0, atol=rtol * scale)
+
+
+@settings(deadline=None, derandomize=True, max_examples=40)
+@given(
+    kind=st.sampled_from(DEGENERATE_KINDS),
+    seed=st.integers(0, 10_000),
+    estimator=st.sampled_from([bq.pg.Model1, bq.pg.Model2]),
+    exponent=st.floats(-6, 6),
+    negative=st.booleans(),
+)
+def test_fitted_noise_is_permutation_invariant_and_equivariant_to_return_scaling(
+    kind, seed, estimator, exponent, negative
+):
+    scores, returns, G = degenerate_sample(kind, seed)
+    est = estimator(G)
+    ref = est.estimate(scores, returns)
+    again = est.estimate(scores, returns)
+    assert torch.equal(ref.mean, again.mean) and torch.equal(ref.covariance, again.covariance)
+    # on degenerate samples the fit's answer is the grid's smallest noise ratio, where the
+    # posterior mean carries round-off amplified by the ratio's 1e-8: 1e-5 of the posterior's
+    # scale; on a random sample the fitted ratio is moderate and round-off stays at 1e-10
+    rtol = 1e-10 if kind == "random" else 1e-5
+    scale = max(ref.mean.abs().max().item(), ref.covariance.abs().max().item() ** 0.5, 1e-150)
+    perm = torch.randperm(len(scores), generator=torch.Generator().manual_seed(seed))
+    permuted = est.estimate(scores[perm], returns[perm])
+    _close(permuted.mean, ref.mean, scale, rtol)
+    _close(permuted.covariance, ref.covariance, scale**2, rtol)
+    c = (-1.0 if negative else 1.0) * 10.0**exponent
+    scaled = est.estimate(scores, c * returns)
+    _close(scaled.mean / c, ref.mean, scale, rtol)
+    _close(scaled.covariance / c**2, ref.covariance, scale**2, rtol)
+
+
+def test_all_zero_returns_give_a_point_mass_at_zero():
+    """The documented limit: zero returns are best explained by a zero prior scale."""
+    scores, returns, _ = degenerate_sample("zero_returns", 0)
+    for estimator in (bq.pg.Model1, bq.pg.Model2):
+        post = estimator().estimate(scores, returns)
+        assert torch.equal(post.mean, torch.zeros(2, dtype=F64))
+        assert torch.equal(post.covariance, torch.zeros(2, 2, dtype=F64))
+
+
+def test_zero_scores_keep_the_prior_uncertainty():
+    """Zero scores carry no information on the gradient: Model 2 returns its (largest) prior."""
+    scores, returns, G = degenerate_sample("zero_scores", 0)
+    post = bq.pg.Model2(G).estimate(scores, returns)
+    assert torch.equal(post.mean, torch.zeros(2, dtype=F64))
+    # flat likelihood: the tie goes to the smallest ratio (1e-8), s^2 = mean(R^2) / 1e-8
+    torch.testing.assert_close(post.covariance, returns.square().mean() / 1e-8 * G)
