@@ -457,9 +457,10 @@ def integrate_fitted(
     """
     unknown = set(fit_kwargs) - _FIT_OPTIONS
     if unknown:
+        named = ", ".join(f"`{name}`" for name in sorted(unknown))
         raise InputDataError(
-            f"Unknown keyword argument(s) {sorted(unknown)} for `fit_hyperparameters`; expected "
-            f"some of {sorted(_FIT_OPTIONS)}."
+            f"Unknown keyword argument(s) {named} of `integrate_fitted`; expected some of "
+            f"{', '.join(sorted(_FIT_OPTIONS))} (passed to `fit_hyperparameters`)."
         )
     if not isinstance(measure, Measure):
         raise InputDataError(
