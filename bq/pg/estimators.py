@@ -104,6 +104,14 @@ class _BayesianEstimator(GradientEstimator):
     :class:`RewardNoise` the known return noise is added to ``noise`` (:attr:`floor_noise` when
     ``noise`` is not given) and the prior's output scale is fitted by marginal likelihood
     (:func:`bq.fit_feature_scale`): a unit-scale prior would shrink the gradient towards zero.
+
+    The fitted noise is well defined on degenerate samples (duplicated paths, fewer distinct
+    paths than features, zero scores, zero returns): it is deterministic, the same for any order
+    of the paths, and scaling the returns by ``c`` scales the mean by ``c`` and the covariance by
+    ``c**2`` (see :func:`bq.fit_feature_scale_and_noise` for the rules; zero returns give the
+    point mass at zero). Every argument is checked before any work: a Fisher matrix that is
+    singular relative to its scale, given or estimated from fewer distinct paths than
+    parameters, is an :class:`~bq.exceptions.InputDataError`.
     """
 
     #: noise kept under a known reward noise, and the smallest fitted ratio
@@ -121,7 +129,9 @@ class _BayesianEstimator(GradientEstimator):
         self.noise = check_noise_value(noise)
         self.reward_noise = reward_noise
 
-    def _check(self, scores, returns, fisher, noise) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    def _check(
+        self, scores, returns, fisher, noise
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
         """Validate every argument of ``estimate`` before any work: scores, returns, the Fisher
         matrix (given, or estimated from the scores), and a fixed noise."""
         scores, returns = check_paths(scores, returns)
