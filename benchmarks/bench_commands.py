@@ -5,6 +5,7 @@ Run from the repository root on a quiet machine::
     python benchmarks/bench_commands.py                    # the shipped thread default
     python benchmarks/bench_commands.py --threads 1 2      # side by side
     python benchmarks/bench_commands.py --commands demo --repeat 3
+    python benchmarks/bench_commands.py --commands fig3 fig4 fig5   # the long ones, minutes each
 
 Each command runs as ``python -m bpg --threads N COMMAND ...`` with its outputs in a temporary
 folder; its wall time is measured around the subprocess, its CPU time (user + system, the
@@ -30,7 +31,12 @@ COMMANDS = {
     "table2": ["reproduce", "table2"],
     "fig1": ["reproduce", "fig1"],
     "noisy": ["reproduce", "noisy"],
+    # the policy-optimisation figures: minutes each, timed only when asked for
+    "fig3": ["reproduce", "fig3"],
+    "fig4": ["reproduce", "fig4"],
+    "fig5": ["reproduce", "fig5"],
 }
+QUICK = ["demo", "table2", "fig1", "noisy"]
 
 
 def _time(argv: list[str]) -> tuple[float, float]:
@@ -53,7 +59,12 @@ def main(argv: list[str] | None = None) -> None:
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument(
-        "--commands", nargs="+", choices=list(COMMANDS), default=list(COMMANDS), metavar="NAME"
+        "--commands",
+        nargs="+",
+        choices=list(COMMANDS),
+        default=QUICK,
+        metavar="NAME",
+        help=f"commands to time, of {', '.join(COMMANDS)} (default: {' '.join(QUICK)})",
     )
     parser.add_argument(
         "--threads",
