@@ -13,12 +13,18 @@ from bq.exceptions import InputDataError
 DEFAULT_DTYPE = torch.float64
 
 
-def as_tensor(value, name: str, *, dtype: torch.dtype | None = None, device=None) -> Tensor:
-    """Convert ``value`` to a floating tensor; Python numbers and lists become float64."""
-    if isinstance(value, bool) or (
-        isinstance(value, Tensor) and (value.dtype == torch.bool or value.is_complex())
-    ):
-        kind = type(value).__name__ if isinstance(value, bool) else f"dtype {value.dtype}"
+def as_tensor(
+    value, name: str, *, dtype: torch.dtype | None = None, device=None, like: Tensor | None = None
+) -> Tensor:
+    """Convert ``value`` to a real floating tensor; Python numbers and lists become float64.
+
+    ``like`` gives the dtype and device (as ``dtype=like.dtype, device=like.device``). Bools,
+    complex values (Python, NumPy or torch) and strings are rejected rather than converted.
+    """
+    if like is not None:
+        dtype, device = like.dtype, like.device
+    kind = _unreal_kind(value)
+    if kind is not None:
         raise InputDataError(f"Expected `{name}` to be a real tensor or number, got {kind}.")
     if isinstance(value, Tensor):
         tensor = value
@@ -38,18 +44,17 @@ def as_tensor(value, name: str, *, dtype: torch.dtype | None = None, device=None
     return tensor
 
 
-def as_real_tensor(value, name: str, *, like: Tensor | None = None) -> Tensor:
-    """``value`` as a real floating tensor (in ``like``'s dtype and device); bools, strings and
-    complex numbers are rejected rather than converted."""
-    if isinstance(value, bool) or (isinstance(value, Tensor) and value.dtype == torch.bool):
-        raise InputDataError(f"Expected `{name}` to be a real tensor or number, got a bool.")
-    if isinstance(value, complex) or (isinstance(value, Tensor) and value.is_complex()):
-        raise InputDataError(f"Expected `{name}` to be real, got a complex value.")
-    if isinstance(value, str | bytes):
-        raise InputDataError(f"Expected `{name}` to be a tensor or a number, got str {value!r}.")
-    if like is None:
-        return as_tensor(value, name)
-    return as_tensor(value, name, dtype=like.dtype, device=like.device)
+def _unreal_kind(value) -> str | None:
+    """What makes ``value`` not real (a bool or complex value), or ``None``."""
+    if isinstance(value, bool | complex):
+        return f"{type(value).__name__} {value!r}"
+    if isinstance(value, Tensor):
+        bad = value.dtype == torch.bool or value.is_complex()
+        return f"dtype {value.dtype}" if bad else None
+    dtype = getattr(value, "dtype", None)  # NumPy arrays and scalars
+    if getattr(dtype, "kind", None) in ("b", "c"):
+        return f"{type(value).__name__} of dtype {dtype}"
+    return None
 
 
 def check_finite(tensor: Tensor, name: str) -> Tensor:

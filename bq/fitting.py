@@ -22,7 +22,6 @@ from linear_operator.utils.errors import NotPSDError
 from torch import Tensor
 
 from bq._validation import (
-    as_real_tensor,
     as_tensor,
     broadcast_batch,
     check_finite,
@@ -525,13 +524,13 @@ TIE_RTOL = 1e-9
 
 def _check_features(features, y, grid, grid_name: str) -> tuple[Tensor, Tensor, Tensor | None]:
     """Validate ``batch x M x r`` features, ``batch x M x d`` observations and a grid."""
-    features = check_finite(as_real_tensor(features, "features"), "features")
+    features = check_finite(as_tensor(features, "features"), "features")
     if features.dim() < 2 or features.shape[-2] == 0 or features.shape[-1] == 0:
         raise InputDataError(
             "Expected `features` of shape `batch x M x r` with M, r >= 1, got "
             f"{tuple(features.shape)}."
         )
-    y = check_finite(as_real_tensor(y, "y", like=features), "y")
+    y = check_finite(as_tensor(y, "y", like=features), "y")
     if y.dim() < 2 or y.shape[-2] != features.shape[-2] or y.shape[-1] == 0:
         raise InputDataError(
             f"Expected `y` of shape `batch x {features.shape[-2]} x d` (d >= 1) to match "
@@ -539,7 +538,7 @@ def _check_features(features, y, grid, grid_name: str) -> tuple[Tensor, Tensor, 
         )
     broadcast_batch(features.shape[:-2], y.shape[:-2], names=("features", "y"))
     if grid is not None:
-        grid = check_positive(as_real_tensor(grid, grid_name, like=features), grid_name)
+        grid = check_positive(as_tensor(grid, grid_name, like=features), grid_name)
         if grid.dim() != 1 or grid.numel() == 0:
             raise InputDataError(
                 f"Expected `{grid_name}` as a non-empty 1-d grid, got shape {tuple(grid.shape)}."
@@ -687,7 +686,7 @@ def fit_feature_scale(
         The fitted :math:`s^2`, ``batch``-shaped.
     """
     features, y, scales = _check_features(features, y, scales, "scales")
-    noise = check_positive(as_real_tensor(noise, "noise", like=features), "noise")
+    noise = check_positive(as_tensor(noise, "noise", like=features), "noise")
     m, d = features.shape[-2], y.shape[-1]
     if noise.dim() < 2 or noise.shape[-1] != m or noise.shape[-2] not in (1, d):
         raise InputDataError(

@@ -5,15 +5,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from bq._validation import as_tensor, check_finite, check_int
+from bq._validation import check_int
 from bq.exceptions import InputDataError, UnsupportedError
-
-
-def real_tensor(value, name: str, *, dtype: torch.dtype | None = None, device=None) -> Tensor:
-    """A finite floating tensor from a number, a list or a tensor; booleans are refused."""
-    if isinstance(value, bool) or (isinstance(value, Tensor) and value.dtype == torch.bool):
-        raise InputDataError(f"Expected `{name}` to be a real number or tensor, got {value!r}.")
-    return check_finite(as_tensor(value, name, dtype=dtype, device=device), name)
 
 
 def check_generator(generator, name: str = "generator") -> None:

@@ -12,9 +12,9 @@ import math
 import torch
 from torch import Tensor, nn
 
-from bq._validation import as_tensor, broadcast_batch, check_positive
+from bq._validation import as_tensor, broadcast_batch, check_finite, check_positive
 from bq.exceptions import InputDataError
-from policies._checks import align, real_tensor
+from policies._checks import align
 from policies._random import standard_normal
 from policies.base import Policy
 
@@ -33,7 +33,8 @@ def _parameters(values: dict[str, object], positive: tuple[str, ...] = ()) -> li
         dtype = torch.promote_types(dtype, t.dtype)
     device = next((v.device for v in values.values() if isinstance(v, Tensor)), None)
     checked = {
-        name: real_tensor(value, name, dtype=dtype, device=device) for name, value in values.items()
+        name: check_finite(as_tensor(value, name, dtype=dtype, device=device), name)
+        for name, value in values.items()
     }
     for name in positive:
         check_positive(checked[name], name)
@@ -89,7 +90,7 @@ class _ScalarParameterPolicy(Policy):
             super().__setattr__(name, value)
             return
         current = params[name]
-        tensor = real_tensor(value, name, dtype=current.dtype, device=current.device)
+        tensor = check_finite(as_tensor(value, name, like=current), name)
         self._check_parameter(name, tensor, name)
         if broadcast_batch(tensor.shape, current.shape, names=[name, "batch_shape"]) != (
             current.shape
@@ -189,7 +190,7 @@ class BoundedLinearGaussianPolicy(_LinearGaussian):
         (numbers, or tensors that broadcast)."""
         k = {}
         for name, value, low, high in (("gain", gain, -1.999, -0.001), ("std", std, 0.001, 1.001)):
-            tensor = real_tensor(value, name)
+            tensor = check_finite(as_tensor(value, name), name)
             if not ((tensor > low) & (tensor < high)).all():
                 raise InputDataError(
                     f"Expected `{name}` in ({low}, {high}), got {tensor.detach().tolist()}."

@@ -5,9 +5,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from bq._validation import broadcast_batch, check_finite, check_int, check_positive
+from bq._validation import as_tensor, broadcast_batch, check_finite, check_int, check_positive
 from bq.exceptions import InputDataError, UnsupportedError
-from policies._checks import align, check_generator, check_shape, real_tensor
+from policies._checks import align, check_generator, check_shape
 from policies._random import standard_normal  # one source of draws for both packages
 from tasks.base import Task, _check_policy, _jacobian
 from tasks.rollout import Paths
@@ -72,7 +72,7 @@ class LQR(Task):
         """Coefficients are validated (finite float64 tensors; variances and the action cost
         non-negative) and their batch shapes must broadcast; ``horizon`` is an integer >= 1."""
         if name in _COEFFICIENTS:
-            value = real_tensor(value, name, dtype=torch.float64)
+            value = check_finite(as_tensor(value, name, dtype=torch.float64), name)
             if _COEFFICIENTS[name]:
                 check_positive(value, name, strict=False)
         elif name == "horizon":
@@ -132,7 +132,8 @@ class LQR(Task):
         ``gain`` and ``std`` are finite (``std >= 0``) numbers or tensors whose shapes broadcast
         with each other and with the task's :attr:`batch_shape`.
         """
-        gain, std = real_tensor(gain, "gain"), real_tensor(std, "std")
+        gain = check_finite(as_tensor(gain, "gain"), "gain")
+        std = check_finite(as_tensor(std, "std"), "std")
         check_positive(std, "std", strict=False)
         broadcast_batch(self.batch_shape, gain.shape, std.shape, names=["task", "gain", "std"])
         closed = self.state_coef + self.action_coef * gain

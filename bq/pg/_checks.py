@@ -11,7 +11,6 @@ import numbers
 from torch import Tensor
 
 from bq._validation import (
-    as_real_tensor,
     as_tensor,
     broadcast_batch,
     check_finite,
@@ -21,13 +20,10 @@ from bq._validation import (
 )
 from bq.exceptions import InputDataError
 
-#: kept under its former name for the modules that import it from here
-real_tensor = as_real_tensor
-
 
 def check_scores(scores) -> Tensor:
     """Validate ``batch x M x n`` scores: finite, at least one path and one parameter."""
-    scores = check_finite(as_real_tensor(scores, "scores"), "scores")
+    scores = check_finite(as_tensor(scores, "scores"), "scores")
     if scores.dim() < 2:
         raise InputDataError(
             f"Expected `scores` of shape `batch x M x n`, got {tuple(scores.shape)}."
@@ -44,7 +40,7 @@ def check_scores(scores) -> Tensor:
 def check_paths(scores, returns) -> tuple[Tensor, Tensor]:
     """Validate ``batch x M x n`` scores and ``batch x M`` returns; broadcast their batches."""
     scores = check_scores(scores)
-    returns = check_finite(as_real_tensor(returns, "returns", like=scores), "returns")
+    returns = check_finite(as_tensor(returns, "returns", like=scores), "returns")
     if returns.dim() < 1 or returns.shape[-1:] != scores.shape[-2:-1]:
         raise InputDataError(
             f"Expected `returns` of shape `batch x {scores.shape[-2]}` to match `scores` "
@@ -56,7 +52,7 @@ def check_paths(scores, returns) -> tuple[Tensor, Tensor]:
 
 def check_fisher(fisher, name: str = "fisher", *, like: Tensor | None = None) -> Tensor:
     """A ``batch x n x n`` symmetric positive definite Fisher matrix (relative singularity test)."""
-    fisher = as_real_tensor(fisher, name, like=like)
+    fisher = as_tensor(fisher, name, like=like)
     return check_spd(fisher, name)
 
 
@@ -77,7 +73,7 @@ def check_noise_value(noise, name: str = "noise"):
         return None
     if isinstance(noise, numbers.Real) and not isinstance(noise, bool):
         return check_real(noise, name, minimum=0.0)
-    return check_positive(as_real_tensor(noise, name), name, strict=False)
+    return check_positive(as_tensor(noise, name), name, strict=False)
 
 
 def match_noise(noise, scores: Tensor, name: str = "noise") -> Tensor:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from bq._validation import as_real_tensor, check_finite
+from bq._validation import as_tensor, check_finite
 from bq.exceptions import InputDataError
 from bq.pg._checks import check_fisher, check_scores, match_fisher
 
@@ -24,7 +24,7 @@ def stepwise_fisher(step_scores: Tensor) -> Tensor:
     The cross terms :math:`u_{it} u_{is}^\\top` (:math:`s \\ne t`) of :math:`u_i u_i^\\top` have
     zero mean, so dropping them leaves an unbiased estimate of lower variance.
     """
-    step_scores = check_finite(as_real_tensor(step_scores, "step_scores"), "step_scores")
+    step_scores = check_finite(as_tensor(step_scores, "step_scores"), "step_scores")
     if step_scores.dim() < 3 or 0 in step_scores.shape[-3:]:
         raise InputDataError(
             "Expected `step_scores` of shape `batch x M x T x n` with M, T, n >= 1, got "
@@ -60,7 +60,7 @@ def sherman_morrison_inverse(
     m, n = scores.shape[-2:]
     if step_sizes is None:
         step_sizes = 1.0 / torch.arange(2, m + 2, dtype=scores.dtype, device=scores.device)
-    step_sizes = as_real_tensor(step_sizes, "step_sizes", like=scores)
+    step_sizes = as_tensor(step_sizes, "step_sizes", like=scores)
     if step_sizes.shape != (m,):
         raise InputDataError(
             f"Expected {m} `step_sizes` (one per path), got shape {tuple(step_sizes.shape)}."

@@ -19,9 +19,16 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from bq._validation import broadcast_batch, check_finite, check_int, check_positive, check_real
+from bq._validation import (
+    as_tensor,
+    broadcast_batch,
+    check_finite,
+    check_int,
+    check_positive,
+    check_real,
+)
 from bq.exceptions import InputDataError, UnsupportedError
-from bq.pg._checks import check_paths, real_tensor
+from bq.pg._checks import check_paths
 from bq.pg.estimators import GradientEstimator, MonteCarlo
 from bq.pg.posterior import GradientPosterior
 from bq.pg.updates import Conventional, HarmonicSchedule, Natural, Schedule, UpdateRule
@@ -324,7 +331,7 @@ def _check_arguments(
     if not isinstance(sample_size, AdaptiveSampleSize):
         sample_size = check_int(sample_size, "sample_size", minimum=1)
     rate = check_positive(
-        real_tensor(learning_rate, "learning_rate", like=theta), "learning_rate", strict=False
+        as_tensor(learning_rate, "learning_rate", like=theta), "learning_rate", strict=False
     )
     if broadcast_batch(rate.shape, theta.shape, names=("learning_rate", "theta")) != theta.shape:
         raise InputDataError(
@@ -370,7 +377,7 @@ def _check_arguments(
 
 def _check_theta(theta) -> Tensor:
     """``theta`` as a detached ``batch x n`` floating copy with finite entries and ``n >= 1``."""
-    theta = check_finite(real_tensor(theta, "theta"), "theta").detach().clone()
+    theta = check_finite(as_tensor(theta, "theta"), "theta").detach().clone()
     if theta.dim() < 1 or theta.shape[-1] == 0:
         raise InputDataError(
             f"Expected `theta` of shape `batch x n` with n >= 1, got {tuple(theta.shape)}."

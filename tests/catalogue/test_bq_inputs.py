@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 
 import gpytorch
+import numpy as np
 import pytest
 import torch
 
@@ -85,6 +86,17 @@ INTEGRATE = {
     "x-string": ({"x": "points"}, InputDataError, "`x` to be a tensor"),
     "x-complex": ({"x": X.to(torch.complex128)}, InputDataError, "`x` to be a real tensor"),
     "x-bool": ({"x": X > 0}, InputDataError, "`x` to be a real tensor"),
+    "x-numpy-complex": (
+        {"x": X.numpy().astype(np.complex128)},
+        InputDataError,
+        "`x` to be a real tensor",
+    ),
+    "y-numpy-bool": ({"y": Y.numpy() > 0}, InputDataError, "`y` to be a real tensor"),
+    "noise-numpy-complex": (
+        {"noise": np.complex128(1e-4)},
+        InputDataError,
+        "`noise` to be a real tensor",
+    ),
     "y-string": ({"y": "values"}, InputDataError, "`y` to be a tensor"),
     "y-scalar": ({"y": torch.tensor(1.0, dtype=F64)}, InputDataError, "`y` of shape"),
     "batch-of-y-does-not-broadcast": (
