@@ -8,7 +8,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from bq.exceptions import InputDataError
+from bq.exceptions import InputDataError, UnsupportedError
 
 DEFAULT_DTYPE = torch.float64
 
@@ -231,3 +231,12 @@ def check_real(value, name: str, *, minimum: float | None = None, strict: bool =
         relation = ">" if strict else ">="
         raise InputDataError(f"Expected `{name}` {relation} {minimum}, got {value!r}.")
     return value
+
+
+def check_generator(generator, name: str = "generator") -> None:
+    """Raise :class:`~bq.exceptions.UnsupportedError` unless ``generator`` is a
+    ``torch.Generator`` or ``None``."""
+    if generator is not None and not isinstance(generator, torch.Generator):
+        raise UnsupportedError(
+            f"Expected `{name}` to be a torch.Generator or None, got {type(generator).__name__}."
+        )

@@ -10,7 +10,7 @@ from gpytorch.kernels import Kernel
 from torch import Tensor
 
 from bq import _linalg
-from bq._validation import as_tensor, check_finite, check_int, check_real
+from bq._validation import as_tensor, check_finite, check_generator, check_int, check_real
 from bq.embeddings import initial_variance, kernel_mean
 from bq.embeddings.registry import check_pair
 from bq.exceptions import InputDataError, UnsupportedError
@@ -105,7 +105,7 @@ def select_points(
     noise = check_real(noise, "noise", minimum=0.0)
     num_candidates = check_int(num_candidates, "num_candidates", minimum=1)
     refine_steps = check_int(refine_steps, "refine_steps", minimum=0)
-    _check_generator(generator)
+    check_generator(generator)
     chosen = []
     design = x
     for _ in range(num_points):
@@ -154,13 +154,6 @@ def _check_design_pair(kernel, measure, caller: str) -> None:
             f"{tuple(kernel.batch_shape)} and {tuple(measure.batch_shape)}."
         )
     check_pair(kernel, measure)
-
-
-def _check_generator(generator) -> None:
-    if generator is not None and not isinstance(generator, torch.Generator):
-        raise InputDataError(
-            f"Expected `generator` to be a torch.Generator or None, got {type(generator).__name__}."
-        )
 
 
 def _refine(kernel, measure, design, start, noise, steps):
@@ -240,7 +233,7 @@ def adaptive_integrate(
     if not isinstance(fit, bool):
         raise InputDataError(f"Expected `fit` to be a bool, got {fit!r}.")
     noise = check_real(noise, "noise", minimum=0.0)
-    _check_generator(generator)
+    check_generator(generator)
     if callback is not None and not callable(callback):
         raise InputDataError(
             f"Expected `callback` to be a callable or None, got {type(callback).__name__}."

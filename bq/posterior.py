@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from bq._validation import check_int, check_real
+from bq._validation import check_generator, check_int, check_real
 from bq.exceptions import InputDataError
 
 __all__ = ["IntegralPosterior"]
@@ -140,11 +140,7 @@ class IntegralPosterior:
             generator: random generator.
         """
         sample_shape = _sample_shape(sample_shape)
-        if generator is not None and not isinstance(generator, torch.Generator):
-            raise InputDataError(
-                f"Expected `generator` to be a torch.Generator or None, got "
-                f"{type(generator).__name__}."
-            )
+        check_generator(generator)
         cov = self.output_covariance
         eye = torch.eye(cov.shape[-1], dtype=self.dtype, device=self.device)
         scale = cov.diagonal(dim1=-2, dim2=-1).mean(-1).clamp_min(1e-300)[..., None, None]

@@ -14,7 +14,7 @@ from gpytorch.kernels import Kernel
 from linear_operator import to_dense
 from torch import Tensor
 
-from bq._validation import as_tensor, check_finite, check_int, check_real
+from bq._validation import as_tensor, check_finite, check_generator, check_int, check_real
 from bq.embeddings import initial_variance, kernel_mean
 from bq.embeddings.registry import check_pair
 from bq.exceptions import InputDataError
@@ -169,14 +169,7 @@ def check_embedding(
     Returns:
         An :class:`EmbeddingCheck`.
     """
-    if not isinstance(kernel, Kernel):
-        raise InputDataError(
-            f"Expected `kernel` to be a gpytorch Kernel, got {type(kernel).__name__}."
-        )
-    if not isinstance(measure, Measure):
-        raise InputDataError(
-            f"Expected `measure` to be a bq Measure, got {type(measure).__name__}."
-        )
+    check_pair(kernel, measure)  # their types, and a closed form for the pair
     num_samples = check_int(num_samples, "num_samples", minimum=2)
     num_points = check_int(num_points, "num_points", minimum=1)
     significance = check_real(significance, "significance", minimum=0.0, strict=True)
@@ -189,13 +182,9 @@ def check_embedding(
     atol = check_real(atol, "atol", minimum=0.0)
     if not isinstance(raise_on_failure, bool):
         raise InputDataError(f"Expected `raise_on_failure` to be a bool, got {raise_on_failure!r}.")
-    if generator is not None and not isinstance(generator, torch.Generator):
-        raise InputDataError(
-            f"Expected `generator` to be a torch.Generator or None, got {type(generator).__name__}."
-        )
+    check_generator(generator)
     if x is not None:
         x = _checked_points(x, "x", measure, min_rows=1)
-    check_pair(kernel, measure)
     if generator is None:
         generator = torch.Generator(device=measure.device).manual_seed(0)
 

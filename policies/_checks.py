@@ -6,15 +6,7 @@ import torch
 from torch import Tensor
 
 from bq._validation import check_int
-from bq.exceptions import InputDataError, UnsupportedError
-
-
-def check_generator(generator, name: str = "generator") -> None:
-    """Raise unless ``generator`` is a ``torch.Generator`` or ``None``."""
-    if generator is not None and not isinstance(generator, torch.Generator):
-        raise UnsupportedError(
-            f"Expected `{name}` to be a torch.Generator or None, got {type(generator).__name__}."
-        )
+from bq.exceptions import InputDataError
 
 
 def check_shape(shape, name: str) -> tuple[int, ...]:

@@ -7,8 +7,9 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
+from bq._validation import check_generator
 from bq.exceptions import UnsupportedError
-from policies._checks import check_generator, check_shape
+from policies._checks import check_shape
 from tasks.base import Task, _check_policy
 
 

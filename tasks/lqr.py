@@ -5,9 +5,16 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from bq._validation import as_tensor, broadcast_batch, check_finite, check_int, check_positive
+from bq._validation import (
+    as_tensor,
+    broadcast_batch,
+    check_finite,
+    check_generator,
+    check_int,
+    check_positive,
+)
 from bq.exceptions import InputDataError, UnsupportedError
-from policies._checks import align, check_generator, check_shape
+from policies._checks import align, check_shape
 from policies._random import standard_normal  # one source of draws for both packages
 from tasks.base import Task, _check_policy, _jacobian
 from tasks.rollout import Paths

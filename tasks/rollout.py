@@ -7,9 +7,9 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from bq._validation import broadcast_batch, check_int
+from bq._validation import broadcast_batch, check_generator, check_int
 from bq.exceptions import InputDataError, UnsupportedError
-from policies._checks import check_generator, check_shape
+from policies._checks import check_shape
 from policies.base import Policy
 from tasks.base import Task
 

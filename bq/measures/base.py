@@ -9,7 +9,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from bq._validation import check_int
+from bq._validation import check_generator, check_int
 from bq.exceptions import InputDataError, UnsupportedError
 
 
@@ -68,11 +68,7 @@ class Measure(abc.ABC):
     def _check_sample_args(self, num_samples, generator) -> int:
         """Validate the arguments of :meth:`sample`; return ``num_samples`` as an ``int``."""
         num_samples = check_int(num_samples, "num_samples", minimum=0)
-        if generator is not None and not isinstance(generator, torch.Generator):
-            raise InputDataError(
-                f"Expected `generator` to be a torch.Generator or None, got "
-                f"{type(generator).__name__}."
-            )
+        check_generator(generator)
         return num_samples
 
     def weights(self, x: Tensor) -> Tensor:

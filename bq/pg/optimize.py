@@ -23,6 +23,7 @@ from bq._validation import (
     as_tensor,
     broadcast_batch,
     check_finite,
+    check_generator,
     check_int,
     check_positive,
     check_real,
@@ -364,10 +365,7 @@ def _check_arguments(
     if not isinstance(maximize, bool):
         raise InputDataError(f"Expected `maximize` to be a bool, got {maximize!r}.")
     _check_callable(evaluate, "evaluate")
-    if generator is not None and not isinstance(generator, torch.Generator):
-        raise UnsupportedError(
-            f"Expected `generator` to be a torch.Generator or None, got {type(generator).__name__}."
-        )
+    check_generator(generator)
     checkpoint_every = check_int(checkpoint_every, "checkpoint_every", minimum=1)
     if not isinstance(resume, bool):
         raise InputDataError(f"Expected `resume` to be a bool, got {resume!r}.")

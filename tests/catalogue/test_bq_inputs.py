@@ -326,25 +326,9 @@ MEASURES = {
     "gaussian-sample-negative": (lambda: GAUSS.sample(-1), "`num_samples` >= 0"),
     "gaussian-sample-fraction": (lambda: GAUSS.sample(2.5), "`num_samples` to be an integer"),
     "gaussian-sample-string": (lambda: GAUSS.sample("3"), "`num_samples` to be an integer"),
-    "gaussian-sample-not-a-generator": (
-        lambda: GAUSS.sample(3, generator=5),
-        "`generator` to be a torch.Generator",
-    ),
-    "gaussian-sample-numpy-generator": (
-        lambda: GAUSS.sample(3, generator=__import__("numpy").random.default_rng(0)),
-        "`generator` to be a torch.Generator",
-    ),
     "uniform-sample-negative": (lambda: BOX.sample(-1), "`num_samples` >= 0"),
     "uniform-sample-fraction": (lambda: BOX.sample(2.5), "`num_samples` to be an integer"),
-    "uniform-sample-not-a-generator": (
-        lambda: BOX.sample(3, generator="seed"),
-        "`generator` to be a torch.Generator",
-    ),
     "score-sample-negative": (lambda: SCORES.sample(-1), "`num_samples` >= 0"),
-    "score-sample-not-a-generator": (
-        lambda: SCORES.sample(3, generator=0),
-        "`generator` to be a torch.Generator",
-    ),
     "to-integer-dtype": (lambda: GAUSS.to(torch.int64), "`dtype` to be a floating"),
     "marginal-out-of-range": (lambda: GAUSS.marginal([5]), "`dims`"),
     "marginal-empty": (lambda: BOX.marginal([]), "`dims` to be one or more"),
@@ -382,10 +366,6 @@ POSTERIOR = {
     "sample-fraction": (lambda p: p.sample((2.5,)), "`sample_shape`"),
     "sample-negative-int": (lambda p: p.sample(-3), "`sample_shape`"),
     "sample-string": (lambda p: p.sample(("a",)), "`sample_shape`"),
-    "sample-not-a-generator": (
-        lambda p: p.sample((3,), generator=1),
-        "`generator` to be a torch.Generator",
-    ),
 }
 
 
@@ -442,10 +422,6 @@ DESIGN = {
     "select-x-batched": (
         lambda: bq.select_points(rbf(), BOX, X[None], 1),
         "`x` of shape `N x 2`",
-    ),
-    "select-not-a-generator": (
-        lambda: bq.select_points(rbf(), BOX, X, 1, generator=3),
-        "`generator` to be a torch.Generator",
     ),
     "select-measure-a-string": (
         lambda: bq.select_points(rbf(), "box", X, 1),
@@ -547,6 +523,25 @@ def test_design_rejects_unsupported_measures(call):
         call()
 
 
+# a generator of the wrong type is an UnsupportedError (a TypeError), as everywhere
+NOT_A_GENERATOR = {
+    "gaussian-sample-not-a-generator": lambda p: GAUSS.sample(3, generator=5),
+    "gaussian-sample-numpy-generator": lambda p: GAUSS.sample(
+        3, generator=np.random.default_rng(0)
+    ),
+    "uniform-sample-not-a-generator": lambda p: BOX.sample(3, generator="seed"),
+    "score-sample-not-a-generator": lambda p: SCORES.sample(3, generator=0),
+    "sample-not-a-generator": lambda p: p.sample((3,), generator=1),
+    "select-not-a-generator": lambda p: bq.select_points(rbf(), BOX, X, 1, generator=3),
+}
+
+
+@pytest.mark.parametrize("call", NOT_A_GENERATOR.values(), ids=NOT_A_GENERATOR.keys())
+def test_sampling_rejects_a_generator_of_the_wrong_type(posterior, call):
+    with pytest.raises(UnsupportedError, match=r"`generator` to be a torch\.Generator"):
+        call(posterior)
+
+
 # --- embeddings and bq.testing.check_embedding ---------------------------------------------------
 CHECK = {
     "check-num-samples-one": ({"num_samples": 1}, "`num_samples` >= 2"),
@@ -565,9 +560,6 @@ CHECK = {
     ),
     "check-samples-too-few": ({"samples": torch.zeros(3, 2)}, "`samples` of shape"),
     "check-samples-nan": ({"samples": with_nan(torch.zeros(100, 2))}, "`samples` must be finite"),
-    "check-kernel-a-string": ({"kernel": "rbf"}, "`kernel` to be a gpytorch Kernel"),
-    "check-measure-a-string": ({"measure": "box"}, "`measure` to be a bq Measure"),
-    "check-not-a-generator": ({"generator": 3}, "`generator` to be a torch.Generator"),
     "check-raise-not-bool": ({"raise_on_failure": "no"}, "`raise_on_failure` to be a bool"),
 }
 
@@ -611,6 +603,21 @@ EMBEDDING_FUNCTIONS = {
         UnsupportedError,
         "kernel MaternKernel under measure UniformMeasure",
     ),
+    "check-kernel-a-string": (
+        lambda: bq.testing.check_embedding("rbf", BOX),
+        UnsupportedError,
+        "`kernel` to be a gpytorch Kernel",
+    ),
+    "check-measure-a-string": (
+        lambda: bq.testing.check_embedding(rbf(), "box"),
+        UnsupportedError,
+        "`measure` to be a bq Measure",
+    ),
+    "check-not-a-generator": (
+        lambda: bq.testing.check_embedding(rbf(), BOX, generator=3),
+        UnsupportedError,
+        "`generator` to be a torch.Generator",
+    ),
     "check-pair-without-embedding": (
         lambda: bq.testing.check_embedding(gpytorch.kernels.MaternKernel(), BOX),
         UnsupportedError,
@@ -635,6 +642,7 @@ def test_the_catalogue_is_as_large_as_promised():
         + len(DESIGN)
         + len(UNSUPPORTED_DESIGN)
         + len(CHECK)
+        + len(NOT_A_GENERATOR)
         + len(EMBEDDING_FUNCTIONS)
     )
     assert len(INTEGRATE) >= 35 and total >= 100
