@@ -72,31 +72,34 @@ class LQR(Task):
         self.noise_variance, self.action_cost = noise_variance, action_cost
         self.reward_noise_variance = reward_noise_variance
         self.horizon = horizon
+        self._batch_shape = self._broadcast()
         self._ready = True
-        self._check_batch()
 
     def __setattr__(self, name: str, value) -> None:
         """Coefficients are validated (finite float64 tensors; variances and the action cost
-        non-negative) and their batch shapes must broadcast; ``horizon`` is an integer >= 1."""
+        non-negative) and their batch shapes must broadcast, all before the value is set;
+        ``horizon`` is an integer >= 1."""
         if name in _COEFFICIENTS:
             value = check_finite(as_tensor(value, name, dtype=torch.float64), name)
             if _COEFFICIENTS[name]:
                 check_positive(value, name, strict=False)
+            if self.__dict__.get("_ready"):
+                self.__dict__["_batch_shape"] = self._broadcast(**{name: value})
         elif name == "horizon":
             value = check_int(value, "horizon", minimum=1)
         super().__setattr__(name, value)
-        if name in _COEFFICIENTS and self.__dict__.get("_ready"):
-            self._check_batch()
 
-    def _check_batch(self) -> torch.Size:
-        return broadcast_batch(
-            *(getattr(self, k).shape for k in _COEFFICIENTS), names=list(_COEFFICIENTS)
-        )
+    def _broadcast(self, **replaced: Tensor) -> torch.Size:
+        """The coefficients' broadcast batch shape (with ``replaced`` ones in place of theirs)."""
+        shapes = [
+            replaced[k].shape if k in replaced else getattr(self, k).shape for k in _COEFFICIENTS
+        ]
+        return broadcast_batch(*shapes, names=list(_COEFFICIENTS))
 
     @property
     def batch_shape(self) -> torch.Size:
         """The broadcast shape of the coefficients (``()`` for one system)."""
-        return self._check_batch()
+        return self._batch_shape
 
     # --- simulation -----------------------------------------------------------------------------
     def reset(self, shape, generator=None) -> Tensor:

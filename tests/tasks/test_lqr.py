@@ -129,3 +129,15 @@ def test_coefficients_are_float64_tensors_and_validated_when_assigned():
     assert task.noise_variance.dtype == F64 and task.noise_variance.item() == 0.02
     with pytest.raises(InputDataError, match="`action_cost`"):
         task.action_cost = -1.0
+
+
+def test_a_coefficient_whose_batch_does_not_broadcast_is_rejected_before_it_is_set():
+    task = tasks.LQR(state_coef=torch.tensor([1.0, 0.5], dtype=F64))
+    with pytest.raises(InputDataError, match="`offset`"):
+        task.offset = torch.zeros(3, dtype=F64)
+    assert task.offset.shape == () and task.batch_shape == (2,)
+    task.offset = torch.zeros(2, dtype=F64)
+    assert task.batch_shape == (2,)
+    task.state_coef = 1.0
+    task.offset = 0.0
+    assert task.batch_shape == ()
