@@ -52,8 +52,8 @@ class GradientPosterior:
         r"""The natural gradient :math:`G^{-1} g`, with covariance :math:`G^{-1} \Sigma G^{-1}`."""
         if self.fisher is None:
             raise InputDataError(
-                "This gradient posterior has no Fisher information (`fisher`) for a natural "
-                "step; give the estimator `fisher=`."
+                "This gradient `posterior` has no Fisher information (`fisher`) for a natural "
+                "step; give the estimator `fisher=` (or a Fisher source to `bq.pg.optimize`)."
             )
         fisher = self.fisher
         n = self.mean.shape[-1]

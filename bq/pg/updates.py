@@ -113,12 +113,7 @@ class Natural(UpdateRule):
             )
 
     def direction(self, posterior: GradientPosterior) -> Tensor:
-        if _check_posterior(posterior).fisher is None:
-            raise UnsupportedError(
-                "The natural update needs a `posterior` with a Fisher information; give the "
-                "estimator a `fisher` (or a Fisher source to `bq.pg.optimize`)."
-            )
-        step = posterior.natural.mean
+        step = _check_posterior(posterior).natural.mean
         if self.scale_by_determinant:
             step = step * torch.linalg.det(posterior.fisher).unsqueeze(-1)
         return step

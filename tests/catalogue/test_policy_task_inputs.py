@@ -508,7 +508,7 @@ UPDATE_CASES = [
     ),
     pytest.param(
         lambda: bq.pg.Natural().direction(_posterior(fisher=None)),
-        UnsupportedError,
+        InputDataError,
         "`posterior`",
         id="natural-without-fisher",
     ),
