@@ -240,3 +240,12 @@ def check_generator(generator, name: str = "generator") -> None:
         raise UnsupportedError(
             f"Expected `{name}` to be a torch.Generator or None, got {type(generator).__name__}."
         )
+
+
+def check_callable(value, name: str, *, optional: bool = False):
+    """Return ``value``; raise :class:`~bq.exceptions.UnsupportedError` unless it is callable
+    (or ``None`` when ``optional``)."""
+    if (value is None and not optional) or (value is not None and not callable(value)):
+        expected = "a callable or None" if optional else "a callable"
+        raise UnsupportedError(f"Expected `{name}` to be {expected}, got {type(value).__name__}.")
+    return value

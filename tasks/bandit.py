@@ -7,17 +7,9 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
-from bq._validation import check_generator
-from bq.exceptions import UnsupportedError
+from bq._validation import check_callable, check_generator
 from policies._checks import check_shape
 from tasks.base import Task, _check_policy
-
-
-def _check_callable(value, name: str, optional: bool = False):
-    if (value is None and not optional) or (value is not None and not callable(value)):
-        expected = "a callable or None" if optional else "a callable"
-        raise UnsupportedError(f"Expected `{name}` to be {expected}, got {type(value).__name__}.")
-    return value
 
 
 class Bandit(Task):
@@ -54,7 +46,7 @@ class Bandit(Task):
 
     @reward.setter
     def reward(self, value: Callable[[Tensor], Tensor]) -> None:
-        self._reward = _check_callable(value, "reward")
+        self._reward = check_callable(value, "reward")
 
     @property
     def expected_reward(self) -> Callable[[object], Tensor] | None:
@@ -63,7 +55,7 @@ class Bandit(Task):
 
     @expected_reward.setter
     def expected_reward(self, value: Callable[[object], Tensor] | None) -> None:
-        self._expected_reward = _check_callable(value, "expected_reward", optional=True)
+        self._expected_reward = check_callable(value, "expected_reward", optional=True)
         self._needs = ()
 
     @classmethod

@@ -22,6 +22,7 @@ from torch import Tensor
 from bq._validation import (
     as_tensor,
     broadcast_batch,
+    check_callable,
     check_finite,
     check_generator,
     check_int,
@@ -292,14 +293,6 @@ def _truncate(history: History, done: int) -> None:
         del getattr(history, name)[done:]
 
 
-def _check_callable(value, name: str, optional: bool = True) -> None:
-    if (value is None and not optional) or (value is not None and not callable(value)):
-        raise UnsupportedError(
-            f"Expected `{name}` to be a callable{' or None' if optional else ''}, got "
-            f"{type(value).__name__}."
-        )
-
-
 def _check_arguments(
     sampler,
     estimator,
@@ -322,7 +315,7 @@ def _check_arguments(
     Returns ``theta`` (a detached copy), the learning rates expanded to its shape, and the
     checked ``num_updates``, ``sample_size`` and ``checkpoint_every``.
     """
-    _check_callable(sampler, "sampler", optional=False)
+    check_callable(sampler, "sampler")
     if not isinstance(estimator, GradientEstimator):
         raise UnsupportedError(
             f"Expected `estimator` to be a bq.pg.GradientEstimator, got {type(estimator).__name__}."
@@ -340,7 +333,7 @@ def _check_arguments(
             f"{tuple(theta.shape)} like `theta`, got {tuple(rate.shape)}."
         )
     rate = rate.expand(theta.shape)
-    _check_callable(schedule, "schedule", optional=False)
+    check_callable(schedule, "schedule")
     for j in range(num_updates):  # a schedule is a cheap function of j: check all its values
         try:
             factor = schedule(j)
@@ -351,7 +344,7 @@ def _check_arguments(
         raise UnsupportedError(
             f"Expected `update` to be a bq.pg.UpdateRule, got {type(update).__name__}."
         )
-    _check_callable(fisher, "fisher")
+    check_callable(fisher, "fisher", optional=True)
     if (
         isinstance(update, Natural)
         and fisher is None
@@ -364,12 +357,12 @@ def _check_arguments(
         )
     if not isinstance(maximize, bool):
         raise InputDataError(f"Expected `maximize` to be a bool, got {maximize!r}.")
-    _check_callable(evaluate, "evaluate")
+    check_callable(evaluate, "evaluate", optional=True)
     check_generator(generator)
     checkpoint_every = check_int(checkpoint_every, "checkpoint_every", minimum=1)
     if not isinstance(resume, bool):
         raise InputDataError(f"Expected `resume` to be a bool, got {resume!r}.")
-    _check_callable(callback, "callback")
+    check_callable(callback, "callback", optional=True)
     return theta, rate, num_updates, sample_size, checkpoint_every
 
 
