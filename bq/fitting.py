@@ -546,11 +546,20 @@ def _check_features(features, y, grid, grid_name: str) -> tuple[Tensor, Tensor, 
     return features, y, grid
 
 
+def _rms_of_paths(values: Tensor) -> Tensor:
+    """Root mean square of ``batch x M x k`` values per problem (``batch``), the same for any
+    order of the ``M`` paths: each path's sum of squares is taken in its fixed column order, and
+    only the ``M`` path sums are sorted (``k`` times less sorting than sorting every entry)."""
+    unit = _power_of_two(values.flatten(-2), -1)  # batch x 1
+    per_path = (values / unit.unsqueeze(-1)).square().sum(-1)  # batch x M
+    return unit.squeeze(-1) * (_sorted_mean(per_path, -1) / values.shape[-1]).sqrt()
+
+
 def _standard_features(features: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
     """Root mean squares of the features and of ``y`` per problem (``batch``; 1 where zero),
-    from sorted sums: the same for any order of the paths."""
-    unit_phi = _rms(features.flatten(-2), -1)
-    unit_y = _rms(y.flatten(-2), -1)
+    the same for any order of the paths."""
+    unit_phi = _rms_of_paths(features)
+    unit_y = _rms_of_paths(y)
     one = torch.ones((), dtype=features.dtype, device=features.device)
     return torch.where(unit_phi > 0, unit_phi, one), torch.where(unit_y > 0, unit_y, one)
 
@@ -709,7 +718,7 @@ def fit_feature_scale(
     noise = noise.expand(*batch, *noise.shape[-2:])
     unit_phi, unit_y = _standard_features(features, y)
     zero_y = y.eq(0).all(-1).all(-1)
-    noise_unit = _rms(noise.sqrt().flatten(-2), -1)  # noise is positive: never zero
+    noise_unit = _rms_of_paths(noise.sqrt().mT)  # noise is positive: never zero
     unit_y = torch.where(zero_y, noise_unit, unit_y)
     yt = (y / unit_y[..., None, None]).mT.unsqueeze(-1)  # batch x d x M x 1
     inv = (unit_y.square()[..., None, None] / noise).unsqueeze(-1)  # batch x d' x M x 1

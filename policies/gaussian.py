@@ -82,7 +82,7 @@ class _ScalarParameterPolicy(Policy):
 
     @property
     def batch_shape(self) -> torch.Size:
-        return next(iter(self.parameters())).shape
+        return self._first_parameter().shape
 
     def __setattr__(self, name: str, value) -> None:
         params = self.__dict__.get("_parameters")
@@ -102,13 +102,18 @@ class _ScalarParameterPolicy(Policy):
         with torch.no_grad():
             current.copy_(tensor.detach().expand(current.shape))
 
+    def _first_parameter(self) -> Tensor:
+        # the module's own parameter dict: ``parameters()`` walks the module tree, which costs
+        # more than a rollout step's arithmetic
+        return next(iter(self._parameters.values()))
+
     def _check_parameter(self, name: str, value: Tensor, label: str) -> None:
         if name in self._positive:
             check_positive(value, label)
 
     def _inputs(self, states, actions=None) -> tuple[Tensor, Tensor | None]:
         """``states`` (and ``actions``) as floating tensors, checked to be ``... x 1``."""
-        like = next(iter(self.parameters()))
+        like = self._first_parameter()
         states = _check_scalar(as_tensor(states, "states", device=like.device), "states")
         if actions is not None:
             actions = _check_scalar(as_tensor(actions, "actions", device=like.device), "actions")
