@@ -39,7 +39,7 @@ COMMANDS = {
 QUICK = ["demo", "table2", "fig1", "noisy"]
 
 
-def _time(argv: list[str]) -> tuple[float, float]:
+def _time(argv: list[str], log: str | None = None) -> tuple[float, float]:
     """Wall and CPU seconds of one ``python -m bpg`` subprocess (outputs to a temporary folder)."""
     with tempfile.TemporaryDirectory() as out:
         command = [sys.executable, "-m", "bpg", *argv, "--out", out]
@@ -48,6 +48,10 @@ def _time(argv: list[str]) -> tuple[float, float]:
         done = subprocess.run(command, capture_output=True, text=True)
         wall = time.perf_counter() - start
         after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if log is not None:
+        os.makedirs(os.path.dirname(log) or ".", exist_ok=True)
+        with open(log, "w") as handle:
+            handle.write(done.stdout)
     if done.returncode != 0:
         raise SystemExit(f"{' '.join(command)} failed:\n{done.stderr[-2000:]}")
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
@@ -80,6 +84,11 @@ def main(argv: list[str] | None = None) -> None:
         default=[],
         help="arguments appended to every command (e.g. --runs 500 for a smoke test)",
     )
+    parser.add_argument(
+        "--log",
+        metavar="DIR",
+        help="keep what each command printed, as DIR/NAME-threadsN.txt (default: not kept)",
+    )
     args = parser.parse_args(argv)
 
     import torch
@@ -96,7 +105,10 @@ def main(argv: list[str] | None = None) -> None:
     for name in args.commands:
         for threads in args.threads:
             runs = [
-                _time(["--threads", str(threads), *COMMANDS[name], *args.extra])
+                _time(
+                    ["--threads", str(threads), *COMMANDS[name], *args.extra],
+                    None if args.log is None else f"{args.log}/{name}-threads{threads}.txt",
+                )
                 for _ in range(args.repeat)
             ]
             wall, cpu = min(runs)
