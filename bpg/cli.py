@@ -571,8 +571,12 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(exc, 2)
     except (BQError, FloatingPointError) as exc:
         return _fail(exc, 1)
-    except Exception as exc:
+    except OSError as exc:  # writing results, reading files
         return _fail(f"{type(exc).__name__}: {exc}", 1)
+    except Exception as exc:  # an internal error: one line, or the traceback with BPG_DEBUG=1
+        if os.environ.get("BPG_DEBUG"):
+            raise
+        return _fail(f"{type(exc).__name__}: {exc} (set BPG_DEBUG=1 for the traceback)", 1)
     finally:
         torch.set_num_threads(threads)
 

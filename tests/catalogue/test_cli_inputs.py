@@ -194,6 +194,19 @@ def test_error_while_writing_is_status_1(out, capsys, monkeypatch):
     assert line == "bpg: error: OSError: [Errno 28] No space left on device"
 
 
+def test_internal_error_is_one_line_or_a_traceback_with_bpg_debug(out, capsys, monkeypatch):
+    def broken(*args, **kwargs):
+        raise KeyError("a bug")
+
+    monkeypatch.setattr(cli, "_plot_history", broken)
+    argv = ["train", "--runs", "2", "--updates", "2", "--out", str(out)]
+    line = _one_error_line(capsys, cli.main(argv), argv, 1, after_work=True)
+    assert line == "bpg: error: KeyError: 'a bug' (set BPG_DEBUG=1 for the traceback)"
+    monkeypatch.setenv("BPG_DEBUG", "1")
+    with pytest.raises(KeyError, match="a bug"):
+        cli.main(argv)
+
+
 @pytest.mark.parametrize(
     ("argv", "expected"),
     [
