@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import math
 import warnings
 from dataclasses import dataclass
@@ -454,26 +455,20 @@ def integrate_fitted(
         >>> abs(float(post.mean) - 1.0) < 3 * float(post.stddev) + 1e-3
         True
     """
-    unknown = set(fit_kwargs) - _FIT_OPTIONS
+    defaults = _fit_defaults()
+    unknown = set(fit_kwargs) - set(defaults)
     if unknown:
         named = ", ".join(f"`{name}`" for name in sorted(unknown))
         raise InputDataError(
             f"Unknown keyword argument(s) {named} of `integrate_fitted`; expected some of "
-            f"{', '.join(sorted(_FIT_OPTIONS))} (passed to `fit_hyperparameters`)."
+            f"{', '.join(sorted(defaults))} (passed to `fit_hyperparameters`)."
         )
     if not isinstance(measure, Measure):
         raise InputDataError(
             f"Expected `measure` to be a bq Measure, got {type(measure).__name__}."
         )
-    options = {
-        "noise": None,
-        "min_noise": 1e-6,
-        "constant_mean": False,
-        "max_iter": 200,
-        "initialize": True,
-        **fit_kwargs,
-    }
-    x_checked, _, _, _, _ = _check_fit_arguments(kernel, x, y, *_option_tuple(options))
+    options = {**defaults, **fit_kwargs}
+    x_checked, _, _, _, _ = _check_fit_arguments(kernel, x, y, **options)
     if x_checked.shape[-1] != measure.dim:
         raise InputDataError(
             f"Expected `x` of shape `M x {measure.dim}` for a measure on R^{measure.dim}, got "
@@ -504,17 +499,13 @@ def integrate_fitted(
     return IntegralPosterior(mean, cov, post.output_shape, post.component_shape)
 
 
-_FIT_OPTIONS = frozenset({"noise", "min_noise", "constant_mean", "max_iter", "initialize"})
-
-
-def _option_tuple(options: dict) -> tuple:
-    return (
-        options["noise"],
-        options["min_noise"],
-        options["constant_mean"],
-        options["max_iter"],
-        options["initialize"],
-    )
+def _fit_defaults() -> dict:
+    """The keyword options of :func:`fit_hyperparameters` with their defaults."""
+    return {
+        name: p.default
+        for name, p in inspect.signature(fit_hyperparameters).parameters.items()
+        if p.kind is inspect.Parameter.KEYWORD_ONLY
+    }
 
 
 #: near-ties of a grid search: negative log likelihoods within this fraction of the likelihood's

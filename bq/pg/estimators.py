@@ -163,7 +163,7 @@ class _BayesianEstimator(GradientEstimator):
             per_path = rho.unsqueeze(-1).expand(*rho.shape, scores.shape[-2])
             post = integrate(kernel, measure, scores, values, noise=per_path)
             return post.mean, post.covariance * scale[..., None, None], scale
-        fixed = match_noise(self.floor_noise if noise is None else noise, scores)
+        fixed = match_noise(self.floor_noise, scores) if noise is None else noise  # noise: checked
         if reward_variance is None:
             post = integrate(kernel, measure, scores, values, noise=fixed)
             return post.mean, post.covariance, torch.ones(scores.shape[:-2], dtype=scores.dtype)
