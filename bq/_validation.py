@@ -28,9 +28,11 @@ def as_tensor(
         raise InputDataError(f"Expected `{name}` to be a real tensor or number, got {kind}.")
     if isinstance(value, Tensor):
         tensor = value
-        if dtype is not None or device is not None:
+        if (dtype is not None and dtype != tensor.dtype) or (
+            device is not None and torch.device(device) != tensor.device
+        ):
             tensor = tensor.to(dtype=dtype or tensor.dtype, device=device or tensor.device)
-        elif not tensor.is_floating_point():
+        elif dtype is None and device is None and not tensor.is_floating_point():
             tensor = tensor.to(DEFAULT_DTYPE)
     else:
         try:
