@@ -23,6 +23,7 @@ from bq.fitting import (
 )
 from bq.integrate import integrate
 from bq.posterior import IntegralPosterior
+from bq.sparsify import ald_dictionary, inducing_points
 
 __version__ = "0.1.0"
 
@@ -31,11 +32,13 @@ __all__ = [
     "FitResult",
     "IntegralPosterior",
     "adaptive_integrate",
+    "ald_dictionary",
     "embeddings",
     "exceptions",
     "fit_feature_scale",
     "fit_feature_scale_and_noise",
     "fit_hyperparameters",
+    "inducing_points",
     "integral_variance",
     "integrate",
     "integrate_fitted",

@@ -3,11 +3,12 @@
 The built-in pairs: ``RBFKernel`` under ``GaussianMeasure`` (Bayes-Hermite) and
 ``UniformMeasure``; the Fisher kernels under the score measure and its gradient measure
 (Bayesian policy gradient, Models 1 and 2); ``ScaleKernel``, ``AdditiveKernel`` and
-``ProductKernel`` under any measure their parts support.
+``ProductKernel`` under any measure their parts support; ``NystromKernel`` under any measure its
+base kernel supports.
 """
 
 # Importing the modules registers their embeddings.
-from bq.embeddings import composite, fisher, rbf  # noqa: F401
+from bq.embeddings import composite, fisher, nystrom, rbf  # noqa: F401
 from bq.embeddings.registry import (
     Embedding,
     feature_mean,

@@ -62,6 +62,12 @@ class Embedding(abc.ABC):
         """
         return None
 
+    def check(self, kernel: Kernel, measure: Measure) -> None:
+        """Optional: raise :class:`~bq.exceptions.UnsupportedError` before any work when this
+        kernel instance has no embedding under ``measure`` after all (a kernel built on another
+        one checks that one's pair). :func:`get_embedding` calls it. Nothing by default."""
+        return None
+
     def examples(self) -> list[tuple[Kernel, Measure]]:
         """Representative (kernel, measure) instances for the generic embedding test."""
         return []
@@ -137,6 +143,7 @@ def get_embedding(kernel: Kernel, measure: Measure) -> Embedding:
             if isinstance(embedding, _Unsupported):
                 raise UnsupportedError(embedding.reason)
             if embedding is not None:
+                embedding.check(kernel, measure)
                 return embedding
     pairs = ", ".join(f"({k}, {m})" for k, m in supported_pairs())
     raise UnsupportedError(

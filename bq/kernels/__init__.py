@@ -2,5 +2,6 @@
 
 from bq.kernels.bayes_hermite import BayesHermiteKernel
 from bq.kernels.fisher import FisherKernel, QuadraticFisherKernel
+from bq.kernels.nystrom import NystromKernel
 
-__all__ = ["BayesHermiteKernel", "FisherKernel", "QuadraticFisherKernel"]
+__all__ = ["BayesHermiteKernel", "FisherKernel", "NystromKernel", "QuadraticFisherKernel"]

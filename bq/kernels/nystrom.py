@@ -1,0 +1,149 @@
+"""The Nystrom (subset-of-regressors) approximation of a kernel: low-rank BQ for large samples."""
+
+from __future__ import annotations
+
+import gpytorch
+import torch
+from gpytorch.kernels import Kernel
+from linear_operator.operators import LowRankRootLinearOperator, MatmulLinearOperator
+from torch import Tensor
+
+from bq import _linalg
+from bq._validation import as_tensor, check_finite
+from bq.exceptions import InputDataError
+
+#: rows of ``k(x, Z)`` built at a time by :meth:`NystromKernel.features` outside autograd
+CHUNK_SIZE = 16384
+
+
+class NystromKernel(Kernel):
+    r"""The Nystrom kernel :math:`k_Z(x, x') = k(x, Z) K_{ZZ}^{-1} k(Z, x')` of a base kernel.
+
+    With :math:`K_{ZZ} = L L^\top` on ``m`` inducing points :math:`Z`, its features are
+    :math:`\phi(x) = L^{-1} k(Z, x)`, so the kernel matrix of ``M`` points is the low-rank root
+    :math:`\Phi \Phi^\top` and a BQ posterior costs :math:`O(M m^2)` in weight space: the
+    subset-of-regressors posterior of the base kernel. Its embedding under any measure comes from
+    the base kernel's (``bq.embeddings.nystrom``): :math:`Z(x) = \phi(x)^\top a` with
+    :math:`a = L^{-1} z_Z`, :math:`z_Z = \int k(Z, x) \, d\nu(x)`, and :math:`Z_0 = a^\top a`.
+
+    The base kernel is a submodule: its hyperparameters are parameters of this kernel (they train
+    through it). The inducing points are a buffer (fixed; they follow ``.to()``). The factor
+    :math:`L` is cached while no gradient is needed and recomputed when a hyperparameter or the
+    inducing points change; if :math:`K_{ZZ}` is numerically singular, jitter is added with a
+    :class:`~bq.exceptions.NumericalWarning`.
+
+    Args:
+        base_kernel: the GPyTorch kernel to approximate (its batch shape is this kernel's).
+        inducing_points: ``batch x m x D`` inducing points :math:`Z` (``m`` when ``D = 1``),
+            finite, ``m >= 1``; e.g. from :func:`bq.inducing_points` or :func:`bq.ald_dictionary`.
+        **kwargs: passed to ``gpytorch.kernels.Kernel`` (``active_dims``, ...).
+
+    Example:
+        >>> import torch, gpytorch, bq
+        >>> base = gpytorch.kernels.RBFKernel().double()
+        >>> z = torch.linspace(-2, 2, 5, dtype=torch.float64).unsqueeze(-1)
+        >>> kernel = bq.kernels.NystromKernel(base, z)
+        >>> kernel.num_features, kernel(z).shape
+        (5, torch.Size([5, 5]))
+        >>> torch.allclose(kernel(z).to_dense(), base(z).to_dense())  # exact on Z
+        True
+    """
+
+    is_stationary = False
+
+    def __init__(self, base_kernel: Kernel, inducing_points: Tensor, **kwargs) -> None:
+        if not isinstance(base_kernel, Kernel):
+            raise InputDataError(
+                f"Expected `base_kernel` to be a gpytorch Kernel, got {type(base_kernel).__name__}."
+            )
+        points = check_finite(as_tensor(inducing_points, "inducing_points"), "inducing_points")
+        if points.dim() == 1:
+            points = points.unsqueeze(-1)
+        if points.dim() < 2 or points.shape[-2] == 0:
+            raise InputDataError(
+                "Expected `inducing_points` of shape `batch x m x D` with m >= 1, got shape "
+                f"{tuple(points.shape)}."
+            )
+        kwargs.setdefault("batch_shape", base_kernel.batch_shape)
+        super().__init__(**kwargs)
+        self.base_kernel = base_kernel
+        self.register_buffer("inducing_points", points.clone())
+        self._cache: tuple | None = None
+
+    @property
+    def num_features(self) -> int:
+        """``m``, the number of inducing points (the rank of the kernel matrix)."""
+        return self.inducing_points.shape[-2]
+
+    def _state(self) -> tuple:
+        return tuple(
+            (id(t), t._version, t.dtype, t.device) for t in [*self.parameters(), *self.buffers()]
+        )
+
+    def cholesky(self, like: Tensor | None = None) -> Tensor:
+        """The ``batch x m x m`` lower factor :math:`L` of :math:`K_{ZZ}`, in ``like``'s dtype
+        and device (the inducing points' by default)."""
+        z = self.inducing_points if like is None else self.inducing_points.to(like)
+        tracked = torch.is_grad_enabled() and (
+            z.requires_grad or any(p.requires_grad for p in self.parameters())
+        )
+        key = (self._state(), z.dtype, z.device)
+        if not tracked and self._cache is not None and self._cache[0] == key:
+            return self._cache[1]
+        with gpytorch.settings.lazily_evaluate_kernels(False):
+            gram = _dense(self.base_kernel(z, z))
+        chol = _linalg.cholesky(0.5 * (gram + gram.mT), name="inducing-point Gram K_ZZ")
+        if not tracked:
+            self._cache = (key, chol)
+        return chol
+
+    def features(self, x: Tensor) -> Tensor:
+        r""":math:`\phi(x) = L^{-1} k(Z, x)` for ``... x M x D`` inputs: ``... x M x m``, so that
+        :math:`k_Z(x, x') = \phi(x)^\top \phi(x')`.
+
+        Outside autograd the ``M x m`` result is the only buffer of that size: ``k(x, Z)`` is
+        built and solved ``CHUNK_SIZE`` rows at a time, in place."""
+        if x.shape[-1] != self.inducing_points.shape[-1]:
+            raise InputDataError(
+                f"Expected `x` of shape `... x M x {self.inducing_points.shape[-1]}` to match the "
+                f"inducing points {tuple(self.inducing_points.shape)}, got {tuple(x.shape)}."
+            )
+        chol = self.cholesky(like=x)
+        z = self.inducing_points.to(x)
+        tracked = torch.is_grad_enabled() and (
+            x.requires_grad or chol.requires_grad or z.requires_grad
+        )
+        with gpytorch.settings.lazily_evaluate_kernels(False):
+            if tracked or x.shape[-2] <= CHUNK_SIZE:
+                cross = _dense(self.base_kernel(x, z))  # ... x M x m
+                return _solve_into(chol, cross, cross if not tracked else None)
+            first = _dense(self.base_kernel(x[..., :CHUNK_SIZE, :], z))
+            out = first.new_empty(*first.shape[:-2], x.shape[-2], first.shape[-1])
+            out[..., :CHUNK_SIZE, :] = _solve_into(chol, first, first)
+            for start in range(CHUNK_SIZE, x.shape[-2], CHUNK_SIZE):
+                block = _dense(self.base_kernel(x[..., start : start + CHUNK_SIZE, :], z))
+                out[..., start : start + CHUNK_SIZE, :] = _solve_into(chol, block, block)
+            return out
+
+    def forward(self, x1: Tensor, x2: Tensor, diag: bool = False, **params):
+        """``... x N x D, ... x M x D -> ... x N x M``: a low-rank root when ``x1`` is ``x2``."""
+        f1 = self.features(x1)
+        same = x1.shape == x2.shape and torch.equal(x1, x2)
+        if diag:
+            return f1.square().sum(-1) if same else (f1 * self.features(x2)).sum(-1)
+        if same:
+            return LowRankRootLinearOperator(f1)
+        return MatmulLinearOperator(f1, self.features(x2).mT)
+
+
+def _solve_into(chol: Tensor, cross: Tensor, out: Tensor | None) -> Tensor:
+    """``cross L^-T`` (that is, ``(L^-1 cross^T)^T``), written over ``out`` when it fits."""
+    upper = chol.mT
+    batch = torch.broadcast_shapes(upper.shape[:-2], cross.shape[:-2])
+    if out is not None and batch == out.shape[:-2] and out.is_contiguous():
+        return torch.linalg.solve_triangular(upper, cross, upper=True, left=False, out=out)
+    return torch.linalg.solve_triangular(upper, cross, upper=True, left=False)
+
+
+def _dense(value) -> Tensor:
+    return value if isinstance(value, Tensor) else value.to_dense()
