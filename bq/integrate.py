@@ -120,27 +120,55 @@ def integrate(
     return IntegralPosterior(mean, cov, output_shape, measure.event_shape)
 
 
+#: per-output kernel matrices are factorised this many entries at a time (``d' M^2`` in all)
+CHUNK_ENTRIES = 2**25
+
+
 def _dense_posterior(kernel, measure, x, noise_diag, noise_full, resid):
-    """``Z^T C (y - f0)`` and ``Z0 - Z^T C Z`` through a Cholesky factor of ``K + Sigma``."""
+    """``Z^T C (y - f0)`` and ``Z0 - Z^T C Z`` through a Cholesky factor of ``K + Sigma``.
+
+    Outputs with their own noise have their own factor; they are factorised a few at a time
+    (:data:`CHUNK_ENTRIES`), so memory stays :math:`O(M^2)` whatever the number of outputs.
+    """
     z = kernel_mean(kernel, measure, x)  # batch x M x m
     z0 = initial_variance(kernel, measure)  # batch x m x m
     with gpytorch.settings.lazily_evaluate_kernels(False):
-        gram = kernel(x).to_dense().unsqueeze(-3)  # batch x 1 x M x M
-    diag = gram.diagonal(dim1=-2, dim2=-1)
-    if (
-        noise_full is None
-        and not gram.requires_grad
-        and torch.broadcast_shapes(diag.shape, noise_diag.shape) == diag.shape
-    ):
-        diag.add_(noise_diag)  # in place: a fresh M x M buffer is costly at large M
-    elif noise_full is None:
-        shape = torch.broadcast_shapes(diag.shape, noise_diag.shape)
-        gram = torch.diagonal_scatter(
-            gram.expand(*shape, gram.shape[-1]), diag + noise_diag, dim1=-2, dim2=-1
-        )
+        gram = kernel(x).to_dense()  # batch x M x M
+    noise = noise_full if noise_full is not None else noise_diag
+    lead = noise.dim() - (3 if noise_full is not None else 2)
+    outputs = noise.shape[lead]
+    num = gram.shape[-1]
+    step = outputs if outputs == 1 else max(1, CHUNK_ENTRIES // (num * num))
+    means, covs = [], []
+    for start in range(0, outputs, step):
+        part = noise.narrow(lead, start, min(step, outputs - start))
+        res = resid if outputs == 1 else resid.narrow(-3, start, part.shape[lead])
+        last = start + step >= outputs
+        mean, cov = _factor_and_solve(gram, part, noise_full is not None, z, z0, res, last)
+        means.append(mean)
+        covs.append(cov)
+    if len(means) == 1:
+        return means[0], covs[0]
+    return torch.cat(means, -2), torch.cat(covs, -3)  # per-output noise: d' = d
+
+
+def _factor_and_solve(gram, noise, full, z, z0, resid, reuse):
+    """One Cholesky factor of ``K + noise`` per output in ``noise`` (``batch x d' x M`` or
+    ``batch x d' x M x M``), and the posterior pieces; ``reuse`` lets it add the noise in place."""
+    gram = gram.unsqueeze(-3)
+    if full:
+        matrix = gram + noise
     else:
-        gram = gram + noise_full
-    chol = _linalg.cholesky(gram)  # batch x d' x M x M
+        diag = gram.diagonal(dim1=-2, dim2=-1)
+        shape = torch.broadcast_shapes(diag.shape, noise.shape)
+        if reuse and not gram.requires_grad and shape == diag.shape:
+            diag.add_(noise)  # in place: a fresh M x M buffer is costly at large M
+            matrix = gram
+        else:
+            matrix = torch.diagonal_scatter(
+                gram.expand(*shape, gram.shape[-1]), diag + noise, dim1=-2, dim2=-1
+            )
+    chol = _linalg.cholesky(matrix)  # batch x d' x M x M
     w = torch.linalg.solve_triangular(chol, z.unsqueeze(-3), upper=False)  # batch x d' x M x m
     r = torch.linalg.solve_triangular(chol, resid, upper=False)  # batch x d x M x 1
     return (w.mT @ r).squeeze(-1), z0.unsqueeze(-3) - w.mT @ w
@@ -148,13 +176,23 @@ def _dense_posterior(kernel, measure, x, noise_diag, noise_full, resid):
 
 def _low_rank_features(kernel, measure, x, noise_diag):
     """Features ``Phi`` (``batch x M x r``, ``r < M``) and their mean ``a`` (``batch x r x m``)
-    when the kernel matrix is a low-rank root, the embedding knows ``a`` and the noise is a
-    positive diagonal; otherwise ``None``."""
+    when the kernel has fewer features than points, the embedding knows ``a`` and the noise is a
+    positive diagonal; otherwise ``None``.
+
+    A kernel with explicit features says so by ``num_features`` and ``features(x)`` (the Fisher
+    and Nystrom kernels); any other kernel qualifies when its kernel matrix is a low-rank root.
+    """
     if noise_diag is None or not bool((noise_diag > 0).all()):
+        return None
+    num_features = getattr(kernel, "num_features", None)
+    if num_features is not None and num_features >= x.shape[-2]:
         return None
     mean_features = feature_mean(kernel, measure)  # None for kernels without features: no work
     if mean_features is None:
         return None
+    if num_features is not None and callable(getattr(kernel, "features", None)):
+        root = kernel.features(x)
+        return root, mean_features.to(root)
     op = kernel(x)
     if isinstance(op, LazyEvaluatedKernelTensor):
         op = op.evaluate_kernel()

@@ -10,7 +10,12 @@ Bayesian policy gradient :math:`G_k = G_\\nu = G` and :math:`P = I`):
 * Fisher kernel, score-gradient measure (Model 2; journal Proposition 4):
   :math:`Z(u) = u^\\top G_k^{-1} G_\\nu`, :math:`Z_0 = G_\\nu G_k^{-1} G_\\nu` (:math:`u^\\top` and
   :math:`G`);
-* Fisher kernel, score law: :math:`Z = 0`, :math:`Z_0 = 0` (:math:`E[u] = 0`).
+* Fisher kernel, score law: :math:`Z = c`, :math:`Z_0 = c` for the kernel's constant ``c``
+  (:math:`E[u] = 0`).
+
+The Fisher kernel's constant ``c`` (``FisherKernel(bias=c)``) integrates to zero under the gradient
+measure, whose mass is :math:`E[u] = 0`. When the kernel and the measure share their metric, the
+embeddings need no ``n x n`` work: ``Z = U``, ``1 + u^T G^{-1} u`` and ``1 + n``.
 
 The quadratic Fisher kernel under the gradient measure needs third moments of the scores and is
 registered as unsupported.
@@ -21,6 +26,7 @@ from __future__ import annotations
 import math
 
 import torch
+from linear_operator.operators import DiagLinearOperator
 from torch import Tensor
 
 from bq.embeddings.registry import Embedding, register_embedding, register_unsupported
@@ -29,11 +35,19 @@ from bq.kernels.fisher import FisherKernel, QuadraticFisherKernel
 from bq.measures.score import ScoreGradientMeasure, ScoreMeasure
 
 
-def _whitened_moment(kernel: FisherKernel, measure: ScoreMeasure, like: Tensor) -> Tensor:
-    """:math:`P = L^{-1} G_\\nu L^{-T}`, the second moment of whitened scores."""
-    chol = kernel.fisher_cholesky.to(like)
-    half = torch.linalg.solve_triangular(chol, measure.fisher.to(like), upper=False)
-    return torch.linalg.solve_triangular(chol, half.mT, upper=False)
+def _metrics(kernel: FisherKernel, measure: ScoreMeasure, like: Tensor):
+    """The kernel's and the measure's metrics in ``like``'s dtype and device, and whether they are
+    the same matrix (then :math:`P = I` and every embedding is free of ``n x n`` work). A metric
+    that requires gradients takes the general formulas, which differentiate in both."""
+    gk = kernel.metric.to(like.dtype, like.device)
+    gn = measure.metric.to(like.dtype, like.device)
+    tracked = torch.is_grad_enabled() and any(p.requires_grad for p in (*gk.parts, *gn.parts))
+    return gk, gn, not tracked and gk.same_as(gn)
+
+
+def _whitened_moment(gk, gn) -> Tensor:
+    """:math:`P = L^{-1} G_\\nu L^{-T}` (dense ``n x n``), with ``L`` the kernel's whitening."""
+    return gk.whiten(gk.whiten(gn.to_dense()).mT).mT
 
 
 def _check_dims(kernel: FisherKernel, measure: ScoreMeasure) -> None:
@@ -52,6 +66,15 @@ def _bandit_examples(kernel_cls, measure_cls):
     return [
         (kernel_cls(fisher), measure_cls(fisher, sampler=gaussian_bandit_scores)),
         (kernel_cls(other), measure_cls(fisher, sampler=gaussian_bandit_scores)),
+        (
+            kernel_cls(DiagLinearOperator(fisher.diagonal())),
+            measure_cls(fisher, sampler=gaussian_bandit_scores),
+        ),
+        *(
+            [(kernel_cls(fisher, bias=0.5), measure_cls(fisher, sampler=gaussian_bandit_scores))]
+            if kernel_cls is FisherKernel
+            else []
+        ),
     ]
 
 
@@ -61,18 +84,30 @@ class QuadraticFisherScoreEmbedding(Embedding):
 
     def kernel_mean(self, kernel, measure, x):
         _check_dims(kernel, measure)
-        w = kernel.whiten(x)
-        p = _whitened_moment(kernel, measure, x)
-        return (1 + ((w @ p) * w).sum(-1)).unsqueeze(-1)
+        gk, gn, same = _metrics(kernel, measure, x)
+        if same:  # 1 + u^T G^-1 u
+            return (1 + gk.inv_quad(x)).unsqueeze(-1)
+        t = gk.solve(x.mT)  # G_k^-1 u: n x M
+        return (1 + (t * gn.matmul(t)).sum(-2)).unsqueeze(-1)
 
     def initial_variance(self, kernel, measure):
         _check_dims(kernel, measure)
-        p = _whitened_moment(kernel, measure, measure.fisher)
+        gk, gn, same = _metrics(kernel, measure, measure.metric.parts[0])
+        if same:  # 1 + n
+            n = torch.full(measure.batch_shape, float(gk.n), dtype=gk.dtype, device=gk.device)
+            return (1 + n)[..., None, None]
+        p = _whitened_moment(gk, gn)
         return (1 + p.square().sum((-2, -1)))[..., None, None]
 
     def feature_mean(self, kernel, measure):
         _check_dims(kernel, measure)
-        p = _whitened_moment(kernel, measure, measure.fisher)
+        gk, gn, same = _metrics(kernel, measure, measure.metric.parts[0])
+        if same:
+            p = torch.eye(gk.n, dtype=gk.dtype, device=gk.device).expand(
+                *gk.batch_shape, gk.n, gk.n
+            )
+        else:
+            p = _whitened_moment(gk, gn)
         n = p.shape[-1]
         rows, cols = torch.triu_indices(n, n, offset=1, device=p.device)
         parts = [
@@ -93,16 +128,25 @@ class FisherScoreGradientEmbedding(Embedding):
 
     def kernel_mean(self, kernel, measure, x):
         _check_dims(kernel, measure)
-        return kernel.whiten(x) @ self.feature_mean(kernel, measure).to(x)
+        gk, gn, same = _metrics(kernel, measure, x)
+        if same:  # Z = U
+            return x
+        return gn.matmul(gk.solve(x.mT)).mT  # U G_k^-1 G_nu
 
     def initial_variance(self, kernel, measure):
-        a = self.feature_mean(kernel, measure)
-        return a.mT @ a
+        _check_dims(kernel, measure)
+        gk, gn, same = _metrics(kernel, measure, measure.metric.parts[0])
+        if same:  # Z0 = G
+            return gn.to_dense()
+        return gn.matmul(gk.solve(gn.to_dense()))
 
     def feature_mean(self, kernel, measure):
         _check_dims(kernel, measure)
-        chol = kernel.fisher_cholesky.to(measure.fisher)
-        return torch.linalg.solve_triangular(chol, measure.fisher, upper=False)  # L^-1 G_nu
+        gk, gn, _ = _metrics(kernel, measure, measure.metric.parts[0])
+        a = gk.whiten(gn.to_dense()).mT  # L^-1 G_nu (n x n)
+        if kernel.bias > 0:  # the constant feature integrates to zero
+            a = torch.cat([torch.zeros_like(a[..., :1, :]), a], dim=-2)
+        return a
 
     def examples(self):
         return _bandit_examples(FisherKernel, ScoreGradientMeasure)
@@ -114,16 +158,23 @@ class FisherScoreEmbedding(Embedding):
 
     def kernel_mean(self, kernel, measure, x):
         _check_dims(kernel, measure)
-        return torch.zeros((*x.shape[:-1], 1), dtype=x.dtype, device=x.device)
+        return torch.full((*x.shape[:-1], 1), kernel.bias, dtype=x.dtype, device=x.device)
 
     def initial_variance(self, kernel, measure):
-        return torch.zeros((*measure.batch_shape, 1, 1), dtype=measure.dtype, device=measure.device)
+        return torch.full(
+            (*measure.batch_shape, 1, 1), kernel.bias, dtype=measure.dtype, device=measure.device
+        )
 
     def feature_mean(self, kernel, measure):
         _check_dims(kernel, measure)
-        return torch.zeros(
-            (*measure.batch_shape, measure.dim, 1), dtype=measure.dtype, device=measure.device
+        a = torch.zeros(
+            (*measure.batch_shape, kernel.num_features, 1),
+            dtype=measure.dtype,
+            device=measure.device,
         )
+        if kernel.bias > 0:
+            a[..., 0, 0] = math.sqrt(kernel.bias)
+        return a
 
     def examples(self):
         return _bandit_examples(FisherKernel, ScoreMeasure)

@@ -13,7 +13,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
-from bq._validation import as_tensor, check_spd
+from bq._metric import Metric, MetricLike, as_metric
 from bq.exceptions import InputDataError, UnsupportedError
 from bq.measures.base import Measure
 
@@ -24,35 +24,46 @@ class ScoreMeasure(Measure):
     r"""The law of the score :math:`u`, with :math:`E[u] = 0` and :math:`E[u u^\top] = G`.
 
     Args:
-        fisher: ``batch x n x n`` Fisher information :math:`G` (the second moment of ``u``).
+        fisher: ``batch x n x n`` Fisher information :math:`G` (the second moment of ``u``): a
+            dense tensor or a ``linear_operator`` operator (see :class:`bq.kernels.FisherKernel`).
         sampler: optional ``sampler(num_samples, generator) -> batch x num_samples x n`` that
             draws scores (used by Monte Carlo checks); without it :meth:`sample` raises.
     """
 
-    def __init__(self, fisher, sampler: Sampler | None = None) -> None:
+    def __init__(self, fisher: MetricLike, sampler: Sampler | None = None) -> None:
         if sampler is not None and not callable(sampler):
             raise InputDataError(
                 f"Expected `sampler` to be a callable (num_samples, generator) -> scores or None, "
                 f"got {type(sampler).__name__}."
             )
-        self.fisher = check_spd(as_tensor(fisher, "fisher"), "fisher")
+        self.metric = as_metric(fisher, "fisher")
         self.sampler = sampler
 
     @property
+    def fisher(self) -> MetricLike:
+        """:math:`G` as given: a dense tensor or a ``linear_operator`` operator."""
+        return self.metric.operator
+
+    @property
     def dim(self) -> int:
-        return self.fisher.shape[-1]
+        return self.metric.n
 
     @property
     def batch_shape(self) -> torch.Size:
-        return self.fisher.shape[:-2]
+        return self.metric.batch_shape
 
     @property
     def dtype(self) -> torch.dtype:
-        return self.fisher.dtype
+        return self.metric.dtype
 
     @property
     def device(self) -> torch.device:
-        return self.fisher.device
+        return self.metric.device
+
+    def to(self, dtype: torch.dtype | None = None, device=None) -> ScoreMeasure:
+        out = super().to(dtype=dtype, device=device)
+        metric: Metric = out.metric
+        return out._replace(metric=metric.to(dtype=dtype, device=device))
 
     @property
     def mass(self) -> Tensor:
@@ -65,7 +76,7 @@ class ScoreMeasure(Measure):
                 f"{type(self).__name__} is known only through its moments; give it a `sampler` "
                 "or pass score samples to bq.testing.check_embedding(samples=...)."
             )
-        return self.sampler(num_samples, generator).to(self.fisher)
+        return self.sampler(num_samples, generator).to(dtype=self.dtype, device=self.device)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(n={self.dim}, batch_shape={tuple(self.batch_shape)})"

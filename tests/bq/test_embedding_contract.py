@@ -19,6 +19,7 @@ from gpytorch.kernels import Kernel
 from linear_operator import to_dense
 
 import bq
+from bq._metric import Metric
 from bq.embeddings import initial_variance, kernel_mean, registered_embeddings
 from bq.exceptions import UnsupportedError
 from bq.measures import GaussianMeasure, Measure, UniformMeasure
@@ -54,22 +55,37 @@ def stacked_kernel(kernels: list[Kernel]) -> Kernel:
     return out
 
 
-def scaled_measure(measure: Measure, factor: float) -> Measure:
-    """The measure with every floating tensor attribute times ``factor`` > 0 (a valid measure of
-    the same type: covariances stay SPD, boxes stay ordered)."""
-    changes = {k: v * factor for k, v in vars(measure).items() if _is_float_tensor(v)}
+def measure_tensors(measure: Measure) -> dict[str, torch.Tensor]:
+    """The measure's floating tensors by name; a metric's parts are ``"<name>.<i>"``."""
+    out = {}
+    for key, value in vars(measure).items():
+        if _is_float_tensor(value):
+            out[key] = value
+        elif isinstance(value, Metric):
+            out |= {f"{key}.{i}": part for i, part in enumerate(value.parts)}
+    return out
+
+
+def with_tensors(measure: Measure, tensors: dict[str, torch.Tensor]) -> Measure:
+    """The measure with the named tensors of :func:`measure_tensors` replaced."""
+    changes = {k: v for k, v in tensors.items() if "." not in k}
+    for key, value in vars(measure).items():
+        if isinstance(value, Metric):
+            parts = tuple(tensors.get(f"{key}.{i}", p) for i, p in enumerate(value.parts))
+            changes[key] = Metric(value.kind, parts)
     return measure._replace(**changes)
+
+
+def scaled_measure(measure: Measure, factor: float) -> Measure:
+    """The measure with every floating tensor (and metric part) times ``factor`` > 0 (a valid
+    measure of the same type: covariances stay SPD, boxes stay ordered)."""
+    return with_tensors(measure, {k: v * factor for k, v in measure_tensors(measure).items()})
 
 
 def stacked_measure(measures: list[Measure]) -> Measure:
     """One measure of batch shape ``(B,)`` from ``measures`` of the same type and shapes."""
-    first = measures[0]
-    changes = {
-        k: torch.stack([vars(m)[k] for m in measures])
-        for k, v in vars(first).items()
-        if _is_float_tensor(v)
-    }
-    return first._replace(**changes)
+    fields = [measure_tensors(m) for m in measures]
+    return with_tensors(measures[0], {k: torch.stack([f[k] for f in fields]) for k in fields[0]})
 
 
 def extended_measure(measure: Measure) -> tuple[Measure, float] | None:
@@ -243,12 +259,13 @@ class EmbeddingContract:
 
     def test_gradcheck_measure_parameters(self):
         kernel, measure, x = self.setup()
-        names = [k for k, v in vars(measure).items() if _is_float_tensor(v)]
-        inputs = tuple(vars(measure)[n].detach().clone().requires_grad_(True) for n in names)
+        fields = measure_tensors(measure)
+        names = list(fields)
+        inputs = tuple(fields[n].detach().clone().requires_grad_(True) for n in names)
 
         def embeddings(*tensors):
-            sub = measure._replace(
-                **{n: _symmetric(t) for n, t in zip(names, tensors, strict=True)}
+            sub = with_tensors(
+                measure, {n: _symmetric(t) for n, t in zip(names, tensors, strict=True)}
             )
             return kernel_mean(kernel, sub, x), initial_variance(kernel, sub)
 

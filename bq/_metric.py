@@ -1,0 +1,409 @@
+"""A symmetric positive definite metric (a Fisher information) applied only through solves.
+
+The Fisher kernels and the score measures take their metric :math:`G` as a dense ``batch x n x n``
+tensor or as a ``linear_operator`` operator with structure that makes :math:`G^{-1}` cheap:
+
+* ``DiagLinearOperator`` (and ``ConstantDiagLinearOperator``): :math:`O(n)` per solve;
+* ``LowRankRootAddedDiagLinearOperator`` :math:`V V^\\top + D` (a damped empirical Fisher
+  :math:`U^\\top U / M + \\lambda I`, see :func:`bq.pg.damped_empirical_fisher`): solves by the
+  Woodbury identity through one ``k x k`` Cholesky factor of :math:`I + V^\\top D^{-1} V`, so
+  :math:`U G^{-1} U^\\top` for ``M`` scores costs :math:`O(M k n + M^2 n)`;
+* ``KroneckerProductLinearOperator`` :math:`A \\otimes B` of dense factors (a Kronecker-factored,
+  K-FAC, Fisher of a layer): solves through the factors' Cholesky factors;
+* any other operator is made dense (``to_dense()``) once.
+
+:class:`Metric` wraps one of them with the operations the estimators need (solve, inverse
+quadratic forms, whitening, draws of :math:`\\mathcal N(0, G)`, the inverse as an operator) and
+never forms :math:`G^{-1}`. The checks are relative to the matrix's scale, as
+:func:`bq._validation.check_spd` is for dense matrices.
+"""
+
+from __future__ import annotations
+
+import torch
+from linear_operator.operators import (
+    DenseLinearOperator,
+    DiagLinearOperator,
+    KroneckerProductLinearOperator,
+    LinearOperator,
+    LowRankRootAddedDiagLinearOperator,
+    LowRankRootLinearOperator,
+)
+from torch import Tensor
+
+from bq._validation import as_tensor, check_finite, check_spd, rcond_tolerance
+from bq.exceptions import InputDataError
+
+__all__ = ["Metric", "as_metric"]
+
+MetricLike = Tensor | LinearOperator
+
+
+class Metric:
+    """A checked SPD ``batch x n x n`` metric in one of the structured forms (module docstring).
+
+    Build it with :func:`as_metric`, which validates; the constructor trusts its arguments.
+
+    Args:
+        kind: ``"dense"``, ``"diag"``, ``"lowrank"`` or ``"kron"``.
+        parts: the tensors of that form: ``(G,)``; ``(d,)``; ``(V, d)`` for :math:`V V^\\top +
+            \\mathrm{diag}(d)`; ``(A, B)`` for :math:`A \\otimes B`.
+        operator: what the user gave (kept for :attr:`operator`), or ``None`` to rebuild it.
+    """
+
+    def __init__(self, kind: str, parts: tuple[Tensor, ...], operator: MetricLike | None = None):
+        self.kind = kind
+        self.parts = parts
+        self._operator = operator
+        self._cache: dict[str, Tensor] = {}
+
+    # -- description -------------------------------------------------------------------------
+    @property
+    def n(self) -> int:
+        if self.kind == "kron":
+            return self.parts[0].shape[-1] * self.parts[1].shape[-1]
+        return self.parts[0].shape[-1] if self.kind == "diag" else self.parts[0].shape[-2]
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        if self.kind == "diag":
+            return self.parts[0].shape[:-1]
+        if self.kind == "lowrank":
+            return torch.broadcast_shapes(self.parts[0].shape[:-2], self.parts[1].shape[:-1])
+        return torch.broadcast_shapes(*(p.shape[:-2] for p in self.parts))
+
+    @property
+    def shape(self) -> torch.Size:
+        return torch.Size([*self.batch_shape, self.n, self.n])
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.parts[0].dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.parts[0].device
+
+    @property
+    def is_dense(self) -> bool:
+        return self.kind == "dense"
+
+    @property
+    def operator(self) -> MetricLike:
+        """The metric as given: a dense tensor, or a ``linear_operator`` operator."""
+        if self._operator is None:
+            self._operator = self._build_operator()
+        return self._operator
+
+    def _build_operator(self) -> MetricLike:
+        if self.kind == "dense":
+            return self.parts[0]
+        if self.kind == "diag":
+            return DiagLinearOperator(self.parts[0])
+        if self.kind == "lowrank":
+            v, d = self.parts
+            return LowRankRootAddedDiagLinearOperator(
+                LowRankRootLinearOperator(v), DiagLinearOperator(d)
+            )
+        return KroneckerProductLinearOperator(*(DenseLinearOperator(p) for p in self.parts))
+
+    def to(self, dtype: torch.dtype | None = None, device=None) -> Metric:
+        """The same metric with its tensors in ``dtype`` on ``device`` (no new checks)."""
+        if all(
+            (dtype is None or p.dtype == dtype)
+            and (device is None or p.device == torch.device(device))
+            for p in self.parts
+        ):
+            return self
+        parts = tuple(p.to(dtype=dtype or p.dtype, device=device or p.device) for p in self.parts)
+        operator = parts[0] if self.kind == "dense" else None
+        return Metric(self.kind, parts, operator)
+
+    def same_as(self, other: Metric) -> bool:
+        """Whether ``other`` is the same matrix (the same tensors, or equal ones)."""
+        if other is self:
+            return True
+        if other.kind != self.kind or len(other.parts) != len(self.parts):
+            return False
+        return all(
+            a is b or (a.shape == b.shape and a.dtype == b.dtype and torch.equal(a, b))
+            for a, b in zip(self.parts, other.parts, strict=True)
+        )
+
+    # -- algebra -----------------------------------------------------------------------------
+    def to_dense(self) -> Tensor:
+        """``batch x n x n`` (for small ``n`` only: it forms the matrix)."""
+        if self.kind == "dense":
+            return self.parts[0]
+        if self.kind == "diag":
+            return torch.diag_embed(self.parts[0])
+        if self.kind == "lowrank":
+            v, d = self.parts
+            return v @ v.mT + torch.diag_embed(d)
+        a, b = self.parts
+        return torch.kron(a, b) if a.dim() == b.dim() == 2 else self.operator.to_dense()
+
+    def diagonal(self) -> Tensor:
+        """``batch x n``, the diagonal of :math:`G`."""
+        if self.kind == "dense":
+            return self.parts[0].diagonal(dim1=-2, dim2=-1)
+        if self.kind == "diag":
+            return self.parts[0]
+        if self.kind == "lowrank":
+            v, d = self.parts
+            return d + v.square().sum(-1)
+        a, b = self.parts
+        da, db = a.diagonal(dim1=-2, dim2=-1), b.diagonal(dim1=-2, dim2=-1)
+        return (da.unsqueeze(-1) * db.unsqueeze(-2)).flatten(-2)
+
+    def matmul(self, rhs: Tensor) -> Tensor:
+        """:math:`G X` for ``... x n x k`` ``rhs``."""
+        if self.kind == "dense":
+            return self.parts[0] @ rhs
+        if self.kind == "diag":
+            return self.parts[0].unsqueeze(-1) * rhs
+        if self.kind == "lowrank":
+            v, d = self.parts
+            return d.unsqueeze(-1) * rhs + v @ (v.mT @ rhs)
+        return self._kron_apply(rhs, self.parts[0], self.parts[1], inverse=False)
+
+    def solve(self, rhs: Tensor) -> Tensor:
+        """:math:`G^{-1} X` for ``... x n x k`` ``rhs``, never forming :math:`G^{-1}`."""
+        if self.kind == "dense":
+            return torch.cholesky_solve(rhs, self.cholesky())
+        if self.kind == "diag":
+            return rhs / self.parts[0].unsqueeze(-1)
+        if self.kind == "lowrank":
+            v, d = self.parts
+            scaled = rhs / d.unsqueeze(-1)  # D^-1 X
+            inner = torch.cholesky_solve(v.mT @ scaled, self._capacitance_cholesky())
+            return scaled - (v / d.unsqueeze(-1)) @ inner
+        return self._kron_apply(rhs, *self._kron_choleskys(), inverse=True)
+
+    def gram(self, u1: Tensor, u2: Tensor | None = None) -> Tensor:
+        """:math:`U_1 G^{-1} U_2^\\top` for ``... x M x n`` scores (``M x M'``)."""
+        if self.kind == "diag":
+            scaled = u1 / self.parts[0].unsqueeze(-2)
+            return scaled @ (u1 if u2 is None else u2).mT
+        if u2 is None and self.kind in ("dense", "kron"):
+            w = self.whiten(u1)
+            return w @ w.mT
+        return u1 @ self.solve((u1 if u2 is None else u2).mT)
+
+    def inv_quad(self, u: Tensor) -> Tensor:
+        """:math:`u_i^\\top G^{-1} u_i` for each row of ``... x M x n`` scores (``... x M``)."""
+        if self.kind == "diag":
+            return (u.square() / self.parts[0].unsqueeze(-2)).sum(-1)
+        if self.kind in ("dense", "kron"):
+            return self.whiten(u).square().sum(-1)
+        return (u * self.solve(u.mT).mT).sum(-1)
+
+    def whiten(self, u: Tensor) -> Tensor:
+        """Whitened scores ``W`` with :math:`W W^\\top = U G^{-1} U^\\top` (``... x M x n``).
+
+        :math:`W = U L^{-\\top}` for :math:`G = L L^\\top`; a low-rank-plus-diagonal metric is made
+        dense for its Cholesky factor (whitening is only used when ``n`` is small next to ``M``).
+        """
+        if self.kind == "diag":
+            return u / self.parts[0].sqrt().unsqueeze(-2)
+        if self.kind == "kron":
+            la, lb = self._kron_choleskys()
+            return self._kron_triangular(u.mT, la, lb).mT
+        return torch.linalg.solve_triangular(self.cholesky(), u.mT, upper=False).mT
+
+    def cholesky(self) -> Tensor:
+        """Lower Cholesky factor of the dense matrix (cached)."""
+        if "chol" not in self._cache:
+            dense = self.to_dense()
+            chol, info = torch.linalg.cholesky_ex(dense)
+            if bool((info > 0).any()):  # passed the relative test: a pivot lost to round-off
+                chol = torch.linalg.cholesky(dense + _jitter(dense))
+            self._cache["chol"] = chol
+        return self._cache["chol"]
+
+    def inverse_operator(self) -> LinearOperator:
+        """:math:`G^{-1}` as a lazy operator: diagonal, diagonal minus low rank (Woodbury),
+        Kronecker of inverses, or dense (small ``n``)."""
+        if self.kind == "diag":
+            return DiagLinearOperator(1.0 / self.parts[0])
+        if self.kind == "lowrank":
+            v, d = self.parts
+            root = torch.linalg.solve_triangular(
+                self._capacitance_cholesky(), (v / d.unsqueeze(-1)).mT, upper=False
+            ).mT  # D^-1 V L_cap^-T: G^-1 = D^-1 - root root^T
+            return DiagLinearOperator(1.0 / d) - LowRankRootLinearOperator(root)
+        if self.kind == "kron":
+            return KroneckerProductLinearOperator(
+                *(DenseLinearOperator(torch.cholesky_inverse(c)) for c in self._kron_choleskys())
+            )
+        return DenseLinearOperator(torch.cholesky_inverse(self.cholesky()))
+
+    def sample_noise(self, shape: torch.Size, generator: torch.Generator | None) -> Tensor:
+        """Draws of :math:`\\mathcal N(0, G)`, ``shape x n`` (``shape`` ends with the batch)."""
+        kw = {"dtype": self.dtype, "device": self.device, "generator": generator}
+        n = self.n
+        if self.kind == "diag":
+            return self.parts[0].sqrt() * torch.randn((*shape, n), **kw)
+        if self.kind == "lowrank":
+            v, d = self.parts
+            e1 = torch.randn((*shape, n), **kw)
+            e2 = torch.randn((*shape, v.shape[-1], 1), **kw)
+            return d.sqrt() * e1 + (v @ e2).squeeze(-1)
+        if self.kind == "kron":
+            la, lb = self._kron_choleskys()
+            e = torch.randn((*shape, n, 1), **kw)
+            return self._kron_apply(e, la, lb, inverse=False).squeeze(-1)
+        e = torch.randn((*shape, n, 1), **kw)
+        return (self.cholesky() @ e).squeeze(-1)
+
+    def logdet(self) -> Tensor:
+        """:math:`\\log\\det G` (``batch``)."""
+        if self.kind == "diag":
+            return self.parts[0].log().sum(-1)
+        if self.kind == "lowrank":
+            d = self.parts[1]
+            cap = self._capacitance_cholesky()
+            return d.log().sum(-1) + 2 * cap.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+        if self.kind == "kron":
+            la, lb = self._kron_choleskys()
+            na, nb = la.shape[-1], lb.shape[-1]
+            lda = 2 * la.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+            ldb = 2 * lb.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+            return nb * lda + na * ldb
+        return 2 * self.cholesky().diagonal(dim1=-2, dim2=-1).log().sum(-1)
+
+    # -- structured pieces -------------------------------------------------------------------
+    def _capacitance_cholesky(self) -> Tensor:
+        """Cholesky factor of :math:`I + V^\\top D^{-1} V` (``k x k``, cached)."""
+        if "cap" not in self._cache:
+            v, d = self.parts
+            cap = v.mT @ (v / d.unsqueeze(-1))
+            cap.diagonal(dim1=-2, dim2=-1).add_(1.0)
+            self._cache["cap"] = torch.linalg.cholesky(cap)
+        return self._cache["cap"]
+
+    def _kron_choleskys(self) -> tuple[Tensor, Tensor]:
+        if "kron" not in self._cache:
+            self._cache["kron"] = tuple(torch.linalg.cholesky(p) for p in self.parts)
+        return self._cache["kron"]
+
+    @staticmethod
+    def _kron_apply(rhs: Tensor, a: Tensor, b: Tensor, *, inverse: bool) -> Tensor:
+        """:math:`(A \\otimes B) X`, or with Cholesky factors and ``inverse`` its solve, for
+        ``... x n x k`` ``rhs`` (row-major: row ``i * nb + j`` pairs ``A``'s ``i``, ``B``'s ``j``)."""
+        na, nb, k = a.shape[-1], b.shape[-1], rhs.shape[-1]
+        batch = rhs.shape[:-2]
+        x = rhs.reshape(*batch, na, nb * k)
+        x = torch.cholesky_solve(x, a) if inverse else a @ x
+        x = x.reshape(*x.shape[:-2], na, nb, k)
+        x = torch.cholesky_solve(x, b.unsqueeze(-3)) if inverse else b.unsqueeze(-3) @ x
+        return x.reshape(*x.shape[:-3], na * nb, k)
+
+    @staticmethod
+    def _kron_triangular(rhs: Tensor, la: Tensor, lb: Tensor) -> Tensor:
+        """:math:`(L_A \\otimes L_B)^{-1} X` for ``... x n x k`` ``rhs``."""
+        na, nb, k = la.shape[-1], lb.shape[-1], rhs.shape[-1]
+        x = rhs.reshape(*rhs.shape[:-2], na, nb * k)
+        x = torch.linalg.solve_triangular(la, x, upper=False).reshape(*rhs.shape[:-2], na, nb, k)
+        x = torch.linalg.solve_triangular(lb.unsqueeze(-3), x, upper=False)
+        return x.reshape(*x.shape[:-3], na * nb, k)
+
+    def __repr__(self) -> str:
+        return f"Metric(kind={self.kind!r}, n={self.n}, batch_shape={tuple(self.batch_shape)})"
+
+
+def _jitter(dense: Tensor) -> Tensor:
+    scale = dense.diagonal(dim1=-2, dim2=-1).mean(-1)
+    eye = torch.eye(dense.shape[-1], dtype=dense.dtype, device=dense.device)
+    return (rcond_tolerance(dense.dtype, dense.shape[-1]) * scale)[..., None, None] * eye
+
+
+def as_metric(fisher, name: str = "fisher", *, like: Tensor | None = None) -> Metric:
+    """Validate a dense or structured SPD metric and wrap it as a :class:`Metric`.
+
+    Args:
+        fisher: a ``batch x n x n`` tensor (or nested list), a :class:`Metric`, or a
+            ``linear_operator`` operator (see the module docstring for the structured ones).
+        name: the argument's name in error messages.
+        like: a tensor whose dtype and device the metric takes.
+
+    Raises:
+        InputDataError: non-finite entries, a non-positive or singular (relative to its scale)
+            matrix, a non-square shape, an asymmetric dense matrix.
+    """
+    dtype, device = (like.dtype, like.device) if like is not None else (None, None)
+    if isinstance(fisher, Metric):
+        return fisher.to(dtype=dtype, device=device)
+    if not isinstance(fisher, LinearOperator):
+        dense = check_spd(as_tensor(fisher, name, dtype=dtype, device=device), name)
+        return Metric("dense", (0.5 * (dense + dense.mT),), dense)
+    if fisher.dim() < 2 or fisher.shape[-1] != fisher.shape[-2] or fisher.shape[-1] == 0:
+        raise InputDataError(
+            f"Expected `{name}` to be a square operator `... x n x n` with n >= 1, got shape "
+            f"{tuple(fisher.shape)}."
+        )
+    if isinstance(fisher, DiagLinearOperator):
+        diag = _part(fisher.diagonal(dim1=-2, dim2=-1), name, dtype, device)
+        _check_diagonal(diag, name)
+        metric = Metric("diag", (diag,))
+    elif isinstance(fisher, LowRankRootAddedDiagLinearOperator):
+        root = _part(fisher._linear_op.root.to_dense(), name, dtype, device)
+        diag = _part(fisher._diag_tensor.diagonal(dim1=-2, dim2=-1), name, dtype, device)
+        _check_low_rank(root, diag, name)
+        metric = Metric("lowrank", (root, diag))
+    elif isinstance(fisher, KroneckerProductLinearOperator) and len(fisher.linear_ops) == 2:
+        factors = tuple(
+            check_spd(_part(op.to_dense(), name, dtype, device), f"{name} (Kronecker factor {i})")
+            for i, op in enumerate(fisher.linear_ops)
+        )
+        metric = Metric("kron", tuple(0.5 * (f + f.mT) for f in factors))
+    else:  # any other operator: dense once
+        dense = check_spd(_part(fisher.to_dense(), name, dtype, device), name)
+        return Metric("dense", (0.5 * (dense + dense.mT),), dense)
+    if dtype is None and device is None:
+        metric._operator = fisher
+    return metric
+
+
+def _part(tensor: Tensor, name: str, dtype, device) -> Tensor:
+    tensor = as_tensor(tensor, name, dtype=dtype, device=device)
+    return check_finite(tensor, name)
+
+
+def _check_diagonal(diag: Tensor, name: str) -> None:
+    if (diag <= 0).any():
+        raise InputDataError(
+            f"`{name}` must be symmetric positive definite, got a diagonal operator with a "
+            f"smallest entry of {diag.min().item():.3g}."
+        )
+    ratio = diag.amin(-1) / diag.amax(-1)
+    tol = rcond_tolerance(diag.dtype, diag.shape[-1])
+    if (ratio <= tol).any():
+        raise InputDataError(
+            f"`{name}` must be symmetric positive definite, got a diagonal operator with a "
+            f"reciprocal condition number of {ratio.min().item():.3g}, at or below {tol:.3g}: it "
+            "is singular to working precision."
+        )
+
+
+def _check_low_rank(root: Tensor, diag: Tensor, name: str) -> None:
+    r"""``V V^T + D`` is positive definite when ``D > 0``; its reciprocal condition number is at
+    least :math:`\min D / (\max D + \|V\|_F^2)`, which must clear the singularity threshold."""
+    if root.shape[-2] != diag.shape[-1]:
+        raise InputDataError(
+            f"Expected `{name}` as a low-rank root `n x k` plus an `n` diagonal, got "
+            f"{tuple(root.shape)} and {tuple(diag.shape)}."
+        )
+    if (diag <= 0).any():
+        raise InputDataError(
+            f"`{name}` must be symmetric positive definite: the diagonal of a low-rank-plus-"
+            f"diagonal operator must be positive (a damping > 0), got a minimum of "
+            f"{diag.min().item():.3g}."
+        )
+    bound = diag.amin(-1) / (diag.amax(-1) + root.square().sum((-2, -1)))
+    tol = rcond_tolerance(diag.dtype, diag.shape[-1])
+    if (bound <= tol).any():
+        raise InputDataError(
+            f"`{name}` is too close to singular: its diagonal (damping) is {bound.min().item():.3g}"
+            f" of its scale, at or below {tol:.3g}; increase the damping."
+        )
