@@ -747,7 +747,8 @@ def run_in_subprocess(case: dict, args: argparse.Namespace) -> list[dict]:
         if line.startswith(RESULT_MARK):
             return json.loads(line[len(RESULT_MARK) :])
     tail = (done.stderr.strip().splitlines() or ["(no output)"])[-1]
-    return [{"error": f"subprocess exited with {done.returncode}: {tail}"[:400]}]
+    hint = " (over the --max-extra-memory guard?)" if args.max_extra_memory > 0 else ""
+    return [{"error": f"subprocess exited with {done.returncode}{hint}: {tail}"[:400]}]
 
 
 def _fmt(value, spec: str, missing: str = "-") -> str:
@@ -850,6 +851,8 @@ def main(argv: list[str] | None = None) -> None:
         return
 
     env = print_environment()
+    if args.quick:
+        print("--quick: smaller sizes than the targets are set for; a smoke run, not a measurement")
     rows = []
     print()
     print(
