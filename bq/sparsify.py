@@ -154,7 +154,10 @@ def _ald(kernel: Kernel, x: Tensor, threshold: float, max_size: int | None) -> T
             chol[size, size] = root
             # the new dictionary point's row of L^-1 k(D, block), and the residuals it removes
             column = _dense(kernel(x[start + pos : start + pos + 1], block[pos:])).reshape(-1)
-            rows[size, pos:] = (column - rows[:size, pos:].mT @ chol[size, :size]) / root
+            # a 1 x m by m x B product over whole rows (contiguous; faster than a gemv on a
+            # sliced view, which BLAS threads poorly at this size)
+            known = (chol[size : size + 1, :size] @ rows[:size])[0, pos:]
+            rows[size, pos:] = (column - known) / root
             resid[pos:] -= rows[size, pos:].square()
             kept.append(start + pos)
             pos += 1
