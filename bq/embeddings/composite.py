@@ -14,6 +14,7 @@ from torch import Tensor
 
 from bq.embeddings.registry import (
     Embedding,
+    check_pair,
     get_embedding,
     initial_variance,
     kernel_mean,
@@ -35,6 +36,9 @@ class ScaleEmbedding(Embedding):
 
     # GPyTorch's ScaleKernel takes over its base kernel's active_dims and calls the base kernel's
     # forward on inputs already restricted, so the base is embedded without restricting again.
+    def check(self, kernel: ScaleKernel, measure: Measure) -> None:
+        get_embedding(kernel.base_kernel, measure)
+
     def kernel_mean(self, kernel: ScaleKernel, measure: Measure, x: Tensor) -> Tensor:
         z = get_embedding(kernel.base_kernel, measure).kernel_mean(kernel.base_kernel, measure, x)
         return z * _outputscale(kernel, z, 2)
@@ -54,6 +58,10 @@ class ScaleEmbedding(Embedding):
 @register_embedding(AdditiveKernel, Measure)
 class AdditiveEmbedding(Embedding):
     """``k1 + k2 + ...``: embeddings add."""
+
+    def check(self, kernel: AdditiveKernel, measure: Measure) -> None:
+        for part in kernel.kernels:
+            check_pair(part, measure)
 
     def kernel_mean(self, kernel: AdditiveKernel, measure: Measure, x: Tensor) -> Tensor:
         terms = [kernel_mean(part, measure, x) for part in kernel.kernels]
@@ -81,6 +89,10 @@ class ProductEmbedding(Embedding):
     :math:`g` under the whole :math:`\\nu`, :math:`Z = \\prod_g Z_g / \\nu(X)^{G-1}` and
     :math:`Z_0 = \\prod_g Z_{0,g} / \\nu(X)^{2(G-1)}`.
     """
+
+    def check(self, kernel: ProductKernel, measure: Measure) -> None:
+        for part in kernel.kernels:
+            check_pair(part, measure)
 
     def _check(self, kernel: ProductKernel, measure: Measure) -> None:
         groups = []

@@ -75,10 +75,22 @@ class NystromKernel(Kernel):
         """``m``, the number of inducing points (the rank of the kernel matrix)."""
         return self.inducing_points.shape[-2]
 
-    def _state(self) -> tuple:
-        return tuple(
-            (id(t), t._version, t.dtype, t.device) for t in [*self.parameters(), *self.buffers()]
+    def _state(self) -> list[Tensor]:
+        """Copies of every parameter and buffer: the cache key (GPyTorch's setters write through
+        ``.data``, which version counters do not see, so values are compared)."""
+        return [t.detach().clone() for t in [*self.parameters(), *self.buffers()]]
+
+    def _cached(self, state: list[Tensor], like: Tensor) -> Tensor | None:
+        if self._cache is None:
+            return None
+        old, chol = self._cache
+        if chol.dtype != like.dtype or chol.device != like.device or len(old) != len(state):
+            return None
+        same = all(
+            a.shape == b.shape and a.dtype == b.dtype and a.device == b.device and torch.equal(a, b)
+            for a, b in zip(old, state, strict=True)
         )
+        return chol if same else None
 
     def cholesky(self, like: Tensor | None = None) -> Tensor:
         """The ``batch x m x m`` lower factor :math:`L` of :math:`K_{ZZ}`, in ``like``'s dtype
@@ -87,14 +99,16 @@ class NystromKernel(Kernel):
         tracked = torch.is_grad_enabled() and (
             z.requires_grad or any(p.requires_grad for p in self.parameters())
         )
-        key = (self._state(), z.dtype, z.device)
-        if not tracked and self._cache is not None and self._cache[0] == key:
-            return self._cache[1]
+        state = None if tracked else self._state()
+        if state is not None:
+            cached = self._cached(state, z)
+            if cached is not None:
+                return cached
         with gpytorch.settings.lazily_evaluate_kernels(False):
-            gram = _dense(self.base_kernel(z, z))
+            gram = _dense(self.base_kernel(z, z)).to(z.dtype)
         chol = _linalg.cholesky(0.5 * (gram + gram.mT), name="inducing-point Gram K_ZZ")
-        if not tracked:
-            self._cache = (key, chol)
+        if state is not None:
+            self._cache = (state, chol)
         return chol
 
     def features(self, x: Tensor) -> Tensor:
@@ -115,15 +129,20 @@ class NystromKernel(Kernel):
         )
         with gpytorch.settings.lazily_evaluate_kernels(False):
             if tracked or x.shape[-2] <= CHUNK_SIZE:
-                cross = _dense(self.base_kernel(x, z))  # ... x M x m
+                cross = self._cross(x, z)  # ... x M x m
                 return _solve_into(chol, cross, cross if not tracked else None)
-            first = _dense(self.base_kernel(x[..., :CHUNK_SIZE, :], z))
+            first = self._cross(x[..., :CHUNK_SIZE, :], z)
             out = first.new_empty(*first.shape[:-2], x.shape[-2], first.shape[-1])
             out[..., :CHUNK_SIZE, :] = _solve_into(chol, first, first)
             for start in range(CHUNK_SIZE, x.shape[-2], CHUNK_SIZE):
-                block = _dense(self.base_kernel(x[..., start : start + CHUNK_SIZE, :], z))
+                block = self._cross(x[..., start : start + CHUNK_SIZE, :], z)
                 out[..., start : start + CHUNK_SIZE, :] = _solve_into(chol, block, block)
             return out
+
+    def _cross(self, x: Tensor, z: Tensor) -> Tensor:
+        """``k(x, Z)`` in ``x``'s dtype (a base kernel of another dtype promotes)."""
+        cross = _dense(self.base_kernel(x, z))
+        return cross if cross.dtype == x.dtype else cross.to(x.dtype)
 
     def forward(self, x1: Tensor, x2: Tensor, diag: bool = False, **params):
         """``... x N x D, ... x M x D -> ... x N x M``: a low-rank root when ``x1`` is ``x2``."""
