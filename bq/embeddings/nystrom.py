@@ -31,7 +31,7 @@ from bq.embeddings.registry import (
     register_embedding,
     register_unsupported,
 )
-from bq.exceptions import UnsupportedError
+from bq.exceptions import InputDataError, UnsupportedError
 from bq.kernels.fisher import FisherKernel, QuadraticFisherKernel
 from bq.kernels.nystrom import NystromKernel
 from bq.measures import GaussianMeasure, Measure, UniformMeasure
@@ -45,6 +45,11 @@ class NystromEmbedding(Embedding):
     """``NystromKernel(base, Z)`` under any measure the base kernel has an embedding for."""
 
     def check(self, kernel: NystromKernel, measure: Measure) -> None:
+        if kernel.inducing_points.shape[-1] != measure.dim:
+            raise InputDataError(
+                f"Expected the NystromKernel's `inducing_points` of shape `m x {measure.dim}` for "
+                f"a measure on R^{measure.dim}, got {tuple(kernel.inducing_points.shape)}."
+            )
         try:
             check_pair(kernel.base_kernel, measure)
         except UnsupportedError as exc:
