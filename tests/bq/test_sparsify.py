@@ -132,6 +132,16 @@ def test_larger_thresholds_give_smaller_dictionaries_on_a_fixed_sample():
     assert sizes == sorted(sizes, reverse=True) and sizes[0] > sizes[-1] > 0
 
 
+def test_dictionary_sizes_are_not_monotone_in_general():
+    """What the docs say: dropping an early point can let two later ones in."""
+    x = 6 * torch.rand(8, 1, dtype=F64, generator=torch.Generator().manual_seed(12))
+    kernel = rbf(1.0)
+    small, large = bq.ald_dictionary(kernel, x, 0.32), bq.ald_dictionary(kernel, x, 0.34)
+    assert small.numel() == 4 and large.numel() == 5
+    assert small.tolist() == naive_ald(kernel, x, 0.32)
+    assert large.tolist() == naive_ald(kernel, x, 0.34)
+
+
 @pytest.mark.parametrize("threshold", [1e-6, 1e-3, 0.05, 0.4])
 @pytest.mark.parametrize(
     "kernel",
