@@ -107,6 +107,24 @@ class Metric:
             )
         return KroneckerProductLinearOperator(*(DenseLinearOperator(p) for p in self.parts))
 
+    def linear_operator(self) -> LinearOperator:
+        """The metric as a ``linear_operator`` operator (a dense one wrapped)."""
+        op = self.operator
+        return op if isinstance(op, LinearOperator) else DenseLinearOperator(op)
+
+    def scaled(self, factor: Tensor) -> Metric:
+        r""":math:`c\,G` for a ``batch``-shaped positive ``factor`` (the batch may grow)."""
+        c1, c2 = factor.unsqueeze(-1), factor[..., None, None]
+        if self.kind == "dense":
+            return Metric("dense", (self.parts[0] * c2,))
+        if self.kind == "diag":
+            return Metric("diag", (self.parts[0] * c1,))
+        if self.kind == "lowrank":
+            v, d = self.parts
+            return Metric("lowrank", (v * factor.sqrt()[..., None, None], d * c1))
+        a, b = self.parts
+        return Metric("kron", (a * c2, b.expand(*factor.shape, *b.shape[-2:])))
+
     def to(self, dtype: torch.dtype | None = None, device=None) -> Metric:
         """The same metric with its tensors in ``dtype`` on ``device`` (no new checks)."""
         if all(
@@ -290,7 +308,8 @@ class Metric:
     @staticmethod
     def _kron_apply(rhs: Tensor, a: Tensor, b: Tensor, *, inverse: bool) -> Tensor:
         """:math:`(A \\otimes B) X`, or with Cholesky factors and ``inverse`` its solve, for
-        ``... x n x k`` ``rhs`` (row-major: row ``i * nb + j`` pairs ``A``'s ``i``, ``B``'s ``j``)."""
+        ``... x n x k`` ``rhs`` (row-major: row ``i * nb + j`` pairs ``A``'s ``i``, ``B``'s
+        ``j``)."""
         na, nb, k = a.shape[-1], b.shape[-1], rhs.shape[-1]
         batch = rhs.shape[:-2]
         x = rhs.reshape(*batch, na, nb * k)

@@ -22,6 +22,15 @@ from gpytorch.kernels import (
 from linear_operator.utils.errors import NotPSDError
 from torch import Tensor
 
+from bq._spectral import (
+    _near_best,
+    _power_of_two,
+    _rms_of_paths,
+    _sorted_mean,
+    _standard_features,
+    feature_spectrum,
+    fit_spectrum,
+)
 from bq._validation import (
     as_tensor,
     broadcast_batch,
@@ -96,19 +105,6 @@ def _initialise(kernel: Kernel, x: Tensor, y: Tensor, constant_mean: bool) -> No
 # lengthscale and nothing else
 _LENGTHSCALE_KERNELS = (RBFKernel, MaternKernel, RQKernel)
 _CONTAINERS = (ScaleKernel, AdditiveKernel, ProductKernel)
-
-
-def _sorted_mean(values: Tensor, dim: int) -> Tensor:
-    """Mean along ``dim`` after sorting: exactly invariant to permuting the entries."""
-    return values.sort(dim).values.mean(dim)
-
-
-def _power_of_two(values: Tensor, dim: int) -> Tensor:
-    """A power of two near ``max |values|`` along ``dim`` (kept; 1 where all are 0): dividing
-    by it is exact and keeps squares from overflowing."""
-    top = values.abs().amax(dim, keepdim=True)
-    _, exponent = torch.frexp(top)
-    return torch.where(top > 0, torch.ldexp(torch.ones_like(top), exponent), 1.0)
 
 
 def _rms(values: Tensor, dim: int) -> Tensor:
@@ -508,11 +504,6 @@ def _fit_defaults() -> dict:
     }
 
 
-#: near-ties of a grid search: negative log likelihoods within this fraction of the likelihood's
-#: scale (``M d`` plus its largest magnitude) of the best one count as equal
-TIE_RTOL = 1e-9
-
-
 def _check_features(features, y, grid, grid_name: str) -> tuple[Tensor, Tensor, Tensor | None]:
     """Validate ``batch x M x r`` features, ``batch x M x d`` observations and a grid."""
     features = check_finite(as_tensor(features, "features"), "features")
@@ -535,35 +526,6 @@ def _check_features(features, y, grid, grid_name: str) -> tuple[Tensor, Tensor, 
                 f"Expected `{grid_name}` as a non-empty 1-d grid, got shape {tuple(grid.shape)}."
             )
     return features, y, grid
-
-
-def _rms_of_paths(values: Tensor) -> Tensor:
-    """Root mean square of ``batch x M x k`` values per problem (``batch``), the same for any
-    order of the ``M`` paths: each path's sum of squares is taken in its fixed column order, and
-    only the ``M`` path sums are sorted (``k`` times less sorting than sorting every entry)."""
-    unit = _power_of_two(values.flatten(-2), -1)  # batch x 1
-    per_path = (values / unit.unsqueeze(-1)).square().sum(-1)  # batch x M
-    return unit.squeeze(-1) * (_sorted_mean(per_path, -1) / values.shape[-1]).sqrt()
-
-
-def _standard_features(features: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
-    """Root mean squares of the features and of ``y`` per problem (``batch``; 1 where zero),
-    the same for any order of the paths."""
-    unit_phi = _rms_of_paths(features)
-    unit_y = _rms_of_paths(y)
-    one = torch.ones((), dtype=features.dtype, device=features.device)
-    return torch.where(unit_phi > 0, unit_phi, one), torch.where(unit_y > 0, unit_y, one)
-
-
-def _near_best(neg_log_lik: Tensor, count: int, *, last: bool) -> Tensor:
-    """Index of the best grid point (axis 0), ties within :data:`TIE_RTOL` of the likelihood's
-    scale broken towards the first (``last=False``) or the last grid point."""
-    best = neg_log_lik.amin(0, keepdim=True)
-    tol = TIE_RTOL * (count + neg_log_lik.abs().amax(0, keepdim=True))
-    near = (neg_log_lik <= best + tol).to(torch.int8)  # G x batch
-    if last:
-        return neg_log_lik.shape[0] - 1 - near.flip(0).argmax(0)
-    return near.argmax(0)
 
 
 def fit_feature_scale_and_noise(
@@ -615,43 +577,8 @@ def fit_feature_scale_and_noise(
     if features.dtype != torch.float64:  # the Gram matrix squares Phi's condition number
         rho, scale = fit_feature_scale_and_noise(features.double(), y.double(), ratios=ratios)
         return rho.to(features.dtype), scale.to(features.dtype)
-    if ratios is None:
-        ratios = torch.logspace(-8, 4, 61, dtype=features.dtype, device=features.device)
-    grid = ratios.to(features).sort().values
-    batch = torch.broadcast_shapes(features.shape[:-2], y.shape[:-2])
-    features = features.expand(*batch, *features.shape[-2:])
-    y = y.expand(*batch, *y.shape[-2:])
-    m, r, d = features.shape[-2], features.shape[-1], y.shape[-1]
-    unit_phi, unit_y = _standard_features(features, y)
-    phi = features / unit_phi[..., None, None]
-    ys = y / unit_y[..., None, None]
-    # eigen-decomposition of the r x r Gram matrix: the squared singular values of Phi and the
-    # projections of y on its left singular vectors, at a fraction of an SVD's cost
-    lam, vecs = torch.linalg.eigh(phi.mT @ phi)  # batch x r
-    size = max(m, r)
-    kept = ~relative_eigenvalues(lam, size)[1]
-    safe = torch.where(kept, lam, 1.0)
-    b = vecs.mT @ (phi.mT @ ys)  # batch x r x d
-    coef = torch.where(kept.unsqueeze(-1), b / safe.unsqueeze(-1), 0.0)
-    resid = ys - phi @ (vecs @ coef)  # outside the span, computed directly (no cancellation)
-    total = ys.square().sum((-2, -1))
-    rest = resid.square().sum((-2, -1))
-    rest = torch.where(rest <= rcond_tolerance(lam.dtype, size) * total, 0.0, rest)
-    proj2 = torch.where(kept, b.square().sum(-1) / safe, 0.0)
-    lam = torch.where(kept, lam, 0.0)
-    missing = (m - kept.sum(-1)).clamp_min(0).to(lam.dtype)  # zero eigenvalues of Phi Phi^T
-    rho = grid.reshape(-1, *([1] * lam.dim()))  # G x 1 ... x 1
-    denom = lam.unsqueeze(0) + rho  # G x batch x r
-    quad = (proj2 / denom).sum(-1) + rest / rho[..., 0]  # G x batch
-    zero_y = total == 0
-    scale = quad / (m * d)
-    log_det = d * (torch.where(kept, denom.log(), 0.0).sum(-1) + missing * rho[..., 0].log())
-    safe_scale = torch.where(zero_y, 1.0, scale)
-    neg_log_lik = 0.5 * (m * d * safe_scale.log() + log_det)
-    best = _near_best(neg_log_lik, m * d, last=False)  # batch
-    best = torch.where(zero_y, 0, best)
-    fitted = torch.where(zero_y, 0.0, scale.gather(0, best.unsqueeze(0))[0])
-    return grid[best] * unit_phi.square(), fitted * (unit_y / unit_phi).square()
+    rho, scale, _ = fit_spectrum(feature_spectrum(features, y), ratios)
+    return rho, scale
 
 
 def fit_feature_scale(

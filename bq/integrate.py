@@ -125,53 +125,60 @@ CHUNK_ENTRIES = 2**25
 
 
 def _dense_posterior(kernel, measure, x, noise_diag, noise_full, resid):
-    """``Z^T C (y - f0)`` and ``Z0 - Z^T C Z`` through a Cholesky factor of ``K + Sigma``.
-
-    Outputs with their own noise have their own factor; they are factorised a few at a time
-    (:data:`CHUNK_ENTRIES`), so memory stays :math:`O(M^2)` whatever the number of outputs.
-    """
+    """``Z^T C (y - f0)`` and ``Z0 - Z^T C Z`` through a Cholesky factor of ``K + Sigma``."""
     z = kernel_mean(kernel, measure, x)  # batch x M x m
     z0 = initial_variance(kernel, measure)  # batch x m x m
     with gpytorch.settings.lazily_evaluate_kernels(False):
         gram = kernel(x).to_dense()  # batch x M x M
+    mean, w, _ = _kernel_space_posterior(gram, z, noise_diag, noise_full, resid)
+    return mean, z0.unsqueeze(-3) - w.mT @ w
+
+
+def _kernel_space_posterior(gram, z, noise_diag, noise_full, resid):
+    """The kernel-space solve: ``(mean, W, L)`` with mean ``Z^T C (y - f0)`` (``batch x d x m``),
+    the posterior covariance ``Z0 - W^T W`` (``W = L^-1 Z``, ``batch x d' x M x m``) and the
+    Cholesky factor ``L`` of ``K + Sigma`` when one is shared by every output (else ``None``).
+
+    Outputs with their own noise have their own factor; they are factorised a few at a time
+    (:data:`CHUNK_ENTRIES`), so memory stays :math:`O(M^2)` whatever the number of outputs.
+    ``gram`` may be overwritten.
+    """
     noise = noise_full if noise_full is not None else noise_diag
     lead = noise.dim() - (3 if noise_full is not None else 2)
     outputs = noise.shape[lead]
     num = gram.shape[-1]
     step = outputs if outputs == 1 else max(1, CHUNK_ENTRIES // (num * num))
-    means, covs = [], []
+    means, roots = [], []
+    chol = None
     for start in range(0, outputs, step):
         part = noise.narrow(lead, start, min(step, outputs - start))
         res = resid if outputs == 1 else resid.narrow(-3, start, part.shape[lead])
         last = start + step >= outputs
-        mean, cov = _factor_and_solve(gram, part, noise_full is not None, z, z0, res, last)
-        means.append(mean)
-        covs.append(cov)
+        chol = _factor(gram, part, noise_full is not None, last)  # batch x d' x M x M
+        w = torch.linalg.solve_triangular(chol, z.unsqueeze(-3), upper=False)
+        r = torch.linalg.solve_triangular(chol, res, upper=False)  # batch x d x M x 1
+        means.append((w.mT @ r).squeeze(-1))
+        roots.append(w)
     if len(means) == 1:
-        return means[0], covs[0]
-    return torch.cat(means, -2), torch.cat(covs, -3)  # per-output noise: d' = d
+        return means[0], roots[0], chol
+    return torch.cat(means, -2), torch.cat(roots, -3), None  # per-output noise: d' = d
 
 
-def _factor_and_solve(gram, noise, full, z, z0, resid, reuse):
-    """One Cholesky factor of ``K + noise`` per output in ``noise`` (``batch x d' x M`` or
-    ``batch x d' x M x M``), and the posterior pieces; ``reuse`` lets it add the noise in place."""
+def _factor(gram, noise, full, reuse):
+    """Cholesky factors of ``K + noise`` for the outputs in ``noise`` (``batch x d' x M`` or
+    ``batch x d' x M x M``); ``reuse`` lets the noise be added to ``gram`` in place."""
     gram = gram.unsqueeze(-3)
     if full:
-        matrix = gram + noise
-    else:
-        diag = gram.diagonal(dim1=-2, dim2=-1)
-        shape = torch.broadcast_shapes(diag.shape, noise.shape)
-        if reuse and not gram.requires_grad and shape == diag.shape:
-            diag.add_(noise)  # in place: a fresh M x M buffer is costly at large M
-            matrix = gram
-        else:
-            matrix = torch.diagonal_scatter(
-                gram.expand(*shape, gram.shape[-1]), diag + noise, dim1=-2, dim2=-1
-            )
-    chol = _linalg.cholesky(matrix)  # batch x d' x M x M
-    w = torch.linalg.solve_triangular(chol, z.unsqueeze(-3), upper=False)  # batch x d' x M x m
-    r = torch.linalg.solve_triangular(chol, resid, upper=False)  # batch x d x M x 1
-    return (w.mT @ r).squeeze(-1), z0.unsqueeze(-3) - w.mT @ w
+        return _linalg.cholesky(gram + noise)
+    diag = gram.diagonal(dim1=-2, dim2=-1)
+    shape = torch.broadcast_shapes(diag.shape, noise.shape)
+    if reuse and not gram.requires_grad and shape == diag.shape:
+        diag.add_(noise)  # in place: a fresh M x M buffer is costly at large M
+        return _linalg.cholesky(gram)
+    matrix = torch.diagonal_scatter(
+        gram.expand(*shape, gram.shape[-1]), diag + noise, dim1=-2, dim2=-1
+    )
+    return _linalg.cholesky(matrix)
 
 
 def _low_rank_features(kernel, measure, x, noise_diag):

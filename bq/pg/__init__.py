@@ -7,7 +7,12 @@ This package speaks to policies and tasks only through score and return tensors.
 """
 
 from bq.pg.estimators import GradientEstimator, Model1, Model2, MonteCarlo, RewardNoise
-from bq.pg.fisher import empirical_fisher, sherman_morrison_inverse, stepwise_fisher
+from bq.pg.fisher import (
+    damped_empirical_fisher,
+    empirical_fisher,
+    sherman_morrison_inverse,
+    stepwise_fisher,
+)
 from bq.pg.optimize import AdaptiveSampleSize, History, PathBatch, optimize
 from bq.pg.posterior import GradientPosterior
 from bq.pg.updates import (
@@ -39,6 +44,7 @@ __all__ = [
     "SignalToNoise",
     "UpdateRule",
     "VarianceScaled",
+    "damped_empirical_fisher",
     "empirical_fisher",
     "optimize",
     "sherman_morrison_inverse",

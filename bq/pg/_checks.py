@@ -10,20 +10,22 @@ import numbers
 
 from torch import Tensor
 
+from bq._metric import Metric, as_metric
 from bq._validation import (
     as_tensor,
     broadcast_batch,
     check_finite,
     check_positive,
     check_real,
-    check_spd,
 )
 from bq.exceptions import InputDataError
 
 
-def check_scores(scores) -> Tensor:
+def check_scores(scores, *, finite: bool = True) -> Tensor:
     """Validate ``batch x M x n`` scores: finite, at least one path and one parameter."""
-    scores = check_finite(as_tensor(scores, "scores"), "scores")
+    scores = as_tensor(scores, "scores")
+    if finite:
+        check_finite(scores, "scores")
     if scores.dim() < 2:
         raise InputDataError(
             f"Expected `scores` of shape `batch x M x n`, got {tuple(scores.shape)}."
@@ -37,10 +39,16 @@ def check_scores(scores) -> Tensor:
     return scores
 
 
-def check_paths(scores, returns) -> tuple[Tensor, Tensor]:
-    """Validate ``batch x M x n`` scores and ``batch x M`` returns; broadcast their batches."""
-    scores = check_scores(scores)
-    returns = check_finite(as_tensor(returns, "returns", like=scores), "returns")
+def check_paths(scores, returns, *, finite: bool = True) -> tuple[Tensor, Tensor]:
+    """Validate ``batch x M x n`` scores and ``batch x M`` returns; broadcast their batches.
+
+    With ``finite=False`` the (full-size) finiteness test is left to the caller, which checks
+    its small results instead and calls this again to name the culprit.
+    """
+    scores = check_scores(scores, finite=finite)
+    returns = as_tensor(returns, "returns", like=scores)
+    if finite:
+        check_finite(returns, "returns")
     if returns.dim() < 1 or returns.shape[-1:] != scores.shape[-2:-1]:
         raise InputDataError(
             f"Expected `returns` of shape `batch x {scores.shape[-2]}` to match `scores` "
@@ -50,20 +58,20 @@ def check_paths(scores, returns) -> tuple[Tensor, Tensor]:
     return scores.expand(*batch, *scores.shape[-2:]), returns.expand(*batch, returns.shape[-1])
 
 
-def check_fisher(fisher, name: str = "fisher", *, like: Tensor | None = None) -> Tensor:
-    """A ``batch x n x n`` symmetric positive definite Fisher matrix (relative singularity test)."""
-    fisher = as_tensor(fisher, name, like=like)
-    return check_spd(fisher, name)
+def check_fisher(fisher, name: str = "fisher", *, like: Tensor | None = None) -> Metric:
+    """A ``batch x n x n`` symmetric positive definite Fisher information (a tensor or a
+    ``linear_operator`` operator; relative singularity test), as a :class:`~bq._metric.Metric`."""
+    return as_metric(fisher, name, like=like)
 
 
-def match_fisher(fisher: Tensor, scores: Tensor, name: str = "fisher") -> Tensor:
+def match_fisher(fisher: Metric, scores: Tensor, name: str = "fisher") -> Metric:
     """Check that ``fisher`` fits ``scores``: ``n x n`` and batch shapes that broadcast."""
     n = scores.shape[-1]
-    if fisher.shape[-1] != n:
+    if fisher.n != n:
         raise InputDataError(
             f"Expected a {n} x {n} `{name}` for scores with n = {n}, got {tuple(fisher.shape)}."
         )
-    broadcast_batch(scores.shape[:-2], fisher.shape[:-2], names=("scores", name))
+    broadcast_batch(scores.shape[:-2], fisher.batch_shape, names=("scores", name))
     return fisher.to(dtype=scores.dtype, device=scores.device)
 
 

@@ -2,6 +2,14 @@
 
 Each is ``estimate(scores, returns) -> GradientPosterior`` on the same sample of paths; Models 1
 and 2 are :func:`bq.integrate` with a Fisher kernel and a score measure (seed paper, Table 1).
+
+The Bayesian estimators solve in whichever space is smaller. With ``r`` features (``(n + 1)(n +
+2) / 2`` for Model 1, ``n`` for Model 2) and ``M`` paths: weight space, :math:`O(M r^2)`, when
+``r < M``; otherwise kernel space, from the ``M x M`` Gram matrix built from
+:math:`U G^{-1} U^\\top` (:math:`O(M^2 n)` time, :math:`O(M^2 + M n)` memory, no feature), with
+one factorisation (or eigen-decomposition, to fit the noise) shared by all outputs. The Fisher
+information is applied only through solves, and may be a structured ``linear_operator``
+operator (:mod:`bq._metric`); for such a metric Model 2's covariance stays lazy.
 """
 
 from __future__ import annotations
@@ -10,14 +18,22 @@ import abc
 from dataclasses import dataclass
 
 import torch
+from linear_operator.operators import DiagLinearOperator, LowRankRootLinearOperator
 from torch import Tensor
 
+from bq._metric import Metric, MetricLike
+from bq._spectral import (
+    feature_spectrum,
+    fit_spectrum,
+    gram_scale,
+    gram_spectrum,
+    spectral_posterior,
+)
 from bq._validation import check_int, check_real, spd_defect
 from bq.exceptions import InputDataError
-from bq.fitting import fit_feature_scale, fit_feature_scale_and_noise
-from bq.integrate import integrate
-from bq.kernels import FisherKernel, QuadraticFisherKernel
-from bq.measures import ScoreGradientMeasure, ScoreMeasure
+from bq.fitting import fit_feature_scale
+from bq.integrate import _kernel_space_posterior, _weight_space_posterior
+from bq.kernels.fisher import FisherKernel, QuadraticFisherKernel, quadratic_features
 from bq.pg._checks import (
     check_fisher,
     check_noise_value,
@@ -62,48 +78,80 @@ class GradientEstimator(abc.ABC):
         """``batch x M x n`` scores and ``batch x M`` returns -> :class:`GradientPosterior`."""
 
 
-class MonteCarlo(GradientEstimator):
+class _WithFisher:
+    """A checked, optional Fisher information: ``fisher`` reads back what was given."""
+
+    _metric: Metric | None = None
+
+    @property
+    def fisher(self) -> MetricLike | None:
+        return None if self._metric is None else self._metric.operator
+
+    @fisher.setter
+    def fisher(self, value) -> None:
+        self._metric = None if value is None else check_fisher(value)
+
+
+class MonteCarlo(_WithFisher, GradientEstimator):
     r"""The likelihood-ratio estimator :math:`\frac1M \sum_i R_i u_i`.
 
-    Its covariance is the sample covariance of :math:`R_i u_i` divided by :math:`M`.
+    Its covariance is the sample covariance of :math:`R_i u_i` divided by :math:`M`, computed
+    as :math:`(U^\top \mathrm{diag}(R^2) U - M \bar g \bar g^\top) / ((M - 1) M)`: two passes
+    over the scores, and the finiteness of the inputs is read off the (small) results.
 
     Args:
-        fisher: optional ``batch x n x n`` Fisher information (symmetric positive definite),
-            kept on the posterior for natural steps; ``estimate(fisher=...)`` overrides it.
+        fisher: optional ``batch x n x n`` Fisher information (symmetric positive definite; a
+            tensor or an operator), kept on the posterior for natural steps;
+            ``estimate(fisher=...)`` overrides it.
     """
 
-    def __init__(self, fisher: Tensor | None = None) -> None:
-        self.fisher = None if fisher is None else check_fisher(fisher)
+    def __init__(self, fisher: MetricLike | None = None) -> None:
+        self.fisher = fisher
 
-    def estimate(self, scores, returns, *, fisher: Tensor | None = None) -> GradientPosterior:
-        scores, returns = check_paths(scores, returns)
-        if fisher is not None:
-            fisher = check_fisher(fisher, like=scores)
-        fisher = fisher if fisher is not None else self.fisher
-        if fisher is not None:
-            fisher = match_fisher(fisher, scores)
+    def estimate(self, scores, returns, *, fisher=None) -> GradientPosterior:
+        scores, returns = check_paths(scores, returns, finite=False)
+        metric = check_fisher(fisher, like=scores) if fisher is not None else self._metric
+        if metric is not None:
+            metric = match_fisher(metric, scores)
         m = scores.shape[-2]
-        terms = returns.unsqueeze(-1) * scores  # batch x M x n
-        mean = terms.mean(-2)
+        mean = (returns.unsqueeze(-2) @ scores).squeeze(-2) / m  # batch x n
         if m > 1:
-            centred = terms - mean.unsqueeze(-2)
-            cov = centred.mT @ centred / ((m - 1) * m)
+            second = scores.mT @ (returns.square().unsqueeze(-1) * scores)  # U^T diag(R^2) U
+            outer = mean.unsqueeze(-1) * mean.unsqueeze(-2)
+            cov = (second - m * outer) / ((m - 1) * m)
+            cov = 0.5 * (cov + cov.mT)
         else:
             cov = torch.full(
                 (*mean.shape, mean.shape[-1]), torch.inf, dtype=mean.dtype, device=mean.device
             )
-        return GradientPosterior(mean, cov, fisher, m)
+        if not bool(torch.isfinite(mean).all() and torch.isfinite(cov if m > 1 else mean).all()):
+            check_paths(scores, returns)  # names the non-finite input, or:
+            raise InputDataError(
+                "The Monte Carlo estimate overflowed: `returns` times `scores` exceed the "
+                "floating-point range."
+            )
+        return GradientPosterior(mean, cov, metric, m)
 
 
-class _BayesianEstimator(GradientEstimator):
-    """Shared plumbing of Models 1 and 2: the Fisher matrix, the noise, the checks.
+class _BayesianEstimator(_WithFisher, GradientEstimator):
+    """Shared plumbing of Models 1 and 2: the Fisher matrix, the noise, the checks, the solves.
 
     Noise: by default (``noise=None``) an output scale and the noise-to-signal ratio are fitted
-    per problem by marginal likelihood (:func:`bq.fit_feature_scale_and_noise`); a number or a
-    per-path tensor fixes the noise of a unit-scale prior instead (the papers' model). With a
-    :class:`RewardNoise` the known return noise is added to ``noise`` (:attr:`floor_noise` when
-    ``noise`` is not given) and the prior's output scale is fitted by marginal likelihood
-    (:func:`bq.fit_feature_scale`): a unit-scale prior would shrink the gradient towards zero.
+    per problem by marginal likelihood (:func:`bq.fit_feature_scale_and_noise`, or its
+    kernel-space twin on the ``M x M`` Gram: one eigen-decomposition, then :math:`O(M)` per grid
+    point); a number or a per-path tensor fixes the noise of a unit-scale prior instead (the
+    papers' model). With a :class:`RewardNoise` the known return noise is added to ``noise``
+    (:attr:`floor_noise` when ``noise`` is not given) and the prior's output scale is fitted by
+    marginal likelihood (:func:`bq.fit_feature_scale`): a unit-scale prior would shrink the
+    gradient towards zero.
+
+    Sparsification (``sparsify=threshold``, the seed's Algorithm 1 with a dictionary): the
+    paths kept by online ALD (:func:`bq.ald_dictionary` with the model's kernel) span the
+    kernel's features; every path's kernel is projected on them (a Nystrom kernel, so the
+    solve costs :math:`O(M m^2)` for ``m`` kept paths) while the prior variance of the gradient
+    stays exact (the deterministic-training-conditional approximation). The posterior reports
+    ``dictionary_size``. For a finite-rank kernel and a tiny threshold the dictionary holds at
+    most the rank and the posterior equals the full one.
 
     The fitted noise is well defined on degenerate samples (duplicated paths, fewer distinct
     paths than features, zero scores, zero returns): it is deterministic, the same for any order
@@ -118,67 +166,236 @@ class _BayesianEstimator(GradientEstimator):
     floor_noise: float = 1e-8
 
     def __init__(
-        self, fisher: Tensor | None = None, noise=None, reward_noise: RewardNoise | None = None
+        self,
+        fisher: MetricLike | None = None,
+        noise=None,
+        reward_noise: RewardNoise | None = None,
+        *,
+        sparsify: float | None = None,
     ) -> None:
         if reward_noise is not None and not isinstance(reward_noise, RewardNoise):
             raise InputDataError(
                 f"Expected `reward_noise` to be a RewardNoise or None, got "
                 f"{type(reward_noise).__name__}."
             )
-        self.fisher = None if fisher is None else check_fisher(fisher)
+        self.fisher = fisher
         self.noise = check_noise_value(noise)
         self.reward_noise = reward_noise
+        self.sparsify = None if sparsify is None else check_real(sparsify, "sparsify", minimum=0.0)
 
+    # -- the model: kernel pieces ------------------------------------------------------------
+    @abc.abstractmethod
+    def _num_features(self, n: int) -> int: ...
+
+    @abc.abstractmethod
+    def _kernel(self, metric: Metric) -> FisherKernel: ...
+
+    @abc.abstractmethod
+    def _measure(self, metric: Metric): ...
+
+    @abc.abstractmethod
+    def _values(self, scores: Tensor, returns: Tensor) -> Tensor:
+        """The observations, ``batch x M x d``."""
+
+    @abc.abstractmethod
+    def _features(self, scores: Tensor, metric: Metric) -> tuple[Tensor, Tensor]:
+        """Features ``batch x M x r`` and their mean ``batch x r x m`` (weight space)."""
+
+    @abc.abstractmethod
+    def _gram(self, scores: Tensor, metric: Metric) -> tuple[Tensor, Tensor]:
+        """The ``batch x M x M`` kernel matrix and the kernel mean ``batch x M x m``."""
+
+    @abc.abstractmethod
+    def _reward_variance(self, base: Tensor, scores: Tensor) -> Tensor:
+        """The total return noise: ``batch x M`` (shared by the outputs) or ``batch x M x d``."""
+
+    @abc.abstractmethod
+    def _posterior(self, mean, cov, scale, metric, scores, extra) -> GradientPosterior:
+        """The gradient posterior from the integral's pieces (see :meth:`_solve`)."""
+
+    # -- checks ------------------------------------------------------------------------------
     def _check(
         self, scores, returns, fisher, noise
-    ) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+    ) -> tuple[Tensor, Tensor, Metric, Tensor | None]:
         """Validate every argument of ``estimate`` before any work: scores, returns, the Fisher
         matrix (given, or estimated from the scores), and a fixed noise."""
         scores, returns = check_paths(scores, returns)
-        if fisher is not None:
-            fisher = check_fisher(fisher, like=scores)
-        fisher = fisher if fisher is not None else self.fisher
-        if fisher is None:
-            fisher = empirical_fisher(scores)
+        metric = check_fisher(fisher, like=scores) if fisher is not None else self._metric
+        if metric is None:
+            estimated = empirical_fisher(scores, checked=True)
             m, n = scores.shape[-2:]
-            defect = spd_defect(fisher, size=max(m, n))
+            defect = spd_defect(estimated, size=max(m, n))
             if defect is not None:
                 raise InputDataError(
                     f"The empirical Fisher information of `scores` ({m} paths, n = {n}) is not "
-                    f"positive definite ({defect}); give `fisher=`, or more distinct paths than "
-                    "parameters."
+                    f"positive definite ({defect}); give `fisher=` (for instance "
+                    "`bq.pg.damped_empirical_fisher(scores, damping)`), or more distinct paths "
+                    "than parameters."
                 )
-        fisher = match_fisher(fisher, scores)
+            metric = Metric("dense", (estimated,), estimated)
+        metric = match_fisher(metric, scores)
         noise = noise if noise is not None else self.noise
         if noise is not None:
             noise = match_noise(noise, scores)
-        return scores, returns, fisher, noise
+        return scores, returns, metric, noise
 
-    def _integrate(self, kernel, measure, scores, values, noise, reward_variance):
-        """``bq.integrate`` with the fitted or fixed noise: (mean, covariance, prior scale)."""
-        if noise is None and self.reward_noise is None:
-            outputs = values if values.dim() == scores.dim() else values.unsqueeze(-1)
-            rho, scale = fit_feature_scale_and_noise(kernel.features(scores), outputs)
+    def estimate(self, scores, returns, *, fisher=None, noise=None) -> GradientPosterior:
+        scores, returns, metric, noise = self._check(scores, returns, fisher, noise)
+        values = self._values(scores, returns)
+        if self.sparsify is not None:
+            return self._sparse(scores, values, metric, noise)
+        return self._solve(scores, values, metric, noise)
+
+    # -- solves ------------------------------------------------------------------------------
+    def _solve(self, scores, values, metric, noise, dictionary=None) -> GradientPosterior:
+        """Weight space when ``r < M``, else kernel space; fitted, fixed or reward noise.
+
+        ``dictionary`` is ``(phi, a)``, the features of a Nystrom kernel on an ALD dictionary
+        and their mean: weight space, and the prior variance's gap restored in the posterior.
+        """
+        m, n = scores.shape[-2:]
+        r = self._num_features(n)
+        weight = dictionary is not None or r < m
+        if dictionary is not None:
+            phi, a = dictionary
+        elif weight:
+            phi, a = self._features(scores, metric)
+        else:
+            gram, z = self._gram(scores, metric)
+        gap = None if dictionary is None else a
+        batch = torch.broadcast_shapes(scores.shape[:-2], values.shape[:-2])
+        if noise is None and self.reward_noise is None:  # fit the scale and the ratio
+            # in float64 whatever the data's dtype: the spectrum squares Phi's condition number
+            dt = values.dtype
+            ys = values.double()
+            if weight:
+                spec = feature_spectrum(phi.double(), ys)
+            else:
+                spec = gram_spectrum(gram.double(), ys, r)
+            rho, scale, _ = fit_spectrum(spec, None)
             rho = rho.clamp_min(self.floor_noise)
-            per_path = rho.unsqueeze(-1).expand(*rho.shape, scores.shape[-2])
-            post = integrate(kernel, measure, scores, values, noise=per_path)
-            return post.mean, post.covariance * scale[..., None, None], scale
-        fixed = match_noise(self.floor_noise, scores) if noise is None else noise  # noise: checked
-        if reward_variance is None:
-            post = integrate(kernel, measure, scores, values, noise=fixed)
-            return post.mean, post.covariance, torch.ones(scores.shape[:-2], dtype=scores.dtype)
-        # known return noise: the prior's output scale is fitted by marginal likelihood
-        total = reward_variance(fixed)
-        outputs = values if values.dim() == scores.dim() else values.unsqueeze(-1)
-        if total.dim() == scores.dim():  # per path and output: batch x M x d
-            diag, scale_shape = total.mT, (..., None, None)
-        else:  # per path, shared by the outputs: batch x 1 x M
-            total = total.expand(scores.shape[:-1])
-            diag, scale_shape = total.unsqueeze(-2), (..., None)
-        scale = fit_feature_scale(kernel.features(scores), outputs, diag)
-        ratio = total / scale[scale_shape]
-        post = integrate(kernel, measure, scores, values, noise=ratio)
-        return post.mean, post.covariance * scale[..., None, None], scale
+            ratio = rho / spec.unit_phi.square()
+            mean, part = spectral_posterior(spec, ratio, (a if weight else z).double())
+            solve = None if weight else _spectral_solve(spec, ratio)
+            noise_cols = rho[..., None, None].expand(*rho.shape, 1, m).to(dt)
+            extra = (weight, noise_cols, solve, gap)
+            mean, part, scale = mean.to(dt), part.to(dt).unsqueeze(-3), scale.to(dt)
+            return self._posterior(mean, part, scale, metric, scores, extra)
+        fixed = match_noise(self.floor_noise, scores) if noise is None else noise
+        if self.reward_noise is None:
+            scale = torch.ones(batch, dtype=scores.dtype, device=scores.device)
+            diag = fixed.unsqueeze(-2) if fixed.dim() > 0 else fixed.reshape(1, 1).expand(1, m)
+        else:  # known return noise: the prior's output scale is fitted by marginal likelihood
+            total = self._reward_variance(fixed, scores)
+            if total.dim() == scores.dim():  # per path and output: batch x d x M
+                noise_cols = total.mT
+            else:  # per path, shared by the outputs: batch x 1 x M
+                noise_cols = total.expand(*total.shape[:-1], m).unsqueeze(-2)
+            if weight:
+                scale = fit_feature_scale(phi, values, noise_cols)
+            else:
+                scale = gram_scale(gram, values, noise_cols, r)
+            diag = noise_cols / scale[..., None, None]
+        resid = values.mT.unsqueeze(-1)  # batch x d x M x 1
+        if weight:
+            mean, cov = _weight_space_posterior(phi, a, diag, resid)
+            return self._posterior(mean, cov, scale, metric, scores, (True, diag, None, gap))
+        mean, root, chol = _kernel_space_posterior(gram, z, diag, None, resid)
+        solve = _cholesky_solve(chol) if chol is not None else None
+        return self._posterior(mean, root, scale, metric, scores, (False, diag, solve, None))
+
+    def _sparse(self, scores, values, metric, noise) -> GradientPosterior:
+        """Algorithm 1 with an ALD dictionary, one problem of the batch at a time (dictionaries
+        of different problems differ in size)."""
+        from bq.embeddings.nystrom import NystromEmbedding
+        from bq.kernels.nystrom import NystromKernel
+        from bq.sparsify import ald_dictionary
+
+        batch = torch.broadcast_shapes(scores.shape[:-2], values.shape[:-2], metric.batch_shape)
+        scores = scores.expand(*batch, *scores.shape[-2:])
+        values = values.expand(*batch, *values.shape[-2:])
+        means, covs, priors, sizes = [], [], [], []
+        for index in _indices(batch):
+            sub_metric = _metric_at(metric, index)
+            u, y = scores[index], values[index]
+            kernel = self._kernel(sub_metric)
+            kept = ald_dictionary(kernel, u, self.sparsify)
+            if kept.numel() == 0:  # zero scores: nothing to project on; the full solve is exact
+                post = self._solve(u, y, sub_metric, _noise_at(noise, index))
+            else:
+                nystrom = NystromKernel(kernel, u[kept])
+                features = (nystrom.features(u), NystromEmbedding().feature_mean(
+                    nystrom, self._measure(sub_metric)
+                ))  # fmt: skip
+                post = self._solve(u, y, sub_metric, _noise_at(noise, index), features)
+            means.append(post.mean)
+            covs.append(post.covariance)
+            priors.append(post.prior_variance)
+            sizes.append(kept.numel())
+        size = torch.tensor(sizes).reshape(batch)
+        return GradientPosterior(
+            torch.stack(means).reshape(*batch, -1),
+            torch.stack(covs).reshape(*batch, *covs[0].shape[-2:]),
+            metric,
+            scores.shape[-2],
+            torch.stack(priors).reshape(*batch, -1),
+            dictionary_size=size,
+        )
+
+
+def _indices(batch: torch.Size):
+    """Every index of a batch shape, in row-major order (one empty index for no batch)."""
+    if not batch:
+        return [()]
+    grids = torch.meshgrid(*(torch.arange(b) for b in batch), indexing="ij")
+    flat = [g.reshape(-1).tolist() for g in grids]
+    return [tuple(ix) for ix in zip(*flat, strict=True)]
+
+
+#: trailing (non-batch) dimensions of each part of a metric
+_PART_DIMS = {"dense": (2,), "diag": (1,), "lowrank": (2, 1), "kron": (2, 2)}
+
+
+def _metric_at(metric: Metric, index: tuple) -> Metric:
+    """The metric of one problem (broadcast batch dimensions index as 0)."""
+    parts = []
+    for part, trailing in zip(metric.parts, _PART_DIMS[metric.kind], strict=True):
+        batch = part.shape[: part.dim() - trailing]
+        tail = index[len(index) - len(batch) :] if batch else ()
+        parts.append(part[tuple(0 if b == 1 else i for b, i in zip(batch, tail, strict=True))])
+    return Metric(metric.kind, tuple(parts))
+
+
+def _noise_at(noise: Tensor | None, index: tuple) -> Tensor | None:
+    """One problem's fixed noise (a number, or ``batch x M``)."""
+    if noise is None or noise.dim() <= 1:
+        return noise
+    batch = noise.shape[:-1]
+    tail = index[len(index) - len(batch) :]
+    return noise[tuple(0 if size == 1 else i for size, i in zip(batch, tail, strict=True))]
+
+
+def _spectral_solve(spec, ratio):
+    """:math:`v \\mapsto (K + \\rho I)^{-1} v` from a kernel-space spectrum."""
+    scale = spec.unit_phi.square()[..., None]
+    factor = 1.0 / ((spec.eigenvalues + ratio.unsqueeze(-1)) * scale)  # batch x M
+    q = spec.basis
+
+    def solve(v: Tensor) -> Tensor:  # v: ... x batch x M
+        w = v.to(q.dtype).unsqueeze(-1)
+        return (q @ (factor * (q.mT @ w).squeeze(-1)).unsqueeze(-1)).squeeze(-1).to(v.dtype)
+
+    return solve
+
+
+def _cholesky_solve(chol: Tensor):
+    """:math:`v \\mapsto (K + \\Sigma)^{-1} v` from the shared factor (``batch x 1 x M x M``)."""
+    factor = chol.squeeze(-3)
+
+    def solve(v: Tensor) -> Tensor:
+        return torch.cholesky_solve(v.unsqueeze(-1), factor).squeeze(-1)
+
+    return solve
 
 
 class Model1(_BayesianEstimator):
@@ -187,65 +404,165 @@ class Model1(_BayesianEstimator):
     The ``n`` gradient components are independent GPs with kernel
     :math:`(1 + u^\top G^{-1} u')^2`, integrated against the path law (score measure):
     :math:`Z = 1 + u_i^\top G^{-1} u_i` and :math:`Z_0 = 1 + n`. The posterior covariance is
-    diagonal (one variance per component; equal unless the noise differs per component).
+    diagonal (one variance per component; equal unless the noise differs per component), kept
+    as a ``DiagLinearOperator``.
 
     Args:
-        fisher: ``batch x n x n`` Fisher information; when omitted, each call estimates it from
-            its own scores (:func:`bq.pg.empirical_fisher`) unless given ``fisher=``.
+        fisher: ``batch x n x n`` Fisher information: a dense tensor or a ``linear_operator``
+            operator; when omitted, each call estimates it from its own scores
+            (:func:`bq.pg.empirical_fisher`) unless given ``fisher=``.
         noise: ``None`` (default) fits the prior's scale and the noise ratio by marginal
             likelihood; a number or ``batch x M`` tensor fixes the noise of a unit-scale prior.
         reward_noise: a :class:`RewardNoise` for noisy rewards: per component ``j``,
             :math:`T \sigma_r^2 u_{ij}^2` is added to the noise of path ``i``.
+        sparsify: an ALD threshold (see :func:`bq.ald_dictionary`) for Algorithm 1 with a
+            dictionary, or ``None`` (default) for the full posterior.
     """
 
-    def estimate(self, scores, returns, *, fisher=None, noise=None) -> GradientPosterior:
-        scores, returns, fisher, noise = self._check(scores, returns, fisher, noise)
-        values = returns.unsqueeze(-1) * scores  # batch x M x n: one output per component
+    def _num_features(self, n: int) -> int:
+        return (n + 1) * (n + 2) // 2
 
-        def reward_variance(base: Tensor) -> Tensor:
-            base = base.unsqueeze(-1) if base.dim() > 0 else base
-            return base + self.reward_noise.return_variance * scores.square()  # batch x M x n
+    def _kernel(self, metric):
+        return QuadraticFisherKernel(metric)
 
-        mean, cov, scale = self._integrate(
-            QuadraticFisherKernel(fisher),
-            ScoreMeasure(fisher),
-            scores,
-            values,
-            noise,
-            reward_variance if self.reward_noise is not None else None,
-        )
+    def _measure(self, metric):
+        from bq.measures import ScoreMeasure
+
+        return ScoreMeasure(metric)
+
+    def _values(self, scores, returns):
+        return returns.unsqueeze(-1) * scores  # batch x M x n: one output per component
+
+    def _features(self, scores, metric):
+        phi = quadratic_features(metric.whiten(scores))
         n = scores.shape[-1]
-        prior = (scale * (1 + n)).unsqueeze(-1).expand(*scale.shape, n)  # Z0 = 1 + n
-        return GradientPosterior(mean, cov, fisher, scores.shape[-2], prior)
+        a = torch.zeros(phi.shape[-1], 1, dtype=phi.dtype, device=phi.device)
+        a[0] = 1.0
+        a[1 + n : 1 + 2 * n] = 1.0  # E[phi(w)] for E[w w^T] = I (journal Proposition 3)
+        return phi, a
+
+    def _gram(self, scores, metric):
+        inner = metric.gram(scores)  # U G^-1 U^T
+        z = (1 + inner.diagonal(dim1=-2, dim2=-1)).unsqueeze(-1)  # 1 + u^T G^-1 u
+        return inner.add_(1.0).square_(), z
+
+    def _reward_variance(self, base, scores):
+        base = base.unsqueeze(-1) if base.dim() > 0 else base
+        return base + self.reward_noise.return_variance * scores.square()  # batch x M x n
+
+    def _posterior(self, mean, part, scale, metric, scores, extra):
+        weight, _, _, dictionary = extra
+        n = scores.shape[-1]
+        z0 = 1 + n
+        # weight space: a^T (I + S)^-1 a per noise column (batch x d' x 1 x 1); kernel space:
+        # Z0 - B^T B with the root B (batch x d' x M x 1)
+        var = part[..., 0, 0] if weight else z0 - part.square().sum(-2)[..., 0]
+        if dictionary is not None:  # the exact prior variance's gap: Z0 - a^T a
+            var = var + (z0 - dictionary.square().sum((-2, -1))).unsqueeze(-1)
+        var = var.clamp_min(0.0) * scale.unsqueeze(-1)  # batch x d'
+        var = var.expand(*mean.shape[:-2], n) if var.shape[-1] == 1 else var
+        prior = (scale * z0).unsqueeze(-1).expand(*scale.shape, n)
+        return GradientPosterior(
+            mean[..., 0], DiagLinearOperator(var), metric, scores.shape[-2], prior
+        )
 
 
 class Model2(_BayesianEstimator):
     r"""BPG Model 2: a scalar GP on the return :math:`R(\xi)` with the Fisher kernel.
 
     The return is integrated against the gradient measure :math:`\nabla_\theta \Pr(\xi; \theta)`
-    with kernel :math:`u^\top G^{-1} u'`: :math:`Z = U`, :math:`Z_0 = G`, and the posterior
-    covariance is :math:`G - U^\top C U` (times the fitted scale).
+    with kernel :math:`c + u^\top G^{-1} u'`: :math:`Z = U`, :math:`Z_0 = G`, and the posterior
+    covariance is :math:`G - U^\top C U` (times the fitted scale). In kernel space (``n >= M``)
+    it is kept lazy, as :math:`s^2 (G - B^\top B)` with ``B`` of size ``M x n``, and the
+    posterior draws samples without forming it.
 
     Args:
-        fisher: ``batch x n x n`` Fisher information (estimated from the scores when omitted).
+        fisher: ``batch x n x n`` Fisher information: a dense tensor or a ``linear_operator``
+            operator (estimated from the scores when omitted).
         noise: ``None`` (default, fitted by marginal likelihood) or a fixed noise, as in
             :class:`Model1`.
         reward_noise: a :class:`RewardNoise`, adding :math:`T \sigma_r^2 I`.
+        bias: the kernel's constant :math:`c \ge 0`. It integrates to zero against the gradient
+            measure, so it absorbs the mean return like a baseline (``0``: the papers' kernel).
+        sparsify: an ALD threshold for Algorithm 1 with a dictionary, as in :class:`Model1`.
     """
 
-    def estimate(self, scores, returns, *, fisher=None, noise=None) -> GradientPosterior:
-        scores, returns, fisher, noise = self._check(scores, returns, fisher, noise)
+    def __init__(
+        self,
+        fisher: MetricLike | None = None,
+        noise=None,
+        reward_noise: RewardNoise | None = None,
+        *,
+        bias: float = 0.0,
+        sparsify: float | None = None,
+    ) -> None:
+        super().__init__(fisher, noise, reward_noise, sparsify=sparsify)
+        self.bias = check_real(bias, "bias", minimum=0.0)
 
-        def reward_variance(base: Tensor) -> Tensor:
-            return base + self.reward_noise.return_variance
+    def _num_features(self, n: int) -> int:
+        return n + (1 if self.bias > 0 else 0)
 
-        mean, cov, scale = self._integrate(
-            FisherKernel(fisher),
-            ScoreGradientMeasure(fisher),
-            scores,
-            returns,
-            noise,
-            reward_variance if self.reward_noise is not None else None,
-        )
-        prior = scale.unsqueeze(-1) * fisher.diagonal(dim1=-2, dim2=-1)  # Z0 = G
-        return GradientPosterior(mean, cov, fisher, scores.shape[-2], prior)
+    def _kernel(self, metric):
+        return FisherKernel(metric, bias=self.bias)
+
+    def _measure(self, metric):
+        from bq.measures import ScoreGradientMeasure
+
+        return ScoreGradientMeasure(metric)
+
+    def _values(self, scores, returns):
+        return returns.unsqueeze(-1)
+
+    def _features(self, scores, metric):
+        w = metric.whiten(scores)
+        a = metric.whiten(metric.to_dense()).mT  # L^-1 G (= L^T): the mean of the features
+        if self.bias > 0:
+            w = torch.cat([torch.full_like(w[..., :1], self.bias**0.5), w], dim=-1)
+            a = torch.cat([torch.zeros_like(a[..., :1, :]), a], dim=-2)
+        return w, a
+
+    def _gram(self, scores, metric):
+        gram = metric.gram(scores)
+        return (gram.add_(self.bias) if self.bias > 0 else gram), scores
+
+    def _reward_variance(self, base, scores):
+        return base + self.reward_noise.return_variance
+
+    def _posterior(self, mean, part, scale, metric, scores, extra):
+        weight, noise, solve, dictionary = extra
+        mean = mean[..., 0, :]
+        prior = scale.unsqueeze(-1) * metric.diagonal()
+        paths = scores.shape[-2]
+        if weight:  # a^T (I + S)^-1 a: n <= M here, dense
+            cov = part[..., 0, :, :]
+            if dictionary is not None:  # the exact prior's gap: G - a^T a
+                cov = cov + metric.to_dense() - dictionary.mT @ dictionary
+            cov = 0.5 * (cov + cov.mT) * scale[..., None, None]
+            return GradientPosterior(mean, cov, metric, paths, prior)
+        s = scale.sqrt()
+        root = part[..., 0, :, :] * s[..., None, None]  # batch x M x n
+        cov = metric.scaled(scale).linear_operator() - LowRankRootLinearOperator(root.mT)
+        sampler = _matheron(metric, scores, noise, solve, s, self.bias)
+        return GradientPosterior(mean, cov, metric, paths, prior, sampler=sampler)
+
+
+def _matheron(metric: Metric, scores: Tensor, noise: Tensor, solve, s: Tensor, bias: float):
+    r"""Centred draws of Model 2's kernel-space posterior without its ``n x n`` covariance.
+
+    Jointly with the gradient :math:`g_0 \sim \mathcal N(0, G)`, the prior values at the paths
+    are :math:`f_0 = U G^{-1} g_0 + \sqrt{c}\, e` (Cov :math:`(f_0, g_0) = U`, Var :math:`f_0 =
+    K`), and :math:`g_0 - U^	op (K + \Sigma)^{-1} (f_0 + arepsilon)` has the posterior
+    covariance :math:`G - U^	op (K + \Sigma)^{-1} U` (Matheron's rule).
+    """
+
+    def draw(shape: torch.Size, generator: torch.Generator | None) -> Tensor:
+        kw = {"dtype": scores.dtype, "device": scores.device, "generator": generator}
+        g0 = metric.sample_noise(shape, generator)  # shape x n
+        f0 = (scores @ metric.solve(g0.unsqueeze(-1))).squeeze(-1)  # shape x M
+        if bias > 0:
+            f0 = f0 + bias**0.5 * torch.randn((*shape, 1), **kw)
+        f0 = f0 + noise.squeeze(-2).sqrt() * torch.randn((*shape, scores.shape[-2]), **kw)
+        update = (solve(f0).unsqueeze(-2) @ scores).squeeze(-2)  # U^T (K + Sigma)^-1 f0
+        return s.unsqueeze(-1) * (g0 - update)
+
+    return draw

@@ -2,18 +2,58 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
+from linear_operator.operators import (
+    DiagLinearOperator,
+    LowRankRootAddedDiagLinearOperator,
+    LowRankRootLinearOperator,
+)
 from torch import Tensor
 
-from bq._validation import as_tensor, check_finite
+from bq._validation import as_tensor, check_finite, check_real
 from bq.exceptions import InputDataError
 from bq.pg._checks import check_fisher, check_scores, match_fisher
 
 
-def empirical_fisher(scores: Tensor) -> Tensor:
-    """:math:`\\hat G = \\frac1M \\sum_i u_i u_i^\\top` for ``batch x M x n`` path scores."""
-    scores = check_scores(scores)
+def empirical_fisher(scores: Tensor, *, checked: bool = False) -> Tensor:
+    """:math:`\\hat G = \\frac1M \\sum_i u_i u_i^\\top` for ``batch x M x n`` path scores.
+
+    It is singular unless there are more distinct paths than parameters; for ``n >= M`` use
+    :func:`damped_empirical_fisher`. ``checked=True`` skips the checks of ``scores``.
+    """
+    scores = scores if checked else check_scores(scores)
     return scores.mT @ scores / scores.shape[-2]
+
+
+def damped_empirical_fisher(scores: Tensor, damping: float) -> LowRankRootAddedDiagLinearOperator:
+    r""":math:`\hat G = U^\top U / M + \lambda I` as a low-rank-plus-diagonal operator.
+
+    Positive definite for any number of paths. Its solves go through the Woodbury identity with
+    one ``M x M`` factorisation, so a Fisher kernel on it costs :math:`O(M^2 n)` and the ``n x n``
+    matrix is never formed: give it as ``fisher=`` to :class:`~bq.pg.Model1`,
+    :class:`~bq.pg.Model2` or :class:`~bq.pg.MonteCarlo`.
+
+    Args:
+        scores: ``batch x M x n`` path scores.
+        damping: :math:`\lambda > 0`, in the units of :math:`G` (a fraction of its mean
+            diagonal :math:`\mathrm{tr}(U^\top U) / (M n)` is a natural choice).
+
+    Example:
+        >>> import torch
+        >>> u = torch.tensor([[1.0, 0.0, 2.0], [0.0, 1.0, 1.0]], dtype=torch.float64)
+        >>> g = damped_empirical_fisher(u, 0.1)
+        >>> torch.allclose(g.to_dense(), u.T @ u / 2 + 0.1 * torch.eye(3, dtype=torch.float64))
+        True
+    """
+    scores = check_scores(scores)
+    damping = check_real(damping, "damping", minimum=0.0, strict=True)
+    root = scores.mT / math.sqrt(scores.shape[-2])  # batch x n x M
+    diag = torch.full(root.shape[:-1], damping, dtype=scores.dtype, device=scores.device)
+    return LowRankRootAddedDiagLinearOperator(
+        LowRankRootLinearOperator(root), DiagLinearOperator(diag)
+    )
 
 
 def stepwise_fisher(step_scores: Tensor) -> Tensor:
@@ -76,7 +116,7 @@ def sherman_morrison_inverse(
             check_fisher(initial_inverse, "initial_inverse", like=scores),
             scores,
             "initial_inverse",
-        )
+        ).to_dense()
     for i in range(m):
         u = scores[..., i, :].unsqueeze(-1)  # batch x n x 1
         z = step_sizes[i]

@@ -1,84 +1,140 @@
-"""The posterior of a policy gradient."""
+"""The posterior of a policy gradient, with a lazy covariance."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
+from linear_operator.operators import DenseLinearOperator, DiagLinearOperator, LinearOperator
 from torch import Tensor
 
-from bq._validation import spd_defect
+from bq._metric import Metric, MetricLike, as_metric
 from bq.exceptions import InputDataError, NumericalError
+
+#: ``draw(sample_shape, generator) -> sample_shape x batch x n`` centred draws of the posterior
+Sampler = Callable[[torch.Size, "torch.Generator | None"], Tensor]
+
+#: gradients of at most this many parameters are sampled from a dense eigen-decomposition
+DENSE_SAMPLING_LIMIT = 2048
 
 
 class GradientPosterior:
     r"""Gaussian belief about the gradient :math:`\nabla_\theta \eta(\theta)`.
 
+    The covariance may be lazy (a ``linear_operator`` operator): Model 2 with a structured Fisher
+    information keeps :math:`s^2 (G - B^\top B)` as an operator, so :attr:`variance`, the natural
+    gradient, :meth:`direction_confidence` and :meth:`sample` never form an ``n x n`` matrix;
+    :attr:`covariance` does, when asked.
+
     Args:
         mean: ``batch x n`` posterior mean.
-        covariance: ``batch x n x n`` posterior covariance.
-        fisher: ``batch x n x n`` Fisher information used for the natural gradient, if known.
+        covariance: ``batch x n x n`` posterior covariance: a tensor or a ``LinearOperator``.
+        fisher: ``batch x n x n`` Fisher information used for the natural gradient, if known (a
+            tensor or an operator).
         num_paths: the number of paths the estimate used.
         prior_variance: ``batch x n`` prior variance of each gradient component (the scale the
             posterior covariance shrinks from), when the estimator has a prior.
+        dictionary_size: ``batch`` number of paths in the sparsified estimator's dictionary.
+        sampler: centred draws ``sample_shape x batch x n`` of the posterior without forming the
+            covariance (given by the estimators; otherwise :meth:`sample` factorises it).
     """
 
     def __init__(
         self,
         mean: Tensor,
-        covariance: Tensor,
-        fisher: Tensor | None = None,
+        covariance: Tensor | LinearOperator,
+        fisher: MetricLike | Metric | None = None,
         num_paths: int | None = None,
         prior_variance: Tensor | None = None,
+        *,
+        dictionary_size: Tensor | None = None,
+        sampler: Sampler | None = None,
     ) -> None:
         self.mean = mean
-        self.covariance = covariance
-        self.fisher = fisher
+        self._covariance = covariance
+        self._metric = fisher if isinstance(fisher, Metric) else None
+        self.fisher = fisher.operator if isinstance(fisher, Metric) else fisher
         self.num_paths = num_paths
         self.prior_variance = prior_variance
+        self.dictionary_size = dictionary_size
+        self._sampler = sampler
 
     @property
     def batch_shape(self) -> torch.Size:
         return self.mean.shape[:-1]
 
     @property
+    def covariance(self) -> Tensor:
+        """The ``batch x n x n`` covariance as a dense tensor (formed on first use)."""
+        if isinstance(self._covariance, LinearOperator):
+            self._covariance = self._covariance.to_dense()
+        return self._covariance
+
+    @property
+    def covariance_operator(self) -> LinearOperator:
+        """The covariance as a ``linear_operator`` operator (lazy where the estimator kept it)."""
+        cov = self._covariance
+        return cov if isinstance(cov, LinearOperator) else DenseLinearOperator(cov)
+
+    @property
     def variance(self) -> Tensor:
-        return self.covariance.diagonal(dim1=-2, dim2=-1).clamp_min(0.0)
+        cov = self._covariance
+        diag = cov.diagonal(dim1=-2, dim2=-1)
+        return diag.clamp_min(0.0)
 
     @property
     def stddev(self) -> Tensor:
         return self.variance.sqrt()
 
-    @property
-    def natural(self) -> GradientPosterior:
-        r"""The natural gradient :math:`G^{-1} g`, with covariance :math:`G^{-1} \Sigma G^{-1}`."""
+    def fisher_metric(self) -> Metric:
+        """The Fisher information as a checked :class:`bq._metric.Metric` (for solves)."""
         if self.fisher is None:
             raise InputDataError(
                 "This gradient `posterior` has no Fisher information (`fisher`) for a natural "
                 "step; give the estimator `fisher=` (or a Fisher source to `bq.pg.optimize`)."
             )
-        fisher = self.fisher
-        n = self.mean.shape[-1]
-        if fisher.dim() < 2 or fisher.shape[-2:] != (n, n):
-            raise InputDataError(
-                f"Expected the posterior's `fisher` of shape `batch x {n} x {n}`, got "
-                f"{tuple(fisher.shape)}."
-            )
-        fisher = fisher.to(self.mean)
-        if not torch.isfinite(fisher).all():
-            defect = "non-finite entries"
+        if self._metric is None:
+            n = self.mean.shape[-1]
+            shape = tuple(self.fisher.shape)
+            if len(shape) < 2 or shape[-2:] != (n, n):
+                raise InputDataError(
+                    f"Expected the posterior's `fisher` of shape `batch x {n} x {n}`, got {shape}."
+                )
+            try:
+                self._metric = as_metric(self.fisher, "fisher", like=self.mean)
+            except InputDataError as exc:
+                raise NumericalError(
+                    f"Cannot take the natural gradient: the Fisher information `fisher` is not "
+                    f"usable ({exc})."
+                ) from exc
+        return self._metric.to(self.mean.dtype, self.mean.device)
+
+    @property
+    def natural(self) -> GradientPosterior:
+        r"""The natural gradient :math:`G^{-1} g`, with covariance :math:`G^{-1} \Sigma G^{-1}`.
+
+        Everything goes through solves with :math:`G`; the covariance stays lazy when it was.
+        """
+        metric = self.fisher_metric()
+        mean = metric.solve(self.mean.unsqueeze(-1)).squeeze(-1)
+        cov = self._covariance
+        if isinstance(cov, Tensor):  # dense stays dense, through two solves
+            half = metric.solve(cov)
+            cov = metric.solve(half.mT)
+            cov = 0.5 * (cov + cov.mT)
         else:
-            defect = spd_defect(0.5 * (fisher + fisher.mT))
-        if defect is None:
-            chol, info = torch.linalg.cholesky_ex(fisher)
-            if (info > 0).any():
-                defect = "a failed Cholesky factorisation"
-        if defect is not None:
-            raise NumericalError(
-                f"Cannot take the natural gradient: the Fisher information `fisher` has {defect}."
-            )
-        mean = torch.cholesky_solve(self.mean.unsqueeze(-1), chol).squeeze(-1)
-        half = torch.cholesky_solve(self.covariance, chol)
-        cov = torch.cholesky_solve(half.mT, chol)
-        return GradientPosterior(mean, 0.5 * (cov + cov.mT), self.fisher, self.num_paths)
+            inverse = metric.inverse_operator()
+            cov = inverse @ self.covariance_operator @ inverse
+        sampler = None
+        if self._sampler is not None:
+            draw = self._sampler
+
+            def sampler(shape, generator):
+                return metric.solve(draw(shape, generator).unsqueeze(-1)).squeeze(-1)
+
+        return GradientPosterior(
+            mean, cov, metric, self.num_paths, dictionary_size=self.dictionary_size, sampler=sampler
+        )
 
     def direction_confidence(self) -> Tensor:
         r"""How sure the posterior is of the gradient's direction (``batch``).
@@ -88,19 +144,30 @@ class GradientPosterior:
         a step along the mean goes uphill.
         """
         m = self.mean.unsqueeze(-1)
-        spread = (m.mT @ self.covariance @ m)[..., 0, 0].clamp_min(1e-300).sqrt()
+        spread = (m.mT @ (self._covariance @ m))[..., 0, 0].clamp_min(1e-300).sqrt()
         return self.mean.square().sum(-1) / spread
 
     def sample(self, sample_shape=(), generator: torch.Generator | None = None) -> Tensor:
         """Draws of the gradient, ``sample_shape x batch x n``."""
+        shape = torch.Size([*torch.Size(sample_shape), *self.mean.shape[:-1]])
+        if self._sampler is not None:
+            return self.mean + self._sampler(shape, generator)
+        cov = self._covariance
+        eps_shape = (*sample_shape, *self.mean.shape)
+        kw = {"dtype": self.mean.dtype, "device": self.mean.device, "generator": generator}
+        if isinstance(cov, DiagLinearOperator):
+            return self.mean + cov.diagonal(dim1=-2, dim2=-1).clamp_min(0).sqrt() * torch.randn(
+                eps_shape, **kw
+            )
+        n = self.mean.shape[-1]
+        if isinstance(cov, LinearOperator) and n > DENSE_SAMPLING_LIMIT:
+            raise NumericalError(
+                f"Sampling this lazy {n} x {n} covariance needs its factorisation; the estimator "
+                "gave no sampler. Use `posterior.covariance` explicitly if it fits in memory."
+            )
         evals, evecs = torch.linalg.eigh(self.covariance)
         root = evecs * evals.clamp_min(0).sqrt().unsqueeze(-2)
-        eps = torch.randn(
-            (*sample_shape, *self.mean.shape, 1),
-            dtype=self.mean.dtype,
-            device=self.mean.device,
-            generator=generator,
-        )
+        eps = torch.randn((*eps_shape, 1), **kw)
         return self.mean + (root @ eps).squeeze(-1)
 
     def __repr__(self) -> str:

@@ -115,7 +115,7 @@ class Natural(UpdateRule):
     def direction(self, posterior: GradientPosterior) -> Tensor:
         step = _check_posterior(posterior).natural.mean
         if self.scale_by_determinant:
-            step = step * torch.linalg.det(posterior.fisher).unsqueeze(-1)
+            step = step * posterior.fisher_metric().logdet().exp().unsqueeze(-1)
         return step
 
 

@@ -422,7 +422,14 @@ def no_work(monkeypatch):
     def forbidden(*args, **kwargs):
         raise AssertionError("work started before the inputs were validated")
 
-    for name in ("integrate", "fit_feature_scale_and_noise", "fit_feature_scale"):
+    for name in (
+        "feature_spectrum",
+        "gram_spectrum",
+        "fit_feature_scale",
+        "gram_scale",
+        "_weight_space_posterior",
+        "_kernel_space_posterior",
+    ):
         monkeypatch.setattr(bq.pg.estimators, name, forbidden)
 
 
