@@ -323,7 +323,8 @@ class Metric:
         """:math:`(L_A \\otimes L_B)^{-1} X` for ``... x n x k`` ``rhs``."""
         na, nb, k = la.shape[-1], lb.shape[-1], rhs.shape[-1]
         x = rhs.reshape(*rhs.shape[:-2], na, nb * k)
-        x = torch.linalg.solve_triangular(la, x, upper=False).reshape(*rhs.shape[:-2], na, nb, k)
+        x = torch.linalg.solve_triangular(la, x, upper=False)  # the metric's batch may be larger
+        x = x.reshape(*x.shape[:-2], na, nb, k)
         x = torch.linalg.solve_triangular(lb.unsqueeze(-3), x, upper=False)
         return x.reshape(*x.shape[:-3], na * nb, k)
 
