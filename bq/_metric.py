@@ -31,7 +31,13 @@ from linear_operator.operators import (
 )
 from torch import Tensor
 
-from bq._validation import as_tensor, check_finite, check_spd, rcond_tolerance
+from bq._validation import (
+    as_tensor,
+    check_finite,
+    check_spd,
+    check_spd_factor,
+    rcond_tolerance,
+)
 from bq.exceptions import InputDataError
 
 __all__ = ["Metric", "as_metric"]
@@ -355,8 +361,7 @@ def as_metric(fisher, name: str = "fisher", *, like: Tensor | None = None) -> Me
     if isinstance(fisher, Metric):
         return fisher.to(dtype=dtype, device=device)
     if not isinstance(fisher, LinearOperator):
-        dense = check_spd(as_tensor(fisher, name, dtype=dtype, device=device), name)
-        return Metric("dense", (0.5 * (dense + dense.mT),), dense)
+        return _dense_metric(as_tensor(fisher, name, dtype=dtype, device=device), name)
     if fisher.dim() < 2 or fisher.shape[-1] != fisher.shape[-2] or fisher.shape[-1] == 0:
         raise InputDataError(
             f"Expected `{name}` to be a square operator `... x n x n` with n >= 1, got shape "
@@ -378,10 +383,19 @@ def as_metric(fisher, name: str = "fisher", *, like: Tensor | None = None) -> Me
         )
         metric = Metric("kron", tuple(0.5 * (f + f.mT) for f in factors))
     else:  # any other operator: dense once
-        dense = check_spd(_part(fisher.to_dense(), name, dtype, device), name)
-        return Metric("dense", (0.5 * (dense + dense.mT),), dense)
+        return _dense_metric(_part(fisher.to_dense(), name, dtype, device), name)
     if dtype is None and device is None:
         metric._operator = fisher
+    return metric
+
+
+def _dense_metric(dense: Tensor, name: str) -> Metric:
+    """A checked dense metric, keeping the Cholesky factor the check computed."""
+    chol = check_spd_factor(dense, name)
+    sym = 0.5 * (dense + dense.mT)
+    metric = Metric("dense", (sym,), sym)
+    if chol is not None:
+        metric._cache["chol"] = chol
     return metric
 
 

@@ -258,7 +258,7 @@ def gram_scale(
     yt = (y / unit_y[..., None, None]).mT  # batch x d x M
     inv_sqrt = unit_y[..., None, None] / noise.sqrt()  # batch x d' x M
     ks = gram / unit_phi.square()[..., None, None]
-    s = grid.reshape(-1, *([1] * (len(batch) + 1)))  # G x 1 ... x 1
+    s = grid.reshape(-1, *([1] * (len(batch) + 2)))  # G x 1 ... x 1 (batch, column, path)
     neg_log_lik = torch.zeros((grid.numel(), *batch), dtype=gram.dtype, device=gram.device)
     step = cols if cols == 1 else max(1, CHUNK_ENTRIES // (m * m))
     for start in range(0, cols, step):

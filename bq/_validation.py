@@ -60,7 +60,14 @@ def _unreal_kind(value) -> str | None:
 
 
 def check_finite(tensor: Tensor, name: str) -> Tensor:
-    """Raise if ``tensor`` holds NaN or infinite values."""
+    """Raise if ``tensor`` holds NaN or infinite values.
+
+    A finite sum proves every entry finite (NaN and infinities propagate); only when the sum is
+    not finite (a bad entry, or finite entries whose sum overflows) are the entries tested one by
+    one. One read of the tensor and no temporary, in the common case.
+    """
+    if tensor.numel() == 0 or bool(torch.isfinite(tensor.sum())):
+        return tensor
     if not torch.isfinite(tensor).all():
         bad = (~torch.isfinite(tensor)).sum().item()
         kind = "NaN" if torch.isnan(tensor).any() else "infinite"
@@ -108,6 +115,13 @@ def relative_eigenvalues(eigenvalues: Tensor, size: int) -> tuple[Tensor, Tensor
     return ratio, ratio <= rcond_tolerance(eigenvalues.dtype, size)
 
 
+#: above this size the relative SPD test factorises instead of computing every eigenvalue
+EIGEN_LIMIT = 384
+
+#: inverse and power iterations of the large-matrix SPD test
+SPD_ITERATIONS = 8
+
+
 def spd_defect(matrix: Tensor, *, size: int | None = None) -> str | None:
     """Why a symmetric ``... x n x n`` matrix is not numerically positive definite, or ``None``.
 
@@ -115,38 +129,86 @@ def spd_defect(matrix: Tensor, *, size: int | None = None) -> str | None:
     matrix is scaled to unit diagonal (``D^-1/2 A D^-1/2``), and its smallest eigenvalue, relative
     to the largest, must exceed :func:`rcond_tolerance`. A matrix that a Cholesky factorisation
     happens to accept with tiny pivots (a rank-deficient empirical Fisher information, say) is
-    reported as singular.
+    reported as singular. Up to :data:`EIGEN_LIMIT` rows the eigenvalues are computed; above, the
+    scaled matrix is factorised and its extreme eigenvalues are estimated by
+    :data:`SPD_ITERATIONS` inverse and power iterations (:math:`O(n^2)` each, after the
+    :math:`O(n^3 / 3)` factorisation): accurate to a small factor, which is all a threshold at
+    round-off level needs.
 
     Args:
         matrix: a symmetric ``... x n x n`` matrix with finite entries.
         size: dimension for the tolerance; ``n`` by default (never less).
     """
+    return spd_factor(matrix, size=size)[0]
+
+
+def spd_factor(matrix: Tensor, *, size: int | None = None) -> tuple[str | None, Tensor | None]:
+    """:func:`spd_defect` and, when the test factorised a positive definite matrix, its lower
+    Cholesky factor (else ``None``), so callers need not factorise again."""
     n = matrix.shape[-1]
     size = n if size is None else max(int(size), n)
     diag = matrix.diagonal(dim1=-2, dim2=-1)
     if (diag < 0).any():
-        return f"a negative diagonal entry of {diag.min().item():.3g}"
+        return f"a negative diagonal entry of {diag.min().item():.3g}", None
     if (diag == 0).any():
-        return "a zero diagonal entry (singular)"
+        return "a zero diagonal entry (singular)", None
     root = diag.sqrt()
     scaled = matrix / (root.unsqueeze(-1) * root.unsqueeze(-2))
-    eig = torch.linalg.eigvalsh(0.5 * (scaled + scaled.mT))
-    if (eig[..., 0] <= 0).any():
+    scaled = 0.5 * (scaled + scaled.mT)
+    tol = rcond_tolerance(matrix.dtype, size)
+    if n <= EIGEN_LIMIT:
+        eig = torch.linalg.eigvalsh(scaled)
+        if (eig[..., 0] <= 0).any():
+            low = torch.linalg.eigvalsh(matrix)[..., 0].min().item()
+            return f"a smallest eigenvalue of {low:.3g}", None
+        ratio, zero = relative_eigenvalues(eig, size)
+        if zero.any():
+            return _singular(ratio[..., 0].min().item(), tol), None
+        return None, None
+    chol, info = torch.linalg.cholesky_ex(scaled)
+    if bool((info > 0).any()):
         low = torch.linalg.eigvalsh(matrix)[..., 0].min().item()
-        return f"a smallest eigenvalue of {low:.3g}"
-    ratio, zero = relative_eigenvalues(eig, size)
-    if zero.any():
-        return (
-            f"a reciprocal condition number (of its unit-diagonal scaling) of "
-            f"{ratio[..., 0].min().item():.3g}, at or below {rcond_tolerance(eig.dtype, size):.3g}:"
-            " it is singular to working precision"
-        )
-    return None
+        return f"a smallest eigenvalue of {low:.3g}", None
+    ratio = _extreme_ratio(scaled, chol)
+    if bool((ratio <= tol).any()):
+        return _singular(ratio.min().item(), tol), None
+    return None, chol * root.unsqueeze(-1)  # the factor of the unscaled matrix
+
+
+def _extreme_ratio(scaled: Tensor, chol: Tensor) -> Tensor:
+    """Estimated ``lambda_min / lambda_max`` of an SPD matrix from its Cholesky factor."""
+    gen = torch.Generator(device=scaled.device).manual_seed(0)
+    start = torch.randn(
+        scaled.shape[-1], 1, generator=gen, dtype=scaled.dtype, device=scaled.device
+    )
+    low = high = start.expand(*scaled.shape[:-1], 1)
+    for _ in range(SPD_ITERATIONS):
+        low = torch.cholesky_solve(low, chol)
+        low = low / low.norm(dim=-2, keepdim=True)
+        high = scaled @ high
+        high = high / high.norm(dim=-2, keepdim=True)
+    inv_min = (low.mT @ torch.cholesky_solve(low, chol))[..., 0, 0]  # 1 / lambda_min (below)
+    top = (high.mT @ (scaled @ high))[..., 0, 0]
+    return 1.0 / (inv_min * top)
+
+
+def _singular(ratio: float, tol: float) -> str:
+    return (
+        f"a reciprocal condition number (of its unit-diagonal scaling) of {ratio:.3g}, at or "
+        f"below {tol:.3g}: it is singular to working precision"
+    )
 
 
 def check_spd(matrix: Tensor, name: str, *, size: int | None = None) -> Tensor:
     """Raise unless ``matrix`` (``... x n x n``) is symmetric positive definite, relative to its
     scale (see :func:`spd_defect`; ``size`` widens the tolerance for accumulated round-off)."""
+    check_spd_factor(matrix, name, size=size)
+    return matrix
+
+
+def check_spd_factor(matrix: Tensor, name: str, *, size: int | None = None) -> Tensor | None:
+    """:func:`check_spd`, returning the Cholesky factor of the symmetrised matrix when the test
+    computed one (large matrices), so that callers need not factorise again."""
     if matrix.dim() < 2 or matrix.shape[-1] != matrix.shape[-2] or matrix.shape[-1] == 0:
         raise InputDataError(
             f"Expected `{name}` to be a square matrix `... x n x n` with n >= 1, got shape "
@@ -161,10 +223,10 @@ def check_spd(matrix: Tensor, name: str, *, size: int | None = None) -> Tensor:
             f"`{name}` must be symmetric, got a largest asymmetry |A - A^T| of "
             f"{asym.max().item():.3g}."
         )
-    defect = spd_defect(0.5 * (matrix + matrix.mT), size=size)
+    defect, chol = spd_factor(0.5 * (matrix + matrix.mT), size=size)
     if defect is not None:
         raise InputDataError(f"`{name}` must be symmetric positive definite, got {defect}.")
-    return matrix
+    return chol
 
 
 def check_positive(tensor: Tensor, name: str, *, strict: bool = True) -> Tensor:

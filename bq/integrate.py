@@ -123,6 +123,9 @@ def integrate(
 #: per-output kernel matrices are factorised this many entries at a time (``d' M^2`` in all)
 CHUNK_ENTRIES = 2**25
 
+#: weight-space precisions are accumulated over this many points at a time
+CHUNK_ROWS = 16384
+
 
 def _dense_posterior(kernel, measure, x, noise_diag, noise_full, resid):
     """``Z^T C (y - f0)`` and ``Z0 - Z^T C Z`` through a Cholesky factor of ``K + Sigma``."""
@@ -155,6 +158,18 @@ def _kernel_space_posterior(gram, z, noise_diag, noise_full, resid):
         res = resid if outputs == 1 else resid.narrow(-3, start, part.shape[lead])
         last = start + step >= outputs
         chol = _factor(gram, part, noise_full is not None, last)  # batch x d' x M x M
+        if chol.shape[-3] == 1:  # one factor: the outputs are right-hand sides of one solve
+            factor = chol.squeeze(-3)
+            w = torch.linalg.solve_triangular(factor, z, upper=False)  # batch x M x m
+            ys = res.squeeze(-1).mT  # batch x M x d
+            if ys.shape[-1] > w.shape[-1]:  # more outputs than components: solve for C Z
+                alpha = torch.linalg.solve_triangular(factor.mT, w, upper=True)  # C Z
+                means.append(ys.mT @ alpha)  # batch x d x m
+            else:
+                r = torch.linalg.solve_triangular(factor, ys, upper=False)
+                means.append((w.mT @ r).mT)
+            roots.append(w.unsqueeze(-3))
+            continue
         w = torch.linalg.solve_triangular(chol, z.unsqueeze(-3), upper=False)
         r = torch.linalg.solve_triangular(chol, res, upper=False)  # batch x d x M x 1
         means.append((w.mT @ r).squeeze(-1))
@@ -216,17 +231,32 @@ def _weight_space_posterior(phi, a, noise_diag, resid):
 
     With ``S = Phi^T D^-1 Phi``: ``Z^T C y = a^T (I + S)^-1 Phi^T D^-1 y`` and
     ``Z0 - Z^T C Z = a^T (I + S)^-1 a``, in ``O(M r^2)`` and without cancellation for tiny noise.
+    ``S`` is accumulated :data:`CHUNK_ROWS` points at a time, so no second ``M x r`` array is made;
+    outputs that share their noise share one factor of ``I + S``.
     """
     if phi.dtype != torch.float64:  # r is small: work in double precision, return in phi's dtype
         out = _weight_space_posterior(phi.double(), a.double(), noise_diag.double(), resid.double())
         return tuple(t.to(phi.dtype) for t in out)
-    scaled = phi.unsqueeze(-3) / noise_diag.sqrt().unsqueeze(-1)  # batch x d' x M x r
-    eye = torch.eye(phi.shape[-1], dtype=phi.dtype, device=phi.device)
-    chol = _linalg.cholesky(eye + scaled.mT @ scaled, name="weight-space precision")
+    num = phi.shape[-2]
+    inv = 1.0 / noise_diag  # batch x d' x M
+    precision = None
+    for start in range(0, num, CHUNK_ROWS):
+        block = phi[..., start : start + CHUNK_ROWS, :].unsqueeze(-3)  # batch x 1 x c x r
+        weights = inv[..., start : start + CHUNK_ROWS].unsqueeze(-1)  # batch x d' x c x 1
+        term = block.mT @ (weights * block)
+        precision = term if precision is None else precision + term
+    precision.diagonal(dim1=-2, dim2=-1).add_(1.0)
+    chol = _linalg.cholesky(precision, name="weight-space precision")  # batch x d' x r x r
     v = torch.linalg.solve_triangular(chol, a.unsqueeze(-3), upper=False)  # batch x d' x r x m
-    proj = phi.unsqueeze(-3).mT @ (resid / noise_diag.unsqueeze(-1))  # batch x d x r x 1
-    t = torch.linalg.solve_triangular(chol, proj, upper=False)
-    return (v.mT @ t).squeeze(-1), v.mT @ v
+    scaled = resid.squeeze(-1) * inv  # batch x d x M: column j is y_j / D_j
+    proj = phi.mT @ scaled.mT  # batch x r x d
+    if chol.shape[-3] == 1:  # shared factor: the outputs are right-hand sides of one solve
+        t = torch.linalg.solve_triangular(chol.squeeze(-3), proj, upper=False)  # batch x r x d
+        mean = (v.squeeze(-3).mT @ t).mT  # batch x d x m
+    else:
+        t = torch.linalg.solve_triangular(chol, proj.mT.unsqueeze(-1), upper=False)
+        mean = (v.mT @ t).squeeze(-1)
+    return mean, v.mT @ v
 
 
 def _outputs(y: Tensor, x: Tensor) -> tuple[Tensor, torch.Size]:
