@@ -392,8 +392,7 @@ def as_metric(fisher, name: str = "fisher", *, like: Tensor | None = None) -> Me
 def _dense_metric(dense: Tensor, name: str) -> Metric:
     """A checked dense metric, keeping the Cholesky factor the check computed."""
     chol = check_spd_factor(dense, name)
-    sym = 0.5 * (dense + dense.mT)
-    metric = Metric("dense", (sym,), sym)
+    metric = Metric("dense", (0.5 * (dense + dense.mT),), dense)
     if chol is not None:
         metric._cache["chol"] = chol
     return metric
