@@ -551,18 +551,19 @@ def _matheron(metric: Metric, scores: Tensor, noise: Tensor, solve, s: Tensor, b
 
     Jointly with the gradient :math:`g_0 \sim \mathcal N(0, G)`, the prior values at the paths
     are :math:`f_0 = U G^{-1} g_0 + \sqrt{c}\, e` (Cov :math:`(f_0, g_0) = U`, Var :math:`f_0 =
-    K`), and :math:`g_0 - U^	op (K + \Sigma)^{-1} (f_0 + arepsilon)` has the posterior
-    covariance :math:`G - U^	op (K + \Sigma)^{-1} U` (Matheron's rule).
+    K`), and :math:`g_0 - U^\top (K + \Sigma)^{-1} (f_0 + \varepsilon)` has the posterior
+    covariance :math:`G - U^\top (K + \Sigma)^{-1} U` (Matheron's rule).
     """
 
     def draw(shape: torch.Size, generator: torch.Generator | None) -> Tensor:
         kw = {"dtype": scores.dtype, "device": scores.device, "generator": generator}
         g0 = metric.sample_noise(shape, generator)  # shape x n
-        f0 = (scores @ metric.solve(g0.unsqueeze(-1))).squeeze(-1)  # shape x M
+        # einsum, not a broadcast matmul: that copies the M x n scores once per draw
+        f0 = torch.einsum("...mn,...n->...m", scores, metric.solve(g0.unsqueeze(-1)).squeeze(-1))
         if bias > 0:
             f0 = f0 + bias**0.5 * torch.randn((*shape, 1), **kw)
         f0 = f0 + noise.squeeze(-2).sqrt() * torch.randn((*shape, scores.shape[-2]), **kw)
-        update = (solve(f0).unsqueeze(-2) @ scores).squeeze(-2)  # U^T (K + Sigma)^-1 f0
+        update = torch.einsum("...m,...mn->...n", solve(f0), scores)  # U^T (K + Sigma)^-1 f0
         return s.unsqueeze(-1) * (g0 - update)
 
     return draw
