@@ -44,6 +44,9 @@ __all__ = ["Metric", "as_metric"]
 
 MetricLike = Tensor | LinearOperator
 
+#: up to this dimension, whitening many scores multiplies by the inverse factor
+SMALL = 32
+
 
 class Metric:
     """A checked SPD ``batch x n x n`` metric in one of the structured forms (module docstring).
@@ -228,12 +231,33 @@ class Metric:
         :math:`W = U L^{-\\top}` for :math:`G = L L^\\top`; a low-rank-plus-diagonal metric is made
         dense for its Cholesky factor (whitening is only used when ``n`` is small next to ``M``).
         """
+        return self.whiten_rows(u.mT).mT
+
+    def whiten_rows(self, ut: Tensor, out: Tensor | None = None) -> Tensor:
+        """:math:`L^{-1} U^\top` for transposed scores ``... x n x M``; with ``out`` (rows of a
+        larger buffer, of the broadcast shape, outside autograd) written there in place."""
+        if out is None:
+            if self.kind == "diag":
+                return ut * self.parts[0].rsqrt().unsqueeze(-1)
+            if self.kind == "kron":
+                return self._kron_triangular(ut, *self._kron_choleskys())
+            if self.n <= SMALL and not ut.requires_grad:
+                return self._inverse_cholesky() @ ut
+            return torch.linalg.solve_triangular(self.cholesky(), ut, upper=False)
         if self.kind == "diag":
-            return u / self.parts[0].sqrt().unsqueeze(-2)
-        if self.kind == "kron":
-            la, lb = self._kron_choleskys()
-            return self._kron_triangular(u.mT, la, lb).mT
-        return torch.linalg.solve_triangular(self.cholesky(), u.mT, upper=False).mT
+            return torch.mul(ut, self.parts[0].rsqrt().unsqueeze(-1), out=out)
+        if self.kind == "dense" and self.n <= SMALL:  # many columns: multiply by L^-1
+            return torch.matmul(self._inverse_cholesky(), ut, out=out)
+        out.copy_(self.whiten_rows(ut))
+        return out
+
+    def _inverse_cholesky(self) -> Tensor:
+        """:math:`L^{-1}` (cached; for small ``n`` only)."""
+        if "inverse_chol" not in self._cache:
+            chol = self.cholesky()
+            eye = torch.eye(self.n, dtype=chol.dtype, device=chol.device)
+            self._cache["inverse_chol"] = torch.linalg.solve_triangular(chol, eye, upper=False)
+        return self._cache["inverse_chol"]
 
     def cholesky(self) -> Tensor:
         """Lower Cholesky factor of the dense matrix (cached)."""

@@ -120,6 +120,48 @@ def feature_spectrum(features: Tensor, y: Tensor) -> Spectrum:
     )  # fmt: skip
 
 
+#: the sufficient-statistics spectrum recomputes the residual directly below this fraction of y
+CANCELLATION_GUARD = 1e-6
+
+
+def stats_spectrum(stats: Tensor, r: int, m: int) -> Spectrum | None:
+    r""":func:`feature_spectrum` from sufficient statistics, in :math:`O(r^3)` after one pass.
+
+    ``stats`` is :math:`[\Phi \; Y]^\top [\Phi \; Y]` (``batch x (r + d) x (r + d)``, one
+    matrix product over the ``m`` points); the residual of ``y`` outside the features' span is
+    :math:`\|y\|^2 - b^\top \Lambda^{-1} b`. Where that difference keeps less than
+    :data:`CANCELLATION_GUARD` of :math:`\|y\|^2` (cancellation), or the statistics are not
+    finite (overflow), ``None`` is returned and the caller takes :func:`feature_spectrum`. The
+    units are the same root mean squares, read off the traces: summed in the product's order,
+    so the result is the same for any order of the points up to round-off (not bitwise).
+    """
+    if not bool(torch.isfinite(stats).all()):
+        return None
+    d = stats.shape[-1] - r
+    gram, cross = stats[..., :r, :r], stats[..., :r, r:]
+    yy = stats[..., r:, r:].diagonal(dim1=-2, dim2=-1)  # batch x d
+    trace_phi = gram.diagonal(dim1=-2, dim2=-1).sum(-1)
+    trace_y = yy.sum(-1)
+    one = torch.ones((), dtype=stats.dtype, device=stats.device)
+    unit_phi = torch.where(trace_phi > 0, (trace_phi / (m * r)).sqrt(), one)
+    unit_y = torch.where(trace_y > 0, (trace_y / (m * d)).sqrt(), one)
+    lam, vecs = torch.linalg.eigh(gram / unit_phi.square()[..., None, None])
+    size = max(m, r)
+    kept = ~relative_eigenvalues(lam, size)[1]
+    safe = torch.where(kept, lam, 1.0)
+    b = vecs.mT @ (cross / (unit_phi * unit_y)[..., None, None])  # batch x r x d
+    total = trace_y / unit_y.square()
+    proj2 = torch.where(kept, b.square().sum(-1) / safe, 0.0)
+    rest = total - proj2.sum(-1)
+    if bool((rest < CANCELLATION_GUARD * total).any()):
+        return None
+    missing = (m - kept.sum(-1)).clamp_min(0).to(lam.dtype)
+    return Spectrum(
+        torch.where(kept, lam, 0.0), kept, vecs, b, proj2, rest, total, missing,
+        unit_phi, unit_y, m, d, size, True,
+    )  # fmt: skip
+
+
 def gram_spectrum(gram: Tensor, y: Tensor, num_features: int | None = None) -> Spectrum:
     """The spectrum of a ``batch x M x M`` kernel matrix (kernel space: one eigen-decomposition).
 

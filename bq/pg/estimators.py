@@ -21,6 +21,7 @@ import torch
 from linear_operator.operators import DiagLinearOperator, LowRankRootLinearOperator
 from torch import Tensor
 
+from bq import _linalg
 from bq._metric import Metric, MetricLike
 from bq._spectral import (
     feature_spectrum,
@@ -28,6 +29,7 @@ from bq._spectral import (
     gram_scale,
     gram_spectrum,
     spectral_posterior,
+    stats_spectrum,
 )
 from bq._validation import check_int, check_real, spd_defect
 from bq.exceptions import InputDataError
@@ -45,6 +47,8 @@ from bq.pg.fisher import empirical_fisher
 from bq.pg.posterior import GradientPosterior
 
 __all__ = ["GradientEstimator", "Model1", "Model2", "MonteCarlo", "RewardNoise"]
+
+SQRT2 = 2.0**0.5
 
 
 @dataclass(frozen=True)
@@ -96,8 +100,8 @@ class MonteCarlo(_WithFisher, GradientEstimator):
     r"""The likelihood-ratio estimator :math:`\frac1M \sum_i R_i u_i`.
 
     Its covariance is the sample covariance of :math:`R_i u_i` divided by :math:`M`, computed
-    as :math:`(U^\top \mathrm{diag}(R^2) U - M \bar g \bar g^\top) / ((M - 1) M)`: two passes
-    over the scores, and the finiteness of the inputs is read off the (small) results.
+    as :math:`(U^\top \mathrm{diag}(R^2) U - M \bar g \bar g^\top) / ((M - 1) M)` from one
+    matrix product, and the finiteness of the inputs is read off the (small) results.
 
     Args:
         fisher: optional ``batch x n x n`` Fisher information (symmetric positive definite; a
@@ -113,17 +117,20 @@ class MonteCarlo(_WithFisher, GradientEstimator):
         metric = check_fisher(fisher, like=scores) if fisher is not None else self._metric
         if metric is not None:
             metric = match_fisher(metric, scores)
-        m = scores.shape[-2]
-        mean = (returns.unsqueeze(-2) @ scores).squeeze(-2) / m  # batch x n
+        m, n = scores.shape[-2:]
+        # [R u; 1] as rows: one product gives sum(R u), sum(R^2 u u^T) and M
+        batch = torch.broadcast_shapes(scores.shape[:-2], returns.shape[:-1])
+        buf = torch.empty((*batch, n + 1, m), dtype=scores.dtype, device=scores.device)
+        torch.mul(scores.mT, returns.unsqueeze(-2), out=buf[..., :n, :])
+        buf[..., n, :] = 1.0
+        stats = buf @ buf.mT
+        mean = stats[..., :n, n] / m  # batch x n
         if m > 1:
-            second = scores.mT @ (returns.square().unsqueeze(-1) * scores)  # U^T diag(R^2) U
             outer = mean.unsqueeze(-1) * mean.unsqueeze(-2)
-            cov = (second - m * outer) / ((m - 1) * m)
+            cov = (stats[..., :n, :n] - m * outer) / ((m - 1) * m)
             cov = 0.5 * (cov + cov.mT)
         else:
-            cov = torch.full(
-                (*mean.shape, mean.shape[-1]), torch.inf, dtype=mean.dtype, device=mean.device
-            )
+            cov = torch.full((*mean.shape, n), torch.inf, dtype=mean.dtype, device=mean.device)
         if not bool(torch.isfinite(mean).all() and torch.isfinite(cov if m > 1 else mean).all()):
             check_paths(scores, returns)  # names the non-finite input, or:
             raise InputDataError(
@@ -202,6 +209,15 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
         """Features ``batch x M x r`` and their mean ``batch x r x m`` (weight space)."""
 
     @abc.abstractmethod
+    def _rows(self, scores: Tensor, returns: Tensor, metric: Metric) -> tuple[Tensor, Tensor]:
+        """The features and the values as rows (``batch x (r + d) x M``) and the features' mean
+        (``r x m``)."""
+
+    @abc.abstractmethod
+    def _unscale(self, stats: Tensor, n: int) -> Tensor:
+        """The statistics of the features from those of :meth:`_rows`."""
+
+    @abc.abstractmethod
     def _gram(self, scores: Tensor, metric: Metric) -> tuple[Tensor, Tensor]:
         """The ``batch x M x M`` kernel matrix and the kernel mean ``batch x M x m``."""
 
@@ -241,10 +257,64 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
 
     def estimate(self, scores, returns, *, fisher=None, noise=None) -> GradientPosterior:
         scores, returns, metric, noise = self._check(scores, returns, fisher, noise)
-        values = self._values(scores, returns)
         if self.sparsify is not None:
-            return self._sparse(scores, values, metric, noise)
-        return self._solve(scores, values, metric, noise)
+            return self._sparse(scores, self._values(scores, returns), metric, noise)
+        m, n = scores.shape[-2:]
+        tracked = torch.is_grad_enabled() and (
+            scores.requires_grad
+            or returns.requires_grad
+            or any(p.requires_grad for p in metric.parts)
+            or (noise is not None and noise.requires_grad)
+        )
+        if self._num_features(n) < m and self.reward_noise is None and not tracked:
+            post = self._statistics_solve(scores, returns, metric, noise)
+            if post is not None:
+                return post
+        return self._solve(scores, self._values(scores, returns), metric, noise)
+
+    def _statistics_solve(self, scores, returns, metric, noise) -> GradientPosterior | None:
+        """Weight space from sufficient statistics: the features and the values are written once
+        as rows of one ``(r + d) x M`` buffer and reduced by one matrix product, so large samples
+        cost a few passes over the scores. ``None`` where the statistics overflow or the fitted
+        residual cancels (then :meth:`_solve` takes the direct route). Not under autograd: the
+        buffer is written in place."""
+        m, n = scores.shape[-2:]
+        r = self._num_features(n)
+        buf, a = self._rows(scores, returns, metric)  # batch x (r + d) x M, r x m
+        if scores.dtype != torch.float64:
+            buf, a = buf.double(), a.double()
+        if noise is None:  # fitted scale and ratio
+            spec = stats_spectrum(self._unscale(buf @ buf.mT, n), r, m)
+            if spec is None:
+                return None
+            rho, scale, _ = fit_spectrum(spec, None)
+            rho = rho.clamp_min(self.floor_noise)
+            mean, cov = spectral_posterior(spec, rho / spec.unit_phi.square(), a)
+            extra = (True, rho[..., None, None].expand(*rho.shape, 1, m), None, None)
+            cov = cov.unsqueeze(-3)
+        else:  # a fixed noise shared by the outputs: I + Phi^T D^-1 Phi
+            if noise.dim() == 0:
+                stats = (buf @ buf.mT) / noise.double()
+            else:
+                weighted = buf * noise.double().rsqrt().unsqueeze(-2)
+                stats = weighted @ weighted.mT
+            stats = self._unscale(stats, n)
+            if not bool(torch.isfinite(stats).all()):
+                return None
+            precision = stats[..., :r, :r].clone()
+            precision.diagonal(dim1=-2, dim2=-1).add_(1.0)
+            chol = _linalg.cholesky(precision, name="weight-space precision")
+            v = torch.linalg.solve_triangular(
+                chol, a.expand(*chol.shape[:-2], *a.shape[-2:]), upper=False
+            )
+            t = torch.linalg.solve_triangular(chol, stats[..., :r, r:], upper=False)
+            mean, cov = (v.mT @ t).mT, (v.mT @ v).unsqueeze(-3)
+            scale = torch.ones(mean.shape[:-2], dtype=mean.dtype, device=mean.device)
+            diag = noise.unsqueeze(-2) if noise.dim() > 0 else noise.reshape(1, 1).expand(1, m)
+            extra = (True, diag, None, None)
+        dt = scores.dtype
+        mean, cov, scale = mean.to(dt), cov.to(dt), scale.to(dt)
+        return self._posterior(mean, cov, scale, metric, scores, extra)
 
     # -- solves ------------------------------------------------------------------------------
     def _solve(self, scores, values, metric, noise, dictionary=None) -> GradientPosterior:
@@ -435,11 +505,41 @@ class Model1(_BayesianEstimator):
 
     def _features(self, scores, metric):
         phi = quadratic_features(metric.whiten(scores))
-        n = scores.shape[-1]
-        a = torch.zeros(phi.shape[-1], 1, dtype=phi.dtype, device=phi.device)
+        return phi, self._feature_mean(scores.shape[-1], phi)
+
+    def _rows(self, scores, returns, metric):
+        """Rows ``(1, w, w_i^2, w_i w_j (i < j), R u)``: the quadratic features without their
+        ``sqrt(2)`` factors, which :meth:`_unscale` puts back into the statistics."""
+        m, n = scores.shape[-2:]
+        r = self._num_features(n)
+        batch = torch.broadcast_shapes(scores.shape[:-2], metric.batch_shape, returns.shape[:-1])
+        buf = torch.empty((*batch, r + n, m), dtype=scores.dtype, device=scores.device)
+        buf[..., 0, :] = 1.0
+        w = metric.whiten_rows(scores.mT.expand(*batch, n, m), out=buf[..., 1 : 1 + n, :])
+        torch.mul(w, w, out=buf[..., 1 + n : 1 + 2 * n, :])
+        if n > 1:
+            rows, cols = torch.triu_indices(n, n, offset=1, device=w.device)
+            if n == 2:
+                torch.mul(w[..., 0, :], w[..., 1, :], out=buf[..., 1 + 2 * n, :])
+            else:
+                torch.mul(w[..., rows, :], w[..., cols, :], out=buf[..., 1 + 2 * n : r, :])
+        out = buf[..., r:, :]
+        torch.mul(scores.mT.expand(out.shape), returns.unsqueeze(-2), out=out)  # R u
+        return buf, self._feature_mean(n, scores)
+
+    def _unscale(self, stats: Tensor, n: int) -> Tensor:
+        """Statistics of the true features from those of :meth:`_rows`' unscaled rows."""
+        r = self._num_features(n)
+        factor = torch.ones(stats.shape[-1], dtype=stats.dtype, device=stats.device)
+        factor[1 : 1 + n] = SQRT2
+        factor[1 + 2 * n : r] = SQRT2
+        return stats * (factor.unsqueeze(-1) * factor)
+
+    def _feature_mean(self, n, like):
+        a = torch.zeros((n + 1) * (n + 2) // 2, 1, dtype=like.dtype, device=like.device)
         a[0] = 1.0
         a[1 + n : 1 + 2 * n] = 1.0  # E[phi(w)] for E[w w^T] = I (journal Proposition 3)
-        return phi, a
+        return a
 
     def _gram(self, scores, metric):
         inner = metric.gram(scores)  # U G^-1 U^T
@@ -520,6 +620,23 @@ class Model2(_BayesianEstimator):
             w = torch.cat([torch.full_like(w[..., :1], self.bias**0.5), w], dim=-1)
             a = torch.cat([torch.zeros_like(a[..., :1, :]), a], dim=-2)
         return w, a
+
+    def _rows(self, scores, returns, metric):
+        m, n = scores.shape[-2:]
+        c = 1 if self.bias > 0 else 0
+        batch = torch.broadcast_shapes(scores.shape[:-2], metric.batch_shape, returns.shape[:-1])
+        buf = torch.empty((*batch, c + n + 1, m), dtype=scores.dtype, device=scores.device)
+        if c:
+            buf[..., 0, :] = self.bias**0.5
+        metric.whiten_rows(scores.mT.expand(*batch, n, m), out=buf[..., c : c + n, :])
+        buf[..., c + n, :] = returns
+        a = metric.whiten(metric.to_dense()).mT  # L^-1 G (= L^T): the mean of the features
+        if c:
+            a = torch.cat([torch.zeros_like(a[..., :1, :]), a], dim=-2)
+        return buf, a
+
+    def _unscale(self, stats: Tensor, n: int) -> Tensor:
+        return stats
 
     def _gram(self, scores, metric):
         gram = metric.gram(scores)
