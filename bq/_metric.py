@@ -33,6 +33,7 @@ from torch import Tensor
 
 from bq._validation import (
     as_tensor,
+    broadcast_shapes,
     check_finite,
     check_spd,
     check_spd_factor,
@@ -78,8 +79,8 @@ class Metric:
         if self.kind == "diag":
             return self.parts[0].shape[:-1]
         if self.kind == "lowrank":
-            return torch.broadcast_shapes(self.parts[0].shape[:-2], self.parts[1].shape[:-1])
-        return torch.broadcast_shapes(*(p.shape[:-2] for p in self.parts))
+            return broadcast_shapes(self.parts[0].shape[:-2], self.parts[1].shape[:-1])
+        return broadcast_shapes(*(p.shape[:-2] for p in self.parts))
 
     @property
     def shape(self) -> torch.Size:

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from bq._validation import rcond_tolerance, relative_eigenvalues
+from bq._validation import broadcast_shapes, rcond_tolerance, relative_eigenvalues
 
 
 def _sorted_mean(values: Tensor, dim: int) -> Tensor:
@@ -93,7 +93,7 @@ class Spectrum:
 
 def feature_spectrum(features: Tensor, y: Tensor) -> Spectrum:
     """The spectrum of checked ``batch x M x r`` float64 features and ``batch x M x d`` values."""
-    batch = torch.broadcast_shapes(features.shape[:-2], y.shape[:-2])
+    batch = broadcast_shapes(features.shape[:-2], y.shape[:-2])
     features = features.expand(*batch, *features.shape[-2:])
     y = y.expand(*batch, *y.shape[-2:])
     m, r, d = features.shape[-2], features.shape[-1], y.shape[-1]
@@ -169,7 +169,7 @@ def gram_spectrum(gram: Tensor, y: Tensor, num_features: int | None = None) -> S
     explicit features (the mean squared feature is ``mean(diag K) / r``), so both spaces fit the
     same ratio; without ``num_features``, ``r = M``.
     """
-    batch = torch.broadcast_shapes(gram.shape[:-2], y.shape[:-2])
+    batch = broadcast_shapes(gram.shape[:-2], y.shape[:-2])
     gram = gram.expand(*batch, *gram.shape[-2:])
     y = y.expand(*batch, *y.shape[-2:])
     m, d = y.shape[-2], y.shape[-1]
@@ -288,7 +288,7 @@ def gram_scale(
     if scales is None:
         scales = torch.logspace(-6, 10, 81, dtype=gram.dtype, device=gram.device)
     grid = scales.to(gram).sort().values
-    batch = torch.broadcast_shapes(gram.shape[:-2], y.shape[:-2], noise.shape[:-2])
+    batch = broadcast_shapes(gram.shape[:-2], y.shape[:-2], noise.shape[:-2])
     gram = gram.expand(*batch, *gram.shape[-2:])
     y = y.expand(*batch, *y.shape[-2:])
     noise = noise.expand(*batch, *noise.shape[-2:])

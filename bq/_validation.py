@@ -240,10 +240,18 @@ def check_positive(tensor: Tensor, name: str, *, strict: bool = True) -> Tensor:
     return tensor
 
 
+def broadcast_shapes(*shapes: Sequence[int]) -> torch.Size:
+    """``torch.broadcast_shapes``, without its cost when the shapes are equal or empty."""
+    first = tuple(shapes[0])
+    if all(tuple(s) == first or len(s) == 0 for s in shapes[1:]):
+        return torch.Size(first)
+    return torch.broadcast_shapes(*shapes)
+
+
 def broadcast_batch(*shapes: Sequence[int], names: Sequence[str]) -> torch.Size:
     """Broadcast batch shapes, naming the arguments when they do not fit."""
     try:
-        return torch.broadcast_shapes(*shapes)
+        return broadcast_shapes(*shapes)
     except RuntimeError as exc:
         described = ", ".join(f"`{n}` {tuple(s)}" for n, s in zip(names, shapes, strict=True))
         raise InputDataError(f"Batch shapes do not broadcast: {described}.") from exc

@@ -31,7 +31,7 @@ from bq._spectral import (
     spectral_posterior,
     stats_spectrum,
 )
-from bq._validation import check_int, check_real, spd_defect
+from bq._validation import broadcast_shapes, check_int, check_real, spd_defect
 from bq.exceptions import InputDataError
 from bq.fitting import fit_feature_scale
 from bq.integrate import _kernel_space_posterior, _weight_space_posterior
@@ -119,7 +119,7 @@ class MonteCarlo(_WithFisher, GradientEstimator):
             metric = match_fisher(metric, scores)
         m, n = scores.shape[-2:]
         # [R u; 1] as rows: one product gives sum(R u), sum(R^2 u u^T) and M
-        batch = torch.broadcast_shapes(scores.shape[:-2], returns.shape[:-1])
+        batch = broadcast_shapes(scores.shape[:-2], returns.shape[:-1])
         buf = torch.empty((*batch, n + 1, m), dtype=scores.dtype, device=scores.device)
         torch.mul(scores.mT, returns.unsqueeze(-2), out=buf[..., :n, :])
         buf[..., n, :] = 1.0
@@ -188,7 +188,14 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
         self.fisher = fisher
         self.noise = check_noise_value(noise)
         self.reward_noise = reward_noise
-        self.sparsify = None if sparsify is None else check_real(sparsify, "sparsify", minimum=0.0)
+        if sparsify is not None:
+            sparsify = check_real(sparsify, "sparsify", minimum=0.0)
+            if sparsify >= 1.0:
+                raise InputDataError(
+                    f"Expected `sparsify` in [0, 1) (an ALD threshold relative to each path's "
+                    f"prior variance: 1 or more keeps no path), got {sparsify!r}."
+                )
+        self.sparsify = sparsify
 
     # -- the model: kernel pieces ------------------------------------------------------------
     @abc.abstractmethod
@@ -333,7 +340,7 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
         else:
             gram, z = self._gram(scores, metric)
         gap = None if dictionary is None else a
-        batch = torch.broadcast_shapes(scores.shape[:-2], values.shape[:-2])
+        batch = broadcast_shapes(scores.shape[:-2], values.shape[:-2])
         if noise is None and self.reward_noise is None:  # fit the scale and the ratio
             # in float64 whatever the data's dtype: the spectrum squares Phi's condition number
             dt = values.dtype
@@ -381,7 +388,7 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
         from bq.kernels.nystrom import NystromKernel
         from bq.sparsify import ald_dictionary
 
-        batch = torch.broadcast_shapes(scores.shape[:-2], values.shape[:-2], metric.batch_shape)
+        batch = broadcast_shapes(scores.shape[:-2], values.shape[:-2], metric.batch_shape)
         scores = scores.expand(*batch, *scores.shape[-2:])
         values = values.expand(*batch, *values.shape[-2:])
         means, covs, priors, sizes = [], [], [], []
@@ -512,7 +519,7 @@ class Model1(_BayesianEstimator):
         ``sqrt(2)`` factors, which :meth:`_unscale` puts back into the statistics."""
         m, n = scores.shape[-2:]
         r = self._num_features(n)
-        batch = torch.broadcast_shapes(scores.shape[:-2], metric.batch_shape, returns.shape[:-1])
+        batch = broadcast_shapes(scores.shape[:-2], metric.batch_shape, returns.shape[:-1])
         buf = torch.empty((*batch, r + n, m), dtype=scores.dtype, device=scores.device)
         buf[..., 0, :] = 1.0
         w = metric.whiten_rows(scores.mT.expand(*batch, n, m), out=buf[..., 1 : 1 + n, :])
@@ -624,7 +631,7 @@ class Model2(_BayesianEstimator):
     def _rows(self, scores, returns, metric):
         m, n = scores.shape[-2:]
         c = 1 if self.bias > 0 else 0
-        batch = torch.broadcast_shapes(scores.shape[:-2], metric.batch_shape, returns.shape[:-1])
+        batch = broadcast_shapes(scores.shape[:-2], metric.batch_shape, returns.shape[:-1])
         buf = torch.empty((*batch, c + n + 1, m), dtype=scores.dtype, device=scores.device)
         if c:
             buf[..., 0, :] = self.bias**0.5

@@ -23,6 +23,7 @@ import bq
 import bq.pg.estimators
 import policies
 import tasks
+from bq.exceptions import InputDataError
 from bq.kernels import FisherKernel, QuadraticFisherKernel
 from bq.pg import Model1, Model2, MonteCarlo, RewardNoise, damped_empirical_fisher
 
@@ -410,12 +411,15 @@ def test_sparsified_batches_and_thresholds(lqr, cls, rank):
         one = cls(fisher=g, sparsify=1e-9).estimate(batched.scores[i], batched.returns[i])
         assert int(one.dictionary_size) == rank
         assert rel_err(sparse.mean[i], one.mean) < 1e-12
-    for threshold in (1e-6, 1e-3, 0.1, 0.5, 0.99, 1.0, 10.0):
+    for threshold in (1e-6, 1e-3, 0.1, 0.5, 0.99):
         coarse = cls(fisher=g, sparsify=threshold).estimate(batched.scores, batched.returns)
         assert (coarse.dictionary_size <= rank).all()
         assert torch.isfinite(coarse.mean).all() and torch.isfinite(coarse.variance).all()
-        if threshold < 1:  # the first path's relative residual is 1: it is always kept
-            assert (coarse.dictionary_size >= 1).all()
+        # the first path's relative residual is 1: it is always kept
+        assert (coarse.dictionary_size >= 1).all()
+    for threshold in (1.0, 10.0):  # no path would be kept: refused
+        with pytest.raises(InputDataError, match="sparsify"):
+            cls(fisher=g, sparsify=threshold)
 
 
 @pytest.mark.parametrize("cls", [Model1, Model2])
