@@ -9,6 +9,7 @@ otherwise; both see the same standardised data, so they fit the same noise.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -91,13 +92,22 @@ class Spectrum:
     weight_space: bool
 
 
-def feature_spectrum(features: Tensor, y: Tensor) -> Spectrum:
-    """The spectrum of checked ``batch x M x r`` float64 features and ``batch x M x d`` values."""
+def feature_spectrum(features: Tensor, y: Tensor, num_features: int | None = None) -> Spectrum:
+    r"""The spectrum of checked ``batch x M x r`` float64 features and ``batch x M x d`` values.
+
+    ``num_features`` replaces ``r`` in the standardisation (the mean squared feature is
+    :math:`\sum_i \|\phi_i\|^2 / (M r)`) and in the tolerance: features that approximate a
+    kernel with more of them (a dictionary's Nystrom features) then fit the noise the full
+    kernel would.
+    """
     batch = broadcast_shapes(features.shape[:-2], y.shape[:-2])
     features = features.expand(*batch, *features.shape[-2:])
     y = y.expand(*batch, *y.shape[-2:])
     m, r, d = features.shape[-2], features.shape[-1], y.shape[-1]
     unit_phi, unit_y = _standard_features(features, y)
+    if num_features is not None and num_features != r:
+        unit_phi = unit_phi * math.sqrt(r / num_features)
+        r = max(r, int(num_features))  # for the tolerance only
     phi = features / unit_phi[..., None, None]
     ys = y / unit_y[..., None, None]
     # eigen-decomposition of the r x r Gram matrix: the squared singular values of Phi and the

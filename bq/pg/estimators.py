@@ -345,8 +345,8 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
             # in float64 whatever the data's dtype: the spectrum squares Phi's condition number
             dt = values.dtype
             ys = values.double()
-            if weight:
-                spec = feature_spectrum(phi.double(), ys)
+            if weight:  # a dictionary's features stand for the model's r
+                spec = feature_spectrum(phi.double(), ys, None if dictionary is None else r)
             else:
                 spec = gram_spectrum(gram.double(), ys, r)
             rho, scale, _ = fit_spectrum(spec, None)
@@ -578,7 +578,8 @@ class Model2(_BayesianEstimator):
     r"""BPG Model 2: a scalar GP on the return :math:`R(\xi)` with the Fisher kernel.
 
     The return is integrated against the gradient measure :math:`\nabla_\theta \Pr(\xi; \theta)`
-    with kernel :math:`c + u^\top G^{-1} u'`: :math:`Z = U`, :math:`Z_0 = G`, and the posterior
+    with kernel :math:`c + u^\top G^{-1} u'` (``c = n`` by default; ``bias=0`` for the papers'
+    kernel): :math:`Z = U`, :math:`Z_0 = G`, and the posterior
     covariance is :math:`G - U^\top C U` (times the fitted scale). In kernel space (``n >= M``)
     it is kept lazy, as :math:`s^2 (G - B^\top B)` with ``B`` of size ``M x n``, and the
     posterior draws samples without forming it.
@@ -590,7 +591,11 @@ class Model2(_BayesianEstimator):
             :class:`Model1`.
         reward_noise: a :class:`RewardNoise`, adding :math:`T \sigma_r^2 I`.
         bias: the kernel's constant :math:`c \ge 0`. It integrates to zero against the gradient
-            measure, so it absorbs the mean return like a baseline (``0``: the papers' kernel).
+            measure, so it absorbs the mean return like a baseline. ``None`` (default) is
+            :math:`c = n`, the mean diagonal :math:`E[u^\top G^{-1} u] = n` of the Fisher part:
+            the best worst case on Table 2's bandit and Figure 1's LQR, and it carries over to
+            larger policies, where an absolute constant does not (``docs/policy_gradient.md``,
+            ``docs/scripts/bias_choice.py``). ``0`` is the papers' kernel.
         sparsify: an ALD threshold for Algorithm 1 with a dictionary, as in :class:`Model1`.
     """
 
@@ -600,17 +605,21 @@ class Model2(_BayesianEstimator):
         noise=None,
         reward_noise: RewardNoise | None = None,
         *,
-        bias: float = 0.0,
+        bias: float | None = None,
         sparsify: float | None = None,
     ) -> None:
         super().__init__(fisher, noise, reward_noise, sparsify=sparsify)
-        self.bias = check_real(bias, "bias", minimum=0.0)
+        self.bias = None if bias is None else check_real(bias, "bias", minimum=0.0)
+
+    def constant(self, n: int) -> float:
+        """The kernel's constant :math:`c` for ``n`` parameters (``n`` when ``bias=None``)."""
+        return float(n) if self.bias is None else self.bias
 
     def _num_features(self, n: int) -> int:
-        return n + (1 if self.bias > 0 else 0)
+        return n + (1 if self.constant(n) > 0 else 0)
 
     def _kernel(self, metric):
-        return FisherKernel(metric, bias=self.bias)
+        return FisherKernel(metric, bias=self.constant(metric.n))
 
     def _measure(self, metric):
         from bq.measures import ScoreGradientMeasure
@@ -623,18 +632,20 @@ class Model2(_BayesianEstimator):
     def _features(self, scores, metric):
         w = metric.whiten(scores)
         a = metric.whiten(metric.to_dense()).mT  # L^-1 G (= L^T): the mean of the features
-        if self.bias > 0:
-            w = torch.cat([torch.full_like(w[..., :1], self.bias**0.5), w], dim=-1)
+        bias = self.constant(scores.shape[-1])
+        if bias > 0:
+            w = torch.cat([torch.full_like(w[..., :1], bias**0.5), w], dim=-1)
             a = torch.cat([torch.zeros_like(a[..., :1, :]), a], dim=-2)
         return w, a
 
     def _rows(self, scores, returns, metric):
         m, n = scores.shape[-2:]
-        c = 1 if self.bias > 0 else 0
+        bias = self.constant(n)
+        c = 1 if bias > 0 else 0
         batch = broadcast_shapes(scores.shape[:-2], metric.batch_shape, returns.shape[:-1])
         buf = torch.empty((*batch, c + n + 1, m), dtype=scores.dtype, device=scores.device)
         if c:
-            buf[..., 0, :] = self.bias**0.5
+            buf[..., 0, :] = bias**0.5
         metric.whiten_rows(scores.mT.expand(*batch, n, m), out=buf[..., c : c + n, :])
         buf[..., c + n, :] = returns
         a = metric.whiten(metric.to_dense()).mT  # L^-1 G (= L^T): the mean of the features
@@ -647,7 +658,8 @@ class Model2(_BayesianEstimator):
 
     def _gram(self, scores, metric):
         gram = metric.gram(scores)
-        return (gram.add_(self.bias) if self.bias > 0 else gram), scores
+        bias = self.constant(scores.shape[-1])
+        return (gram.add_(bias) if bias > 0 else gram), scores
 
     def _reward_variance(self, base, scores):
         return base + self.reward_noise.return_variance
@@ -666,7 +678,7 @@ class Model2(_BayesianEstimator):
         s = scale.sqrt()
         root = part[..., 0, :, :] * s[..., None, None]  # batch x M x n
         cov = metric.scaled(scale).linear_operator() - LowRankRootLinearOperator(root.mT)
-        sampler = _matheron(metric, scores, noise, solve, s, self.bias)
+        sampler = _matheron(metric, scores, noise, solve, s, self.constant(scores.shape[-1]))
         return GradientPosterior(mean, cov, metric, paths, prior, sampler=sampler)
 
 
