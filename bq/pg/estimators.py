@@ -15,6 +15,7 @@ operator (:mod:`bq._metric`); for such a metric Model 2's covariance stays lazy.
 from __future__ import annotations
 
 import abc
+import math
 from dataclasses import dataclass
 
 import torch
@@ -101,7 +102,8 @@ class MonteCarlo(_WithFisher, GradientEstimator):
 
     Its covariance is the sample covariance of :math:`R_i u_i` divided by :math:`M`, computed
     as :math:`(U^\top \mathrm{diag}(R^2) U - M \bar g \bar g^\top) / ((M - 1) M)` from one
-    matrix product, and the finiteness of the inputs is read off the (small) results.
+    matrix product, and the finiteness of the inputs is read off the (small) results. With more
+    parameters than paths it is kept lazy, as the root ``(R u - g)^T / sqrt(M (M - 1))``.
 
     Args:
         fisher: optional ``batch x n x n`` Fisher information (symmetric positive definite; a
@@ -118,20 +120,30 @@ class MonteCarlo(_WithFisher, GradientEstimator):
         if metric is not None:
             metric = match_fisher(metric, scores)
         m, n = scores.shape[-2:]
-        # [R u; 1] as rows: one product gives sum(R u), sum(R^2 u u^T) and M
-        batch = broadcast_shapes(scores.shape[:-2], returns.shape[:-1])
-        buf = torch.empty((*batch, n + 1, m), dtype=scores.dtype, device=scores.device)
-        torch.mul(scores.mT, returns.unsqueeze(-2), out=buf[..., :n, :])
-        buf[..., n, :] = 1.0
-        stats = buf @ buf.mT
-        mean = stats[..., :n, n] / m  # batch x n
-        if m > 1:
-            outer = mean.unsqueeze(-1) * mean.unsqueeze(-2)
-            cov = (stats[..., :n, :n] - m * outer) / ((m - 1) * m)
-            cov = 0.5 * (cov + cov.mT)
+        if n > m and m > 1:  # many parameters: the covariance as a lazy root, no n x n matrix
+            terms = returns.unsqueeze(-1) * scores  # batch x M x n
+            mean = terms.mean(-2)
+            root = (terms - mean.unsqueeze(-2)).mT / math.sqrt((m - 1) * m)  # batch x n x M
+            cov = LowRankRootLinearOperator(root)
+            finite = bool(torch.isfinite(root).all() and torch.isfinite(mean).all())
         else:
-            cov = torch.full((*mean.shape, n), torch.inf, dtype=mean.dtype, device=mean.device)
-        if not bool(torch.isfinite(mean).all() and torch.isfinite(cov if m > 1 else mean).all()):
+            # [R u; 1] as rows: one product gives sum(R u), sum(R^2 u u^T) and M
+            batch = broadcast_shapes(scores.shape[:-2], returns.shape[:-1])
+            buf = torch.empty((*batch, n + 1, m), dtype=scores.dtype, device=scores.device)
+            torch.mul(scores.mT, returns.unsqueeze(-2), out=buf[..., :n, :])
+            buf[..., n, :] = 1.0
+            stats = buf @ buf.mT
+            mean = stats[..., :n, n] / m  # batch x n
+            if m > 1:
+                outer = mean.unsqueeze(-1) * mean.unsqueeze(-2)
+                cov = (stats[..., :n, :n] - m * outer) / ((m - 1) * m)
+                cov = 0.5 * (cov + cov.mT)
+            else:
+                cov = torch.full((*mean.shape, n), torch.inf, dtype=mean.dtype, device=mean.device)
+            finite = bool(
+                torch.isfinite(mean).all() and torch.isfinite(cov if m > 1 else mean).all()
+            )
+        if not finite:
             check_paths(scores, returns)  # names the non-finite input, or:
             raise InputDataError(
                 "The Monte Carlo estimate overflowed: `returns` times `scores` exceed the "

@@ -5,7 +5,12 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import torch
-from linear_operator.operators import DenseLinearOperator, DiagLinearOperator, LinearOperator
+from linear_operator.operators import (
+    DenseLinearOperator,
+    DiagLinearOperator,
+    LinearOperator,
+    LowRankRootLinearOperator,
+)
 from torch import Tensor
 
 from bq._metric import Metric, MetricLike, as_metric
@@ -155,6 +160,10 @@ class GradientPosterior:
         cov = self._covariance
         eps_shape = (*sample_shape, *self.mean.shape)
         kw = {"dtype": self.mean.dtype, "device": self.mean.device, "generator": generator}
+        if isinstance(cov, LowRankRootLinearOperator):  # R R^T: draws are R e
+            root = cov.root.to_dense()
+            eps = torch.randn((*sample_shape, *root.shape[:-2], root.shape[-1], 1), **kw)
+            return self.mean + (root @ eps).squeeze(-1)
         if isinstance(cov, DiagLinearOperator):
             return self.mean + cov.diagonal(dim1=-2, dim2=-1).clamp_min(0).sqrt() * torch.randn(
                 eps_shape, **kw
