@@ -62,7 +62,8 @@ CASES = [
     ("model2-bias-inf", lambda: Model2(EYE, bias=INF), "bias"),
     ("model2-bias-bool", lambda: Model2(EYE, bias=True), "bias"),
     ("model2-bias-a-string", lambda: Model2(EYE, bias="1"), "bias"),
-    ("model2-bias-none", lambda: Model2(EYE, bias=None), "bias"),
+    ("model2-bias-a-list", lambda: Model2(EYE, bias=[1.0]), "bias"),  # (None is valid: c = n)
+    ("model2-bias-a-vector", lambda: Model2(EYE, bias=torch.ones(2)), "bias"),
     ("fisher-kernel-bias-negative", lambda: FisherKernel(EYE, bias=-1), "bias"),
     ("fisher-kernel-bias-nan", lambda: FisherKernel(EYE, bias=NAN), "bias"),
     ("fisher-kernel-bias-bool", lambda: FisherKernel(EYE, bias=True), "bias"),

@@ -46,7 +46,7 @@ def test_models_equal_dense_algorithm_1(m, noise):
     mean1, cov1, mean2, cov2 = algorithm_1(u, r, g, noise * np.eye(m))
     U, R, G = (torch.tensor(v) for v in (u, r, g))
     post1 = bq.pg.Model1(G, noise=noise).estimate(U, R)
-    post2 = bq.pg.Model2(G, noise=noise).estimate(U, R)
+    post2 = bq.pg.Model2(G, noise=noise, bias=0.0).estimate(U, R)  # the papers' kernel
     np.testing.assert_allclose(post1.mean, mean1, rtol=1e-8, atol=1e-8 * np.abs(mean1).max())
     # covariances: to 1e-8 of the prior's scale (Z0 = 1 + n, G), below which the dense
     # reference itself loses digits to cancellation in Z0 - Z^T C Z
@@ -64,7 +64,8 @@ def test_models_equal_dense_algorithm_1_on_held_out_lqr_paths():
     mean1, cov1, mean2, cov2 = algorithm_1(u, r, g, np.diag(per_path))
     noise = torch.tensor(per_path)
     post1 = bq.pg.Model1(G, noise=noise).estimate(paths.scores, paths.returns)
-    post2 = bq.pg.Model2(G, noise=noise).estimate(paths.scores, paths.returns)
+    # the journal's Model 2: the papers' kernel, without the constant
+    post2 = bq.pg.Model2(G, noise=noise, bias=0.0).estimate(paths.scores, paths.returns)
     np.testing.assert_allclose(post1.mean, mean1, rtol=1e-7)
     np.testing.assert_allclose(post1.covariance, cov1, rtol=1e-6, atol=1e-9)
     np.testing.assert_allclose(post2.mean, mean2, rtol=1e-7)
@@ -143,8 +144,8 @@ def test_reward_noise_models():
     U, R, G = (torch.tensor(v) for v in (u, r, g))
     noisy = bq.pg.RewardNoise(variance=0.5, horizon=20)
 
-    post2 = bq.pg.Model2(G, noise=1e-3, reward_noise=noisy).estimate(U, R)
-    kernel2 = bq.kernels.FisherKernel(G)
+    post2 = bq.pg.Model2(G, noise=1e-3, reward_noise=noisy, bias=0.0).estimate(U, R)
+    kernel2 = bq.kernels.FisherKernel(G)  # the papers' kernel, without the constant
     total2 = torch.full((10,), 1e-3 + 10.0, dtype=F64)
     s2 = bq.fit_feature_scale(kernel2.features(U), R.unsqueeze(-1), total2.unsqueeze(0))
     alone2 = bq.integrate(kernel2, bq.measures.ScoreGradientMeasure(G), U, R, noise=total2 / s2)
@@ -363,9 +364,19 @@ def test_all_zero_returns_give_a_point_mass_at_zero():
 
 
 def test_zero_scores_keep_the_prior_uncertainty():
-    """Zero scores carry no information on the gradient: Model 2 returns its (largest) prior."""
+    """Zero scores carry no information on the gradient: Model 2 returns its prior."""
     scores, returns, G = degenerate_sample("zero_scores", 0)
+    # the papers' kernel is zero at every path: the likelihood is flat and the tie goes to the
+    # smallest ratio (1e-8), so the prior is the largest, s^2 = mean(R^2) / 1e-8
+    post = bq.pg.Model2(G, bias=0.0).estimate(scores, returns)
+    assert torch.equal(post.mean, torch.zeros(2, dtype=F64))
+    torch.testing.assert_close(post.covariance, returns.square().mean() / 1e-8 * G)
+    # the default kernel is its constant c = n = 2 at every path: the scale is fitted to the
+    # returns by the constant feature alone, s^2 = R^T (c 1 1^T + rho I)^-1 R / M
     post = bq.pg.Model2(G).estimate(scores, returns)
     assert torch.equal(post.mean, torch.zeros(2, dtype=F64))
-    # flat likelihood: the tie goes to the smallest ratio (1e-8), s^2 = mean(R^2) / 1e-8
-    torch.testing.assert_close(post.covariance, returns.square().mean() / 1e-8 * G)
+    phi = bq.kernels.FisherKernel(G, bias=2.0).features(scores)  # (sqrt(c), 0, 0) per path
+    assert torch.equal(phi, torch.tensor([2.0**0.5, 0.0, 0.0], dtype=F64).expand(12, 3))
+    rho, _ = bq.fit_feature_scale_and_noise(phi, returns.unsqueeze(-1))
+    scale = returns @ torch.linalg.solve(phi @ phi.T + rho * torch.eye(12, dtype=F64), returns)
+    torch.testing.assert_close(post.covariance, scale / 12 * G, rtol=1e-10, atol=0)

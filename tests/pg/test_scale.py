@@ -58,8 +58,11 @@ def rel_err(actual: torch.Tensor, expected: torch.Tensor) -> float:
 
 
 # -- a reference from explicit features -----------------------------------------------------
-def reference(model: int, g, u, r, noise=None, reward=None, bias=0.0):
+def reference(model: int, g, u, r, noise=None, reward=None, bias=None):
     """The posterior of Model 1 or 2 by dense solves with ``K = Phi Phi^T`` (explicit features).
+
+    Model 2's kernel is ``c + u^T G^-1 u'`` with ``c = bias``; ``None`` is the estimator's
+    default ``c = n``.
 
     The noise is fitted on the features (``bq.fit_feature_scale_and_noise``; with a reward noise,
     ``bq.fit_feature_scale`` under the known total noise), as the estimators' docstring states.
@@ -79,7 +82,7 @@ def reference(model: int, g, u, r, noise=None, reward=None, bias=0.0):
         z = (1 + (u * torch.linalg.solve(g_dense, u.mT).mT).sum(-1)).unsqueeze(-1)  # M x 1
         z0 = torch.full((*batch, 1, 1), 1.0 + n, dtype=F64)
     else:
-        phi = FisherKernel(g_dense, bias=bias).features(u)
+        phi = FisherKernel(g_dense, bias=float(n) if bias is None else bias).features(u)
         y = r.unsqueeze(-1)
         z, z0 = u, g_dense
     scale = torch.ones(batch, dtype=F64)
@@ -134,14 +137,17 @@ def spaces(monkeypatch):
     return used
 
 
-# (model, n, M, space): Model 1 has r = (n+1)(n+2)/2 = 10 features at n = 3, Model 2 r = n
+# (model, n, M, space, bias): Model 1 has r = (n+1)(n+2)/2 = 10 features at n = 3; Model 2
+# r = n + 1 = 7 with its default constant (bias None: c = n), r = n = 6 with the papers' kernel
 SIZES = [
-    (1, 3, 8, "kernel"),
-    (1, 3, 10, "kernel"),  # M = r
-    (1, 3, 25, "weight"),
-    (2, 6, 5, "kernel"),
-    (2, 6, 6, "kernel"),  # M = r
-    (2, 6, 20, "weight"),
+    (1, 3, 8, "kernel", None),
+    (1, 3, 10, "kernel", None),  # M = r
+    (1, 3, 25, "weight", None),
+    (2, 6, 5, "kernel", None),
+    (2, 6, 7, "kernel", None),  # M = r
+    (2, 6, 20, "weight", None),
+    (2, 6, 6, "kernel", 0.0),  # M = r
+    (2, 6, 20, "weight", 0.0),
 ]
 NOISES = {
     "fitted": lambda batch, m: {},
@@ -154,20 +160,22 @@ NOISES = {
 }
 
 
-def _estimator(model: int, g, noise=None, reward=None, **kwargs):
+def _estimator(model: int, g, noise=None, reward=None, bias=None, **kwargs):
+    if model == 2:
+        kwargs["bias"] = bias  # None: the default constant c = n
     cls = Model1 if model == 1 else Model2
     return cls(fisher=g, noise=noise, reward_noise=reward, **kwargs)
 
 
 @pytest.mark.parametrize("noise_case", NOISES.keys())
-@pytest.mark.parametrize(("model", "n", "m", "space"), SIZES)
-def test_both_spaces_equal_explicit_features(model, n, m, space, noise_case, spaces):
+@pytest.mark.parametrize(("model", "n", "m", "space", "bias"), SIZES)
+def test_both_spaces_equal_explicit_features(model, n, m, space, bias, noise_case, spaces):
     u, r = problem(m, n, 2, 3)
     g = spd(n, 3, seed=1)  # broadcast against the scores' batch (2, 3)
     kwargs = NOISES[noise_case]((2, 3), m)
-    post = _estimator(model, g, **kwargs).estimate(u, r)
+    post = _estimator(model, g, bias=bias, **kwargs).estimate(u, r)
     assert spaces == {space}
-    mean, cov = reference(model, g, u, r, **kwargs)
+    mean, cov = reference(model, g, u, r, bias=bias, **kwargs)
     assert post.mean.shape == (2, 3, n)
     assert rel_err(post.mean, mean) < 1e-10
     if model == 1:
@@ -187,24 +195,26 @@ LAYOUTS = {
 
 
 @pytest.mark.parametrize("layout", LAYOUTS.keys())
-@pytest.mark.parametrize(("model", "n", "m", "space"), SIZES[::2] + SIZES[5:])
-def test_batch_layouts(model, n, m, space, layout):
+@pytest.mark.parametrize(
+    ("model", "n", "m", "space", "bias"), [SIZES[i] for i in (0, 2, 4, 5, 6, 7)]
+)
+def test_batch_layouts(model, n, m, space, bias, layout):
     s_batch, r_batch, g_batch = LAYOUTS[layout]
     u, _ = problem(m, n, *s_batch)
     _, r = problem(m, n, *r_batch, seed=3)
     g = spd(n, *g_batch, seed=1)
     for noise in (None, 0.05):
-        post = _estimator(model, g, noise).estimate(u, r)
-        mean, cov = reference(model, g, u, r, noise)
+        post = _estimator(model, g, noise, bias=bias).estimate(u, r)
+        mean, cov = reference(model, g, u, r, noise, bias=bias)
         assert post.mean.shape == (2, 3, n)
         assert rel_err(post.mean, mean) < 1e-10
         assert rel_err(post.covariance if model == 2 else post.variance, cov) < 1e-10
     # each problem of the batch alone gives the same answer
-    full = _estimator(model, g).estimate(u, r)
+    full = _estimator(model, g, bias=bias).estimate(u, r)
     ub, rb = u.expand(2, 3, m, n), r.expand(2, 3, m)
     gb = g.expand(2, 3, n, n)
     for i, j in ((0, 0), (1, 2)):
-        one = _estimator(model, gb[i, j]).estimate(ub[i, j], rb[i, j])
+        one = _estimator(model, gb[i, j], bias=bias).estimate(ub[i, j], rb[i, j])
         assert rel_err(full.mean[i, j], one.mean) < 1e-12
         assert rel_err(full.covariance[i, j], one.covariance) < 1e-12
 
@@ -241,7 +251,7 @@ def _structured(kind: str, n: int = 6):
     return op, torch.kron(a, b)
 
 
-# (estimator, M) on both sides of r: Model 1 r = 28, Model 2 r = 6
+# (estimator, M) on both sides of r: Model 1 r = 28, Model 2 r = 7 (its default c = n)
 STRUCTURED_SIZES = [("model1", 10), ("model1", 40), ("model2", 4), ("model2", 20), ("mc", 20)]
 
 
@@ -309,8 +319,8 @@ def test_model2_keeps_a_lazy_covariance_for_a_diagonal_fisher(noise):
     if noise is None:  # the same estimator with the dense matrix (its own kernel-space fit)
         dense = Model2(fisher=torch.diag(d)).estimate(u, r)
         mean, var = dense.mean, dense.variance
-    else:  # the M x M system: K = U D^-1 U^T, C = (K + rho I)^-1, unit scale
-        k = (u / d) @ u.T
+    else:  # the M x M system: K = n + U D^-1 U^T (the default c = n), C = (K + rho I)^-1
+        k = (u / d) @ u.T + n
         eye = torch.eye(m, dtype=F64)
         cu = torch.linalg.solve(k + noise * eye, u)  # C U, M x n
         mean, var = r @ cu, d - (u * cu).sum(0)
@@ -382,13 +392,24 @@ def lqr():
     return paths, batched, task.fisher_information(policy)
 
 
+# (estimator, its kernel's rank on the LQR, n = 2): 6 quadratic features for Model 1; Model 2's
+# 2 linear ones with the papers' kernel (bias 0), and the constant besides by default (c = n)
+RANKS = [(Model1, {}, 6), (Model2, {"bias": 0.0}, 2), (Model2, {}, 3)]
+
+
+def _rank_id(case) -> str:
+    cls, kwargs, _ = case
+    return cls.__name__ + ("-papers" if kwargs else "")
+
+
 @pytest.mark.parametrize("noise", [None, 1e-2])
-@pytest.mark.parametrize(("cls", "rank"), [(Model1, 6), (Model2, 2)])
-def test_sparsified_posterior_equals_the_full_one(lqr, cls, rank, noise):
+@pytest.mark.parametrize(("cls", "kwargs", "rank"), RANKS, ids=map(_rank_id, RANKS))
+def test_sparsified_posterior_equals_the_full_one(lqr, cls, kwargs, rank, noise):
     paths, _, g = lqr
-    full = cls(fisher=g, noise=noise).estimate(paths.scores, paths.returns)
-    sparse = cls(fisher=g, noise=noise, sparsify=1e-9).estimate(paths.scores, paths.returns)
-    # the kernels have finite rank: 6 quadratic features for n = 2, 2 linear ones
+    full = cls(fisher=g, noise=noise, **kwargs).estimate(paths.scores, paths.returns)
+    est = cls(fisher=g, noise=noise, sparsify=1e-9, **kwargs)
+    sparse = est.estimate(paths.scores, paths.returns)
+    # the kernels have finite rank: the dictionary holds that many paths
     assert int(sparse.dictionary_size) == rank
     assert full.dictionary_size is None
     assert rel_err(sparse.mean, full.mean) < 1e-10
@@ -399,20 +420,22 @@ def test_sparsified_posterior_equals_the_full_one(lqr, cls, rank, noise):
     assert rel_err(sparse.covariance, full.covariance) < tol
 
 
-@pytest.mark.parametrize(("cls", "rank"), [(Model1, 6), (Model2, 2)])
-def test_sparsified_batches_and_thresholds(lqr, cls, rank):
+@pytest.mark.parametrize(("cls", "kwargs", "rank"), RANKS, ids=map(_rank_id, RANKS))
+def test_sparsified_batches_and_thresholds(lqr, cls, kwargs, rank):
     _, batched, g = lqr
-    sparse = cls(fisher=g, sparsify=1e-9).estimate(batched.scores, batched.returns)
+    sparse = cls(fisher=g, sparsify=1e-9, **kwargs).estimate(batched.scores, batched.returns)
     assert sparse.dictionary_size.shape == (3,)
     assert (sparse.dictionary_size == rank).all()
-    full = cls(fisher=g).estimate(batched.scores, batched.returns)
+    full = cls(fisher=g, **kwargs).estimate(batched.scores, batched.returns)
     assert rel_err(sparse.mean, full.mean) < 1e-10
     for i in range(3):  # one problem alone: the same dictionary and posterior
-        one = cls(fisher=g, sparsify=1e-9).estimate(batched.scores[i], batched.returns[i])
+        one = cls(fisher=g, sparsify=1e-9, **kwargs).estimate(batched.scores[i], batched.returns[i])
         assert int(one.dictionary_size) == rank
         assert rel_err(sparse.mean[i], one.mean) < 1e-12
     for threshold in (1e-6, 1e-3, 0.1, 0.5, 0.99):
-        coarse = cls(fisher=g, sparsify=threshold).estimate(batched.scores, batched.returns)
+        coarse = cls(fisher=g, sparsify=threshold, **kwargs).estimate(
+            batched.scores, batched.returns
+        )
         assert (coarse.dictionary_size <= rank).all()
         assert torch.isfinite(coarse.mean).all() and torch.isfinite(coarse.variance).all()
         # the first path's relative residual is 1: it is always kept
@@ -422,31 +445,36 @@ def test_sparsified_batches_and_thresholds(lqr, cls, rank):
             cls(fisher=g, sparsify=threshold)
 
 
-@pytest.mark.parametrize("cls", [Model1, Model2])
-def test_sparsified_zero_scores(lqr, cls):
+@pytest.mark.parametrize(("cls", "kwargs", "rank"), RANKS, ids=map(_rank_id, RANKS))
+def test_sparsified_zero_scores(lqr, cls, kwargs, rank):
     paths, _, g = lqr
     u, r = paths.scores.clone(), paths.returns
-    u[7] = 0.0  # one path with a zero score: k(u, u) = 0 (Model 2) is never kept
-    full = cls(fisher=g, noise=1e-2).estimate(u, r)
-    sparse = cls(fisher=g, noise=1e-2, sparsify=1e-9).estimate(u, r)
+    u[7] = 0.0  # one path with a zero score: k(u, u) = 0 (Model 2, bias 0) is never kept
+    full = cls(fisher=g, noise=1e-2, **kwargs).estimate(u, r)
+    sparse = cls(fisher=g, noise=1e-2, sparsify=1e-9, **kwargs).estimate(u, r)
+    assert int(sparse.dictionary_size) == rank
     assert rel_err(sparse.mean, full.mean) < 1e-10
-    zeros = torch.zeros(5, 2, dtype=F64)  # every score zero: an empty dictionary for Model 2
-    full = cls(fisher=g, noise=1e-2).estimate(zeros, r[:5])
-    sparse = cls(fisher=g, noise=1e-2, sparsify=1e-9).estimate(zeros, r[:5])
+    # every score zero: an empty dictionary for Model 2 with bias 0, one path with the constant
+    zeros = torch.zeros(5, 2, dtype=F64)
+    full = cls(fisher=g, noise=1e-2, **kwargs).estimate(zeros, r[:5])
+    sparse = cls(fisher=g, noise=1e-2, sparsify=1e-9, **kwargs).estimate(zeros, r[:5])
+    if cls is Model2:
+        assert int(sparse.dictionary_size) == (0 if kwargs else 1)
     assert torch.isfinite(sparse.mean).all() and torch.isfinite(sparse.variance).all()
     assert torch.allclose(sparse.mean, full.mean, rtol=0, atol=1e-12 * float(r.abs().max()))
     assert rel_err(sparse.variance, full.variance) < 1e-10
 
 
 # -- the bias feature of Model 2 ------------------------------------------------------------
-@pytest.mark.parametrize(("m", "space"), [(4, "kernel"), (5, "kernel"), (20, "weight")])
-@pytest.mark.parametrize("bias", [0.5, 3.0])
-def test_bias_equals_integrate_with_a_biased_fisher_kernel(bias, m, space, spaces):
-    n, noise = 4, 0.05  # r = n + 1 = 5 features
+@pytest.mark.parametrize("m", [4, 5, 20])
+@pytest.mark.parametrize("bias", [0.0, 0.5, 3.0])
+def test_bias_equals_integrate_with_a_biased_fisher_kernel(bias, m, spaces):
+    """``bias=0`` is the papers' kernel: Model 2 is ``bq.integrate`` with ``FisherKernel(G)``."""
+    n, noise = 4, 0.05  # r = n + 1 = 5 features, r = n = 4 without the constant
     u, r = problem(m, n, 2, seed=50)
     g = spd(n, seed=51)
     post = Model2(fisher=g, noise=noise, bias=bias).estimate(u, r)
-    assert spaces == {space}
+    assert spaces == {"kernel" if m <= n + (bias > 0) else "weight"}
     ref = bq.integrate(
         FisherKernel(g, bias=bias), bq.measures.ScoreGradientMeasure(g), u, r, noise=noise
     )
@@ -457,14 +485,20 @@ def test_bias_equals_integrate_with_a_biased_fisher_kernel(bias, m, space, space
     assert rel_err(post.covariance, cov) < 1e-10
 
 
+@pytest.mark.parametrize("n", [2, 4, 9])
 @pytest.mark.parametrize("m", [3, 20])
-def test_zero_bias_is_the_default(m):
-    u, r = problem(m, 4, seed=52)
-    g = spd(4, seed=53)
+def test_the_default_constant_is_n(n, m):
+    """``Model2()`` uses ``c = n`` (``docs/scripts/bias_choice.py``), whatever the space."""
+    assert Model2().constant(n) == n and Model2(bias=0.0).constant(n) == 0.0
+    assert Model2(bias=2.5).constant(n) == 2.5
+    u, r = problem(m, n, seed=52)
+    g = spd(n, seed=53)
     for noise in (None, 0.05):
-        a = Model2(fisher=g, noise=noise, bias=0.0).estimate(u, r)
+        a = Model2(fisher=g, noise=noise, bias=float(n)).estimate(u, r)
         b = Model2(fisher=g, noise=noise).estimate(u, r)
         assert torch.equal(a.mean, b.mean) and torch.equal(a.covariance, b.covariance)
+        papers = Model2(fisher=g, noise=noise, bias=0.0).estimate(u, r)
+        assert not torch.equal(papers.mean, b.mean)
 
 
 def test_bias_acts_as_a_baseline_on_the_quadratic_bandit():
@@ -498,7 +532,7 @@ def test_bias_acts_as_a_baseline_on_the_quadratic_bandit():
 @pytest.mark.parametrize("noise", [None, 0.1])
 @pytest.mark.parametrize(("cls", "m"), [(Model1, 8), (Model1, 30), (Model2, 4), (Model2, 12)])
 def test_float32_follows_float64(cls, m, noise):
-    """Model 1 at n = 3 has r = 10, Model 2 at n = 6 r = 6: both spaces."""
+    """Model 1 at n = 3 has r = 10, Model 2 at n = 6 r = 7 (c = n): both spaces."""
     n = 3 if cls is Model1 else 6
     u, r = problem(m, n, 2, seed=70)
     g = spd(n, seed=71)
