@@ -1,6 +1,10 @@
 """Reproductions of the journal's gradient-estimation experiments (section 6.1 and 6.2.1).
 
 * :func:`table2`: the bandit, MC and BQ (Models 1 and 2) on the same sample, M = 10 and 100.
+
+"Model 2" is the journal's Model 2, the papers' Fisher kernel :math:`u^\top G^{-1} u'`
+(``bias=0``), so that the tables compare with the journal; "Model 2 (c = n)" is the library's
+default Model 2, whose kernel :math:`c + u^\top G^{-1} u'` carries the constant ``c = n``.
 * :func:`figure1`: the LQR, MSE and mean absolute angular error against the exact gradient.
 * :func:`noisy_rewards`: the LQR with noisy rewards (journal Figure 2): BQ with and without noise.
 
@@ -43,7 +47,10 @@ def _estimators(fisher: Tensor, reward_noise: bq.pg.RewardNoise | None = None) -
     return {
         "MC": bq.pg.MonteCarlo(fisher),
         "Model 1": bq.pg.Model1(fisher, reward_noise=reward_noise),
-        "Model 2": bq.pg.Model2(fisher, reward_noise=reward_noise),
+        # the journal's Model 2: the papers' kernel, without the constant
+        "Model 2": bq.pg.Model2(fisher, reward_noise=reward_noise, bias=0.0),
+        # the library's default: the kernel n + u^T G^-1 u'
+        "Model 2 (c = n)": bq.pg.Model2(fisher, reward_noise=reward_noise),
     }
 
 
@@ -169,7 +176,8 @@ def _errors(estimate: Tensor, truth: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def figure1(config: Figure1Config = Figure1Config(), progress=None) -> dict:
-    """MSE and mean absolute angular error of MC and BQ (Models 1 and 2) on the LQR.
+    """MSE and mean absolute angular error of MC and BQ (Models 1 and 2, Model 2 with and without
+    its constant) on the LQR.
 
     For each run, ``max(sample_sizes)`` paths are drawn and each sample size uses the first ``M``
     of them, so the estimators and the sample sizes share paths, as in the journal.
@@ -214,10 +222,12 @@ def figure1(config: Figure1Config = Figure1Config(), progress=None) -> dict:
 
 def format_figure1(out: dict) -> str:
     labels = list(out["curves"])
+    bayesian = [lab for lab in labels if lab != "MC"]
     head = " | ".join(f"{lab} MSE | {lab} angle" for lab in labels)
+    ratios_head = " | ".join(f"MC / {lab}" for lab in bayesian)
     lines = [
-        f"| M | {head} | MC / Model 1 | MC / Model 2 |",
-        "|---|" + "---|" * (2 * len(labels) + 2),
+        f"| M | {head} | {ratios_head} |",
+        "|---|" + "---|" * (2 * len(labels) + len(bayesian)),
     ]
     for m in out["config"]["sample_sizes"]:
         cells = []
@@ -225,30 +235,46 @@ def format_figure1(out: dict) -> str:
             s = out["curves"][lab][str(m)]
             cells.append(f"{s['mse']:.4g} | {s['angle']:.2f}")
         mc = out["curves"]["MC"][str(m)]["mse"]
-        ratios = [mc / out["curves"][lab][str(m)]["mse"] for lab in ("Model 1", "Model 2")]
-        lines.append(f"| {m} | {' | '.join(cells)} | {ratios[0]:.1f} | {ratios[1]:.1f} |")
+        ratios = " | ".join(f"{mc / out['curves'][lab][str(m)]['mse']:.1f}" for lab in bayesian)
+        lines.append(f"| {m} | {' | '.join(cells)} | {ratios} |")
     return "\n".join(lines)
 
 
 def plot_figure1(out: dict, path: str, reference: dict | None = None) -> None:
-    """The journal's layout: rows Model 1 and Model 2, columns MSE (log) and angle."""
+    """The journal's layout: rows Model 1 and Model 2, columns MSE (log) and angle.
+
+    The Model 2 row carries both Model 2 curves: the journal's kernel and the default ``c = n``.
+    With ``reference`` (the noiseless run), each Bayesian curve has a dashed noiseless twin.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     sizes = out["config"]["sample_sizes"]
+    colours = {"Model 1": "tab:blue", "Model 2": "tab:blue", "Model 2 (c = n)": "tab:green"}
+    legends = {
+        "Model 1": "BQ (Model 1)",
+        "Model 2": "BQ (Model 2, c = 0)",
+        "Model 2 (c = n)": "BQ (Model 2, c = n)",
+    }
     fig, axes = plt.subplots(2, 2, figsize=(9, 6.5), sharex=True)
-    for row, model in enumerate(("Model 1", "Model 2")):
+    for row, models in enumerate((["Model 1"], ["Model 2", "Model 2 (c = n)"])):
+        models = [label for label in models if label in out["curves"]]
         for col, (key, ylabel) in enumerate(
             (("mse", "mean squared error"), ("angle", "mean absolute angular error (deg)"))
         ):
             ax = axes[row, col]
-            series = [("MC", "MC", "tab:red"), (model, f"BQ ({model})", "tab:blue")]
-            if reference is not None:
-                series.append((model, f"BQ ({model}), noiseless rewards", "tab:gray"))
-            for i, (label, legend, colour) in enumerate(series):
-                source = reference if i == 2 else out
+            # (source, label, legend, colour, dashed)
+            series = [(out, "MC", "MC", "tab:red", False)]
+            for label in models:
+                legend = legends[label]
+                series.append((out, label, legend, colours[label], False))
+                if reference is not None:
+                    series.append(
+                        (reference, label, f"{legend}, noiseless rewards", colours[label], True)
+                    )
+            for source, label, legend, colour, dashed in series:
                 vals = [source["curves"][label][str(m)][key] for m in sizes]
                 errs = [source["curves"][label][str(m)][f"{key}_se"] for m in sizes]
                 ax.errorbar(
@@ -260,7 +286,8 @@ def plot_figure1(out: dict, path: str, reference: dict | None = None) -> None:
                     marker="o",
                     markersize=3,
                     capsize=2,
-                    linestyle="--" if i == 2 else "-",
+                    linestyle="--" if dashed else "-",
+                    alpha=0.55 if dashed else 1.0,
                 )
             if key == "mse":
                 ax.set_yscale("log")
