@@ -3,7 +3,8 @@
 For each estimator and sample size M, the fraction of independent repetitions whose nominal
 ``level`` marginal interval (mean +- z * stddev, per gradient component) covers the exact gradient,
 and the mean squared z-score (1 for a calibrated Gaussian posterior). The exact gradient comes in
-closed form (``task.gradient``), so no reference Monte Carlo run is needed.
+closed form (``task.gradient``), so no reference Monte Carlo run is needed. "Model 2" is the
+papers' kernel (``bias=0``), "Model 2 (c = n)" the library's default kernel ``n + u^T G^-1 u'``.
 
 Run: ``python docs/scripts/coverage.py`` (about a minute on two cores).
 """
@@ -25,7 +26,8 @@ def coverage(task, policy, fisher, sizes, runs, level, seed):
     exact = task.gradient(policy).detach()
     estimators = {
         "Model 1": bq.pg.Model1(fisher),
-        "Model 2": bq.pg.Model2(fisher),
+        "Model 2": bq.pg.Model2(fisher, bias=0.0),
+        "Model 2 (c = n)": bq.pg.Model2(fisher),
         "Monte Carlo": bq.pg.MonteCarlo(fisher),
     }
     generator = torch.Generator().manual_seed(seed)
