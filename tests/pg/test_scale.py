@@ -407,7 +407,7 @@ def _rank_id(case) -> str:
 def test_sparsified_posterior_equals_the_full_one(lqr, cls, kwargs, rank, noise):
     paths, _, g = lqr
     full = cls(fisher=g, noise=noise, **kwargs).estimate(paths.scores, paths.returns)
-    est = cls(fisher=g, noise=noise, sparsify=1e-9, **kwargs)
+    est = cls(fisher=g, noise=noise, sparsify=1e-6, **kwargs)
     sparse = est.estimate(paths.scores, paths.returns)
     # the kernels have finite rank: the dictionary holds that many paths
     assert int(sparse.dictionary_size) == rank
@@ -423,13 +423,13 @@ def test_sparsified_posterior_equals_the_full_one(lqr, cls, kwargs, rank, noise)
 @pytest.mark.parametrize(("cls", "kwargs", "rank"), RANKS, ids=map(_rank_id, RANKS))
 def test_sparsified_batches_and_thresholds(lqr, cls, kwargs, rank):
     _, batched, g = lqr
-    sparse = cls(fisher=g, sparsify=1e-9, **kwargs).estimate(batched.scores, batched.returns)
+    sparse = cls(fisher=g, sparsify=1e-6, **kwargs).estimate(batched.scores, batched.returns)
     assert sparse.dictionary_size.shape == (3,)
     assert (sparse.dictionary_size == rank).all()
     full = cls(fisher=g, **kwargs).estimate(batched.scores, batched.returns)
     assert rel_err(sparse.mean, full.mean) < 1e-10
     for i in range(3):  # one problem alone: the same dictionary and posterior
-        one = cls(fisher=g, sparsify=1e-9, **kwargs).estimate(batched.scores[i], batched.returns[i])
+        one = cls(fisher=g, sparsify=1e-6, **kwargs).estimate(batched.scores[i], batched.returns[i])
         assert int(one.dictionary_size) == rank
         assert rel_err(sparse.mean[i], one.mean) < 1e-12
     for threshold in (1e-6, 1e-3, 0.1, 0.5, 0.99):
@@ -451,13 +451,13 @@ def test_sparsified_zero_scores(lqr, cls, kwargs, rank):
     u, r = paths.scores.clone(), paths.returns
     u[7] = 0.0  # one path with a zero score: k(u, u) = 0 (Model 2, bias 0) is never kept
     full = cls(fisher=g, noise=1e-2, **kwargs).estimate(u, r)
-    sparse = cls(fisher=g, noise=1e-2, sparsify=1e-9, **kwargs).estimate(u, r)
+    sparse = cls(fisher=g, noise=1e-2, sparsify=1e-6, **kwargs).estimate(u, r)
     assert int(sparse.dictionary_size) == rank
     assert rel_err(sparse.mean, full.mean) < 1e-10
     # every score zero: an empty dictionary for Model 2 with bias 0, one path with the constant
     zeros = torch.zeros(5, 2, dtype=F64)
     full = cls(fisher=g, noise=1e-2, **kwargs).estimate(zeros, r[:5])
-    sparse = cls(fisher=g, noise=1e-2, sparsify=1e-9, **kwargs).estimate(zeros, r[:5])
+    sparse = cls(fisher=g, noise=1e-2, sparsify=1e-6, **kwargs).estimate(zeros, r[:5])
     if cls is Model2:
         assert int(sparse.dictionary_size) == (0 if kwargs else 1)
     assert torch.isfinite(sparse.mean).all() and torch.isfinite(sparse.variance).all()
