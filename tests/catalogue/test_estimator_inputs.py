@@ -415,24 +415,6 @@ def _ids(cases):
     return [c[0] for c in cases]
 
 
-@pytest.fixture
-def no_work(monkeypatch):
-    """Fail if an estimator starts a fit or an integration."""
-
-    def forbidden(*args, **kwargs):
-        raise AssertionError("work started before the inputs were validated")
-
-    for name in (
-        "feature_spectrum",
-        "gram_spectrum",
-        "fit_feature_scale",
-        "gram_scale",
-        "_weight_space_posterior",
-        "_kernel_space_posterior",
-    ):
-        monkeypatch.setattr(bq.pg.estimators, name, forbidden)
-
-
 @pytest.mark.parametrize(("case", "call", "argument"), ESTIMATOR_CASES, ids=_ids(ESTIMATOR_CASES))
 def test_estimator_inputs(case, call, argument, no_work):
     with pytest.raises(InputDataError, match=_named(argument)):

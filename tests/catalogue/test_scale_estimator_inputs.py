@@ -19,9 +19,6 @@ from linear_operator.operators import (
     LowRankRootLinearOperator,
 )
 
-import bq
-import bq.pg.estimators
-import bq.sparsify
 from bq.exceptions import InputDataError
 from bq.kernels import FisherKernel, QuadraticFisherKernel
 from bq.pg import Model1, Model2, MonteCarlo, damped_empirical_fisher
@@ -148,29 +145,6 @@ CASES = [
 
 def _ids(cases):
     return [c[0] for c in cases]
-
-
-@pytest.fixture
-def no_work(monkeypatch):
-    """Fail if an estimator starts a fit, a solve or a dictionary."""
-
-    def forbidden(*args, **kwargs):
-        raise AssertionError("work started before the inputs were validated")
-
-    for name in (
-        "feature_spectrum",
-        "gram_spectrum",
-        "fit_feature_scale",
-        "gram_scale",
-        "_weight_space_posterior",
-        "_kernel_space_posterior",
-    ):
-        monkeypatch.setattr(bq.pg.estimators, name, forbidden)
-    monkeypatch.setattr(bq.sparsify, "ald_dictionary", forbidden)
-    for cls in (Model1, Model2):
-        for name in ("_features", "_gram", "_rows"):
-            if hasattr(cls, name):
-                monkeypatch.setattr(cls, name, forbidden)
 
 
 @pytest.mark.parametrize(("case", "call", "argument"), CASES, ids=_ids(CASES))
