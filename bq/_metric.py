@@ -31,6 +31,7 @@ from linear_operator.operators import (
 )
 from torch import Tensor
 
+from bq import _linalg
 from bq._validation import (
     as_tensor,
     broadcast_shapes,
@@ -262,12 +263,8 @@ class Metric:
 
     def cholesky(self) -> Tensor:
         """Lower Cholesky factor of the dense matrix (cached)."""
-        if "chol" not in self._cache:
-            dense = self.to_dense()
-            chol, info = torch.linalg.cholesky_ex(dense)
-            if bool((info > 0).any()):  # passed the relative test: a pivot lost to round-off
-                chol = torch.linalg.cholesky(dense + _jitter(dense))
-            self._cache["chol"] = chol
+        if "chol" not in self._cache:  # jitter, if any, is reported with a NumericalWarning
+            self._cache["chol"] = _linalg.cholesky(self.to_dense(), name="Fisher information")
         return self._cache["chol"]
 
     def inverse_operator(self) -> LinearOperator:
@@ -286,6 +283,28 @@ class Metric:
                 *(DenseLinearOperator(torch.cholesky_inverse(c)) for c in self._kron_choleskys())
             )
         return DenseLinearOperator(torch.cholesky_inverse(self.cholesky()))
+
+    def inverse_sandwich_diagonal(self, variances: Tensor) -> Tensor:
+        r"""The diagonal of :math:`G^{-1} \mathrm{diag}(v) G^{-1}` for ``batch x n`` variances
+        ``v`` (the natural gradient's variance under a diagonal covariance), without ``n x n``
+        work for the structured kinds."""
+        if self.kind == "diag":
+            return variances / self.parts[0].square()
+        if self.kind == "lowrank":  # G^-1 = D^-1 - W W^T
+            v, d = self.parts
+            w = torch.linalg.solve_triangular(
+                self._capacitance_cholesky(), (v / d.unsqueeze(-1)).mT, upper=False
+            ).mT  # n x k
+            inner = w.mT @ (variances.unsqueeze(-1) * w)  # k x k: W^T diag(v) W
+            cross = (w.square().sum(-1)) * variances / d
+            return variances / d.square() - 2 * cross + ((w @ inner) * w).sum(-1)
+        if self.kind == "kron":
+            ia, ib = (torch.cholesky_inverse(c) for c in self._kron_choleskys())
+            na, nb = ia.shape[-1], ib.shape[-1]
+            grid = variances.reshape(*variances.shape[:-1], na, nb)
+            return (ia.square() @ grid @ ib.square().mT).flatten(-2)
+        inverse = torch.cholesky_inverse(self.cholesky())
+        return (inverse.square() @ variances.unsqueeze(-1)).squeeze(-1)
 
     def sample_noise(self, shape: torch.Size, generator: torch.Generator | None) -> Tensor:
         """Draws of :math:`\\mathcal N(0, G)`, ``shape x n`` (``shape`` ends with the batch)."""
@@ -363,12 +382,6 @@ class Metric:
         return f"Metric(kind={self.kind!r}, n={self.n}, batch_shape={tuple(self.batch_shape)})"
 
 
-def _jitter(dense: Tensor) -> Tensor:
-    scale = dense.diagonal(dim1=-2, dim2=-1).mean(-1)
-    eye = torch.eye(dense.shape[-1], dtype=dense.dtype, device=dense.device)
-    return (rcond_tolerance(dense.dtype, dense.shape[-1]) * scale)[..., None, None] * eye
-
-
 def as_metric(fisher, name: str = "fisher", *, like: Tensor | None = None) -> Metric:
     """Validate a dense or structured SPD metric and wrap it as a :class:`Metric`.
 
@@ -393,24 +406,37 @@ def as_metric(fisher, name: str = "fisher", *, like: Tensor | None = None) -> Me
             f"{tuple(fisher.shape)}."
         )
     if isinstance(fisher, DiagLinearOperator):
-        diag = _part(fisher.diagonal(dim1=-2, dim2=-1), name, dtype, device)
-        _check_diagonal(diag, name)
-        metric = Metric("diag", (diag,))
+        metric = Metric("diag", (_part(fisher.diagonal(dim1=-2, dim2=-1), name, dtype, device),))
     elif isinstance(fisher, LowRankRootAddedDiagLinearOperator):
         root = _part(fisher._linear_op.root.to_dense(), name, dtype, device)
         diag = _part(fisher._diag_tensor.diagonal(dim1=-2, dim2=-1), name, dtype, device)
-        _check_low_rank(root, diag, name)
         metric = Metric("lowrank", (root, diag))
     elif isinstance(fisher, KroneckerProductLinearOperator) and len(fisher.linear_ops) == 2:
-        factors = tuple(
-            check_spd(_part(op.to_dense(), name, dtype, device), f"{name} (Kronecker factor {i})")
-            for i, op in enumerate(fisher.linear_ops)
-        )
-        metric = Metric("kron", tuple(0.5 * (f + f.mT) for f in factors))
+        factors = tuple(_part(op.to_dense(), name, dtype, device) for op in fisher.linear_ops)
+        metric = Metric("kron", factors)
     else:  # any other operator: dense once
         return _dense_metric(_part(fisher.to_dense(), name, dtype, device), name)
+    metric = check_metric(metric, name)
     if dtype is None and device is None:
         metric._operator = fisher
+    return metric
+
+
+def check_metric(metric: Metric, name: str = "fisher") -> Metric:
+    """Validate a metric's parts for its kind (again after a change of dtype: a matrix that is
+    positive definite in float64 can be singular in float32). Returns the checked metric (a
+    dense or Kronecker one symmetrised)."""
+    if metric.kind == "dense":
+        return _dense_metric(metric.parts[0], name)
+    if metric.kind == "diag":
+        _check_diagonal(metric.parts[0], name)
+    elif metric.kind == "lowrank":
+        _check_low_rank(*metric.parts, name)
+    else:
+        factors = tuple(
+            check_spd(f, f"{name} (Kronecker factor {i})") for i, f in enumerate(metric.parts)
+        )
+        return Metric("kron", tuple(0.5 * (f + f.mT) for f in factors), metric._operator)
     return metric
 
 

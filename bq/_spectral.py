@@ -213,13 +213,12 @@ def fit_spectrum(spec: Spectrum, ratios: Tensor | None) -> tuple[Tensor, Tensor,
     m, d = spec.num_points, spec.num_outputs
     rho = grid.reshape(-1, *([1] * lam.dim()))  # G x 1 ... x 1
     denom = lam.unsqueeze(0) + rho  # G x batch x k
-    if spec.weight_space:
-        quad = (spec.proj2 / denom).sum(-1) + spec.rest / rho[..., 0]  # G x batch
+    quad = (spec.proj2 / denom).sum(-1) + spec.rest / rho[..., 0]  # G x batch
+    if spec.weight_space:  # the M - r eigenvalues of Phi Phi^T not in the spectrum are zero
         log_det = (
             torch.where(spec.kept, denom.log(), 0.0).sum(-1) + spec.missing * rho[..., 0].log()
         )
     else:  # the numerically zero eigenvalues of K count as zero
-        quad = (spec.proj2 / denom).sum(-1) + spec.rest / rho[..., 0]
         log_det = denom.log().sum(-1)
     zero_y = spec.total == 0
     scale = quad / (m * d)
@@ -271,7 +270,7 @@ def spectral_posterior(spec: Spectrum, ratio: Tensor, embedding: Tensor) -> tupl
 
 
 #: per-output matrices are decomposed this many entries at a time (``d' M^2`` in all)
-CHUNK_ENTRIES = 2**25
+CHUNK_ENTRIES = 2**25  # also bq.integrate's
 
 
 def gram_scale(

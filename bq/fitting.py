@@ -587,6 +587,7 @@ def fit_feature_scale(
     noise: Tensor,
     *,
     scales: Tensor | None = None,
+    num_features: int | None = None,
 ) -> Tensor:
     r"""Empirical Bayes output scale of an explicit-feature kernel under a known diagonal noise.
 
@@ -609,6 +610,11 @@ def fit_feature_scale(
         scales: candidate :math:`s^2 \bar\phi^2 / \overline{y^2}`, positive (default: 81
             values from 1e-6 to 1e10).
 
+        num_features: the number of features of the kernel that ``features`` stand for, when
+            they approximate one with more (a Nystrom dictionary's features): the mean squared
+            feature and the tolerance then use it instead of ``r``, so the fit is the full
+            kernel's (default ``r``).
+
     Returns:
         The fitted :math:`s^2`, ``batch``-shaped.
     """
@@ -623,10 +629,12 @@ def fit_feature_scale(
     broadcast_batch(
         features.shape[:-2], y.shape[:-2], noise.shape[:-2], names=("features", "y", "noise")
     )
+    if num_features is not None:
+        num_features = check_int(num_features, "num_features", minimum=1)
     if features.dtype != torch.float64:
-        return fit_feature_scale(features.double(), y.double(), noise.double(), scales=scales).to(
-            features.dtype
-        )
+        return fit_feature_scale(
+            features.double(), y.double(), noise.double(), scales=scales, num_features=num_features
+        ).to(features.dtype)
     if scales is None:
         scales = torch.logspace(-6, 10, 81, dtype=features.dtype, device=features.device)
     grid = scales.to(features).sort().values
@@ -635,6 +643,10 @@ def fit_feature_scale(
     y = y.expand(*batch, *y.shape[-2:])
     noise = noise.expand(*batch, *noise.shape[-2:])
     unit_phi, unit_y = _standard_features(features, y)
+    r = features.shape[-1]
+    if num_features is not None:
+        unit_phi = unit_phi * math.sqrt(r / num_features)
+        r = max(r, num_features)
     zero_y = y.eq(0).all(-1).all(-1)
     noise_unit = _rms_of_paths(noise.sqrt().mT)  # noise is positive: never zero
     unit_y = torch.where(zero_y, noise_unit, unit_y)
@@ -643,7 +655,7 @@ def fit_feature_scale(
     phi = (features / unit_phi[..., None, None]).unsqueeze(-3)  # batch x 1 x M x r
     precision = phi.mT @ (inv * phi)  # batch x d' x r x r
     lam, vecs = torch.linalg.eigh(precision)
-    lam = torch.where(relative_eigenvalues(lam, max(m, phi.shape[-1]))[1], 0.0, lam)
+    lam = torch.where(relative_eigenvalues(lam, max(m, r))[1], 0.0, lam)
     b = vecs.mT @ (phi.mT @ (inv * yt))  # batch x d x r x 1
     b2 = b.squeeze(-1).square()  # batch x d x r
     base = (yt.square() * inv).sum((-2, -1))  # batch x d

@@ -13,6 +13,7 @@ from linear_operator.operators import RootLinearOperator
 from torch import Tensor
 
 from bq import _linalg
+from bq._spectral import CHUNK_ENTRIES
 from bq._validation import as_tensor, broadcast_batch, check_finite
 from bq.embeddings import feature_mean, initial_variance, kernel_mean
 from bq.embeddings.registry import check_pair
@@ -120,9 +121,6 @@ def integrate(
     return IntegralPosterior(mean, cov, output_shape, measure.event_shape)
 
 
-#: per-output kernel matrices are factorised this many entries at a time (``d' M^2`` in all)
-CHUNK_ENTRIES = 2**25
-
 #: weight-space precisions are accumulated over this many points at a time
 CHUNK_ROWS = 16384
 
@@ -175,7 +173,7 @@ def _kernel_space_posterior(gram, z, noise_diag, noise_full, resid):
         means.append((w.mT @ r).squeeze(-1))
         roots.append(w)
     if len(means) == 1:
-        return means[0], roots[0], chol
+        return means[0], roots[0], chol if chol.shape[-3] == 1 else None
     return torch.cat(means, -2), torch.cat(roots, -3), None  # per-output noise: d' = d
 
 

@@ -10,7 +10,7 @@ import numbers
 
 from torch import Tensor
 
-from bq._metric import Metric, as_metric
+from bq._metric import Metric, as_metric, check_metric
 from bq._validation import (
     as_tensor,
     broadcast_batch,
@@ -72,7 +72,10 @@ def match_fisher(fisher: Metric, scores: Tensor, name: str = "fisher") -> Metric
             f"Expected a {n} x {n} `{name}` for scores with n = {n}, got {tuple(fisher.shape)}."
         )
     broadcast_batch(scores.shape[:-2], fisher.batch_shape, names=("scores", name))
-    return fisher.to(dtype=scores.dtype, device=scores.device)
+    converted = fisher.to(dtype=scores.dtype, device=scores.device)
+    if converted is not fisher and scores.dtype != fisher.dtype:
+        converted = check_metric(converted, name)  # singular in the scores' precision?
+    return converted
 
 
 def check_noise_value(noise, name: str = "noise"):

@@ -51,6 +51,9 @@ __all__ = ["GradientEstimator", "Model1", "Model2", "MonteCarlo", "RewardNoise"]
 
 SQRT2 = 2.0**0.5
 
+#: paths whose mean shifts Monte Carlo's one-product sums
+PILOT = 64
+
 
 @dataclass(frozen=True)
 class RewardNoise:
@@ -127,15 +130,19 @@ class MonteCarlo(_WithFisher, GradientEstimator):
             cov = LowRankRootLinearOperator(root)
             finite = bool(torch.isfinite(root).all() and torch.isfinite(mean).all())
         else:
-            # [R u; 1] as rows: one product gives sum(R u), sum(R^2 u u^T) and M
+            # [R u - t; 1] as rows: one product gives the shifted sums and M; the shift t, a
+            # pilot mean of the first paths, keeps the second moment from cancelling
             batch = broadcast_shapes(scores.shape[:-2], returns.shape[:-1])
             buf = torch.empty((*batch, n + 1, m), dtype=scores.dtype, device=scores.device)
-            torch.mul(scores.mT, returns.unsqueeze(-2), out=buf[..., :n, :])
+            terms = torch.mul(scores.mT, returns.unsqueeze(-2), out=buf[..., :n, :])
+            shift = terms[..., :PILOT].mean(-1, keepdim=True)  # batch x n x 1
+            terms.sub_(shift)
             buf[..., n, :] = 1.0
             stats = buf @ buf.mT
-            mean = stats[..., :n, n] / m  # batch x n
+            offset = stats[..., :n, n] / m  # batch x n: the mean minus the shift
+            mean = shift.squeeze(-1) + offset
             if m > 1:
-                outer = mean.unsqueeze(-1) * mean.unsqueeze(-2)
+                outer = offset.unsqueeze(-1) * offset.unsqueeze(-2)
                 cov = (stats[..., :n, :n] - m * outer) / ((m - 1) * m)
                 cov = 0.5 * (cov + cov.mT)
             else:
@@ -285,7 +292,8 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
             or any(p.requires_grad for p in metric.parts)
             or (noise is not None and noise.requires_grad)
         )
-        if self._num_features(n) < m and self.reward_noise is None and not tracked:
+        positive = noise is None or bool((noise > 0).all())  # zero noise: kernel space
+        if self._num_features(n) < m and self.reward_noise is None and positive and not tracked:
             post = self._statistics_solve(scores, returns, metric, noise)
             if post is not None:
                 return post
@@ -344,7 +352,8 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
         """
         m, n = scores.shape[-2:]
         r = self._num_features(n)
-        weight = dictionary is not None or r < m
+        positive = noise is None or bool((noise > 0).all())  # zero noise needs kernel space
+        weight = dictionary is not None or (r < m and positive)
         if dictionary is not None:
             phi, a = dictionary
         elif weight:
@@ -380,7 +389,9 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
                 noise_cols = total.mT
             else:  # per path, shared by the outputs: batch x 1 x M
                 noise_cols = total.expand(*total.shape[:-1], m).unsqueeze(-2)
-            if weight:
+            if weight and dictionary is not None:  # standardise as the model's r features
+                scale = fit_feature_scale(phi, values, noise_cols, num_features=r)
+            elif weight:
                 scale = fit_feature_scale(phi, values, noise_cols)
             else:
                 scale = gram_scale(gram, values, noise_cols, r)
@@ -691,7 +702,9 @@ class Model2(_BayesianEstimator):
         root = part[..., 0, :, :] * s[..., None, None]  # batch x M x n
         cov = metric.scaled(scale).linear_operator() - LowRankRootLinearOperator(root.mT)
         sampler = _matheron(metric, scores, noise, solve, s, self.constant(scores.shape[-1]))
-        return GradientPosterior(mean, cov, metric, paths, prior, sampler=sampler)
+        return GradientPosterior(
+            mean, cov, metric, paths, prior, sampler=sampler, structure=(scale, root.mT)
+        )
 
 
 def _matheron(metric: Metric, scores: Tensor, noise: Tensor, solve, s: Tensor, bias: float):

@@ -42,6 +42,9 @@ class GradientPosterior:
         dictionary_size: ``batch`` number of paths in the sparsified estimator's dictionary.
         sampler: centred draws ``sample_shape x batch x n`` of the posterior without forming the
             covariance (given by the estimators; otherwise :meth:`sample` factorises it).
+        variance: the diagonal of the covariance, when known in closed form.
+        structure: ``(s2, B)`` when the covariance is :math:`s^2 G - B B^\top` (``B`` of size
+            ``batch x n x k``, ``G`` the Fisher information), which the natural gradient keeps.
     """
 
     def __init__(
@@ -54,6 +57,8 @@ class GradientPosterior:
         *,
         dictionary_size: Tensor | None = None,
         sampler: Sampler | None = None,
+        variance: Tensor | None = None,
+        structure: tuple[Tensor, Tensor] | None = None,
     ) -> None:
         self.mean = mean
         self._covariance = covariance
@@ -63,6 +68,8 @@ class GradientPosterior:
         self.prior_variance = prior_variance
         self.dictionary_size = dictionary_size
         self._sampler = sampler
+        self._variance = variance
+        self._structure = structure  # (s^2, B): the covariance is s^2 G - B B^T
 
     @property
     def batch_shape(self) -> torch.Size:
@@ -83,9 +90,9 @@ class GradientPosterior:
 
     @property
     def variance(self) -> Tensor:
-        cov = self._covariance
-        diag = cov.diagonal(dim1=-2, dim2=-1)
-        return diag.clamp_min(0.0)
+        if self._variance is not None:
+            return self._variance.clamp_min(0.0)
+        return self._covariance.diagonal(dim1=-2, dim2=-1).clamp_min(0.0)
 
     @property
     def stddev(self) -> Tensor:
@@ -122,12 +129,21 @@ class GradientPosterior:
         """
         metric = self.fisher_metric()
         mean = metric.solve(self.mean.unsqueeze(-1)).squeeze(-1)
-        cov = self._covariance
-        if isinstance(cov, Tensor):  # dense stays dense, through two solves
+        cov, variance, structure = self._covariance, None, None
+        if self._structure is not None:  # s^2 G - B B^T  ->  s^2 G^-1 - (G^-1 B)(G^-1 B)^T
+            scale, root = self._structure
+            cov = metric.scaled(1.0 / scale).inverse_operator() - LowRankRootLinearOperator(
+                metric.solve(root)
+            )
+        elif isinstance(cov, LowRankRootLinearOperator):  # R R^T  ->  (G^-1 R)(G^-1 R)^T
+            cov = LowRankRootLinearOperator(metric.solve(cov.root.to_dense()))
+        elif isinstance(cov, Tensor):  # dense stays dense, through two solves
             half = metric.solve(cov)
             cov = metric.solve(half.mT)
             cov = 0.5 * (cov + cov.mT)
         else:
+            if isinstance(cov, DiagLinearOperator):  # the diagonal in closed form
+                variance = metric.inverse_sandwich_diagonal(cov.diagonal(dim1=-2, dim2=-1))
             inverse = metric.inverse_operator()
             cov = inverse @ self.covariance_operator @ inverse
         sampler = None
@@ -138,7 +154,14 @@ class GradientPosterior:
                 return metric.solve(draw(shape, generator).unsqueeze(-1)).squeeze(-1)
 
         return GradientPosterior(
-            mean, cov, metric, self.num_paths, dictionary_size=self.dictionary_size, sampler=sampler
+            mean,
+            cov,
+            metric,
+            self.num_paths,
+            dictionary_size=self.dictionary_size,
+            sampler=sampler,
+            variance=variance,
+            structure=structure,
         )
 
     def direction_confidence(self) -> Tensor:

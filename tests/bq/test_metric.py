@@ -25,6 +25,7 @@ from linear_operator.operators import (
     LowRankRootLinearOperator,
 )
 
+import bq
 from bq._metric import Metric, as_metric
 from bq.exceptions import InputDataError
 
@@ -352,3 +353,27 @@ def test_gram_equals_the_dense_formula_for_every_kind(na, nb, m1, m2, rank, seed
             assert (metric.gram(u1) - ref11).abs().max() <= 1e-10 * bound, family
             inv_quad = metric.inv_quad(u1)
             assert (inv_quad - ref11.diagonal()).abs().max() <= 1e-10 * bound, family
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_inverse_sandwich_diagonal(kind):
+    """diag(G^-1 diag(v) G^-1), the natural gradient's variance under a diagonal covariance."""
+    op, dense = build(kind, (2,))
+    metric = as_metric(op)
+    v = positive(2, N, seed=5)
+    inv = torch.linalg.inv(dense)
+    expected = (inv @ torch.diag_embed(v) @ inv).diagonal(dim1=-2, dim2=-1)
+    assert_close(metric.inverse_sandwich_diagonal(v), expected, rtol=1e-10)
+
+
+def test_a_metric_singular_in_the_scores_precision_is_refused():
+    """Positive definite in float64 but singular in float32: refused when the scores are float32,
+    rather than jittered into a wrong natural gradient."""
+    q = torch.linalg.qr(torch.randn(3, 3, dtype=torch.float64, generator=_gen(3)))[0]
+    g = q @ torch.diag(torch.tensor([1.0, 1.0, 1e-9], dtype=torch.float64)) @ q.T
+    u = torch.randn(200, 3, generator=_gen(4))
+    r = torch.randn(200, generator=_gen(5))
+    post = bq.pg.MonteCarlo(fisher=g).estimate(u.double(), r.double())  # fine in float64
+    assert torch.isfinite(post.natural.mean).all()
+    with pytest.raises(InputDataError, match="`fisher`"):
+        bq.pg.MonteCarlo(fisher=g).estimate(u, r)

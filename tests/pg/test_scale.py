@@ -23,7 +23,7 @@ import bq
 import bq.pg.estimators
 import policies
 import tasks
-from bq.exceptions import InputDataError
+from bq.exceptions import InputDataError, NumericalWarning
 from bq.kernels import FisherKernel, QuadraticFisherKernel
 from bq.pg import Model1, Model2, MonteCarlo, RewardNoise, damped_empirical_fisher
 
@@ -544,3 +544,85 @@ def test_float32_follows_float64(cls, m, noise):
     assert rel_err(single.mean.double(), double.mean) < 1e-4
     assert rel_err(single.variance.double(), double.variance) < 1e-4
     assert torch.isfinite(single.sample((3,), generator=_gen(72))).all()
+
+
+@pytest.mark.parametrize("structure", ["lowrank", "kron"])
+def test_natural_variance_of_a_lazy_covariance_forms_no_n_by_n_matrix(structure):
+    """Model 2 with a low-rank-plus-diagonal or Kronecker Fisher: the natural gradient's
+    covariance stays s^2 G^-1 - (G^-1 B)(G^-1 B)^T, and its variance is the dense one's."""
+    m = 40
+    gen = _gen(50)
+    if structure == "lowrank":
+        n = 2500
+        u = torch.randn(m, n, dtype=F64, generator=gen)
+        fisher = damped_empirical_fisher(u, 0.1)
+    else:
+        a, b = spd(50, seed=51), spd(50, seed=52)
+        n = 2500
+        fisher = KroneckerProductLinearOperator(DenseLinearOperator(a), DenseLinearOperator(b))
+        u = torch.randn(m, n, dtype=F64, generator=gen)
+    r = u[:, :5].sum(-1) + torch.randn(m, dtype=F64, generator=gen)
+    post = Model2(fisher=fisher, noise=0.05).estimate(u, r)
+    with LargeTensors() as mode:
+        natural = post.natural
+        variance = natural.variance
+    assert mode.largest < n * n // 10, mode.largest
+    dense = Model2(fisher=fisher.to_dense(), noise=0.05).estimate(u, r).natural
+    assert rel_err(variance, dense.variance) < 1e-8
+
+
+def test_model1_natural_variance_under_a_structured_fisher():
+    """Model 1's diagonal covariance: diag(G^-1 Sigma G^-1) in closed form for every kind."""
+    m, n = 30, 12
+    gen = _gen(60)
+    u = torch.randn(m, n, dtype=F64, generator=gen)
+    r = torch.randn(m, dtype=F64, generator=gen)
+    fisher = damped_empirical_fisher(u, 0.3)
+    post = Model1(fisher=fisher, noise=0.1).estimate(u, r)
+    dense = Model1(fisher=fisher.to_dense(), noise=0.1).estimate(u, r)
+    assert rel_err(post.natural.variance, dense.natural.variance) < 1e-10
+    assert rel_err(post.natural.covariance, dense.natural.covariance) < 1e-10
+
+
+@pytest.mark.parametrize("cls", [Model1, Model2])
+def test_zero_noise_with_more_paths_than_features(cls):
+    """noise=0 is allowed: the weight space needs a positive noise, so the kernel space (with
+    reported jitter) takes over, as bq.integrate does."""
+    u, r = problem(50, 2, seed=70)
+    g = spd(2, seed=71)
+    with pytest.warns(NumericalWarning):
+        post = cls(fisher=g, noise=0.0).estimate(u, r)
+    assert torch.isfinite(post.mean).all() and torch.isfinite(post.variance).all()
+    close = cls(fisher=g, noise=1e-12).estimate(u, r)
+    assert rel_err(post.mean, close.mean) < 1e-3
+
+
+def test_sparsified_reward_noise_with_every_path_kept_equals_the_full_posterior():
+    """A dictionary holding every path is the full kernel: the reward-noise scale fit must
+    standardise with the model's r features, not the dictionary's size."""
+    n, m = 4, 8
+    u, r = problem(m, n, seed=80)
+    g = spd(n, seed=81)
+    noisy = bq.pg.RewardNoise(0.1, 2)
+    full = Model1(fisher=g, reward_noise=noisy).estimate(u, r)
+    sparse = Model1(fisher=g, reward_noise=noisy, sparsify=1e-6).estimate(u, r)
+    assert int(sparse.dictionary_size) == m
+    assert rel_err(sparse.mean, full.mean) < 1e-10
+    assert rel_err(sparse.prior_variance, full.prior_variance) < 1e-12
+    assert rel_err(sparse.variance, full.variance) < 1e-8
+
+
+def test_monte_carlo_does_not_cancel_in_float32():
+    """Terms with a mean 1000 times their spread: the shifted one-product sums keep the
+    covariance (float32 and float64 agree to float32 round-off)."""
+    gen = _gen(90)
+    m = 100_000
+    u = 0.001 * torch.randn(m, 2, dtype=F64, generator=gen) + torch.tensor([1.0, -1.0], dtype=F64)
+    r = torch.full((m,), 10.0, dtype=F64)
+    ref = MonteCarlo().estimate(u, r)
+    low = MonteCarlo().estimate(u.float(), r.float())
+    terms = r.unsqueeze(-1) * u
+    exact = torch.cov(terms.T) / m
+    assert rel_err(ref.covariance, exact) < 1e-8
+    assert rel_err(low.covariance.double(), exact) < 1e-2
+    assert (low.variance > 0).all()
