@@ -49,6 +49,9 @@ MetricLike = Tensor | LinearOperator
 #: up to this dimension, whitening many scores multiplies by the inverse factor
 SMALL = 32
 
+#: up to this dimension (and without a batch), whitening scales and adds rows of scores
+TINY = 4
+
 
 class Metric:
     """A checked SPD ``batch x n x n`` metric in one of the structured forms (module docstring).
@@ -248,8 +251,16 @@ class Metric:
             return torch.linalg.solve_triangular(self.cholesky(), ut, upper=False)
         if self.kind == "diag":
             return torch.mul(ut, self.parts[0].rsqrt().unsqueeze(-1), out=out)
+        if self.kind == "dense" and self.n <= TINY and not self.batch_shape:
+            # rows of L^-1 U^T as scaled sums of score rows: no transposed copy of the scores
+            inverse = self._inverse_cholesky().tolist()
+            for i, row in enumerate(inverse):
+                torch.mul(ut[..., 0, :], row[0], out=out[..., i, :])
+                for j in range(1, i + 1):
+                    out[..., i, :].add_(ut[..., j, :], alpha=row[j])
+            return out
         if self.kind == "dense" and self.n <= SMALL:  # many columns: multiply by L^-1
-            return torch.matmul(self._inverse_cholesky(), ut, out=out)
+            return torch.matmul(self._inverse_cholesky(), ut.contiguous(), out=out)
         out.copy_(self.whiten_rows(ut))
         return out
 

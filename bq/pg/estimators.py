@@ -54,6 +54,9 @@ SQRT2 = 2.0**0.5
 #: paths whose mean shifts Monte Carlo's one-product sums
 PILOT = 64
 
+#: paths per chunk of the sufficient statistics (the chunk's rows stay in cache)
+STATISTICS_CHUNK = 32768
+
 
 @dataclass(frozen=True)
 class RewardNoise:
@@ -235,9 +238,12 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
         """Features ``batch x M x r`` and their mean ``batch x r x m`` (weight space)."""
 
     @abc.abstractmethod
-    def _rows(self, scores: Tensor, returns: Tensor, metric: Metric) -> tuple[Tensor, Tensor]:
-        """The features and the values as rows (``batch x (r + d) x M``) and the features' mean
-        (``r x m``)."""
+    def _rows(self, scores: Tensor, returns: Tensor, metric: Metric) -> Tensor:
+        """The features and the values as rows (``batch x (r + d) x M``)."""
+
+    @abc.abstractmethod
+    def _feature_mean_of(self, metric: Metric, n: int, like: Tensor) -> Tensor:
+        """The features' mean (``r x m``) under the model's measure."""
 
     @abc.abstractmethod
     def _unscale(self, stats: Tensor, n: int) -> Tensor:
@@ -307,11 +313,13 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
         buffer is written in place."""
         m, n = scores.shape[-2:]
         r = self._num_features(n)
-        buf, a = self._rows(scores, returns, metric)  # batch x (r + d) x M, r x m
+        a = self._feature_mean_of(metric, n, scores)
         if scores.dtype != torch.float64:
-            buf, a = buf.double(), a.double()
+            a = a.double()
+        weights = None if noise is None or noise.dim() == 0 else noise.double().rsqrt()
+        stats = self._statistics(scores, returns, metric, weights)
         if noise is None:  # fitted scale and ratio
-            spec = stats_spectrum(self._unscale(buf @ buf.mT, n), r, m)
+            spec = stats_spectrum(self._unscale(stats, n), r, m)
             if spec is None:
                 return None
             rho, scale, _ = fit_spectrum(spec, None)
@@ -321,10 +329,7 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
             cov = cov.unsqueeze(-3)
         else:  # a fixed noise shared by the outputs: I + Phi^T D^-1 Phi
             if noise.dim() == 0:
-                stats = (buf @ buf.mT) / noise.double()
-            else:
-                weighted = buf * noise.double().rsqrt().unsqueeze(-2)
-                stats = weighted @ weighted.mT
+                stats = stats / noise.double()
             stats = self._unscale(stats, n)
             if not bool(torch.isfinite(stats).all()):
                 return None
@@ -342,6 +347,23 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
         dt = scores.dtype
         mean, cov, scale = mean.to(dt), cov.to(dt), scale.to(dt)
         return self._posterior(mean, cov, scale, metric, scores, extra)
+
+    def _statistics(self, scores, returns, metric, weights) -> Tensor:
+        """:math:`[\\Phi\\; Y]^\\top W [\\Phi\\; Y]` (float64, ``batch x (r + d) x (r + d)``),
+        accumulated over :data:`STATISTICS_CHUNK` paths at a time, so the rows of a chunk stay in
+        cache and the scores are read once; ``weights`` are per-path ``D^-1/2`` or ``None``."""
+        m = scores.shape[-2]
+        total = None
+        for start in range(0, m, STATISTICS_CHUNK):
+            stop = min(start + STATISTICS_CHUNK, m)
+            buf = self._rows(scores[..., start:stop, :], returns[..., start:stop], metric)
+            if buf.dtype != torch.float64:
+                buf = buf.double()
+            if weights is not None:
+                buf = buf * weights[..., start:stop].unsqueeze(-2)
+            term = buf @ buf.mT
+            total = term if total is None else total.add_(term)
+        return total
 
     # -- solves ------------------------------------------------------------------------------
     def _solve(self, scores, values, metric, noise, dictionary=None) -> GradientPosterior:
@@ -555,7 +577,10 @@ class Model1(_BayesianEstimator):
                 torch.mul(w[..., rows, :], w[..., cols, :], out=buf[..., 1 + 2 * n : r, :])
         out = buf[..., r:, :]
         torch.mul(scores.mT.expand(out.shape), returns.unsqueeze(-2), out=out)  # R u
-        return buf, self._feature_mean(n, scores)
+        return buf
+
+    def _feature_mean_of(self, metric, n, like):
+        return self._feature_mean(n, like)
 
     def _unscale(self, stats: Tensor, n: int) -> Tensor:
         """Statistics of the true features from those of :meth:`_rows`' unscaled rows."""
@@ -671,10 +696,13 @@ class Model2(_BayesianEstimator):
             buf[..., 0, :] = bias**0.5
         metric.whiten_rows(scores.mT.expand(*batch, n, m), out=buf[..., c : c + n, :])
         buf[..., c + n, :] = returns
+        return buf
+
+    def _feature_mean_of(self, metric, n, like):
         a = metric.whiten(metric.to_dense()).mT  # L^-1 G (= L^T): the mean of the features
-        if c:
+        if self.constant(n) > 0:
             a = torch.cat([torch.zeros_like(a[..., :1, :]), a], dim=-2)
-        return buf, a
+        return a
 
     def _unscale(self, stats: Tensor, n: int) -> Tensor:
         return stats
