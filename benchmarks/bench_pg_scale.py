@@ -543,6 +543,8 @@ def np_nystrom(x, inducing, y, noise, chunk: int = 20000):
 def _make_estimator(name: str, fisher, noise):
     if name == "MonteCarlo":
         return bq.pg.MonteCarlo()
+    if name == "Model2":  # the references are the papers' kernel (no constant): bias=0
+        return bq.pg.Model2(fisher=fisher, noise=noise, bias=0.0)
     return getattr(bq.pg, name)(fisher=fisher, noise=noise)
 
 
@@ -581,8 +583,10 @@ def run_diag(case: dict, repeats: int, calls: int) -> list[dict]:
     estimator = bq.pg.Model1 if model == 1 else bq.pg.Model2
     reference_fn = np_model1_diag if model == 1 else np_model2_diag
 
+    extra = {} if model == 1 else {"bias": 0.0}  # the reference is the papers' kernel
+
     def library():
-        est = estimator(fisher=DiagLinearOperator(diag_t), noise=noise)
+        est = estimator(fisher=DiagLinearOperator(diag_t), noise=noise, **extra)
         return _posterior(est.estimate(scores_t, returns_t))
 
     def reference():
