@@ -645,6 +645,8 @@ class Model2(_BayesianEstimator):
             larger policies, where an absolute constant does not (``docs/policy_gradient.md``,
             ``docs/scripts/bias_choice.py``). ``0`` is the papers' kernel.
         sparsify: an ALD threshold for Algorithm 1 with a dictionary, as in :class:`Model1`.
+            The sparsified posterior's covariance is dense (``n x n``): for policies with many
+            parameters, the kernel-space solve (no ``sparsify``) keeps it lazy.
     """
 
     def __init__(
