@@ -382,6 +382,8 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
             phi, a = self._features(scores, metric)
         else:
             gram, z = self._gram(scores, metric)
+        if dictionary is not None and self._lazy_dictionary(metric) and positive:
+            return self._dictionary_root_solve(scores, values, metric, noise, phi, a, r)
         gap = None if dictionary is None else a
         batch = broadcast_shapes(scores.shape[:-2], values.shape[:-2])
         if noise is None and self.reward_noise is None:  # fit the scale and the ratio
@@ -426,6 +428,51 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
         solve = _cholesky_solve(chol) if chol is not None else None
         return self._posterior(mean, root, scale, metric, scores, (False, diag, solve, None))
 
+    def _lazy_dictionary(self, metric: Metric) -> bool:
+        """Whether a dictionary's posterior keeps its covariance as ``s^2 G - B^T B``."""
+        return False
+
+    def _dictionary_root_solve(self, scores, values, metric, noise, phi, a, r) -> GradientPosterior:
+        """A dictionary's posterior with the covariance as a root: with
+        :math:`S = \\Phi^\\top D^{-1} \\Phi = Q \\Sigma Q^\\top` (``k x k``), the exact prior's
+        :math:`G - a^\\top a + a^\\top (I + S)^{-1} a = G - B^\\top B`,
+        :math:`B = (\\Sigma / (1 + \\Sigma))^{1/2} Q^\\top a`, and the mean is
+        :math:`a^\\top (I + S)^{-1} \\Phi^\\top D^{-1} y`. No ``n x n`` matrix is formed."""
+        m = scores.shape[-2]
+        phi, a, ys = phi.double(), a.double(), values.double()
+        if noise is None and self.reward_noise is None:
+            spec = feature_spectrum(phi, ys, r)
+            rho, scale, _ = fit_spectrum(spec, None)
+            diag = rho.clamp_min(self.floor_noise)[..., None].expand(*rho.shape, m)
+        else:
+            fixed = match_noise(self.floor_noise, scores) if noise is None else noise
+            fixed = fixed.double().expand(*scores.shape[:-2], m)
+            if self.reward_noise is None:
+                scale = torch.ones(scores.shape[:-2], dtype=ys.dtype, device=ys.device)
+                diag = fixed
+            else:
+                total = self._reward_variance(fixed, scores).double()
+                total = total.expand(*scores.shape[:-2], m)
+                scale = fit_feature_scale(phi, ys, total.unsqueeze(-2), num_features=r)
+                diag = total / scale[..., None]
+        weighted = phi / diag.unsqueeze(-1)  # D^-1 Phi
+        sigma, q = torch.linalg.eigh(phi.mT @ weighted)  # S = Q diag(sigma) Q^T
+        sigma = sigma.clamp_min(0.0)
+        qa = q.mT @ a  # k x n
+        proj = q.mT @ (weighted.mT @ ys)  # k x 1
+        mean = (qa.mT @ (proj / (1 + sigma).unsqueeze(-1))).squeeze(-1)  # n
+        root = (sigma / (1 + sigma)).sqrt().unsqueeze(-1) * qa  # k x n
+        dt = scores.dtype
+        mean, root, scale = mean.to(dt), root.to(dt), scale.to(dt)
+        return self._root_posterior(mean, root, scale, metric, m)
+
+    def _root_posterior(self, mean, root, scale, metric, paths) -> GradientPosterior:
+        """The posterior with covariance :math:`s^2 (G - B^\\top B)` kept lazy."""
+        scaled = root.mT * scale.sqrt()[..., None, None]  # n x k
+        cov = metric.scaled(scale).linear_operator() - LowRankRootLinearOperator(scaled)
+        prior = scale.unsqueeze(-1) * metric.diagonal()
+        return GradientPosterior(mean, cov, metric, paths, prior, structure=(scale, scaled))
+
     def _sparse(self, scores, values, metric, noise) -> GradientPosterior:
         """Algorithm 1 with an ALD dictionary, one problem of the batch at a time (dictionaries
         of different problems differ in size)."""
@@ -451,10 +498,29 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
                 ))  # fmt: skip
                 post = self._solve(u, y, sub_metric, _noise_at(noise, index), features)
             means.append(post.mean)
-            covs.append(post.covariance)
+            covs.append(post)
             priors.append(post.prior_variance)
             sizes.append(kept.numel())
-        size = torch.tensor(sizes).reshape(batch)
+        size = torch.tensor(sizes, device=scores.device).reshape(batch)
+        if all(p._structure is not None for p in covs):  # lazy: pad the roots to one width
+            width = max(p._structure[1].shape[-1] for p in covs)
+            roots = torch.stack(
+                [torch.nn.functional.pad(p._structure[1], (0, width - p._structure[1].shape[-1]))
+                 for p in covs]
+            )  # fmt: skip
+            scales = torch.stack([p._structure[0] for p in covs]).reshape(batch)
+            roots = roots.reshape(*batch, *roots.shape[-2:])
+            cov = metric.scaled(scales).linear_operator() - LowRankRootLinearOperator(roots)
+            return GradientPosterior(
+                torch.stack(means).reshape(*batch, -1),
+                cov,
+                metric,
+                scores.shape[-2],
+                torch.stack(priors).reshape(*batch, -1),
+                dictionary_size=size,
+                structure=(scales, roots),
+            )
+        covs = [p.covariance for p in covs]
         return GradientPosterior(
             torch.stack(means).reshape(*batch, -1),
             torch.stack(covs).reshape(*batch, *covs[0].shape[-2:]),
@@ -645,8 +711,7 @@ class Model2(_BayesianEstimator):
             larger policies, where an absolute constant does not (``docs/policy_gradient.md``,
             ``docs/scripts/bias_choice.py``). ``0`` is the papers' kernel.
         sparsify: an ALD threshold for Algorithm 1 with a dictionary, as in :class:`Model1`.
-            The sparsified posterior's covariance is dense (``n x n``): for policies with many
-            parameters, the kernel-space solve (no ``sparsify``) keeps it lazy.
+            With a structured Fisher operator the sparsified covariance is kept lazy too.
     """
 
     def __init__(
@@ -708,6 +773,9 @@ class Model2(_BayesianEstimator):
 
     def _unscale(self, stats: Tensor, n: int) -> Tensor:
         return stats
+
+    def _lazy_dictionary(self, metric: Metric) -> bool:
+        return not metric.is_dense
 
     def _gram(self, scores, metric):
         gram = metric.gram(scores)

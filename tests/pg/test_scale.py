@@ -626,3 +626,38 @@ def test_monte_carlo_does_not_cancel_in_float32():
     assert rel_err(ref.covariance, exact) < 1e-8
     assert rel_err(low.covariance.double(), exact) < 1e-2
     assert (low.variance > 0).all()
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [{}, {"noise": 0.05}, {"reward_noise": RewardNoise(0.1, 3)}, {"bias": 0.0}],
+    ids=["fitted", "fixed", "reward", "papers-kernel"],
+)
+def test_sparsified_model2_with_a_structured_fisher_keeps_a_lazy_covariance(kwargs):
+    """The dictionary's posterior as s^2 G - B^T B: equal to the dense-metric one, batched."""
+    n, m = 30, 40
+    gen = _gen(100)
+    d = 0.5 + torch.rand(n, dtype=F64, generator=gen)
+    u = torch.randn(3, m, n, dtype=F64, generator=gen) * d.sqrt()
+    r = u[..., :3].sum(-1) + torch.randn(3, m, dtype=F64, generator=gen)
+    lazy = Model2(fisher=DiagLinearOperator(d), sparsify=1e-3, **kwargs).estimate(u, r)
+    assert not isinstance(lazy.covariance_operator, DenseLinearOperator)
+    dense = Model2(fisher=torch.diag(d), sparsify=1e-3, **kwargs).estimate(u, r)
+    assert torch.equal(lazy.dictionary_size, dense.dictionary_size)
+    assert rel_err(lazy.mean, dense.mean) < 1e-10
+    assert rel_err(lazy.variance, dense.variance) < 1e-10
+    assert rel_err(lazy.natural.variance, dense.natural.variance) < 1e-10
+    assert rel_err(lazy.covariance, dense.covariance) < 1e-10
+
+
+def test_sparsified_model2_forms_no_n_by_n_matrix():
+    n, m = 3000, 40
+    gen = _gen(101)
+    d = 0.5 + torch.rand(n, dtype=F64, generator=gen)
+    u = torch.randn(m, n, dtype=F64, generator=gen)
+    r = u[:, :5].sum(-1) + torch.randn(m, dtype=F64, generator=gen)
+    with LargeTensors() as mode:
+        post = Model2(fisher=DiagLinearOperator(d), sparsify=1e-3).estimate(u, r)
+        post.variance, post.natural.variance, post.direction_confidence()
+    assert mode.largest < n * n // 10, mode.largest
+    assert int(post.dictionary_size) == m
