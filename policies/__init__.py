@@ -6,5 +6,13 @@ from policies.gaussian import (
     GaussianBanditPolicy,
     LinearGaussianPolicy,
 )
+from policies.mlp import CategoricalMLPPolicy, GaussianMLPPolicy
 
-__all__ = ["BoundedLinearGaussianPolicy", "GaussianBanditPolicy", "LinearGaussianPolicy", "Policy"]
+__all__ = [
+    "BoundedLinearGaussianPolicy",
+    "CategoricalMLPPolicy",
+    "GaussianBanditPolicy",
+    "GaussianMLPPolicy",
+    "LinearGaussianPolicy",
+    "Policy",
+]
