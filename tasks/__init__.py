@@ -2,7 +2,8 @@
 
 from tasks.bandit import Bandit
 from tasks.base import Task
+from tasks.gym import GymTask
 from tasks.lqr import LQR, fit_lqr
 from tasks.rollout import Paths, rollout
 
-__all__ = ["LQR", "Bandit", "Paths", "Task", "fit_lqr", "rollout"]
+__all__ = ["LQR", "Bandit", "GymTask", "Paths", "Task", "fit_lqr", "rollout"]

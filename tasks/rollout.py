@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -23,12 +25,17 @@ class Paths:
         actions: ``batch x M x T x A``.
         rewards: ``batch x M x T`` (costs for a task that minimises).
         step_scores: ``batch x M x T x n`` per-step scores ``grad log mu(a_t | x_t)``.
+        mask: ``batch x M x T``, true for the steps that happened (episodes of a
+            :class:`~tasks.GymTask` end at different times), or ``None`` when every path runs the
+            whole horizon. Rewards and scores of the other steps are zero, and their states
+            repeat the episode's last one.
     """
 
     visited: Tensor
     actions: Tensor
     rewards: Tensor
     step_scores: Tensor
+    mask: Tensor | None = None
 
     def __post_init__(self) -> None:
         fields = {
@@ -53,6 +60,28 @@ class Paths:
                     f"Expected `{name}` of shape {fields[name][2]} with `batch x M x T` = "
                     f"{tuple(lead)} as `rewards`, got {tuple(getattr(self, name).shape)}."
                 )
+        if self.mask is not None and (
+            not isinstance(self.mask, Tensor)
+            or self.mask.dtype != torch.bool
+            or self.mask.shape != lead
+        ):
+            got = tuple(self.mask.shape) if isinstance(self.mask, Tensor) else self.mask
+            raise InputDataError(
+                f"Expected `mask` as a bool tensor of shape {tuple(lead)} (as `rewards`), "
+                f"got {got}."
+            )
+
+    @property
+    def observations(self) -> Tensor:
+        """``batch x M x T x S`` observations before each action (as the environment gave them)."""
+        return self.visited[..., :-1, :]
+
+    @property
+    def lengths(self) -> Tensor:
+        """``batch x M`` number of steps of each path."""
+        if self.mask is None:
+            return torch.full(self.rewards.shape[:-1], self.rewards.shape[-1])
+        return self.mask.sum(-1)
 
     @property
     def states(self) -> Tensor:
@@ -90,6 +119,7 @@ class Paths:
             self.actions[..., :num_paths, :, :],
             self.rewards[..., :num_paths, :],
             self.step_scores[..., :num_paths, :, :],
+            None if self.mask is None else self.mask[..., :num_paths, :],
         )
 
 
@@ -104,7 +134,8 @@ def rollout(
     """Sample ``batch_shape x num_paths`` paths of ``task`` under ``policy``.
 
     Args:
-        task: a :class:`~tasks.Task`.
+        task: a :class:`~tasks.Task` or a :class:`~tasks.GymTask` (episodes of different lengths:
+            the paths carry a ``mask``).
         policy: a :class:`~policies.Policy`.
         num_paths: ``M``, paths per batch entry.
         generator: the source of all randomness (policy and task).
@@ -122,6 +153,10 @@ def rollout(
             the policy and the task do not fit ``batch_shape``, or the task or the policy give
             states, actions or rewards of the wrong shape.
     """
+    from tasks.gym import GymTask
+
+    if isinstance(task, GymTask):
+        return _gym_rollout(task, policy, num_paths, generator, batch_shape)
     shape = _check_rollout(task, policy, num_paths, generator, batch_shape)
     with torch.no_grad():
         state = task.reset(shape, generator=generator)
@@ -190,3 +225,69 @@ def _check_step(shape, state: Tensor, action: Tensor, reward: Tensor, visited: T
             raise InputDataError(
                 f"`{who}` gave {what} of shape {tuple(value.shape)} for paths of shape {shape}."
             )
+
+
+def _gym_rollout(task, policy, num_paths, generator, batch_shape) -> Paths:
+    """One episode per sub-environment of a gymnasium vector env, seeded from ``generator``."""
+    if not isinstance(policy, Policy):
+        raise UnsupportedError(
+            f"Expected `policy` to be a policies.Policy, got {type(policy).__name__}."
+        )
+    num_paths = check_int(num_paths, "num_paths", minimum=1)
+    check_generator(generator)
+    policy.check_parameters("policy")
+    batch_shape = check_shape(() if batch_shape is None else batch_shape, "batch_shape")
+    shape = (*batch_shape, num_paths)
+    total = math.prod(shape)
+    dtype = next(iter(policy.parameters())).dtype
+    horizon = task.horizon
+    seeds = torch.randint(0, 2**31 - 1, (total,), generator=generator).tolist()
+    env = task.make_vector_env(total)
+    try:
+        try:
+            obs, _ = env.reset(seed=seeds)
+        except Exception:  # a native vector env takes one seed for all its sub-environments
+            obs, _ = env.reset(seed=seeds[0])
+        first = task.record_observation(obs, dtype)
+        visited = first.new_zeros((total, horizon + 1, first.shape[-1]))
+        visited[:, 0] = first
+        actions = rewards = None
+        mask = torch.zeros((total, horizon), dtype=torch.bool)
+        alive = torch.ones(total, dtype=torch.bool)
+        steps = 0
+        with torch.no_grad():
+            for t in range(horizon):
+                if not bool(alive.any()):
+                    break
+                action = policy.sample(task.features(visited[:, t]), generator=generator)
+                if actions is None:
+                    if action.shape != (total, task.action_dim):
+                        raise InputDataError(
+                            f"`policy` gave actions of shape {tuple(action.shape)} for "
+                            f"{total} observations; expected ({total}, {task.action_dim})."
+                        )
+                    task.check_actions(action)
+                    actions = action.new_zeros((total, horizon, task.action_dim))
+                    rewards = torch.zeros((total, horizon), dtype=dtype)
+                obs, reward, terminated, truncated, _ = env.step(task.env_action(action))
+                now = task.record_observation(obs, dtype)
+                actions[alive, t] = action[alive]
+                rewards[alive, t] = torch.as_tensor(np.asarray(reward), dtype=dtype)[alive]
+                mask[:, t] = alive
+                visited[:, t + 1] = torch.where(alive.unsqueeze(-1), now, visited[:, t])
+                ended = torch.as_tensor(np.asarray(terminated) | np.asarray(truncated))
+                alive = alive & ~ended
+                steps = t + 1
+    finally:
+        env.close()
+    visited, actions = visited[:, : steps + 1], actions[:, :steps]
+    rewards, mask = rewards[:, :steps], mask[:, :steps]
+    step_scores = policy.scores(task.features(visited[:, :-1]), actions).detach()
+    step_scores = step_scores * mask.unsqueeze(-1)
+    return Paths(
+        visited.reshape(*shape, *visited.shape[1:]),
+        actions.reshape(*shape, *actions.shape[1:]),
+        rewards.reshape(*shape, steps),
+        step_scores.reshape(*shape, *step_scores.shape[1:]),
+        mask.reshape(*shape, steps),
+    )
