@@ -144,6 +144,11 @@ class GymTask:
                 target.close()
 
     @property
+    def gym_error(self) -> type[Exception]:
+        """gymnasium's error type (what its environments raise for bad calls)."""
+        return _gymnasium().error.Error
+
+    @property
     def discrete_observations(self) -> bool:
         return isinstance(self.observation_space, _gymnasium().spaces.Discrete)
 

@@ -233,6 +233,11 @@ def _gym_rollout(task, policy, num_paths, generator, batch_shape) -> Paths:
         raise UnsupportedError(
             f"Expected `policy` to be a policies.Policy, got {type(policy).__name__}."
         )
+    if policy.batch_shape:
+        raise UnsupportedError(
+            f"A GymTask is rolled out with one policy; got a batch of policies of shape "
+            f"{tuple(policy.batch_shape)} (use `batch_shape` for repetitions)."
+        )
     num_paths = check_int(num_paths, "num_paths", minimum=1)
     check_generator(generator)
     policy.check_parameters("policy")
@@ -246,7 +251,7 @@ def _gym_rollout(task, policy, num_paths, generator, batch_shape) -> Paths:
     try:
         try:
             obs, _ = env.reset(seed=seeds)
-        except Exception:  # a native vector env takes one seed for all its sub-environments
+        except (task.gym_error, TypeError, ValueError):  # a native vector env: one seed for all
             obs, _ = env.reset(seed=seeds[0])
         first = task.record_observation(obs, dtype)
         visited = first.new_zeros((total, horizon + 1, first.shape[-1]))

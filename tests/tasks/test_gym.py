@@ -207,3 +207,12 @@ def test_rollout_arguments_are_checked():
     with pytest.raises(InputDataError, match="num_actions=2"):
         for seed in range(20):  # until a draw of the third action
             tasks.rollout(task, wrong, 8, generator=_gen(seed))
+
+
+def test_a_batch_of_policies_is_refused():
+    import policies
+
+    task = tasks.GymTask("CartPole-v1", horizon=5)
+    batched = policies.LinearGaussianPolicy(gain=torch.zeros(3), std=torch.ones(3))
+    with pytest.raises(UnsupportedError, match="batch of policies"):
+        tasks.rollout(task, batched, 2, generator=_gen(0))
