@@ -284,11 +284,8 @@ class Metric:
         if self.kind == "diag":
             return DiagLinearOperator(1.0 / self.parts[0])
         if self.kind == "lowrank":
-            v, d = self.parts
-            root = torch.linalg.solve_triangular(
-                self._capacitance_cholesky(), (v / d.unsqueeze(-1)).mT, upper=False
-            ).mT  # D^-1 V L_cap^-T: G^-1 = D^-1 - root root^T
-            return DiagLinearOperator(1.0 / d) - LowRankRootLinearOperator(root)
+            d = self.parts[1]
+            return DiagLinearOperator(1.0 / d) - LowRankRootLinearOperator(self._woodbury_root())
         if self.kind == "kron":
             return KroneckerProductLinearOperator(
                 *(DenseLinearOperator(torch.cholesky_inverse(c)) for c in self._kron_choleskys())
@@ -302,10 +299,8 @@ class Metric:
         if self.kind == "diag":
             return variances / self.parts[0].square()
         if self.kind == "lowrank":  # G^-1 = D^-1 - W W^T
-            v, d = self.parts
-            w = torch.linalg.solve_triangular(
-                self._capacitance_cholesky(), (v / d.unsqueeze(-1)).mT, upper=False
-            ).mT  # n x k
+            d = self.parts[1]
+            w = self._woodbury_root()  # n x k
             inner = w.mT @ (variances.unsqueeze(-1) * w)  # k x k: W^T diag(v) W
             cross = (w.square().sum(-1)) * variances / d
             return variances / d.square() - 2 * cross + ((w @ inner) * w).sum(-1)
@@ -360,6 +355,13 @@ class Metric:
             cap.diagonal(dim1=-2, dim2=-1).add_(1.0)
             self._cache["cap"] = torch.linalg.cholesky(cap)
         return self._cache["cap"]
+
+    def _woodbury_root(self) -> Tensor:
+        """:math:`W = D^{-1} V L_{cap}^{-\\top}` (``n x k``): :math:`G^{-1} = D^{-1} - W W^\\top`
+        (the Woodbury identity)."""
+        v, d = self.parts
+        cap = self._capacitance_cholesky()
+        return torch.linalg.solve_triangular(cap, (v / d.unsqueeze(-1)).mT, upper=False).mT
 
     def _kron_choleskys(self) -> tuple[Tensor, Tensor]:
         if "kron" not in self._cache:

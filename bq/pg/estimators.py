@@ -623,7 +623,7 @@ class Model1(_BayesianEstimator):
 
     def _features(self, scores, metric):
         phi = quadratic_features(metric.whiten(scores))
-        return phi, self._feature_mean(scores.shape[-1], phi)
+        return phi, self._feature_mean_of(metric, scores.shape[-1], phi)
 
     def _rows(self, scores, returns, metric):
         """Rows ``(1, w, w_i^2, w_i w_j (i < j), R u)``: the quadratic features without their
@@ -645,9 +645,6 @@ class Model1(_BayesianEstimator):
         torch.mul(scores.mT.expand(out.shape), returns.unsqueeze(-2), out=out)  # R u
         return buf
 
-    def _feature_mean_of(self, metric, n, like):
-        return self._feature_mean(n, like)
-
     def _unscale(self, stats: Tensor, n: int) -> Tensor:
         """Statistics of the true features from those of :meth:`_rows`' unscaled rows."""
         r = self._num_features(n)
@@ -656,7 +653,7 @@ class Model1(_BayesianEstimator):
         factor[1 + 2 * n : r] = SQRT2
         return stats * (factor.unsqueeze(-1) * factor)
 
-    def _feature_mean(self, n, like):
+    def _feature_mean_of(self, metric, n, like):
         a = torch.zeros((n + 1) * (n + 2) // 2, 1, dtype=like.dtype, device=like.device)
         a[0] = 1.0
         a[1 + n : 1 + 2 * n] = 1.0  # E[phi(w)] for E[w w^T] = I (journal Proposition 3)
@@ -746,12 +743,10 @@ class Model2(_BayesianEstimator):
 
     def _features(self, scores, metric):
         w = metric.whiten(scores)
-        a = metric.whiten(metric.to_dense()).mT  # L^-1 G (= L^T): the mean of the features
         bias = self.constant(scores.shape[-1])
         if bias > 0:
             w = torch.cat([torch.full_like(w[..., :1], bias**0.5), w], dim=-1)
-            a = torch.cat([torch.zeros_like(a[..., :1, :]), a], dim=-2)
-        return w, a
+        return w, self._feature_mean_of(metric, scores.shape[-1], w)
 
     def _rows(self, scores, returns, metric):
         m, n = scores.shape[-2:]
