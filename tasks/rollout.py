@@ -130,6 +130,7 @@ def rollout(
     *,
     generator: torch.Generator | None = None,
     batch_shape: tuple[int, ...] | None = None,
+    scores: bool = True,
 ) -> Paths:
     """Sample ``batch_shape x num_paths`` paths of ``task`` under ``policy``.
 
@@ -155,8 +156,10 @@ def rollout(
     """
     from tasks.gym import GymTask
 
+    if not isinstance(scores, bool):
+        raise InputDataError(f"Expected `scores` to be True or False, got {scores!r}.")
     if isinstance(task, GymTask):
-        return _gym_rollout(task, policy, num_paths, generator, batch_shape)
+        return _gym_rollout(task, policy, num_paths, generator, batch_shape, scores)
     shape = _check_rollout(task, policy, num_paths, generator, batch_shape)
     with torch.no_grad():
         state = task.reset(shape, generator=generator)
@@ -175,7 +178,10 @@ def rollout(
             actions[t] = action
             rewards[t] = reward
     visited, actions = visited.movedim(0, -2), actions.movedim(0, -2)
-    step_scores = policy.scores(visited[..., :-1, :], actions).detach()
+    if scores:
+        step_scores = policy.scores(visited[..., :-1, :], actions).detach()
+    else:
+        step_scores = visited.new_zeros((*actions.shape[:-1], 0))
     return Paths(visited, actions, rewards.movedim(0, -1), step_scores)
 
 
@@ -227,7 +233,7 @@ def _check_step(shape, state: Tensor, action: Tensor, reward: Tensor, visited: T
             )
 
 
-def _gym_rollout(task, policy, num_paths, generator, batch_shape) -> Paths:
+def _gym_rollout(task, policy, num_paths, generator, batch_shape, scores) -> Paths:
     """One episode per sub-environment of a gymnasium vector env, seeded from ``generator``."""
     if not isinstance(policy, Policy):
         raise UnsupportedError(
@@ -287,8 +293,12 @@ def _gym_rollout(task, policy, num_paths, generator, batch_shape) -> Paths:
         env.close()
     visited, actions = visited[:, : steps + 1], actions[:, :steps]
     rewards, mask = rewards[:, :steps], mask[:, :steps]
-    step_scores = policy.scores(task.features(visited[:, :-1]), actions).detach()
-    step_scores = step_scores * mask.unsqueeze(-1)
+    n = policy.num_parameters if scores else 0
+    step_scores = visited.new_zeros((total, steps, n))
+    if scores:  # only the steps that happened: episodes end at different times
+        step_scores[mask] = policy.scores(
+            task.features(visited[:, :-1][mask]), actions[mask]
+        ).detach()
     return Paths(
         visited.reshape(*shape, *visited.shape[1:]),
         actions.reshape(*shape, *actions.shape[1:]),

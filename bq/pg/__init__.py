@@ -6,6 +6,7 @@ with Fisher kernels, and :class:`MonteCarlo` is the likelihood-ratio estimator o
 This package speaks to policies and tasks only through score and return tensors.
 """
 
+from bq.pg.baseline import MonteCarloBaseline
 from bq.pg.estimators import GradientEstimator, Model1, Model2, MonteCarlo, RewardNoise
 from bq.pg.fisher import (
     damped_empirical_fisher,
@@ -15,6 +16,7 @@ from bq.pg.fisher import (
 )
 from bq.pg.optimize import AdaptiveSampleSize, History, PathBatch, optimize
 from bq.pg.posterior import GradientPosterior
+from bq.pg.steps import StepBatch, StepEstimator
 from bq.pg.updates import (
     ConstantSchedule,
     Conventional,
@@ -37,11 +39,14 @@ __all__ = [
     "Model1",
     "Model2",
     "MonteCarlo",
+    "MonteCarloBaseline",
     "Natural",
     "PathBatch",
     "RewardNoise",
     "Schedule",
     "SignalToNoise",
+    "StepBatch",
+    "StepEstimator",
     "UpdateRule",
     "VarianceScaled",
     "damped_empirical_fisher",

@@ -33,6 +33,7 @@ from bq.exceptions import InputDataError, UnsupportedError
 from bq.pg._checks import check_paths
 from bq.pg.estimators import GradientEstimator, MonteCarlo
 from bq.pg.posterior import GradientPosterior
+from bq.pg.steps import StepBatch, StepEstimator
 from bq.pg.updates import Conventional, HarmonicSchedule, Natural, Schedule, UpdateRule
 
 __all__ = ["AdaptiveSampleSize", "History", "PathBatch", "optimize"]
@@ -46,19 +47,42 @@ class PathBatch:
         scores: ``batch x M x n`` path scores.
         returns: ``batch x M`` path returns.
         extras: anything else a Fisher source may need (e.g. the raw paths).
+        steps: the per-step samples of the same paths, a :class:`~bq.pg.StepBatch`, for the
+            estimators that need them (:class:`~bq.pg.StepEstimator`).
     """
 
     scores: Tensor
     returns: Tensor
     extras: object = None
+    steps: StepBatch | None = None
 
     def __post_init__(self) -> None:
         self.scores, self.returns = check_paths(self.scores, self.returns)
+        if self.steps is not None:
+            if not isinstance(self.steps, StepBatch):
+                raise InputDataError(
+                    f"Expected `steps` to be a bq.pg.StepBatch, got {type(self.steps).__name__}."
+                )
+            if self.steps.scores.shape[-3] != self.scores.shape[-2]:
+                raise InputDataError(
+                    f"Expected `steps` of the same {self.scores.shape[-2]} paths as `scores`, "
+                    f"got {self.steps.scores.shape[-3]}."
+                )
+
+    @classmethod
+    def from_steps(cls, steps: StepBatch, extras: object = None) -> PathBatch:
+        """Path scores and returns summed from ``steps``, which the batch keeps."""
+        return cls(steps.path_scores, steps.returns, extras, steps)
 
     def cat(self, other: PathBatch) -> PathBatch:
         """Both batches' paths side by side (``extras`` are dropped)."""
+        steps = None
+        if self.steps is not None and other.steps is not None:
+            steps = self.steps.cat(other.steps)
         return PathBatch(
-            torch.cat([self.scores, other.scores], -2), torch.cat([self.returns, other.returns], -1)
+            torch.cat([self.scores, other.scores], -2),
+            torch.cat([self.returns, other.returns], -1),
+            steps=steps,
         )
 
 
@@ -406,7 +430,9 @@ def optimize(
 
     Args:
         sampler: ``sampler(theta, num_paths, generator) -> PathBatch``.
-        estimator: a :class:`~bq.pg.GradientEstimator` (Model 1, Model 2, Monte Carlo).
+        estimator: a :class:`~bq.pg.GradientEstimator` (Model 1, Model 2, Monte Carlo), or a
+            :class:`~bq.pg.StepEstimator` (the actor-critic, Monte Carlo with a baseline), which
+            reads the batch's per-step ``steps``.
         theta: ``batch x n`` initial parameters (one row per independent run).
         num_updates: ``N``.
         sample_size: paths per update, or an :class:`AdaptiveSampleSize`.
@@ -545,6 +571,15 @@ def _estimate(sampler, estimator, theta, sample_size, fisher, generator):
 
 def _posterior(estimator, theta, batch: PathBatch, fisher) -> GradientPosterior:
     _check_batch(batch, theta)
+    if isinstance(estimator, StepEstimator):
+        if batch.steps is None:
+            raise UnsupportedError(
+                f"{type(estimator).__name__} needs per-step samples: the sampler's PathBatch "
+                "has no `steps` (build it with PathBatch.from_steps)."
+            )
+        if fisher is None:
+            return estimator.estimate_steps(batch.steps)
+        return estimator.estimate_steps(batch.steps, fisher=fisher(theta, batch))
     if fisher is None:
         return estimator.estimate(batch.scores, batch.returns)
     return estimator.estimate(batch.scores, batch.returns, fisher=fisher(theta, batch))
