@@ -1,0 +1,712 @@
+"""Policy gradients of MLP policies on gymnasium environments (beyond the journal's LQR).
+
+This module wires ``tasks.GymTask``, the MLP policies of ``policies`` and ``bq.pg`` together
+(the application layer):
+
+* :class:`GymSampler`: the path sampler of :func:`bq.pg.optimize` (one rollout per run, the
+  runs' episodes padded to a common length, per-step samples kept for the Markov estimators);
+* :func:`mlp_policy` and :func:`make_estimator`: the policy and the estimators by name;
+* :func:`reference_gradient`: a Monte Carlo reference gradient over many episodes, with its
+  standard error, computed without per-step scores (one backward pass per chunk);
+* :func:`gym_gradient`: gradient quality (cosine similarity, relative MSE) of each estimator
+  against the reference, at several sample sizes, on the same episodes;
+* :func:`gym_train`: learning curves (return against environment steps) of several
+  estimators over seeds, and the steps each seed needed to reach the environment's reward
+  threshold.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass
+
+import torch
+from linear_operator.operators import (
+    DiagLinearOperator,
+    LowRankRootAddedDiagLinearOperator,
+    LowRankRootLinearOperator,
+)
+from torch import Tensor
+
+import bq
+import policies
+import tasks
+from bq.exceptions import InputDataError, NumericalError, UnsupportedError
+
+#: the estimators by command-line name, and their labels in tables and JSON
+ESTIMATORS = {
+    "mc": "MC",
+    "mc-baseline": "MC-baseline",
+    "model1": "Model 1",
+    "model2": "Model 2",
+    "bac": "BAC",
+}
+
+#: the relative damping of the empirical Fisher information of Models 1 and 2
+FISHER_DAMPING = 1e-3
+
+
+def bac_available() -> bool:
+    """Whether ``bq.pg`` provides the Bayesian actor-critic."""
+    return getattr(bq.pg, "BayesianActorCritic", None) is not None
+
+
+def available_estimators() -> tuple[str, ...]:
+    """The estimator names this installation can build (``bac`` only where ``bq.pg`` has it)."""
+    return tuple(name for name in ESTIMATORS if name != "bac" or bac_available())
+
+
+# --- task, policy, sampler -----------------------------------------------------------------------
+def check_env_id(env_id: str) -> str:
+    """``env_id`` if gymnasium registers it; otherwise :class:`InputDataError` (no env is made)."""
+    import gymnasium
+
+    if not isinstance(env_id, str) or env_id not in gymnasium.envs.registry:
+        raise InputDataError(
+            f"Expected `env` to be a registered gymnasium id (e.g. 'CartPole-v1'), got {env_id!r}."
+        )
+    return env_id
+
+
+def make_task(env_id: str) -> tasks.GymTask:
+    """The gymnasium environment ``env_id`` as a task (its own time limit as the horizon)."""
+    return tasks.GymTask(check_env_id(env_id))
+
+
+def mlp_policy(
+    task: tasks.GymTask, hidden_sizes=(32, 32), seed: int = 0, activation: str = "tanh"
+) -> policies.Policy:
+    """An MLP policy for ``task``: categorical for Discrete actions, Gaussian for Box actions.
+
+    The initial weights are drawn from a generator seeded with ``seed`` (float64).
+    """
+    generator = torch.Generator().manual_seed(seed)
+    if task.num_actions is not None:
+        return policies.CategoricalMLPPolicy(
+            task.observation_dim,
+            task.num_actions,
+            hidden_sizes=tuple(hidden_sizes),
+            activation=activation,
+            generator=generator,
+        )
+    return policies.GaussianMLPPolicy(
+        task.observation_dim,
+        task.action_dim,
+        hidden_sizes=tuple(hidden_sizes),
+        activation=activation,
+        generator=generator,
+    )
+
+
+def step_batch(paths, task: tasks.GymTask) -> bq.pg.StepBatch:
+    """The per-step samples of gym ``paths`` (scores, rewards, policy inputs, mask)."""
+    return bq.pg.StepBatch(
+        paths.step_scores, paths.rewards, task.features(paths.observations), paths.mask
+    )
+
+
+def stack_steps(batches: list[bq.pg.StepBatch]) -> bq.pg.StepBatch:
+    """Step batches of one run each (``M x T_r x ...``), padded to a common ``T`` (mask false)
+    and stacked on a leading runs dimension."""
+    horizon = max(b.horizon for b in batches)
+    pad = torch.nn.functional.pad
+    scores, rewards, obs, mask = [], [], [], []
+    for b in batches:
+        extra = horizon - b.horizon
+        m = b.mask if b.mask is not None else torch.ones_like(b.rewards, dtype=torch.bool)
+        scores.append(pad(b.scores, (0, 0, 0, extra)))
+        rewards.append(pad(b.rewards, (0, extra)))
+        last = b.observations[..., -1:, :].expand(*b.observations.shape[:-2], extra, -1)
+        obs.append(torch.cat([b.observations, last], dim=-2))
+        mask.append(pad(m, (0, extra), value=False))
+    return bq.pg.StepBatch(
+        torch.stack(scores), torch.stack(rewards), torch.stack(obs), torch.stack(mask)
+    )
+
+
+@dataclass
+class GymSampler:
+    """``bq.pg`` path sampler: ``sampler(theta, num_paths, generator) -> PathBatch``.
+
+    ``theta`` is ``runs x n``; each run's policy is rolled out in turn (a gym rollout takes one
+    policy), and the runs' episodes are padded to a common length. The batch carries the
+    per-step samples (``steps``) and, in ``extras``, the ``runs x M`` episode lengths. With
+    ``record`` a list, every call appends ``(returns, lengths)`` (both ``runs x M``) to it: the
+    learning curves of :func:`gym_train` read them.
+    """
+
+    task: tasks.GymTask
+    policy: policies.Policy
+    record: list | None = None
+
+    def __call__(self, theta: Tensor, num_paths: int, generator) -> bq.pg.PathBatch:
+        if theta.dim() != 2 or theta.shape[-1] != self.policy.num_parameters:
+            raise InputDataError(
+                f"Expected `theta` of shape `runs x {self.policy.num_parameters}`, got "
+                f"{tuple(theta.shape)}."
+            )
+        batches, lengths = [], []
+        for row in theta:
+            self.policy.theta = row
+            paths = tasks.rollout(self.task, self.policy, num_paths, generator=generator)
+            batches.append(step_batch(paths, self.task))
+            lengths.append(paths.lengths)
+        steps = stack_steps(batches)
+        lengths = torch.stack(lengths)
+        if self.record is not None:
+            self.record.append((steps.returns.detach().clone(), lengths))
+        return bq.pg.PathBatch.from_steps(steps, extras={"lengths": lengths})
+
+
+# --- estimators -----------------------------------------------------------------------------------
+def step_fisher(steps: bq.pg.StepBatch, damping: float = FISHER_DAMPING):
+    r"""The damped empirical Fisher information from per-step scores, ``batch x n x n``.
+
+    .. math::
+        \hat G = \frac1M \sum_i \sum_t u_{it} u_{it}^\top + \lambda I, \qquad
+        \lambda = \mathrm{damping} \cdot \mathrm{tr}(\hat G_0) / n,
+
+    over the steps that happened (padding scores are zero and add nothing). It is a
+    low-rank-plus-diagonal operator (root ``n x M T``) when the steps are fewer than the
+    parameters, and a dense matrix otherwise (its Woodbury solves would cost more than the
+    ``n x n`` factorisation).
+    """
+    scores = steps.scores * steps.weights.unsqueeze(-1)
+    flat = scores.flatten(-3, -2)  # batch x (M T) x n
+    m, n = steps.num_paths, steps.num_parameters
+    trace = flat.square().sum((-2, -1)) / m
+    lam = (damping * trace / n).clamp_min(torch.finfo(flat.dtype).tiny)
+    if flat.shape[-2] < n:
+        root = flat.mT / math.sqrt(m)
+        diag = lam.unsqueeze(-1).expand(*root.shape[:-1])
+        return LowRankRootAddedDiagLinearOperator(
+            LowRankRootLinearOperator(root), DiagLinearOperator(diag)
+        )
+    eye = torch.eye(n, dtype=flat.dtype, device=flat.device)
+    return flat.mT @ flat / m + lam[..., None, None] * eye
+
+
+def make_estimator(name: str) -> bq.pg.GradientEstimator:
+    """An estimator by name: ``mc``, ``mc-baseline``, ``model1``, ``model2`` or ``bac``.
+
+    Models 1 and 2 take their Fisher information from the steps (:func:`step_fisher`, given by
+    :func:`fisher_source` or :func:`estimate`).
+    """
+    if name not in ESTIMATORS:
+        raise InputDataError(f"Expected `estimator` to be one of {list(ESTIMATORS)}, got {name!r}.")
+    if name == "mc":
+        return bq.pg.MonteCarlo()
+    if name == "mc-baseline":
+        return bq.pg.MonteCarloBaseline(discount=1.0)
+    if name == "model1":
+        return bq.pg.Model1()
+    if name == "model2":
+        return bq.pg.Model2()
+    if not bac_available():
+        raise UnsupportedError(
+            "The estimator 'bac' needs bq.pg.BayesianActorCritic, which this version of bq.pg "
+            "does not provide."
+        )
+    return bq.pg.BayesianActorCritic(discount=1.0)
+
+
+def needs_fisher(name: str) -> bool:
+    return name in ("model1", "model2")
+
+
+def fisher_source(theta: Tensor, batch: bq.pg.PathBatch):
+    """A ``bq.pg.optimize`` Fisher source: :func:`step_fisher` of the batch's steps."""
+    return step_fisher(batch.steps)
+
+
+def estimate(name: str, estimator, steps: bq.pg.StepBatch) -> bq.pg.GradientPosterior:
+    """The gradient posterior of the estimator ``name`` from per-step samples."""
+    if isinstance(estimator, bq.pg.StepEstimator):
+        return estimator.estimate_steps(steps)
+    if needs_fisher(name):
+        return estimator.estimate(steps.path_scores, steps.returns, fisher=step_fisher(steps))
+    return estimator.estimate(steps.path_scores, steps.returns)
+
+
+# --- the reference gradient ----------------------------------------------------------------------
+def reference_gradient(
+    task: tasks.GymTask,
+    policy: policies.Policy,
+    episodes: int,
+    generator: torch.Generator,
+    chunk: int = 5_000,
+) -> tuple[Tensor, Tensor]:
+    r"""A Monte Carlo policy gradient over ``episodes`` episodes, and its standard error.
+
+    .. math::
+        \hat g_c = \frac{1}{N_c} \nabla_\theta \sum_i \sum_t \log \mu(a_{it} \mid x_{it})
+        \bigl(G_{it} - b_t\bigr),
+
+    per chunk ``c`` of ``chunk`` episodes, with :math:`G_{it}` the returns-to-go and
+    :math:`b_t` the mean return-to-go at step ``t`` of the episodes of the *previous* chunk
+    (zero for the first), which is independent of the chunk's actions and so keeps every chunk
+    unbiased. The rollouts carry no per-step scores; one backward pass per chunk. The estimate
+    is the episode-weighted mean of the chunks, its standard error the spread of the chunk
+    estimates (``n`` per component; ``inf`` with a single chunk).
+    """
+    episodes = int(episodes)
+    if episodes < 1:
+        raise InputDataError(f"Expected `episodes` >= 1, got {episodes}.")
+    if chunk < 1:
+        raise InputDataError(f"Expected `chunk` >= 1, got {chunk}.")
+    estimates, sizes = [], []
+    baseline = torch.zeros(0, dtype=torch.float64)
+    done = 0
+    while done < episodes:
+        size = min(chunk, episodes - done)
+        paths = tasks.rollout(task, policy, size, generator=generator, scores=False)
+        mask = paths.mask
+        rewards = paths.rewards * mask
+        to_go = rewards.flip(-1).cumsum(-1).flip(-1)  # M x T
+        horizon = to_go.shape[-1]
+        b = torch.zeros(horizon, dtype=to_go.dtype)
+        k = min(horizon, baseline.shape[0])
+        b[:k] = baseline[:k]
+        advantage = (to_go - b)[mask]
+        policy.zero_grad(set_to_none=True)
+        with torch.enable_grad():
+            log_p = policy.log_prob(task.features(paths.observations[mask]), paths.actions[mask])
+            (log_p * advantage).sum().div(size).backward()
+        grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in policy.parameters()]
+        estimates.append(torch.cat([g.reshape(-1) for g in grads]).detach().clone())
+        sizes.append(size)
+        policy.zero_grad(set_to_none=True)
+        alive = mask.sum(0)
+        baseline = (to_go.sum(0) / alive.clamp_min(1)).where(alive > 0, torch.zeros(()))
+        done += size
+    g = torch.stack(estimates)  # C x n
+    w = torch.tensor(sizes, dtype=g.dtype)
+    mean = (w.unsqueeze(-1) * g).sum(0) / w.sum()
+    if len(sizes) < 2:
+        return mean, torch.full_like(mean, math.inf)
+    # the chunks' estimates have variance sigma^2 / N_c: weighted spread around the mean
+    var = (w.unsqueeze(-1) * (g - mean).square()).sum(0) / (len(sizes) - 1)
+    return mean, (var / w.sum()).sqrt()
+
+
+# --- gradient quality --------------------------------------------------------------------------
+@dataclass(frozen=True)
+class GymGradientConfig:
+    """The gradient-quality experiment on one environment.
+
+    Timing: ``bpg reproduce gym-gradient --env CartPole-v1`` with these defaults is stated in
+    the project's docs; the reference rollouts take most of it.
+    """
+
+    env: str = "CartPole-v1"
+    runs: int = 20
+    sample_sizes: tuple[int, ...] = (5, 10, 20, 50, 100)
+    hidden_sizes: tuple[int, ...] = (32, 32)
+    reference_episodes: int = 100_000
+    reference_chunk: int = 5_000
+    estimators: tuple[str, ...] | None = None  # default: every available one
+    seed: int = 0
+
+
+def _mean_se(values: list[float]) -> tuple[float, float]:
+    t = torch.tensor(values, dtype=torch.float64)
+    se = t.std().item() / math.sqrt(t.numel()) if t.numel() > 1 else math.nan
+    return t.mean().item(), se
+
+
+def gym_gradient(config: GymGradientConfig = GymGradientConfig(), progress=None) -> dict:
+    """Cosine similarity and relative MSE of each estimator against a reference gradient.
+
+    One fixed, seeded, randomly initialised MLP policy. Per run, ``max(sample_sizes)`` episodes
+    are rolled out once and each sample size ``m`` takes the first ``m`` of them, so every
+    estimator and every size sees the same episodes. ``progress(done, total, label)`` is called
+    after the reference and after each run.
+    """
+    names = config.estimators or available_estimators()
+    for name in names:
+        if name not in ESTIMATORS:
+            raise InputDataError(f"Expected `estimators` among {list(ESTIMATORS)}, got {name!r}.")
+    if config.runs < 1:
+        raise InputDataError(f"Expected `runs` >= 1, got {config.runs}.")
+    sizes = tuple(config.sample_sizes)
+    if not sizes or min(sizes) < 2:
+        raise InputDataError(f"Expected `sample_sizes` of integers >= 2, got {sizes}.")
+    task = make_task(config.env)
+    policy = mlp_policy(task, config.hidden_sizes, seed=config.seed)
+    estimators = {name: make_estimator(name) for name in names}
+    generator = torch.Generator().manual_seed(config.seed)
+    total = config.runs + 1
+    start = time.perf_counter()
+    ref, ref_se = reference_gradient(
+        task, policy, config.reference_episodes, generator, config.reference_chunk
+    )
+    reference_seconds = time.perf_counter() - start
+    if progress is not None:
+        progress(1, total, "reference")
+    ref_norm2 = ref.square().sum().item()
+    if ref_norm2 == 0.0:
+        raise NumericalError("The reference gradient is zero; cannot compare.")
+    cosine = {name: {m: [] for m in sizes} for name in names}
+    rel = {name: {m: [] for m in sizes} for name in names}
+    seconds = dict.fromkeys(names, 0.0)
+    for r in range(config.runs):
+        paths = tasks.rollout(task, policy, max(sizes), generator=generator)
+        for m in sizes:
+            steps = step_batch(paths.first(m), task)
+            for name, est in estimators.items():
+                t0 = time.perf_counter()
+                g = estimate(name, est, steps).mean.detach()
+                seconds[name] += time.perf_counter() - t0
+                cos = (g @ ref) / (g.norm() * math.sqrt(ref_norm2)).clamp_min(1e-300)
+                cosine[name][m].append(cos.item())
+                rel[name][m].append((g - ref).square().sum().item() / ref_norm2)
+        if progress is not None:
+            progress(r + 2, total, f"run {r + 1}")
+    out = {
+        "env": config.env,
+        "num_parameters": policy.num_parameters,
+        "sample_sizes": list(sizes),
+        "reference_episodes": config.reference_episodes,
+        "cosine": {},
+        "stderr": {},
+        "relative_mse": {},
+        "relative_mse_stderr": {},
+    }
+    for name in names:
+        label = ESTIMATORS[name]
+        c = [_mean_se(cosine[name][m]) for m in sizes]
+        e = [_mean_se(rel[name][m]) for m in sizes]
+        out["cosine"][label] = [v for v, _ in c]
+        out["stderr"][label] = [s for _, s in c]
+        out["relative_mse"][label] = [v for v, _ in e]
+        out["relative_mse_stderr"][label] = [s for _, s in e]
+    out["reference"] = {
+        "how": (
+            f"Monte Carlo over {config.reference_episodes} episodes in chunks of "
+            f"{config.reference_chunk}: returns-to-go minus the previous chunk's mean "
+            "return-to-go per time step, one backward pass of the log-likelihood per chunk"
+        ),
+        "norm": math.sqrt(ref_norm2),
+        "stderr_relative": ref_se.square().sum().sqrt().item() / math.sqrt(ref_norm2),
+        "seconds": reference_seconds,
+    }
+    out["estimator_seconds"] = {ESTIMATORS[n]: s for n, s in seconds.items()}
+    out["config"] = asdict(config) | {
+        "sample_sizes": list(sizes),
+        "hidden_sizes": list(config.hidden_sizes),
+        "estimators": list(names),
+    }
+    return out
+
+
+def format_gym_gradient(out: dict) -> str:
+    """Mean cosine similarity (+- s.e. over runs) and relative MSE per estimator and size."""
+    sizes = out["sample_sizes"]
+    head = " | ".join(f"M={m}" for m in sizes)
+    lines = [
+        f"{out['env']}, MLP with {out['num_parameters']} parameters; reference over "
+        f"{out['reference_episodes']} episodes (relative s.e. "
+        f"{out['reference']['stderr_relative']:.3f})",
+        "",
+        f"| cosine similarity | {head} |",
+        "|---|" + "---|" * len(sizes),
+    ]
+    for label, values in out["cosine"].items():
+        cells = [f"{v:.3f} +- {s:.3f}" for v, s in zip(values, out["stderr"][label], strict=True)]
+        lines.append(f"| {label} | {' | '.join(cells)} |")
+    lines += ["", f"| relative MSE | {head} |", "|---|" + "---|" * len(sizes)]
+    for label, values in out["relative_mse"].items():
+        errs = out["relative_mse_stderr"][label]
+        cells = [f"{v:.3g} +- {s:.2g}" for v, s in zip(values, errs, strict=True)]
+        lines.append(f"| {label} | {' | '.join(cells)} |")
+    return "\n".join(lines)
+
+
+# --- policy optimisation -------------------------------------------------------------------------
+@dataclass(frozen=True)
+class NormalisedStep(bq.pg.UpdateRule):
+    """A step of unit length along the posterior mean: ``m / ||m||``.
+
+    With it the learning rate is the step's length in parameter space, the same for every
+    estimator whatever the scale of its gradient estimate (which grows with the returns and the
+    episodes' length, by orders of magnitude over a CartPole run): the estimators are compared
+    on the direction they give.
+    """
+
+    def direction(self, posterior: bq.pg.GradientPosterior) -> Tensor:
+        mean = posterior.mean
+        norm = mean.norm(dim=-1, keepdim=True)
+        return mean / norm.clamp_min(torch.finfo(mean.dtype).tiny)
+
+
+#: the step length of each estimator (with :class:`NormalisedStep`): a brief search on
+#: CartPole-v1, MLP (32, 32), 10 episodes per update (see the docs)
+LEARNING_RATES = {
+    "mc": 0.1,
+    "mc-baseline": 0.1,
+    "model1": 0.1,
+    "model2": 0.1,
+    "bac": 0.1,
+}
+
+
+@dataclass(frozen=True)
+class GymTrainConfig:
+    """Learning curves of several estimators on one environment, over ``seeds`` runs.
+
+    ``learning_rate`` (the step length) overrides :data:`LEARNING_RATES` for every estimator;
+    ``evaluation_episodes > 0`` adds the mean return of that many fresh episodes (no scores)
+    after every update; ``threshold`` defaults to the env's ``spec.reward_threshold``.
+    """
+
+    env: str = "CartPole-v1"
+    estimators: tuple[str, ...] = ("mc", "bac")
+    seeds: int = 5
+    sample_size: int = 10
+    num_updates: int = 200
+    hidden_sizes: tuple[int, ...] = (32, 32)
+    learning_rate: float | None = None
+    evaluation_episodes: int = 0
+    threshold: float | None = None
+    seed: int = 0
+
+
+def _threshold(config: GymTrainConfig) -> float | None:
+    if config.threshold is not None:
+        return float(config.threshold)
+    import gymnasium
+
+    return gymnasium.spec(config.env).reward_threshold
+
+
+def _check_train_config(config: GymTrainConfig) -> None:
+    check_env_id(config.env)
+    if not config.estimators:
+        raise InputDataError("Expected at least one estimator in `estimators`, got none.")
+    for name in config.estimators:
+        if name not in ESTIMATORS:
+            raise InputDataError(f"Expected `estimators` among {list(ESTIMATORS)}, got {name!r}.")
+    for name, value, minimum in (
+        ("seeds", config.seeds, 1),
+        ("sample_size", config.sample_size, 2),
+        ("num_updates", config.num_updates, 1),
+        ("evaluation_episodes", config.evaluation_episodes, 0),
+    ):
+        if not isinstance(value, int) or value < minimum:
+            raise InputDataError(f"Expected `{name}` an integer >= {minimum}, got {value!r}.")
+    rate = config.learning_rate
+    if rate is not None and not (math.isfinite(rate) and rate > 0):
+        raise InputDataError(f"Expected `learning_rate` a finite number > 0, got {rate!r}.")
+
+
+def train_estimator(config: GymTrainConfig, name: str, callback=None) -> tuple[bq.pg.History, dict]:
+    """Optimise ``config.seeds`` MLP policies (seeds ``seed, seed + 1, ...`` of the initial
+    weights) with the estimator ``name``; every run is one row of a batched ``bq.pg.optimize``.
+
+    Returns the history (whose ``gradient_covariance`` keeps only the variances: the ``n x n``
+    covariances of an MLP would fill the memory) and the per-update records ``{"returns":
+    updates x seeds x M, "lengths": ..., "evaluation": (updates + 1) x seeds or None}``.
+    """
+    task = make_task(config.env)
+    policy = mlp_policy(task, config.hidden_sizes, seed=config.seed)
+    theta0 = torch.stack(
+        [
+            mlp_policy(task, config.hidden_sizes, seed=config.seed + s).theta
+            for s in range(config.seeds)
+        ]
+    )
+    record: list = []
+    sampler = GymSampler(task, policy, record)
+    estimator = make_estimator(name)
+    rate = config.learning_rate if config.learning_rate is not None else LEARNING_RATES[name]
+    generator = torch.Generator().manual_seed(config.seed)
+    evaluate = None
+    if config.evaluation_episodes > 0:
+        eval_generator = torch.Generator().manual_seed(config.seed + 1)
+        eval_policy = mlp_policy(task, config.hidden_sizes, seed=config.seed)
+
+        def evaluate(theta: Tensor) -> Tensor:
+            out = []
+            for row in theta:
+                eval_policy.theta = row
+                paths = tasks.rollout(
+                    task,
+                    eval_policy,
+                    config.evaluation_episodes,
+                    generator=eval_generator,
+                    scores=False,
+                )
+                out.append(paths.returns.mean())
+            return torch.stack(out)
+
+    def shrink(j, history):
+        cov = history.gradient_covariance[-1]
+        history.gradient_covariance[-1] = cov.diagonal(dim1=-2, dim2=-1).clone()
+        if callback is not None:
+            callback(j, history)
+
+    history = bq.pg.optimize(
+        sampler,
+        estimator,
+        theta0,
+        num_updates=config.num_updates,
+        sample_size=config.sample_size,
+        learning_rate=rate,
+        schedule=bq.pg.ConstantSchedule(),
+        update=NormalisedStep(),
+        fisher=fisher_source if needs_fisher(name) else None,
+        maximize=True,
+        evaluate=evaluate,
+        generator=generator,
+        callback=shrink,
+    )
+    records = {
+        "returns": torch.stack([r for r, _ in record]),
+        "lengths": torch.stack([n for _, n in record]),
+        "evaluation": torch.stack(history.expected_return) if evaluate is not None else None,
+    }
+    return history, records
+
+
+def _grid_curve(steps: Tensor, values: Tensor, points: int = 100) -> tuple[list, list, list]:
+    """Each seed's values (``seeds x N`` at cumulative ``steps``) carried forward onto a common
+    grid of environment steps up to the smallest seed's total; mean and s.e. over seeds."""
+    import numpy as np
+
+    end = steps[:, -1].min().item()
+    grid = np.linspace(steps[:, 0].max().item(), end, points)
+    rows = []
+    for s, v in zip(steps.numpy(), values.numpy(), strict=True):
+        index = np.searchsorted(s, grid, side="right") - 1
+        rows.append(v[np.clip(index, 0, len(v) - 1)])
+    rows = torch.tensor(np.array(rows), dtype=torch.float64)
+    k = rows.shape[0]
+    se = rows.std(0) / math.sqrt(k) if k > 1 else torch.full((points,), math.nan)
+    return grid.tolist(), rows.mean(0).tolist(), se.tolist()
+
+
+def gym_train(config: GymTrainConfig = GymTrainConfig(), progress=None) -> dict:
+    """Learning curves: the mean return of each update's episodes against the cumulative
+    environment steps, for every estimator, over ``seeds`` runs; the steps each seed needed to
+    first reach ``threshold`` (the mean return of an update's episodes), and their median.
+
+    ``progress(done, total, label)`` is called after every update of every estimator.
+    """
+    _check_train_config(config)
+    for name in config.estimators:
+        if name == "bac" and not bac_available():
+            raise UnsupportedError(
+                "The estimator 'bac' needs bq.pg.BayesianActorCritic, which this version of "
+                "bq.pg does not provide."
+            )
+    threshold = _threshold(config)
+    total = len(config.estimators) * config.num_updates
+    out = {
+        "env": config.env,
+        "threshold": threshold,
+        "sample_size": config.sample_size,
+        "seeds": config.seeds,
+        "curves": {},
+        "steps_to_threshold": {},
+        "median_steps_to_threshold": {},
+        "learning_rate": {},
+        "seconds": {},
+    }
+    for i, name in enumerate(config.estimators):
+        label = ESTIMATORS[name]
+        done = i * config.num_updates
+
+        def callback(j, _, done=done, label=label):
+            if progress is not None:
+                progress(done + j + 1, total, label)
+
+        start = time.perf_counter()
+        history, records = train_estimator(config, name, callback)
+        out["seconds"][label] = time.perf_counter() - start
+        out["num_parameters"] = history.theta[0].shape[-1]
+        returns = records["returns"].mean(-1).T  # seeds x N
+        steps = records["lengths"].sum(-1).T.double().cumsum(-1)  # seeds x N
+        seeds = returns.shape[0]
+        se = returns.std(0) / math.sqrt(seeds) if seeds > 1 else torch.full_like(returns[0], 0)
+        grid, grid_mean, grid_se = _grid_curve(steps, returns)
+        curve = {
+            "env_steps": steps.mean(0).tolist(),
+            "return": returns.mean(0).tolist(),
+            "stderr": se.tolist(),
+            "grid": {"env_steps": grid, "return": grid_mean, "stderr": grid_se},
+            "per_seed": {"return": returns.tolist(), "env_steps": steps.tolist()},
+        }
+        if records["evaluation"] is not None:
+            ev = records["evaluation"].T  # seeds x (N + 1)
+            curve["evaluation"] = ev.mean(0).tolist()
+            curve["evaluation_stderr"] = (
+                (ev.std(0) / math.sqrt(seeds)).tolist() if seeds > 1 else [0.0] * ev.shape[1]
+            )
+        out["curves"][label] = curve
+        hits = []
+        for s in range(seeds):
+            reached = (returns[s] >= threshold).nonzero() if threshold is not None else []
+            hits.append(steps[s, reached[0, 0]].item() if len(reached) else None)
+        out["steps_to_threshold"][label] = hits
+        ordered = sorted(h if h is not None else math.inf for h in hits)
+        mid = ordered[(len(ordered) - 1) // 2], ordered[len(ordered) // 2]
+        median = (mid[0] + mid[1]) / 2
+        out["median_steps_to_threshold"][label] = median if math.isfinite(median) else None
+        out["learning_rate"][label] = (
+            config.learning_rate if config.learning_rate is not None else LEARNING_RATES[name]
+        )
+    out["config"] = asdict(config) | {
+        "estimators": list(config.estimators),
+        "hidden_sizes": list(config.hidden_sizes),
+        "update": "NormalisedStep (step length = learning_rate), constant schedule",
+    }
+    return out
+
+
+def format_gym_train(out: dict) -> str:
+    """Final mean return +- s.e. and the median environment steps to the threshold."""
+    lines = [
+        f"{out['env']}: {out['seeds']} seeds, {out['sample_size']} episodes per update, "
+        f"threshold {out['threshold']}",
+        "",
+        "| estimator | step | first return | last return | env steps | median steps to "
+        "threshold | seeds reaching it |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for label, c in out["curves"].items():
+        hits = out["steps_to_threshold"][label]
+        median = out["median_steps_to_threshold"][label]
+        lines.append(
+            f"| {label} | {out['learning_rate'][label]:g} | {c['return'][0]:.1f} +- "
+            f"{c['stderr'][0]:.1f} | {c['return'][-1]:.1f} +- {c['stderr'][-1]:.1f} | "
+            f"{c['env_steps'][-1]:.0f} | {'not reached' if median is None else f'{median:.0f}'} "
+            f"| {sum(h is not None for h in hits)}/{len(hits)} |"
+        )
+    return "\n".join(lines)
+
+
+def plot_gym_train(out: dict, path: str) -> None:
+    """Mean return (+- s.e. over seeds) against environment steps, one line per estimator."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for label, c in out["curves"].items():
+        g = c["grid"]
+        mean = torch.tensor(g["return"])
+        se = torch.tensor(g["stderr"]).nan_to_num(0.0)
+        ax.plot(g["env_steps"], mean, label=label)
+        ax.fill_between(g["env_steps"], mean - se, mean + se, alpha=0.25)
+    if out["threshold"] is not None:
+        ax.axhline(out["threshold"], color="black", linestyle=":", label="threshold")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("mean return of the update's episodes")
+    ax.set_title(f"{out['env']}, {out['seeds']} seed(s), {out['sample_size']} episodes per update")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

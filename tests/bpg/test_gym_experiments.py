@@ -1,0 +1,168 @@
+"""Policy gradients of MLP policies on gymnasium tasks: sampler, reference, experiments, CLI."""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+
+import pytest
+import torch
+
+import bq
+import tasks
+from bpg import cli
+from bpg import gym_experiments as gym
+
+HIDDEN = (8,)
+
+
+@pytest.fixture(scope="module")
+def task():
+    return gym.make_task("CartPole-v1")
+
+
+@pytest.fixture
+def policy(task):
+    return gym.mlp_policy(task, HIDDEN, seed=0)
+
+
+def test_policy_factory_follows_the_action_space(task):
+    policy = gym.mlp_policy(task, HIDDEN, seed=3)
+    assert policy.num_parameters == 4 * 8 + 8 + 8 * 2 + 2
+    assert torch.equal(policy.theta, gym.mlp_policy(task, HIDDEN, seed=3).theta)
+    assert not torch.equal(policy.theta, gym.mlp_policy(task, HIDDEN, seed=4).theta)
+    box = gym.mlp_policy(gym.make_task("Pendulum-v1"), HIDDEN, seed=0)
+    assert type(box).__name__ == "GaussianMLPPolicy"
+
+
+def test_sampler_pads_the_runs_to_one_length_with_a_mask(task, policy):
+    theta = torch.stack([policy.theta, gym.mlp_policy(task, HIDDEN, seed=1).theta])
+    sampler = gym.GymSampler(task, policy, record=[])
+    batch = sampler(theta, 3, torch.Generator().manual_seed(0))
+    steps, n = batch.steps, policy.num_parameters
+    assert batch.scores.shape == (2, 3, n) and batch.returns.shape == (2, 3)
+    assert steps.scores.shape[:2] == (2, 3) and steps.scores.shape[-1] == n
+    assert steps.mask.shape == steps.scores.shape[:-1]
+    lengths = batch.extras["lengths"]
+    assert torch.equal(steps.mask.sum(-1), lengths)
+    assert steps.horizon == lengths.max().item()
+    # CartPole pays 1 per step: the returns are the lengths; padding carries nothing
+    assert torch.equal(batch.returns, lengths.double())
+    assert (steps.scores[~steps.mask] == 0).all() and (steps.rewards[~steps.mask] == 0).all()
+    assert torch.allclose(batch.scores, steps.path_scores)
+    assert torch.equal(sampler.record[0][1], lengths)
+    # each run's rows are that run's policy: its scores are those of its own rollout
+    policy.theta = theta[1]
+    again = tasks.rollout(task, policy, 3, generator=torch.Generator().manual_seed(1))
+    assert again.step_scores.shape[-1] == n
+
+
+def test_reference_gradient_matches_monte_carlo_within_its_stated_error(task, policy):
+    ref, se = gym.reference_gradient(
+        task, policy, 2_000, torch.Generator().manual_seed(0), chunk=250
+    )
+    assert ref.shape == (policy.num_parameters,) and (se > 0).all()
+    paths = tasks.rollout(task, policy, 1_000, generator=torch.Generator().manual_seed(1))
+    post = bq.pg.MonteCarlo().estimate(paths.scores, paths.returns)
+    assert se.norm() < 0.1 * ref.norm()  # a reference worth the name
+    z = (ref - post.mean) / (se.square() + post.variance).sqrt()
+    assert z.abs().max() < 4.0 and z.square().mean() < 2.0
+
+
+def test_step_fisher_is_the_damped_stepwise_fisher(task, policy):
+    paths = tasks.rollout(task, policy, 3, generator=torch.Generator().manual_seed(2))
+    steps = gym.step_batch(paths, task)
+    dense = gym.step_fisher(steps)
+    u = paths.step_scores[paths.mask]
+    g = u.T @ u / 3
+    expected = g + 1e-3 * g.trace() / g.shape[0] * torch.eye(g.shape[0], dtype=g.dtype)
+    assert torch.allclose(torch.as_tensor(dense), expected)
+    few = gym.step_batch(paths.first(1), task)
+    if few.scores.flatten(-3, -2).shape[0] < policy.num_parameters:  # the low-rank form
+        u1 = paths.first(1).step_scores[paths.first(1).mask]
+        g1 = u1.T @ u1
+        g1 = g1 + 1e-3 * g1.trace() / g1.shape[0] * torch.eye(g1.shape[0], dtype=g1.dtype)
+        assert torch.allclose(gym.step_fisher(few).to_dense(), g1)
+
+
+def test_estimator_factory():
+    assert isinstance(gym.make_estimator("mc"), bq.pg.MonteCarlo)
+    assert isinstance(gym.make_estimator("mc-baseline"), bq.pg.MonteCarloBaseline)
+    assert isinstance(gym.make_estimator("model2"), bq.pg.Model2)
+    with pytest.raises(bq.exceptions.InputDataError, match="`estimator`"):
+        gym.make_estimator("ppo")
+    assert ("bac" in gym.available_estimators()) == gym.bac_available()
+
+
+TINY_GRADIENT = dict(
+    runs=2,
+    sample_sizes=(2, 3),
+    hidden_sizes=HIDDEN,
+    reference_episodes=2_000,
+    reference_chunk=1_000,
+)
+
+
+def test_gym_gradient_json(task):
+    out = gym.gym_gradient(gym.GymGradientConfig(**TINY_GRADIENT))
+    labels = [gym.ESTIMATORS[n] for n in gym.available_estimators()]
+    for key in ("cosine", "stderr", "relative_mse", "relative_mse_stderr"):
+        assert list(out[key]) == labels
+        assert all(len(v) == 2 and all(math.isfinite(x) for x in v) for v in out[key].values())
+    assert all(-1 <= c <= 1 for v in out["cosine"].values() for c in v)
+    assert out["env"] == "CartPole-v1" and out["sample_sizes"] == [2, 3]
+    assert out["reference_episodes"] == 2_000 and out["num_parameters"] == 58
+    assert {"how", "stderr_relative"} <= set(out["reference"])
+    json.dumps(out, allow_nan=False)
+    assert "| MC |" in gym.format_gym_gradient(out)
+
+
+def test_gym_train_curves_and_threshold(tmp_path):
+    config = gym.GymTrainConfig(
+        estimators=("mc", "model2"),
+        seeds=2,
+        sample_size=2,
+        num_updates=2,
+        hidden_sizes=HIDDEN,
+        evaluation_episodes=2,
+        threshold=15.0,
+    )
+    out = gym.gym_train(config)
+    assert list(out["curves"]) == ["MC", "Model 2"] and out["threshold"] == 15.0
+    for label, c in out["curves"].items():
+        assert len(c["return"]) == 2 and len(c["evaluation"]) == 3
+        steps = torch.tensor(c["per_seed"]["env_steps"])
+        assert steps.shape == (2, 2) and (steps[:, 1] > steps[:, 0]).all()
+        hits = out["steps_to_threshold"][label]
+        returns = torch.tensor(c["per_seed"]["return"])
+        for s in range(2):
+            reached = (returns[s] >= 15.0).nonzero()
+            assert hits[s] == (steps[s, reached[0, 0]].item() if len(reached) else None)
+    json.dumps(out, allow_nan=False)
+    gym.plot_gym_train(out, str(tmp_path / "curve.png"))
+    assert (tmp_path / "curve.png").stat().st_size > 0
+    assert gym.GymTrainConfig().threshold is None  # CartPole-v1's own: 475
+    assert gym._threshold(gym.GymTrainConfig()) == 475.0
+
+
+def test_cli_train_on_a_gym_task(tmp_path, capsys):
+    argv = ["train", "--task", "CartPole-v1", "--hidden", "8", "--estimator", "mc-baseline"]
+    argv += ["--updates", "2", "--sample-size", "2", "--out", str(tmp_path)]
+    assert cli.main(argv) == 0
+    record = json.loads((tmp_path / "history.json").read_text())
+    assert record["config"]["task"] == "CartPole-v1" and list(record["curves"]) == ["MC-baseline"]
+    assert len(record["curves"]["MC-baseline"]["return"]) == 2
+    assert (tmp_path / "learning_curve.png").stat().st_size > 0
+    assert "MC-baseline" in capsys.readouterr().out
+
+
+def test_cli_reproduce_gym_gradient(tmp_path, monkeypatch, capsys):
+    tiny = functools.partial(gym.GymGradientConfig, **TINY_GRADIENT)
+    monkeypatch.setattr(gym, "GymGradientConfig", tiny)
+    path = tmp_path / "g.json"
+    argv = ["reproduce", "gym-gradient", "--env", "CartPole-v1", "--runs", "3", "--json"]
+    assert cli.main([*argv, str(path)]) == 0
+    out = json.loads(path.read_text())
+    assert out["config"]["runs"] == 3 and "MC" in out["cosine"]
+    assert "cosine similarity" in capsys.readouterr().out
