@@ -10,6 +10,7 @@ then says how to resume. Progress bars go to stderr.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -73,6 +74,31 @@ def _real(minimum: float = 0.0, strict: bool = True):
 
 _positive = _integer(1)
 _seed = _integer(0, 2**63 - 1)
+
+
+def _task(text: str) -> str:
+    """``lqr`` or a registered gymnasium id (checked in the registry: no env is made)."""
+    if text == "lqr":
+        return text
+    import gymnasium
+
+    if text not in gymnasium.envs.registry:
+        raise argparse.ArgumentTypeError(
+            f"invalid choice: {text!r} (expected lqr or a registered gymnasium id, e.g. "
+            "CartPole-v1)"
+        )
+    return text
+
+
+def _env(text: str) -> str:
+    """A registered gymnasium id."""
+    import gymnasium
+
+    if text not in gymnasium.envs.registry:
+        raise argparse.ArgumentTypeError(
+            f"expected a registered gymnasium id (e.g. CartPole-v1), got {text!r}"
+        )
+    return text
 
 
 # --- output paths, checked before any work --------------------------------------------------------
@@ -180,6 +206,8 @@ def _train_fingerprint(args: argparse.Namespace, rates) -> dict:
 
 
 def _train(args: argparse.Namespace) -> int:
+    if args.task != "lqr":
+        return _train_gym(args)
     from bpg import training
 
     algorithm = training.build_algorithm(args.estimator, args.update, args.fisher or "exact")
@@ -248,6 +276,30 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train_gym(args: argparse.Namespace) -> int:
+    from bpg import gym_experiments as gym
+
+    config = gym.GymTrainConfig(
+        env=args.task,
+        estimators=(args.estimator,),
+        seeds=args.runs,
+        sample_size=args.sample_size,
+        num_updates=args.updates,
+        hidden_sizes=tuple(args.hidden or (32, 32)),
+        learning_rate=args.learning_rate[0] if args.learning_rate else None,
+        seed=args.seed,
+    )
+    with _Progress("update") as progress:
+        out = gym.gym_train(config, progress=progress)
+    out_dir = Path(args.out)
+    out["config"] |= {"task": args.task, "policy": "mlp", "argv": args.argv}
+    _write_json(out, out_dir / "history.json", compact=True)
+    gym.plot_gym_train(out, str(out_dir / "learning_curve.png"))
+    print(f"wrote {out_dir / 'learning_curve.png'}")
+    print(gym.format_gym_train(out))
+    return 0
+
+
 def _checkpoint_path(args: argparse.Namespace) -> Path:
     return Path(args.checkpoint) if args.checkpoint else Path(args.out) / "checkpoint.pt"
 
@@ -280,11 +332,13 @@ def _reproduce(args: argparse.Namespace) -> int:
     out_dir = Path(args.out)
     json_path = _json_path(args)
     start = time.perf_counter()
+    if args.experiment in GYM_EXPERIMENTS:
+        return _reproduce_gym(args, out_dir, json_path, start)
     with _Progress() as progress:
         if args.experiment in ("fig3", "fig4", "fig5"):
             from bpg import optimization_experiments as opt
 
-            config = opt.FigureConfig(figure=args.experiment, runs=args.runs, seed=args.seed)
+            config = opt.FigureConfig(figure=args.experiment, runs=_runs(args), seed=args.seed)
             out = opt.run(config, progress=progress)
         else:
             out = _reproduce_gradient(args, progress)
@@ -302,6 +356,41 @@ def _reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+#: the experiments on gymnasium environments (``--env`` required)
+GYM_EXPERIMENTS = ("gym-gradient", "gym-train")
+
+
+def _reproduce_gym(args: argparse.Namespace, out_dir: Path, json_path: Path, start: float) -> int:
+    from bpg import gym_experiments as gym
+
+    if args.experiment == "gym-gradient":
+        config = gym.GymGradientConfig(env=args.env, seed=args.seed)
+        if args.runs is not None:
+            config = dataclasses.replace(config, runs=args.runs)
+        with _Progress("run") as progress:
+            out = gym.gym_gradient(config, progress=progress)
+        print(gym.format_gym_gradient(out))
+    else:
+        config = gym.GymTrainConfig(
+            env=args.env,
+            estimators=tuple(n for n in ("mc", "bac") if n in gym.available_estimators()),
+            seed=args.seed,
+        )
+        if args.seeds is not None:
+            config = dataclasses.replace(config, seeds=args.seeds)
+        with _Progress("update") as progress:
+            out = gym.gym_train(config, progress=progress)
+        print(gym.format_gym_train(out))
+        if not args.no_plot:
+            gym.plot_gym_train(out, str(out_dir / "gym-train.png"))
+            print(f"wrote {out_dir / 'gym-train.png'}")
+    elapsed = time.perf_counter() - start
+    out["elapsed_seconds"] = elapsed
+    _write_json(out, json_path)
+    print(f"{args.experiment}: {elapsed:.1f} s")
+    return 0
+
+
 def _json_path(args: argparse.Namespace) -> Path:
     return Path(args.json) if args.json else Path(args.out) / f"{args.experiment}.json"
 
@@ -310,12 +399,17 @@ def _reproduce_gradient(args: argparse.Namespace, progress) -> dict:
     from bpg import gradient_experiments as exp
 
     if args.experiment == "table2":
-        return exp.table2(exp.Table2Config(runs=args.runs, seed=args.seed), progress)
+        return exp.table2(exp.Table2Config(runs=_runs(args), seed=args.seed), progress)
     if args.experiment == "fig1":
-        return exp.figure1(exp.Figure1Config(runs=args.runs, seed=args.seed), progress)
+        return exp.figure1(exp.Figure1Config(runs=_runs(args), seed=args.seed), progress)
     noise = 1.0 if args.reward_noise is None else args.reward_noise
-    config = exp.Figure1Config(runs=args.runs, seed=args.seed, reward_noise_variance=noise)
+    config = exp.Figure1Config(runs=_runs(args), seed=args.seed, reward_noise_variance=noise)
     return exp.noisy_rewards(config, progress)
+
+
+def _runs(args: argparse.Namespace) -> int:
+    """``--runs`` of the journal's experiments (10000 unless given)."""
+    return 10_000 if args.runs is None else args.runs
 
 
 def _report_gradient(args: argparse.Namespace, out: dict, out_dir: Path) -> None:
@@ -368,6 +462,31 @@ def _check(args: argparse.Namespace) -> None:
 
 
 def _check_train(args: argparse.Namespace) -> None:
+    if args.task != "lqr":
+        _check_train_gym(args)
+        return
+    for option, value, why in (
+        (
+            "--policy",
+            args.policy if args.policy != "linear" else None,
+            "the LQR's policy is linear",
+        ),
+        ("--hidden", args.hidden, "the LQR's policy is linear, with no hidden layers"),
+    ):
+        if value is not None:
+            raise UsageError(f"argument {option}: does not apply to --task lqr ({why})")
+    if args.estimator in ("mc-baseline", "bac"):
+        raise UsageError(
+            f"argument --estimator: {args.estimator} needs per-step samples of a gym task, "
+            "not --task lqr (choose model1, model2 or mc)"
+        )
+    if args.learning_rate is not None and len(args.learning_rate) != 2:
+        raise UsageError(
+            f"argument --learning-rate: expected 2 arguments (K1 K2) for --task lqr, got "
+            f"{len(args.learning_rate)}"
+        )
+    args.update = args.update or "conventional"
+    args.checkpoint_every = args.checkpoint_every or 10
     if args.estimator == "mc":
         if args.update != "conventional":
             raise UsageError(
@@ -390,7 +509,74 @@ def _check_train(args: argparse.Namespace) -> None:
     _writable_file(checkpoint, "--checkpoint" if args.checkpoint else "--out")
 
 
+def _check_train_gym(args: argparse.Namespace) -> None:
+    from bpg import gym_experiments as gym
+
+    not_here = {
+        "--policy": args.policy if args.policy != "mlp" else None,
+        "--update": args.update,
+        "--fisher": args.fisher,
+        "--checkpoint": args.checkpoint,
+        "--checkpoint-every": args.checkpoint_every,
+        "--resume": args.resume or None,
+        "--per-run": args.per_run or None,
+    }
+    why = {
+        "--policy": "gym tasks take an mlp policy",
+        "--update": "gym tasks take steps of fixed length along the estimate",
+        "--fisher": "gym tasks use the damped empirical Fisher information of the steps",
+    }
+    for option, value in not_here.items():
+        if value is not None:
+            reason = why.get(option, "checkpoints and resuming are for --task lqr only")
+            raise UsageError(f"argument {option}: does not apply to --task {args.task} ({reason})")
+    if args.estimator == "bac" and "bac" not in gym.available_estimators():
+        raise UsageError(
+            "argument --estimator: bac needs bq.pg.BayesianActorCritic, which this version of "
+            "bq.pg does not provide"
+        )
+    if args.learning_rate is not None and len(args.learning_rate) != 1:
+        raise UsageError(
+            f"argument --learning-rate: expected 1 argument (the step length) for a gym task, "
+            f"got {len(args.learning_rate)}"
+        )
+    _check_gym_task(args.task, "--task")
+    _writable_folder(Path(args.out), "--out")
+
+
+def _check_gym_task(env_id: str, option: str) -> None:
+    """The env's spaces must be ones :class:`tasks.GymTask` supports (one env is made)."""
+    import tasks
+    from bq.exceptions import InputDataError, UnsupportedError
+
+    try:
+        tasks.GymTask(env_id, check=False)
+    except (InputDataError, UnsupportedError) as exc:
+        raise UsageError(f"argument {option}: {exc}") from exc
+    except Exception as exc:  # gymnasium's own (a missing optional dependency, ...)
+        raise UsageError(f"argument {option}: cannot make {env_id}: {exc}") from exc
+
+
 def _check_reproduce(args: argparse.Namespace) -> None:
+    gym = args.experiment in GYM_EXPERIMENTS
+    if gym and args.env is None:
+        raise UsageError(f"argument --env: required by `reproduce {args.experiment}`")
+    if not gym and args.env is not None:
+        raise UsageError(
+            f"argument --env: applies to gym-gradient and gym-train only, not {args.experiment}"
+        )
+    if args.seeds is not None and args.experiment != "gym-train":
+        raise UsageError(
+            f"argument --seeds: applies to `reproduce gym-train` only, not {args.experiment}"
+        )
+    if args.runs is not None and args.experiment == "gym-train":
+        raise UsageError("argument --runs: does not apply to `reproduce gym-train` (use --seeds)")
+    if args.no_plot and args.experiment == "gym-gradient":
+        raise UsageError(
+            "argument --no-plot: does not apply to `reproduce gym-gradient` (no figure)"
+        )
+    if gym:
+        _check_gym_task(args.env, "--env")
     if args.reward_noise is not None and args.experiment != "noisy":
         raise UsageError(
             f"argument --reward-noise: applies to `reproduce noisy` only, not {args.experiment}"
@@ -441,25 +627,47 @@ def build_parser() -> argparse.ArgumentParser:
     quad.add_argument("--seed", type=_seed, default=0, help="random seed (default: 0)")
     quad.set_defaults(handler=_quadrature)
 
-    train = command("train", "optimise an LQR policy (journal Algorithm 2)")
-    train.add_argument("--task", choices=["lqr"], default="lqr", help="the task (lqr)")
+    train = command("train", "optimise a policy: the LQR (journal Algorithm 2) or a gymnasium env")
+    train.add_argument(
+        "--task",
+        type=_task,
+        default="lqr",
+        metavar="TASK",
+        help="lqr, or a registered gymnasium id such as CartPole-v1 (lqr)",
+    )
+    train.add_argument(
+        "--policy",
+        choices=["linear", "mlp"],
+        default=None,
+        help="policy family: linear (lqr, the default there) or mlp (gym tasks, the default)",
+    )
+    train.add_argument(
+        "--hidden",
+        type=_positive,
+        nargs="+",
+        default=None,
+        metavar="H",
+        help="hidden layer widths of the mlp policy, each >= 1 (default: 32 32)",
+    )
     train.add_argument(
         "--estimator",
-        choices=["model1", "model2", "mc"],
+        choices=["model1", "model2", "mc", "mc-baseline", "bac"],
         default="model1",
-        help="gradient estimator (model1)",
+        help="gradient estimator (model1); mc-baseline and bac for gym tasks only",
     )
     train.add_argument(
         "--update",
         choices=["conventional", "natural", "var", "snr"],
-        default="conventional",
-        help="update rule (conventional; Monte Carlo takes conventional steps only)",
+        default=None,
+        help="update rule of the LQR (conventional; Monte Carlo takes conventional steps only); "
+        "gym tasks take normalised steps",
     )
     train.add_argument(
         "--fisher",
         choices=["exact", "mc", "ml"],
         default=None,
-        help="Fisher information of Models 1 and 2: exact, Monte Carlo or model-based (exact)",
+        help="Fisher information of Models 1 and 2 on the LQR: exact, Monte Carlo or "
+        "model-based (exact); gym tasks use the damped empirical one of the steps",
     )
     train.add_argument("--sample-size", type=_integer(2), default=10, help="paths per update (10)")
     train.add_argument("--updates", type=_positive, default=100, help="policy updates (100)")
@@ -468,25 +676,29 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument(
         "--learning-rate",
         type=_real(),
-        nargs=2,
+        nargs="+",
         default=None,
-        metavar=("K1", "K2"),
-        help="initial learning rates, positive (default: the journal's Table 3)",
+        metavar="RATE",
+        help="positive: K1 K2, the initial rates of the LQR (default: the journal's Table 3); "
+        "one step length for gym tasks (default: bpg.gym_experiments.LEARNING_RATES)",
     )
     train.add_argument("--out", default="results/train", help="output folder (results/train)")
     train.add_argument("--checkpoint", default=None, help="checkpoint file (OUT/checkpoint.pt)")
     train.add_argument(
-        "--checkpoint-every", type=_positive, default=10, help="updates between checkpoints (10)"
+        "--checkpoint-every",
+        type=_positive,
+        default=None,
+        help="updates between checkpoints (10; lqr only)",
     )
     train.add_argument(
         "--resume",
         action="store_true",
-        help="continue from the checkpoint (written by a run with the same options)",
+        help="continue from the checkpoint (written by a run with the same options; lqr only)",
     )
     train.add_argument(
         "--per-run",
         action="store_true",
-        help="also store every run's parameters and gradients in history.json (large)",
+        help="also store every run's parameters and gradients in history.json (large; lqr only)",
     )
     train.set_defaults(handler=_train)
 
@@ -509,12 +721,29 @@ def build_parser() -> argparse.ArgumentParser:
     rep = command("reproduce", "reproduce a table or figure of the journal paper")
     rep.add_argument(
         "experiment",
-        choices=["table2", "fig1", "noisy", "fig3", "fig4", "fig5"],
+        choices=["table2", "fig1", "noisy", "fig3", "fig4", "fig5", *GYM_EXPERIMENTS],
         help="table2: bandit; fig1: LQR gradient errors; noisy: fig1 with noisy "
-        "rewards (journal Figure 2); fig3-5: policy optimisation",
+        "rewards (journal Figure 2); fig3-5: policy optimisation; gym-gradient: gradient "
+        "quality of an MLP policy on a gymnasium env; gym-train: learning curves there",
     )
     rep.add_argument(
-        "--runs", type=_integer(2), default=10_000, help="independent runs (default 10000)"
+        "--runs",
+        type=_integer(2),
+        default=None,
+        help="independent runs (default 10000; gym-gradient: 20)",
+    )
+    rep.add_argument(
+        "--env",
+        type=_env,
+        default=None,
+        metavar="ID",
+        help="gymnasium id, required by gym-gradient and gym-train (e.g. CartPole-v1)",
+    )
+    rep.add_argument(
+        "--seeds",
+        type=_positive,
+        default=None,
+        help="independent training runs of gym-train (default 5)",
     )
     rep.add_argument("--seed", type=_seed, default=0, help="random seed (default: 0)")
     rep.add_argument(

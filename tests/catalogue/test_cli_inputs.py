@@ -14,7 +14,15 @@ from pathlib import Path
 import pytest
 import torch
 
-from bpg import cli, demo, gradient_experiments, optimization_experiments, training, tuning
+from bpg import (
+    cli,
+    demo,
+    gradient_experiments,
+    gym_experiments,
+    optimization_experiments,
+    training,
+    tuning,
+)
 
 # (command line, the text the one error line must contain); {file}, {dir} and {tmp} are paths
 # to an existing regular file, an existing folder and a fresh folder of the test
@@ -105,6 +113,107 @@ BAD = {
     "json-in-proc": (["reproduce", "table2", "--json", "/proc/x/t.json"], "argument --json"),
     "reproduce-out-is-a-file": (["reproduce", "fig3", "--out", "{file}"], "argument --out"),
     "tune-json-under-a-file": (["tune", "--json", "{file}/tune.json"], "argument --json"),
+    # gymnasium tasks and experiments
+    "train-unknown-gym-id": (
+        ["train", "--task", "CartPole-v99"],
+        "argument --task: invalid choice: 'CartPole-v99' (expected lqr or a registered gymnasium",
+    ),
+    "train-gym-unsupported-spaces": (
+        ["train", "--task", "Blackjack-v1", "--out", "{tmp}"],
+        "argument --task: tasks.GymTask supports Box or Discrete observations, got Tuple",
+    ),
+    "train-hidden-zero": (
+        ["train", "--task", "CartPole-v1", "--hidden", "8", "0"],
+        "argument --hidden: expected an integer >= 1, got '0'",
+    ),
+    "train-hidden-word": (["train", "--task", "CartPole-v1", "--hidden", "wide"], "--hidden"),
+    "train-hidden-none": (["train", "--task", "CartPole-v1", "--hidden"], "argument --hidden"),
+    "train-unknown-policy": (["train", "--policy", "cnn"], "argument --policy: invalid choice"),
+    "train-hidden-lqr": (
+        ["train", "--hidden", "8"],
+        "argument --hidden: does not apply to --task lqr",
+    ),
+    "train-mlp-lqr": (
+        ["train", "--policy", "mlp"],
+        "argument --policy: does not apply to --task lqr",
+    ),
+    "train-linear-gym": (
+        ["train", "--task", "CartPole-v1", "--policy", "linear"],
+        "argument --policy: does not apply to --task CartPole-v1",
+    ),
+    "train-lqr-mc-baseline": (
+        ["train", "--estimator", "mc-baseline"],
+        "argument --estimator: mc-baseline needs per-step samples of a gym task",
+    ),
+    "train-lqr-three-rates": (
+        ["train", "--learning-rate", "0.1", "0.2", "0.3"],
+        "argument --learning-rate: expected 2 arguments (K1 K2) for --task lqr, got 3",
+    ),
+    "train-gym-two-rates": (
+        ["train", "--task", "CartPole-v1", "--learning-rate", "0.1", "0.2"],
+        "argument --learning-rate: expected 1 argument (the step length) for a gym task, got 2",
+    ),
+    "train-gym-update": (
+        ["train", "--task", "CartPole-v1", "--update", "natural"],
+        "argument --update: does not apply to --task CartPole-v1",
+    ),
+    "train-gym-fisher": (
+        ["train", "--task", "CartPole-v1", "--estimator", "model1", "--fisher", "exact"],
+        "argument --fisher: does not apply to --task CartPole-v1",
+    ),
+    "train-gym-resume": (
+        ["train", "--task", "CartPole-v1", "--resume", "--out", "{tmp}"],
+        "argument --resume: does not apply to --task CartPole-v1 (checkpoints and resuming",
+    ),
+    "train-gym-checkpoint": (
+        ["train", "--task", "CartPole-v1", "--checkpoint", "{tmp}/c.pt"],
+        "argument --checkpoint: does not apply to --task CartPole-v1",
+    ),
+    "train-gym-out-in-proc": (
+        ["train", "--task", "CartPole-v1", "--out", "/proc/x"],
+        "argument --out: cannot write to /proc/x",
+    ),
+    "reproduce-gym-without-env": (
+        ["reproduce", "gym-gradient"],
+        "argument --env: required by `reproduce gym-gradient`",
+    ),
+    "reproduce-gym-train-without-env": (["reproduce", "gym-train"], "argument --env: required"),
+    "reproduce-unknown-env": (
+        ["reproduce", "gym-train", "--env", "Nope-v0"],
+        "argument --env: expected a registered gymnasium id (e.g. CartPole-v1), got 'Nope-v0'",
+    ),
+    "reproduce-env-not-gym": (
+        ["reproduce", "fig1", "--env", "CartPole-v1"],
+        "argument --env: applies to gym-gradient and gym-train only, not fig1",
+    ),
+    "reproduce-seeds-not-gym-train": (
+        ["reproduce", "gym-gradient", "--env", "CartPole-v1", "--seeds", "3"],
+        "argument --seeds: applies to `reproduce gym-train` only, not gym-gradient",
+    ),
+    "reproduce-seeds-zero": (
+        ["reproduce", "gym-train", "--env", "CartPole-v1", "--seeds", "0"],
+        "argument --seeds: expected an integer >= 1",
+    ),
+    "reproduce-gym-train-runs": (
+        ["reproduce", "gym-train", "--env", "CartPole-v1", "--runs", "4"],
+        "argument --runs: does not apply to `reproduce gym-train` (use --seeds)",
+    ),
+    "reproduce-gym-runs-one": (
+        ["reproduce", "gym-gradient", "--env", "CartPole-v1", "--runs", "1"],
+        "argument --runs: expected an integer >= 2",
+    ),
+    "gym-gradient-no-plot": (
+        ["reproduce", "gym-gradient", "--env", "CartPole-v1", "--no-plot"],
+        "argument --no-plot: does not apply to `reproduce gym-gradient`",
+    ),
+    "reproduce-gym-unsupported-env": (
+        ["reproduce", "gym-gradient", "--env", "Blackjack-v1"],
+        "argument --env: tasks.GymTask supports Box or Discrete observations",
+    ),
+    "reproduce-gym-json-is-a-folder": (
+        ["reproduce", "gym-gradient", "--env", "CartPole-v1", "--json", "{dir}"],
+        "argument --json: {dir} is a folder",
+    ),
 }
 
 
@@ -134,6 +243,9 @@ def no_work(monkeypatch):
         (gradient_experiments, "noisy_rewards"),
         (optimization_experiments, "run"),
         (tuning, "tune"),
+        (gym_experiments, "gym_gradient"),
+        (gym_experiments, "gym_train"),
+        (gym_experiments, "train_estimator"),
     ]:
         monkeypatch.setattr(module, name, forbidden)
 
