@@ -177,6 +177,17 @@ def step_fisher(steps: bq.pg.StepBatch, damping: float = FISHER_DAMPING):
     m, n = steps.num_paths, steps.num_parameters
     trace = flat.square().sum((-2, -1)) / m
     lam = (damping * trace / n).clamp_min(torch.finfo(flat.dtype).tiny)
+    if steps.mask is not None:  # the steps that happened only: drop the padding rows
+        rows = steps.mask.flatten(-2, -1)
+        if rows.dim() == 1:
+            flat = flat[rows]
+        else:
+            width = int(rows.sum(-1).max())
+            keep = torch.zeros((*rows.shape[:-1], width, n), dtype=flat.dtype)
+            for index in torch.ndindex(*rows.shape[:-1]):
+                kept = flat[index][rows[index]]
+                keep[index][: kept.shape[0]] = kept
+            flat = keep
     if flat.shape[-2] < n:
         root = flat.mT / math.sqrt(m)
         diag = lam.unsqueeze(-1).expand(*root.shape[:-1])
@@ -220,12 +231,14 @@ def fisher_source(theta: Tensor, batch: bq.pg.PathBatch):
     return step_fisher(batch.steps)
 
 
-def estimate(name: str, estimator, steps: bq.pg.StepBatch) -> bq.pg.GradientPosterior:
-    """The gradient posterior of the estimator ``name`` from per-step samples."""
+def estimate(name: str, estimator, steps: bq.pg.StepBatch, fisher=None) -> bq.pg.GradientPosterior:
+    """The gradient posterior of the estimator ``name`` from per-step samples (Models 1 and 2
+    with ``fisher``, by default :func:`step_fisher` of the steps)."""
     if isinstance(estimator, bq.pg.StepEstimator):
         return estimator.estimate_steps(steps)
     if needs_fisher(name):
-        return estimator.estimate(steps.path_scores, steps.returns, fisher=step_fisher(steps))
+        fisher = step_fisher(steps) if fisher is None else fisher
+        return estimator.estimate(steps.path_scores, steps.returns, fisher=fisher)
     return estimator.estimate(steps.path_scores, steps.returns)
 
 
@@ -350,13 +363,17 @@ def gym_gradient(config: GymGradientConfig = GymGradientConfig(), progress=None)
     cosine = {name: {m: [] for m in sizes} for name in names}
     rel = {name: {m: [] for m in sizes} for name in names}
     seconds = dict.fromkeys(names, 0.0)
+    fisher_seconds = 0.0
     for r in range(config.runs):
         paths = tasks.rollout(task, policy, max(sizes), generator=generator)
         for m in sizes:
             steps = step_batch(paths.first(m), task)
+            t0 = time.perf_counter()
+            fisher = step_fisher(steps) if any(map(needs_fisher, names)) else None
+            fisher_seconds += time.perf_counter() - t0
             for name, est in estimators.items():
                 t0 = time.perf_counter()
-                g = estimate(name, est, steps).mean.detach()
+                g = estimate(name, est, steps, fisher).mean.detach()
                 seconds[name] += time.perf_counter() - t0
                 cos = (g @ ref) / (g.norm() * math.sqrt(ref_norm2)).clamp_min(1e-300)
                 cosine[name][m].append(cos.item())
@@ -392,6 +409,7 @@ def gym_gradient(config: GymGradientConfig = GymGradientConfig(), progress=None)
         "seconds": reference_seconds,
     }
     out["estimator_seconds"] = {ESTIMATORS[n]: s for n, s in seconds.items()}
+    out["estimator_seconds"]["Fisher information (Models 1 and 2, shared)"] = fisher_seconds
     out["config"] = asdict(config) | {
         "sample_sizes": list(sizes),
         "hidden_sizes": list(config.hidden_sizes),
@@ -426,7 +444,7 @@ def format_gym_gradient(out: dict) -> str:
 # --- policy optimisation -------------------------------------------------------------------------
 @dataclass(frozen=True)
 class NormalisedStep(bq.pg.UpdateRule):
-    """A step of unit length along the posterior mean: ``m / ||m||``.
+    """A step of unit length along the posterior mean: ``m / ||m||`` (no step where ``m = 0``).
 
     With it the learning rate is the step's length in parameter space, the same for every
     estimator whatever the scale of its gradient estimate (which grows with the returns and the
@@ -436,8 +454,10 @@ class NormalisedStep(bq.pg.UpdateRule):
 
     def direction(self, posterior: bq.pg.GradientPosterior) -> Tensor:
         mean = posterior.mean
-        norm = mean.norm(dim=-1, keepdim=True)
-        return mean / norm.clamp_min(torch.finfo(mean.dtype).tiny)
+        # scaled by the largest entry first: the norm of a tiny mean would underflow to zero
+        scale = mean.abs().amax(-1, keepdim=True)
+        unit = torch.where(scale > 0, mean / scale.clamp_min(torch.finfo(mean.dtype).tiny), 0.0)
+        return unit / unit.norm(dim=-1, keepdim=True).clamp_min(1.0)
 
 
 #: the step length of each estimator (with :class:`NormalisedStep`): a brief search on

@@ -52,10 +52,14 @@ def test_sampler_pads_the_runs_to_one_length_with_a_mask(task, policy):
     assert (steps.scores[~steps.mask] == 0).all() and (steps.rewards[~steps.mask] == 0).all()
     assert torch.allclose(batch.scores, steps.path_scores)
     assert torch.equal(sampler.record[0][1], lengths)
-    # each run's rows are that run's policy: its scores are those of its own rollout
-    policy.theta = theta[1]
-    again = tasks.rollout(task, policy, 3, generator=torch.Generator().manual_seed(1))
-    assert again.step_scores.shape[-1] == n
+    # run r is the rollout of theta[r], in turn, from the same generator
+    generator = torch.Generator().manual_seed(0)
+    for r in range(2):
+        policy.theta = theta[r]
+        paths = tasks.rollout(task, policy, 3, generator=generator)
+        t = paths.rewards.shape[-1]
+        assert torch.equal(steps.scores[r, :, :t], paths.step_scores)
+        assert torch.equal(steps.mask[r, :, :t], paths.mask) and not steps.mask[r, :, t:].any()
 
 
 def test_reference_gradient_matches_monte_carlo_within_its_stated_error(task, policy):
@@ -166,3 +170,11 @@ def test_cli_reproduce_gym_gradient(tmp_path, monkeypatch, capsys):
     out = json.loads(path.read_text())
     assert out["config"]["runs"] == 3 and "MC" in out["cosine"]
     assert "cosine similarity" in capsys.readouterr().out
+
+
+def test_normalised_step_has_unit_length_even_for_tiny_means():
+    mean = torch.tensor([[1e-170, -2e-170], [0.0, 0.0], [3.0, 4.0]], dtype=torch.float64)
+    post = bq.pg.GradientPosterior(mean, torch.eye(2, dtype=torch.float64).expand(3, 2, 2))
+    step = gym.NormalisedStep().direction(post)
+    expected = [[1 / 5**0.5, -2 / 5**0.5], [0.0, 0.0], [0.6, 0.8]]
+    assert torch.allclose(step, torch.tensor(expected, dtype=torch.float64))
