@@ -730,7 +730,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--runs",
         type=_integer(2),
         default=None,
-        help="independent runs (default 10000; gym-gradient: 20)",
+        help="independent runs (default 10000; gym-gradient: 5)",
     )
     rep.add_argument(
         "--env",

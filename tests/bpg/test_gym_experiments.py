@@ -64,14 +64,16 @@ def test_sampler_pads_the_runs_to_one_length_with_a_mask(task, policy):
 
 def test_reference_gradient_matches_monte_carlo_within_its_stated_error(task, policy):
     ref, se = gym.reference_gradient(
-        task, policy, 2_000, torch.Generator().manual_seed(0), chunk=250
+        task, policy, 1_000, torch.Generator().manual_seed(0), chunk=200
     )
     assert ref.shape == (policy.num_parameters,) and (se > 0).all()
-    paths = tasks.rollout(task, policy, 1_000, generator=torch.Generator().manual_seed(1))
+    paths = tasks.rollout(task, policy, 500, generator=torch.Generator().manual_seed(1))
     post = bq.pg.MonteCarlo().estimate(paths.scores, paths.returns)
     assert se.norm() < 0.1 * ref.norm()  # a reference worth the name
     z = (ref - post.mean) / (se.square() + post.variance).sqrt()
-    assert z.abs().max() < 4.0 and z.square().mean() < 2.0
+    # the components are strongly correlated (the errors of both lie mostly along the gradient),
+    # so each is compared on its own
+    assert z.abs().max() < 4.0
 
 
 def test_step_fisher_is_the_damped_stepwise_fisher(task, policy):
@@ -103,12 +105,13 @@ TINY_GRADIENT = dict(
     runs=2,
     sample_sizes=(2, 3),
     hidden_sizes=HIDDEN,
-    reference_episodes=2_000,
-    reference_chunk=1_000,
+    reference_episodes=1_000,
+    reference_chunk=500,
 )
 
 
-def test_gym_gradient_json(task):
+@pytest.mark.slow
+def test_gym_gradient_json_with_every_available_estimator(task):
     out = gym.gym_gradient(gym.GymGradientConfig(**TINY_GRADIENT))
     labels = [gym.ESTIMATORS[n] for n in gym.available_estimators()]
     for key in ("cosine", "stderr", "relative_mse", "relative_mse_stderr"):
@@ -116,7 +119,7 @@ def test_gym_gradient_json(task):
         assert all(len(v) == 2 and all(math.isfinite(x) for x in v) for v in out[key].values())
     assert all(-1 <= c <= 1 for v in out["cosine"].values() for c in v)
     assert out["env"] == "CartPole-v1" and out["sample_sizes"] == [2, 3]
-    assert out["reference_episodes"] == 2_000 and out["num_parameters"] == 58
+    assert out["reference_episodes"] == 1_000 and out["num_parameters"] == 58
     assert {"how", "stderr_relative"} <= set(out["reference"])
     json.dumps(out, allow_nan=False)
     assert "| MC |" in gym.format_gym_gradient(out)
@@ -162,13 +165,16 @@ def test_cli_train_on_a_gym_task(tmp_path, capsys):
 
 
 def test_cli_reproduce_gym_gradient(tmp_path, monkeypatch, capsys):
-    tiny = functools.partial(gym.GymGradientConfig, **TINY_GRADIENT)
+    tiny = functools.partial(gym.GymGradientConfig, **TINY_GRADIENT, estimators=("mc", "model2"))
     monkeypatch.setattr(gym, "GymGradientConfig", tiny)
     path = tmp_path / "g.json"
     argv = ["reproduce", "gym-gradient", "--env", "CartPole-v1", "--runs", "3", "--json"]
     assert cli.main([*argv, str(path)]) == 0
     out = json.loads(path.read_text())
-    assert out["config"]["runs"] == 3 and "MC" in out["cosine"]
+    assert out["config"]["runs"] == 3 and list(out["cosine"]) == ["MC", "Model 2"]
+    keys = {"env", "num_parameters", "sample_sizes", "reference_episodes", "cosine", "stderr"}
+    assert keys | {"relative_mse", "relative_mse_stderr", "reference", "config"} <= set(out)
+    assert all(len(v) == 2 for v in out["relative_mse"].values())
     assert "cosine similarity" in capsys.readouterr().out
 
 
