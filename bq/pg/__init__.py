@@ -6,6 +6,7 @@ with Fisher kernels, and :class:`MonteCarlo` is the likelihood-ratio estimator o
 This package speaks to policies and tasks only through score and return tensors.
 """
 
+from bq.pg.actor_critic import BayesianActorCritic
 from bq.pg.baseline import MonteCarloBaseline
 from bq.pg.estimators import GradientEstimator, Model1, Model2, MonteCarlo, RewardNoise
 from bq.pg.fisher import (
@@ -30,6 +31,7 @@ from bq.pg.updates import (
 
 __all__ = [
     "AdaptiveSampleSize",
+    "BayesianActorCritic",
     "ConstantSchedule",
     "Conventional",
     "GradientEstimator",

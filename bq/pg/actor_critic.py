@@ -1,0 +1,469 @@
+r"""The Bayesian actor-critic (journal section 7): Bayesian quadrature on every step.
+
+A GP on the action-value function :math:`Q(z)`, :math:`z = (x, a)`, with kernel
+
+.. math::
+    k(z, z') = c_x\, k_x(x, x') + s_F\, u(z)^\top G^{-1} u(z'),
+
+is integrated against the gradient measure :math:`g(z) = \pi_\mu(z) \nabla \log \mu(a | x)`.
+The state kernel's embedding is zero (:math:`\int \nabla \mu(a | x)\, da = 0`) and the Fisher
+kernel's is the score itself (Proposition 6), so with the returns-to-go :math:`y` as noisy
+observations of :math:`Q`,
+
+.. math::
+    E[\nabla \eta \mid D] = s_F\, U^\top (K + \sigma^2 I)^{-1} (y - m), \qquad
+    \mathrm{Cov}[\nabla \eta \mid D] = s_F\, G - s_F^2\, U^\top (K + \sigma^2 I)^{-1} U.
+
+The state kernel acts as a learned baseline: it absorbs what the state explains of the return,
+and only the rest moves the gradient.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import itertools
+import math
+import warnings
+
+import gpytorch
+import torch
+from gpytorch.kernels import Kernel
+from linear_operator.operators import (
+    DiagLinearOperator,
+    LowRankRootAddedDiagLinearOperator,
+    LowRankRootLinearOperator,
+)
+from torch import Tensor
+
+from bq._metric import Metric, MetricLike, as_metric
+from bq._validation import check_int, check_real
+from bq.exceptions import InputDataError, NumericalError, UnsupportedError
+from bq.pg._checks import check_fisher
+from bq.pg.posterior import GradientPosterior
+from bq.pg.steps import StepBatch, StepEstimator, check_discount
+from bq.sparsify import ald_dictionary
+
+__all__ = ["BayesianActorCritic"]
+
+#: scales and noises of the fit (in standardised units) stay within exp(+-LOG_RANGE)
+LOG_RANGE = 10.0
+
+
+class BayesianActorCritic(StepEstimator):
+    r"""The Bayesian actor-critic's gradient posterior from the steps of a batch of episodes.
+
+    Every step that happened is one observation :math:`y_t` of :math:`Q(x_t, a_t)`: its return
+    to go :math:`G_t = \sum_{k \ge t} \gamma^{k - t} r_k` (a Monte Carlo target; the journal's
+    GPTD uses temporal differences instead). The hyperparameters (the state kernel's, the
+    Fisher kernel's scale :math:`s_F`, the noise :math:`\sigma^2` and a constant prior mean
+    :math:`m`, which integrates to zero like the state kernel) maximise the exact marginal
+    likelihood of at most ``fit_size`` evenly spaced steps; observations are standardised, and
+    the state kernel sees standardised observations.
+
+    The Fisher information :math:`G = E_{\pi_\mu}[u u^\top]` under the discounted occupancy is,
+    unless given, the empirical one :math:`\frac1M \sum_i \sum_t \gamma^t u_{it} u_{it}^\top`
+    (journal eq. 42 and Algorithm 3) plus ``damping`` times its mean diagonal, kept low-rank
+    when the steps are fewer than the parameters.
+
+    With more than ``max_exact`` steps, or with ``sparsify``, the GP uses a dictionary of steps
+    (journal section 7.3): ALD with the threshold ``sparsify`` (at most ``num_inducing``
+    steps) or ``num_inducing`` evenly spaced steps, a Nyström approximation of the kernel on
+    them (subset of regressors for the mean, the exact prior :math:`s_F G` for the covariance:
+    journal Proposition 7).
+
+    Args:
+        state_kernel: a GPyTorch kernel on observations; default a ``ScaleKernel(RBFKernel)``
+            with one lengthscale per observation dimension. It is copied, never changed.
+        discount: :math:`\gamma \in (0, 1]`; the gradient is that of
+            :math:`E[\sum_t \gamma^t r_t]`.
+        fisher: the Fisher information (``batch x n x n``, dense or a ``linear_operator``
+            operator); ``estimate_steps(fisher=...)`` overrides it.
+        damping: relative damping of the empirical Fisher information, > 0.
+        fit_size: the most steps the marginal likelihood is fitted on.
+        max_exact: the most steps of an exact posterior.
+        num_inducing: the dictionary size of the sparse posterior.
+        sparsify: an ALD threshold in ``[0, 1)`` (relative to :math:`k(z, z)`, see
+            :func:`bq.ald_dictionary`), or ``None``.
+        max_iterations: L-BFGS iterations of the fit.
+    """
+
+    def __init__(
+        self,
+        state_kernel: Kernel | None = None,
+        *,
+        discount: float = 1.0,
+        fisher: MetricLike | None = None,
+        damping: float = 1e-3,
+        fit_size: int = 1024,
+        max_exact: int = 4096,
+        num_inducing: int = 1024,
+        sparsify: float | None = None,
+        max_iterations: int = 50,
+    ) -> None:
+        if state_kernel is not None and not isinstance(state_kernel, Kernel):
+            raise UnsupportedError(
+                f"Expected `state_kernel` to be a gpytorch Kernel, got "
+                f"{type(state_kernel).__name__}."
+            )
+        self.state_kernel = state_kernel
+        self.discount = check_discount(discount)
+        self._metric = None if fisher is None else check_fisher(fisher)
+        self.damping = check_real(damping, "damping", minimum=0.0, strict=True)
+        self.fit_size = check_int(fit_size, "fit_size", minimum=2)
+        self.max_exact = check_int(max_exact, "max_exact", minimum=2)
+        self.num_inducing = check_int(num_inducing, "num_inducing", minimum=1)
+        if sparsify is not None:
+            sparsify = check_real(sparsify, "sparsify", minimum=0.0)
+            if sparsify >= 1.0:
+                raise InputDataError(f"Expected `sparsify` in [0, 1), got {sparsify}.")
+        self.sparsify = sparsify
+        self.max_iterations = check_int(max_iterations, "max_iterations", minimum=0)
+        #: the fitted hyperparameters of the last estimate, one dict per batch entry
+        self.hyperparameters: list[dict[str, float]] = []
+
+    @property
+    def fisher(self) -> MetricLike | None:
+        return None if self._metric is None else self._metric.operator
+
+    def estimate_steps(self, steps: StepBatch, *, fisher=None) -> GradientPosterior:
+        if not isinstance(steps, StepBatch):
+            raise UnsupportedError(
+                f"Expected `steps` to be a bq.pg.StepBatch, got {type(steps).__name__}."
+            )
+        metric = check_fisher(fisher, like=steps.scores) if fisher is not None else self._metric
+        n = steps.num_parameters
+        if metric is not None:
+            metric = metric.to(steps.scores.dtype, steps.scores.device)
+            if metric.n != n:
+                raise InputDataError(
+                    f"Expected `fisher` of size {n} x {n} for scores of {n} parameters, got "
+                    f"{metric.n} x {metric.n}."
+                )
+        batch = steps.batch_shape
+        returns_to_go = steps.returns_to_go(self.discount)
+        weights = steps.discounts(self.discount).expand_as(returns_to_go)
+        mask = steps.weights > 0
+        self.hyperparameters = []
+        means, roots, scales, priors, metrics, sizes = [], [], [], [], [], []
+        for index in itertools.product(*(range(b) for b in batch)):
+            keep = mask[index]
+            entry = _Entry(
+                scores=steps.scores[index][keep],
+                observations=steps.observations[index][keep],
+                targets=returns_to_go[index][keep],
+                weights=weights[index][keep],
+                num_paths=steps.num_paths,
+            )
+            m = self._metric_for(entry, metric, index)
+            mean, root, scale, size = self._one(entry, m)
+            means.append(mean)
+            roots.append(root)
+            scales.append(scale)
+            priors.append(scale * m.diagonal())
+            metrics.append(m)
+            sizes.append(size)
+        return _assemble(batch, means, roots, scales, priors, metrics, sizes, steps.num_paths)
+
+    # --- one batch entry ----------------------------------------------------------------------
+    def _metric_for(self, entry: _Entry, metric: Metric | None, index: tuple) -> Metric:
+        if metric is not None:
+            if not metric.batch_shape:
+                return metric
+            return as_metric(
+                metric.to_dense()[index] if metric.is_dense else _dense_at(metric, index)
+            )
+        u, w = entry.scores, entry.weights
+        trace = (w.unsqueeze(-1) * u.square()).sum() / entry.num_paths
+        if not bool(trace > 0):
+            raise InputDataError(
+                "The per-step `scores` are all zero: the empirical Fisher information is zero "
+                "(give `fisher`, or steps where the policy depends on its parameters)."
+            )
+        damping = self.damping * trace / u.shape[-1]
+        root = u.mT * (w / entry.num_paths).sqrt()  # n x T
+        if u.shape[0] < u.shape[-1]:
+            diag = damping.expand(u.shape[-1]).clone()
+            return as_metric(
+                LowRankRootAddedDiagLinearOperator(
+                    LowRankRootLinearOperator(root), DiagLinearOperator(diag)
+                )
+            )
+        dense = root @ root.mT
+        dense.diagonal().add_(damping)
+        return as_metric(dense)
+
+    def _one(self, entry: _Entry, metric: Metric):
+        x, y = _standardised(entry.observations), entry.targets
+        y_mean, y_std = y.mean(), y.std() if y.numel() > 1 else y.new_tensor(0.0)
+        y_std = torch.where(y_std > 0, y_std, torch.ones_like(y_std))
+        y = (y - y_mean) / y_std
+        total = y.shape[0]
+        fit_index = _evenly_spaced(total, min(total, self.fit_size), y.device)
+        gp = _Hyperparameters(self.state_kernel, x, metric, entry)
+        gp.fit(x, y, fit_index, self.max_iterations)
+        self.hyperparameters.append(gp.describe())
+        with torch.no_grad():
+            if total <= self.max_exact and self.sparsify is None:
+                mean, root = gp.exact_posterior(x, y)
+                size = None
+            else:
+                index = self._dictionary(gp, x, entry.scores)
+                mean, root = gp.sparse_posterior(x, y, index)
+                size = index.numel()
+        scale = gp.fisher_scale * y_std**2
+        return mean * y_std, root * y_std, scale, size
+
+    def _dictionary(self, gp: _Hyperparameters, x: Tensor, scores: Tensor) -> Tensor:
+        total = x.shape[0]
+        if self.sparsify is None:
+            return _evenly_spaced(total, min(total, self.num_inducing), x.device)
+        joint = _JointKernel(gp, x.shape[-1])
+        z = torch.cat([x, scores], dim=-1)
+        index = ald_dictionary(joint, z, self.sparsify, max_size=self.num_inducing)
+        if index.numel() == 0:
+            raise NumericalError("The ALD dictionary of the steps is empty (all-zero kernel).")
+        return index
+
+
+class _Entry:
+    """The steps of one batch entry that happened, flattened."""
+
+    def __init__(self, scores, observations, targets, weights, num_paths):
+        self.scores, self.observations = scores, observations
+        self.targets, self.weights, self.num_paths = targets, weights, num_paths
+
+
+class _Hyperparameters(torch.nn.Module):
+    """State kernel, Fisher scale, noise and constant mean of one fit, in standardised units."""
+
+    def __init__(self, state_kernel, x: Tensor, metric: Metric, entry):
+        super().__init__()
+        d = x.shape[-1]
+        if state_kernel is None:
+            state_kernel = gpytorch.kernels.ScaleKernel(gpytorch.kernels.RBFKernel(ard_num_dims=d))
+            state_kernel.base_kernel.lengthscale = 1.0
+            state_kernel.outputscale = 0.5
+        self.state = copy.deepcopy(state_kernel).to(dtype=x.dtype, device=x.device)
+        self.metric, self.entry = metric, entry
+        self.scores = entry.scores
+        diag = metric.inv_quad(entry.scores).mean().clamp_min(torch.finfo(x.dtype).tiny)
+        self.fisher_unit = diag  # s_F = exp(raw) / mean diag(K_F)
+        self.raw_fisher = torch.nn.Parameter(_unbounded(0.5, x.dtype))
+        self.raw_white = torch.nn.Parameter(_unbounded(0.1, x.dtype))
+        self.constant = torch.nn.Parameter(torch.zeros((), dtype=x.dtype))
+
+    @property
+    def fisher_scale(self) -> Tensor:
+        return self._fisher().detach()
+
+    def _fisher(self) -> Tensor:
+        return _bounded(self.raw_fisher) / self.fisher_unit
+
+    def _white(self) -> Tensor:
+        return _bounded(self.raw_white) + 1e-6
+
+    def noise_matrix(self, index: Tensor) -> Tensor:
+        """White noise on the returns to go of the steps ``index``."""
+        return self._white() * torch.eye(index.numel(), dtype=self.raw_white.dtype)
+
+    def state_gram(self, x1: Tensor, x2: Tensor | None = None) -> Tensor:
+        out = self.state(x1, x1 if x2 is None else x2)
+        return out.to_dense() if hasattr(out, "to_dense") else out
+
+    def kernel(self, x: Tensor, fisher_gram: Tensor) -> Tensor:
+        return self.state_gram(x) + self._fisher() * fisher_gram
+
+    def fit(self, x: Tensor, y: Tensor, index: Tensor, iterations: int) -> None:
+        x, y = x[index], y[index]
+        fisher_gram = self.metric.gram(self.scores[index])
+        params = [p for p in self.parameters() if p.requires_grad]
+        if iterations == 0:
+            return
+        optimizer = torch.optim.LBFGS(
+            params, lr=1.0, max_iter=iterations, line_search_fn="strong_wolfe"
+        )
+
+        def closure():
+            optimizer.zero_grad()
+            return self._negative_mll_backward(x, fisher_gram, y, index)
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            with contextlib.suppress(NumericalError):  # keep the last finite hyperparameters
+                optimizer.step(closure)
+        for p in self.parameters():
+            if not bool(torch.isfinite(p).all()):
+                raise NumericalError(
+                    "The actor-critic's marginal-likelihood fit diverged; give fewer, "
+                    "better-scaled observations."
+                )
+
+    def _negative_mll_backward(self, x, fisher_gram, y, index) -> Tensor:
+        r"""The negative log marginal likelihood per observation, its gradient accumulated.
+
+        :math:`\partial L / \partial K = \frac12 (K^{-1} - \alpha \alpha^\top) / T` in
+        closed form, then one backward pass through the kernel's construction only (autograd
+        through the Cholesky factorisation costs several times more).
+        """
+        cov = self.kernel(x, fisher_gram) + self.noise_matrix(index)
+        total = y.shape[0]
+        with torch.no_grad():
+            chol = _cholesky(cov.detach(), 0.0)
+            centred = y - self.constant
+            alpha = torch.cholesky_solve(centred.unsqueeze(-1), chol).squeeze(-1)
+            loss = 0.5 * ((centred * alpha).sum() + 2 * chol.diagonal().log().sum()) / total
+            weight = 0.5 * (torch.cholesky_inverse(chol) - alpha.outer(alpha)) / total
+        surrogate = (weight * cov).sum() - alpha.sum() / total * self.constant
+        surrogate.backward()
+        return loss + 0.5 * math.log(2 * math.pi)
+
+    def describe(self) -> dict[str, float]:
+        out = {
+            "fisher_scale": float(self.fisher_scale),
+            "white_noise": float(self._white().detach()),
+            "constant_mean": float(self.constant.detach()),
+        }
+        for name, param in self.state.named_parameters():
+            value = _constrained(self.state, name, param)
+            out[f"state.{name.replace('raw_', '')}"] = value.detach().flatten().tolist()
+        return out
+
+    def exact_posterior(self, x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
+        s, scores = self.fisher_scale, self.scores
+        everything = torch.arange(x.shape[0])
+        cov = self.kernel(x, self.metric.gram(scores)) + self.noise_matrix(everything)
+        chol = _cholesky(cov.detach(), 0.0)
+        alpha = torch.cholesky_solve((y - self.constant.detach()).unsqueeze(-1), chol).squeeze(-1)
+        mean = s * (scores.mT @ alpha)
+        root = s * torch.linalg.solve_triangular(chol, scores, upper=False).mT  # n x T
+        return mean, root
+
+    def sparse_posterior(self, x, y, index) -> tuple[Tensor, Tensor]:
+        r"""Subset of regressors on the dictionary ``index`` (journal Proposition 7).
+
+        With :math:`A = K_{mm} + K_{mT} K_{Tm} / \sigma^2`: mean
+        :math:`s_F U_m^\top A^{-1} K_{mT} (y - m) / \sigma^2` and covariance
+        :math:`s_F G - s_F^2 U_m^\top (K_{mm}^{-1} - A^{-1}) U_m`.
+        """
+        s, scores = self.fisher_scale, self.scores
+        u_m = scores[index]
+        k_mt = self.state_gram(x[index], x).detach() + s * self.metric.gram(scores, u_m).mT
+        k_mm = k_mt[:, index]
+        jitter = 1e-8 * k_mm.diagonal().mean()
+        l_mm = _cholesky(k_mm, jitter)
+        noise = self._white().detach()
+        a = k_mm + k_mt @ k_mt.mT / noise
+        l_a = _cholesky(0.5 * (a + a.mT), jitter)
+        r = k_mt @ (y - self.constant.detach()) / noise
+        mean = s * (u_m.mT @ torch.cholesky_solve(r.unsqueeze(-1), l_a).squeeze(-1))
+        eye = torch.eye(index.numel(), dtype=x.dtype, device=x.device)
+        inner = torch.cholesky_solve(eye, l_mm) - torch.cholesky_solve(eye, l_a)
+        vals, vecs = torch.linalg.eigh(0.5 * (inner + inner.mT))
+        root = s * (u_m.mT @ (vecs * vals.clamp_min(0).sqrt()))  # n x m
+        return mean, root
+
+
+def _bounded(raw: Tensor) -> Tensor:
+    """A positive scale from an unconstrained parameter, within ``exp(+-LOG_RANGE)``: in
+    standardised units nothing outside is meaningful, and L-BFGS cannot step to infinity."""
+    return (LOG_RANGE * torch.tanh(raw / LOG_RANGE)).exp()
+
+
+def _unbounded(value: float, dtype: torch.dtype) -> Tensor:
+    """The parameter that :func:`_bounded` maps to ``value``."""
+    return LOG_RANGE * torch.tensor(math.log(value) / LOG_RANGE, dtype=dtype).atanh()
+
+
+class _JointKernel(Kernel):
+    """The fitted actor-critic kernel on ``[standardised observation, score]`` rows (for ALD)."""
+
+    def __init__(self, gp: _Hyperparameters, d: int) -> None:
+        super().__init__()
+        self._gp, self._d = [gp], d  # a list: not a submodule of this kernel
+
+    def forward(self, x1, x2, diag: bool = False, **params):
+        gp, d = self._gp[0], self._d
+        s = gp.fisher_scale
+        if diag:
+            state = gp.state(x1[..., :d], x2[..., :d], diag=True)
+            fisher = (x1[..., d:] * gp.metric.solve(x2[..., d:].mT).mT).sum(-1)
+            return state + s * fisher
+        state = gp.state_gram(x1[..., :d], x2[..., :d])
+        return state + s * gp.metric.gram(x1[..., d:], x2[..., d:])
+
+
+def _constrained(module: torch.nn.Module, name: str, raw: Tensor) -> Tensor:
+    *path, leaf = name.split(".")
+    owner = module
+    for part in path:
+        owner = getattr(owner, part)
+    constraint = getattr(owner, f"{leaf}_constraint", None)
+    return constraint.transform(raw) if constraint is not None else raw
+
+
+def _cholesky(cov: Tensor, noise) -> Tensor:
+    """Cholesky factor of ``cov + noise I``, with growing jitter; a clear error if it fails."""
+    cov = cov + noise * torch.eye(cov.shape[-1], dtype=cov.dtype, device=cov.device)
+    chol, info = torch.linalg.cholesky_ex(cov)
+    jitter = 1e-10 * cov.diagonal().mean().detach()
+    for _ in range(6):
+        if not bool(info.any()):
+            return chol
+        eye = torch.eye(cov.shape[-1], dtype=cov.dtype, device=cov.device)
+        chol, info = torch.linalg.cholesky_ex(cov + jitter * eye)
+        jitter = jitter * 100
+    raise NumericalError(
+        "The actor-critic's kernel matrix is not positive definite even with jitter (its "
+        "entries are not finite, or its scale is beyond the floating-point range)."
+    )
+
+
+def _standardised(x: Tensor) -> Tensor:
+    mean = x.mean(0)
+    std = x.std(0) if x.shape[0] > 1 else torch.ones_like(mean)
+    std = torch.where(std > 0, std, torch.ones_like(std))
+    return (x - mean) / std
+
+
+def _evenly_spaced(total: int, num: int, device) -> Tensor:
+    if num >= total:
+        return torch.arange(total, device=device)
+    return torch.linspace(0, total - 1, num, device=device).round().long().unique()
+
+
+def _dense_at(metric: Metric, index: tuple) -> Tensor:
+    return metric.to_dense()[index]
+
+
+def _assemble(batch, means, roots, scales, priors, metrics, sizes, num_paths) -> GradientPosterior:
+    mean = torch.stack(means).reshape(*batch, -1)
+    scale = torch.stack(scales).reshape(batch)
+    prior = torch.stack(priors).reshape(*batch, -1)
+    width = max(r.shape[-1] for r in roots)
+    root = torch.stack([torch.nn.functional.pad(r, (0, width - r.shape[-1])) for r in roots])
+    root = root.reshape(*batch, *root.shape[-2:])
+    metric = (
+        metrics[0]
+        if len(metrics) == 1
+        else as_metric(
+            torch.stack([m.to_dense() for m in metrics]).reshape(*batch, *metrics[0].shape[-2:])
+        )
+    )
+    if not batch:
+        metric = metrics[0]
+    cov = metric.scaled(scale).linear_operator() - LowRankRootLinearOperator(root)
+    dictionary = None
+    if sizes[0] is not None:
+        dictionary = torch.tensor(sizes).reshape(batch)
+    if not (torch.isfinite(mean).all() and torch.isfinite(root).all()):
+        raise NumericalError("The actor-critic's posterior is not finite.")
+    return GradientPosterior(
+        mean,
+        cov,
+        metric,
+        num_paths,
+        prior,
+        dictionary_size=dictionary,
+        structure=(scale, root),
+    )

@@ -1,0 +1,277 @@
+"""The Bayesian actor-critic and REINFORCE with a baseline: closed forms, the LQR, sparsity."""
+
+from __future__ import annotations
+
+import gpytorch
+import pytest
+import torch
+
+import bq
+import policies
+import tasks
+from bq.exceptions import InputDataError, UnsupportedError
+
+F64 = torch.float64
+
+
+def lqr_steps(
+    num_paths: int, seed: int, gain=-0.9, std=0.5
+) -> tuple[bq.pg.StepBatch, torch.Tensor]:
+    """Per-step samples of the journal's LQR and its exact gradient (of the expected cost)."""
+    task = tasks.LQR()
+    policy = policies.LinearGaussianPolicy(
+        torch.tensor(gain, dtype=F64), torch.tensor(std, dtype=F64)
+    )
+    paths = tasks.rollout(task, policy, num_paths, generator=torch.Generator().manual_seed(seed))
+    steps = bq.pg.StepBatch(paths.step_scores, paths.rewards, paths.states, paths.mask)
+    return steps, task.gradient(policy).detach()
+
+
+def random_steps(m=4, t=6, n=3, d=2, seed=0, ragged=True) -> bq.pg.StepBatch:
+    g = torch.Generator().manual_seed(seed)
+    scores = torch.randn(m, t, n, dtype=F64, generator=g)
+    rewards = torch.randn(m, t, dtype=F64, generator=g) + scores[..., 0]
+    obs = torch.randn(m, t, d, dtype=F64, generator=g)
+    mask = None
+    if ragged:
+        lengths = torch.randint(2, t + 1, (m,), generator=g)
+        lengths[0] = t
+        mask = torch.arange(t) < lengths.unsqueeze(-1)
+    return bq.pg.StepBatch(scores, rewards, obs, mask)
+
+
+def dense_reference(steps: bq.pg.StepBatch, bac: bq.pg.BayesianActorCritic):
+    """The posterior written out from the formulas, at the initial hyperparameters."""
+    keep = steps.weights[...] > 0
+    u, x = steps.scores[keep], steps.observations[keep]
+    y = steps.returns_to_go(bac.discount)[keep]
+    w = steps.discounts(bac.discount).expand_as(keep)[keep]
+    m, n = steps.num_paths, u.shape[-1]
+    g = (u.mT * w) @ u / m
+    g = g + bac.damping * g.diagonal().mean() * torch.eye(n, dtype=F64)
+    xs = (x - x.mean(0)) / x.std(0)
+    ys = (y - y.mean()) / y.std()
+    k_f = u @ torch.linalg.solve(g, u.mT)
+    s_f = 0.5 / k_f.diagonal().mean()
+    rbf = gpytorch.kernels.RBFKernel().to(F64)
+    rbf.lengthscale = 1.0
+    k = 0.5 * rbf(xs).to_dense() + s_f * k_f + (0.1 + 1e-6) * torch.eye(len(y), dtype=F64)
+    c = torch.linalg.inv(k)
+    mean = s_f * u.mT @ c @ ys * y.std()
+    cov = (s_f * g - s_f**2 * u.mT @ c @ u) * y.var()
+    return mean.detach(), cov.detach(), g
+
+
+@pytest.mark.parametrize("discount", [1.0, 0.9])
+def test_posterior_equals_the_written_out_formulas(discount):
+    steps = random_steps(m=5, t=8, n=3)
+    bac = bq.pg.BayesianActorCritic(discount=discount, max_iterations=0)
+    post = bac.estimate_steps(steps)
+    mean, cov, g = dense_reference(steps, bac)
+    torch.testing.assert_close(post.mean, mean, rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(post.covariance, cov, rtol=1e-8, atol=1e-12)
+    torch.testing.assert_close(post.fisher.to_dense(), g, rtol=1e-10, atol=1e-12)
+    assert torch.linalg.eigvalsh(post.covariance).min() > -1e-10
+    assert post.natural.mean.shape == (3,)
+
+
+def test_returns_to_go_and_path_quantities():
+    steps = random_steps(m=3, t=5, n=2)
+    w = steps.weights
+    r = steps.rewards * w
+    for gamma in (1.0, 0.8):
+        expected = torch.stack(
+            [sum(gamma ** (k - t) * r[:, k] for k in range(t, 5)) for t in range(5)], -1
+        )
+        torch.testing.assert_close(steps.returns_to_go(gamma), expected * w)
+    torch.testing.assert_close(steps.path_scores, (steps.scores * w.unsqueeze(-1)).sum(-2))
+    torch.testing.assert_close(steps.returns, r.sum(-1))
+    both = steps.cat(random_steps(m=2, t=7, n=2, seed=1))
+    assert both.scores.shape == (5, 7, 2) and both.mask.shape == (5, 7)
+    assert not both.mask[:3, 5:].any()
+    batch = bq.pg.PathBatch.from_steps(steps)
+    torch.testing.assert_close(batch.scores, steps.path_scores)
+    assert batch.cat(batch).steps.num_paths == 6
+
+
+def test_sparse_posterior_with_every_step_equals_the_exact_one():
+    steps = random_steps(m=6, t=10, n=4, d=10, seed=3)  # a well-conditioned K_mm
+    total = int(steps.weights.sum())
+    exact = bq.pg.BayesianActorCritic(max_iterations=5).estimate_steps(steps)
+    sparse = bq.pg.BayesianActorCritic(max_iterations=5, max_exact=2, num_inducing=total)
+    post = sparse.estimate_steps(steps)
+    assert int(post.dictionary_size) == total
+    torch.testing.assert_close(post.mean, exact.mean, rtol=1e-6, atol=1e-8)
+    torch.testing.assert_close(post.covariance, exact.covariance, rtol=1e-5, atol=1e-8)
+
+
+def test_ald_dictionary_keeps_fewer_steps_and_a_close_mean():
+    # seed 1 fits a state kernel of outputscale 0.07: the dictionary needs states as well as the
+    # two score directions (seeds 0 and 2 fit it to ~1e-9 and keep 2 steps)
+    steps, _ = lqr_steps(6, seed=1)
+    exact = bq.pg.BayesianActorCritic().estimate_steps(steps)
+    for threshold, size, tol in ((1e-2, 30, 0.02), (1e-4, 40, 1e-5)):
+        post = bq.pg.BayesianActorCritic(sparsify=threshold).estimate_steps(steps)
+        assert 2 < int(post.dictionary_size) < size < int(steps.weights.sum())
+        assert (post.mean - exact.mean).norm() < tol * exact.mean.norm()
+
+
+def test_lqr_gradient_beats_monte_carlo():
+    """Mean squared error against the exact LQR gradient over 12 seeded batches of 10 paths."""
+    errors = {"BAC": [], "MC": [], "MC-baseline": []}
+    for seed in range(12):
+        steps, exact = lqr_steps(10, seed)
+        bac = bq.pg.BayesianActorCritic().estimate_steps(steps)
+        mc = bq.pg.MonteCarlo().estimate(steps.path_scores, steps.returns)
+        mcb = bq.pg.MonteCarloBaseline().estimate_steps(steps)
+        for name, post in (("BAC", bac), ("MC", mc), ("MC-baseline", mcb)):
+            errors[name].append(((post.mean - exact) ** 2).sum() / (exact**2).sum())
+    mse = {k: torch.stack(v).mean().item() for k, v in errors.items()}
+    assert mse["BAC"] < mse["MC"]
+    assert mse["MC-baseline"] < mse["MC"]
+
+
+def test_monte_carlo_baseline_is_unbiased_on_the_lqr():
+    """The leave-one-episode-out baseline keeps the estimator unbiased: 400 batches of 5."""
+    steps, exact = lqr_steps(2000, seed=7)
+    batches = bq.pg.StepBatch(
+        steps.scores.reshape(400, 5, *steps.scores.shape[-2:]),
+        steps.rewards.reshape(400, 5, -1),
+        steps.observations.reshape(400, 5, *steps.observations.shape[-2:]),
+    )
+    means = bq.pg.MonteCarloBaseline().estimate_steps(batches).mean  # 400 x 2
+    stderr = means.std(0) / 20
+    assert ((means.mean(0) - exact).abs() < 4 * stderr).all()
+
+
+def test_monte_carlo_baseline_written_out():
+    steps = random_steps(m=4, t=6, n=3, seed=5)
+    x = bq.pg.baseline.baseline_features(steps)
+    y = steps.returns_to_go()
+    w = steps.weights
+    terms = []
+    for i in range(4):
+        others = [j for j in range(4) if j != i]
+        xo, yo = x[others][w[others] > 0], y[others][w[others] > 0]
+        a = xo.mT @ xo
+        a = a + 1e-6 * a.diagonal().mean().clamp_min(1.0) * torch.eye(a.shape[0], dtype=F64)
+        coef = torch.linalg.solve(a, xo.mT @ yo)
+        adv = (y[i] - x[i] @ coef) * w[i]
+        terms.append((steps.scores[i] * adv.unsqueeze(-1)).sum(0))
+    post = bq.pg.MonteCarloBaseline().estimate_steps(steps)
+    torch.testing.assert_close(post.mean, torch.stack(terms).mean(0), rtol=1e-6, atol=1e-9)
+    one = bq.pg.StepBatch(steps.scores[:1], steps.rewards[:1], steps.observations[:1])
+    plain = (one.scores * one.returns_to_go().unsqueeze(-1)).sum(-2).mean(-2)
+    torch.testing.assert_close(bq.pg.MonteCarloBaseline().estimate_steps(one).mean, plain)
+
+
+def test_batches_are_independent_estimates():
+    a, b = random_steps(seed=1, ragged=False), random_steps(seed=2, ragged=False)
+    both = bq.pg.StepBatch(
+        torch.stack([a.scores, b.scores]),
+        torch.stack([a.rewards, b.rewards]),
+        torch.stack([a.observations, b.observations]),
+    )
+    bac = bq.pg.BayesianActorCritic(max_iterations=10)
+    post = bac.estimate_steps(both)
+    assert len(bac.hyperparameters) == 2
+    for i, single in enumerate((a, b)):
+        one = bq.pg.BayesianActorCritic(max_iterations=10).estimate_steps(single)
+        torch.testing.assert_close(post.mean[i], one.mean)
+        torch.testing.assert_close(post.covariance[i], one.covariance)
+
+
+def test_given_fisher_and_state_kernel_are_used_and_left_unchanged():
+    steps = random_steps(n=3, seed=4)
+    kernel = gpytorch.kernels.ScaleKernel(gpytorch.kernels.MaternKernel(nu=2.5)).to(F64)
+    before = [p.clone() for p in kernel.parameters()]
+    g = torch.eye(3, dtype=F64) * 2.0
+    post = bq.pg.BayesianActorCritic(kernel, fisher=g).estimate_steps(steps)
+    torch.testing.assert_close(post.fisher, g)
+    assert all(torch.equal(p, q) for p, q in zip(kernel.parameters(), before, strict=True))
+    assert torch.isfinite(post.mean).all()
+
+
+def test_optimize_runs_the_actor_critic_on_per_step_batches():
+    task = tasks.LQR()
+
+    def sampler(theta, num_paths, generator):
+        policy = policies.BoundedLinearGaussianPolicy(theta[..., 0], theta[..., 1])
+        paths = tasks.rollout(task, policy, num_paths, generator=generator)
+        return bq.pg.PathBatch.from_steps(
+            bq.pg.StepBatch(paths.step_scores, paths.rewards, paths.states)
+        )
+
+    theta = torch.tensor([[0.2, -0.5], [0.1, 0.3]], dtype=F64)
+    history = bq.pg.optimize(
+        sampler,
+        bq.pg.BayesianActorCritic(max_iterations=10),
+        theta,
+        num_updates=2,
+        sample_size=5,
+        learning_rate=0.01,
+        maximize=False,
+        generator=torch.Generator().manual_seed(0),
+    )
+    assert history.completed == 2 and torch.isfinite(history.theta[-1]).all()
+    with pytest.raises(UnsupportedError, match="per-step"):
+        bq.pg.optimize(
+            lambda t, m, g: bq.pg.PathBatch(
+                torch.ones(2, m, 2, dtype=F64), torch.ones(2, m, dtype=F64)
+            ),
+            bq.pg.MonteCarloBaseline(),
+            theta,
+            num_updates=1,
+            sample_size=3,
+            learning_rate=0.1,
+        )
+
+
+@pytest.mark.parametrize(
+    ("build", "match"),
+    [
+        (lambda: bq.pg.BayesianActorCritic(state_kernel="rbf"), "state_kernel"),
+        (lambda: bq.pg.BayesianActorCritic(discount=0.0), "discount"),
+        (lambda: bq.pg.BayesianActorCritic(discount=1.5), "discount"),
+        (lambda: bq.pg.BayesianActorCritic(damping=0.0), "damping"),
+        (lambda: bq.pg.BayesianActorCritic(fit_size=1), "fit_size"),
+        (lambda: bq.pg.BayesianActorCritic(sparsify=1.0), "sparsify"),
+        (lambda: bq.pg.BayesianActorCritic(max_iterations=-1), "max_iterations"),
+        (lambda: bq.pg.MonteCarloBaseline(discount=2.0), "discount"),
+        (lambda: bq.pg.MonteCarloBaseline(ridge=-1.0), "ridge"),
+    ],
+)
+def test_bad_options_are_refused(build, match):
+    with pytest.raises((InputDataError, UnsupportedError), match=match):
+        build()
+
+
+def test_bad_steps_are_refused():
+    good = random_steps()
+    with pytest.raises(UnsupportedError, match="StepBatch"):
+        bq.pg.BayesianActorCritic().estimate_steps((good.scores, good.rewards))
+    with pytest.raises(UnsupportedError, match="estimate_steps"):
+        bq.pg.BayesianActorCritic().estimate(good.path_scores, good.returns)
+    with pytest.raises(InputDataError, match="fisher"):
+        bq.pg.BayesianActorCritic(fisher=torch.eye(2, dtype=F64)).estimate_steps(good)
+    with pytest.raises(InputDataError, match="all zero"):
+        bq.pg.BayesianActorCritic().estimate_steps(
+            bq.pg.StepBatch(torch.zeros_like(good.scores), good.rewards, good.observations)
+        )
+    with pytest.raises(InputDataError, match="rewards"):
+        bq.pg.StepBatch(good.scores, good.rewards[:, :-1], good.observations)
+    with pytest.raises(InputDataError, match="observations"):
+        bq.pg.StepBatch(good.scores, good.rewards, good.observations[..., :0])
+    with pytest.raises(InputDataError, match="mask"):
+        bq.pg.StepBatch(good.scores, good.rewards, good.observations, good.mask[:, :-1])
+    with pytest.raises(InputDataError, match="mask"):
+        bq.pg.StepBatch(good.scores, good.rewards, good.observations, good.weights.double())
+    with pytest.raises(InputDataError, match="scores"):
+        bq.pg.StepBatch(good.scores * torch.nan, good.rewards, good.observations)
+    with pytest.raises(InputDataError, match="no steps"):
+        bq.pg.StepBatch(
+            good.scores,
+            good.rewards,
+            good.observations,
+            torch.zeros_like(good.weights, dtype=torch.bool),
+        )
