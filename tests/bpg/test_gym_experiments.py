@@ -184,3 +184,18 @@ def test_normalised_step_has_unit_length_even_for_tiny_means():
     step = gym.NormalisedStep().direction(post)
     expected = [[1 / 5**0.5, -2 / 5**0.5], [0.0, 0.0], [0.6, 0.8]]
     assert torch.allclose(step, torch.tensor(expected, dtype=torch.float64))
+
+
+def test_cli_reproduce_gym_train(tmp_path, monkeypatch, capsys):
+    tiny = functools.partial(
+        gym.GymTrainConfig, sample_size=2, num_updates=2, hidden_sizes=HIDDEN, threshold=15.0
+    )
+    monkeypatch.setattr(gym, "GymTrainConfig", tiny)
+    path = tmp_path / "t.json"
+    argv = ["reproduce", "gym-train", "--env", "CartPole-v1", "--seeds", "2", "--json", str(path)]
+    assert cli.main([*argv, "--out", str(tmp_path)]) == 0
+    out = json.loads(path.read_text())
+    assert out["seeds"] == 2 and "MC" in out["curves"]
+    assert ("BAC" in out["curves"]) == gym.bac_available()
+    assert (tmp_path / "gym-train.png").stat().st_size > 0
+    assert "median steps to threshold" in capsys.readouterr().out
