@@ -46,6 +46,9 @@ from bq.sparsify import ald_dictionary
 
 __all__ = ["BayesianActorCritic"]
 
+#: white noise, in units of the targets' variance, that every fit keeps
+NOISE_FLOOR = 1e-6
+
 #: scales and noises of the fit (in standardised units) stay within exp(+-LOG_RANGE)
 LOG_RANGE = 10.0
 
@@ -95,7 +98,7 @@ class BayesianActorCritic(StepEstimator):
         discount: float = 1.0,
         fisher: MetricLike | None = None,
         damping: float = 1e-3,
-        fit_size: int = 1024,
+        fit_size: int = 512,
         max_exact: int = 4096,
         num_inducing: int = 1024,
         sparsify: float | None = None,
@@ -261,7 +264,7 @@ class _Hyperparameters(torch.nn.Module):
         return _bounded(self.raw_fisher) / self.fisher_unit
 
     def _white(self) -> Tensor:
-        return _bounded(self.raw_white) + 1e-6
+        return _bounded(self.raw_white) + NOISE_FLOOR
 
     def noise_matrix(self, index: Tensor) -> Tensor:
         """White noise on the returns to go of the steps ``index``."""
