@@ -188,7 +188,7 @@ class MountainCarSampler:
 class MountainCarConfig:
     """The mountain-car experiment (journal Figure 8) at one sample size.
 
-    The defaults are a reduced budget: 4 runs of 100 updates, evaluated every 25 updates on 200
+    The defaults are a reduced budget: 4 runs of 60 updates, evaluated every 20 updates on 200
     episodes (the journal: 100 runs of 500 updates, every 50 on 1000 episodes:
     :meth:`journal`). ``learning_rates`` maps an estimator to ``(beta_0, beta_c)``; by default
     the journal's Table 5 (:data:`LEARNING_RATES`), which covers ``sample_size`` 5, 10, 20, 40.
@@ -196,8 +196,8 @@ class MountainCarConfig:
 
     sample_size: int = 5
     runs: int = 4
-    num_updates: int = 100
-    evaluate_every: int = 25
+    num_updates: int = 60
+    evaluate_every: int = 20
     evaluation_episodes: int = 200
     seed: int = 0
     estimators: tuple[str, ...] = ESTIMATORS
