@@ -190,8 +190,11 @@ class MountainCarConfig:
 
     The defaults are a reduced budget: 4 runs of 60 updates, evaluated every 20 updates on 200
     episodes (the journal: 100 runs of 500 updates, every 50 on 1000 episodes:
-    :meth:`journal`). ``learning_rates`` maps an estimator to ``(beta_0, beta_c)``; by default
-    the journal's Table 5 (:data:`LEARNING_RATES`), which covers ``sample_size`` 5, 10, 20, 40.
+    :meth:`journal`). The default run took 217 s on one thread (the project's 2-core machine,
+    loaded by other jobs: load average 3.3 to 4.6); MCPG 113 s, BAC 105 s.
+
+    ``learning_rates`` maps an estimator to ``(beta_0, beta_c)``; by default the journal's
+    Table 5 (:data:`LEARNING_RATES`), which covers ``sample_size`` 5, 10, 20, 40.
     """
 
     sample_size: int = 5
