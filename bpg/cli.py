@@ -334,6 +334,8 @@ def _reproduce(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     if args.experiment in GYM_EXPERIMENTS:
         return _reproduce_gym(args, out_dir, json_path, start)
+    if args.experiment == "mountain-car":
+        return _reproduce_mountain_car(args, out_dir, json_path, start)
     with _Progress() as progress:
         if args.experiment in ("fig3", "fig4", "fig5"):
             from bpg import optimization_experiments as opt
@@ -384,6 +386,25 @@ def _reproduce_gym(args: argparse.Namespace, out_dir: Path, json_path: Path, sta
         if not args.no_plot:
             gym.plot_gym_train(out, str(out_dir / "gym-train.png"))
             print(f"wrote {out_dir / 'gym-train.png'}")
+    elapsed = time.perf_counter() - start
+    out["elapsed_seconds"] = elapsed
+    _write_json(out, json_path)
+    print(f"{args.experiment}: {elapsed:.1f} s")
+    return 0
+
+
+def _reproduce_mountain_car(args, out_dir: Path, json_path: Path, start: float) -> int:
+    from bpg import mountain_car
+
+    config = mountain_car.MountainCarConfig(sample_size=args.sample_size or 5, seed=args.seed)
+    if args.runs is not None:
+        config = dataclasses.replace(config, runs=args.runs)
+    with _Progress("update") as progress:
+        out = mountain_car.run(config, progress=progress)
+    print(mountain_car.format_table(out))
+    if not args.no_plot:
+        mountain_car.plot(out, str(out_dir / "mountain-car.png"))
+        print(f"wrote {out_dir / 'mountain-car.png'}")
     elapsed = time.perf_counter() - start
     out["elapsed_seconds"] = elapsed
     _write_json(out, json_path)
@@ -569,6 +590,11 @@ def _check_reproduce(args: argparse.Namespace) -> None:
         raise UsageError(
             f"argument --seeds: applies to `reproduce gym-train` only, not {args.experiment}"
         )
+    if args.sample_size is not None and args.experiment != "mountain-car":
+        raise UsageError(
+            f"argument --sample-size: applies to `reproduce mountain-car` only, not "
+            f"{args.experiment}"
+        )
     if args.runs is not None and args.experiment == "gym-train":
         raise UsageError("argument --runs: does not apply to `reproduce gym-train` (use --seeds)")
     if args.no_plot and args.experiment == "gym-gradient":
@@ -721,16 +747,26 @@ def build_parser() -> argparse.ArgumentParser:
     rep = command("reproduce", "reproduce a table or figure of the journal paper")
     rep.add_argument(
         "experiment",
-        choices=["table2", "fig1", "noisy", "fig3", "fig4", "fig5", *GYM_EXPERIMENTS],
+        choices=[
+            "table2",
+            "fig1",
+            "noisy",
+            "fig3",
+            "fig4",
+            "fig5",
+            *GYM_EXPERIMENTS,
+            "mountain-car",
+        ],
         help="table2: bandit; fig1: LQR gradient errors; noisy: fig1 with noisy "
         "rewards (journal Figure 2); fig3-5: policy optimisation; gym-gradient: gradient "
-        "quality of an MLP policy on a gymnasium env; gym-train: learning curves there",
+        "quality of an MLP policy on a gymnasium env; gym-train: learning curves there; "
+        "mountain-car: BAC against MCPG on the journal's mountain car (Figure 8, reduced budget)",
     )
     rep.add_argument(
         "--runs",
         type=_integer(2),
         default=None,
-        help="independent runs (default 10000; gym-gradient: 5)",
+        help="independent runs (default 10000; gym-gradient: 10)",
     )
     rep.add_argument(
         "--env",
@@ -744,6 +780,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=_positive,
         default=None,
         help="independent training runs of gym-train (default 5)",
+    )
+    rep.add_argument(
+        "--sample-size",
+        type=int,
+        choices=[5, 10, 20, 40],
+        default=None,
+        help="episodes per update of `mountain-car`, a column of the journal's Table 5 (5)",
     )
     rep.add_argument("--seed", type=_seed, default=0, help="random seed (default: 0)")
     rep.add_argument(

@@ -316,7 +316,7 @@ class GymGradientConfig:
     """
 
     env: str = "CartPole-v1"
-    runs: int = 5
+    runs: int = 10
     sample_sizes: tuple[int, ...] = (5, 10, 20, 50, 100)
     hidden_sizes: tuple[int, ...] = (32, 32)
     reference_episodes: int = 100_000

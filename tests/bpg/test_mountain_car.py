@@ -117,3 +117,33 @@ def test_bac_estimator_keeps_the_journal_kernel():
     assert not kernel.base_kernel.raw_lengthscale.requires_grad
     assert kernel.base_kernel.lengthscale.item() == pytest.approx(mc.SIGMA_K / mc.UNIT_STD)
     assert isinstance(mc.make_estimator("MCPG"), bq.pg.MonteCarlo)
+
+
+def test_cli_reproduce_mountain_car(tmp_path, monkeypatch):
+    import dataclasses
+    import json
+
+    from bpg import cli
+
+    @dataclasses.dataclass(frozen=True)
+    class Tiny(mc.MountainCarConfig):
+        num_updates: int = 2
+        evaluate_every: int = 1
+        evaluation_episodes: int = 3
+        horizon: int = 20
+
+    monkeypatch.setattr(mc, "MountainCarConfig", Tiny)
+    argv = [
+        "reproduce",
+        "mountain-car",
+        "--runs",
+        "2",
+        "--sample-size",
+        "5",
+        "--out",
+        str(tmp_path),
+    ]
+    assert cli.main(argv) == 0
+    out = json.loads((tmp_path / "mountain-car.json").read_text())
+    assert out["config"]["sample_size"] == 5 and out["config"]["runs"] == 2
+    assert (tmp_path / "mountain-car.png").is_file()

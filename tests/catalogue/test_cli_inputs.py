@@ -198,6 +198,18 @@ BAD = {
         ["reproduce", "gym-train", "--env", "CartPole-v1", "--runs", "4"],
         "argument --runs: does not apply to `reproduce gym-train` (use --seeds)",
     ),
+    "reproduce-sample-size-not-mountain-car": (
+        ["reproduce", "fig1", "--sample-size", "5"],
+        "argument --sample-size: applies to `reproduce mountain-car` only, not fig1",
+    ),
+    "reproduce-mountain-car-sample-size-one": (
+        ["reproduce", "mountain-car", "--sample-size", "3"],
+        "argument --sample-size: invalid choice: 3 (choose from 5, 10, 20, 40)",
+    ),
+    "reproduce-mountain-car-env": (
+        ["reproduce", "mountain-car", "--env", "CartPole-v1"],
+        "argument --env: applies to gym-gradient and gym-train only, not mountain-car",
+    ),
     "reproduce-gym-runs-one": (
         ["reproduce", "gym-gradient", "--env", "CartPole-v1", "--runs", "1"],
         "argument --runs: expected an integer >= 2",
