@@ -351,11 +351,7 @@ def _reproduce(args: argparse.Namespace) -> int:
             print(f"wrote {out_dir / (args.experiment + '.png')}")
     else:
         _report_gradient(args, out, out_dir)
-    elapsed = time.perf_counter() - start
-    out["elapsed_seconds"] = elapsed
-    _write_json(out, json_path)
-    print(f"{args.experiment}: {elapsed:.1f} s")
-    return 0
+    return _finish(args, out, json_path, start)
 
 
 #: the experiments on gymnasium environments (``--env`` required)
@@ -383,14 +379,8 @@ def _reproduce_gym(args: argparse.Namespace, out_dir: Path, json_path: Path, sta
         with _Progress("update") as progress:
             out = gym.gym_train(config, progress=progress)
         print(gym.format_gym_train(out))
-        if not args.no_plot:
-            gym.plot_gym_train(out, str(out_dir / "gym-train.png"))
-            print(f"wrote {out_dir / 'gym-train.png'}")
-    elapsed = time.perf_counter() - start
-    out["elapsed_seconds"] = elapsed
-    _write_json(out, json_path)
-    print(f"{args.experiment}: {elapsed:.1f} s")
-    return 0
+        _figure(args, gym.plot_gym_train, out, out_dir / "gym-train.png")
+    return _finish(args, out, json_path, start)
 
 
 def _reproduce_mountain_car(args, out_dir: Path, json_path: Path, start: float) -> int:
@@ -402,9 +392,19 @@ def _reproduce_mountain_car(args, out_dir: Path, json_path: Path, start: float) 
     with _Progress("update") as progress:
         out = mountain_car.run(config, progress=progress)
     print(mountain_car.format_table(out))
+    _figure(args, mountain_car.plot, out, out_dir / "mountain-car.png")
+    return _finish(args, out, json_path, start)
+
+
+def _figure(args: argparse.Namespace, plot, out: dict, path: Path) -> None:
+    """``plot(out, path)`` unless ``--no-plot``."""
     if not args.no_plot:
-        mountain_car.plot(out, str(out_dir / "mountain-car.png"))
-        print(f"wrote {out_dir / 'mountain-car.png'}")
+        plot(out, str(path))
+        print(f"wrote {path}")
+
+
+def _finish(args: argparse.Namespace, out: dict, json_path: Path, start: float) -> int:
+    """Record the elapsed time in ``out``, write it as JSON and say how long it took."""
     elapsed = time.perf_counter() - start
     out["elapsed_seconds"] = elapsed
     _write_json(out, json_path)

@@ -100,3 +100,16 @@ def match_noise(noise, scores: Tensor, name: str = "noise") -> Tensor:
             )
         broadcast_batch(scores.shape[:-2], noise.shape[:-1], names=("scores", name))
     return noise
+
+
+def check_sparsify(sparsify) -> float | None:
+    """An ALD threshold in ``[0, 1)`` (relative to each sample's prior variance), or ``None``."""
+    if sparsify is None:
+        return None
+    sparsify = check_real(sparsify, "sparsify", minimum=0.0)
+    if sparsify >= 1.0:
+        raise InputDataError(
+            f"Expected `sparsify` in [0, 1) (an ALD threshold relative to each sample's prior "
+            f"variance: 1 or more keeps nothing), got {sparsify!r}."
+        )
+    return sparsify

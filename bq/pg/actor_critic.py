@@ -39,7 +39,7 @@ from torch import Tensor
 from bq._metric import Metric, MetricLike, as_metric
 from bq._validation import check_int, check_real
 from bq.exceptions import InputDataError, NumericalError, UnsupportedError
-from bq.pg._checks import check_fisher
+from bq.pg._checks import check_fisher, check_sparsify
 from bq.pg.posterior import GradientPosterior
 from bq.pg.steps import StepBatch, StepEstimator, check_discount
 from bq.sparsify import ald_dictionary
@@ -116,11 +116,7 @@ class BayesianActorCritic(StepEstimator):
         self.fit_size = check_int(fit_size, "fit_size", minimum=2)
         self.max_exact = check_int(max_exact, "max_exact", minimum=2)
         self.num_inducing = check_int(num_inducing, "num_inducing", minimum=1)
-        if sparsify is not None:
-            sparsify = check_real(sparsify, "sparsify", minimum=0.0)
-            if sparsify >= 1.0:
-                raise InputDataError(f"Expected `sparsify` in [0, 1), got {sparsify}.")
-        self.sparsify = sparsify
+        self.sparsify = check_sparsify(sparsify)
         self.max_iterations = check_int(max_iterations, "max_iterations", minimum=0)
         #: the fitted hyperparameters of the last estimate, one dict per batch entry
         self.hyperparameters: list[dict[str, float]] = []

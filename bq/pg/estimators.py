@@ -41,6 +41,7 @@ from bq.pg._checks import (
     check_fisher,
     check_noise_value,
     check_paths,
+    check_sparsify,
     match_fisher,
     match_noise,
 )
@@ -210,14 +211,7 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
         self.fisher = fisher
         self.noise = check_noise_value(noise)
         self.reward_noise = reward_noise
-        if sparsify is not None:
-            sparsify = check_real(sparsify, "sparsify", minimum=0.0)
-            if sparsify >= 1.0:
-                raise InputDataError(
-                    f"Expected `sparsify` in [0, 1) (an ALD threshold relative to each path's "
-                    f"prior variance: 1 or more keeps no path), got {sparsify!r}."
-                )
-        self.sparsify = sparsify
+        self.sparsify = check_sparsify(sparsify)
 
     # -- the model: kernel pieces ------------------------------------------------------------
     @abc.abstractmethod
