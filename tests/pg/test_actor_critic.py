@@ -116,6 +116,7 @@ def test_ald_dictionary_keeps_fewer_steps_and_a_close_mean():
         assert (post.mean - exact.mean).norm() < tol * exact.mean.norm()
 
 
+@pytest.mark.slow
 def test_lqr_gradient_beats_monte_carlo():
     """Mean squared error against the exact LQR gradient over 12 seeded batches of 10 paths."""
     errors = {"BAC": [], "MC": [], "MC-baseline": []}
