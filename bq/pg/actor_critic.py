@@ -20,7 +20,6 @@ and only the rest moves the gradient.
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import itertools
 import math
@@ -36,6 +35,7 @@ from linear_operator.operators import (
 )
 from torch import Tensor
 
+from bq._linalg import cholesky
 from bq._metric import Metric, MetricLike, as_metric
 from bq._validation import check_int, check_real
 from bq.exceptions import InputDataError, NumericalError, UnsupportedError
@@ -48,6 +48,9 @@ __all__ = ["BayesianActorCritic"]
 
 #: white noise, in units of the targets' variance, that every fit keeps
 NOISE_FLOOR = 1e-6
+
+#: the ridge on the dictionary's kernel matrix, relative to its mean diagonal
+INDUCING_JITTER = 1e-8
 
 #: scales and noises of the fit (in standardised units) stay within exp(+-LOG_RANGE)
 LOG_RANGE = 10.0
@@ -140,9 +143,16 @@ class BayesianActorCritic(StepEstimator):
                     f"{metric.n} x {metric.n}."
                 )
         batch = steps.batch_shape
+        if metric is not None and metric.batch_shape not in (torch.Size(), batch):
+            raise InputDataError(
+                f"Expected `fisher` with no batch dimensions or the steps' batch {tuple(batch)}, "
+                f"got batch {tuple(metric.batch_shape)}."
+            )
         returns_to_go = steps.returns_to_go(self.discount)
         weights = steps.discounts(self.discount).expand_as(returns_to_go)
         mask = steps.weights > 0
+        largest = int(mask.flatten(-2).sum(-1).max())
+        sparse = self.sparsify is not None or largest > self.max_exact
         self.hyperparameters = []
         means, roots, scales, priors, metrics, sizes = [], [], [], [], [], []
         for index in itertools.product(*(range(b) for b in batch)):
@@ -155,7 +165,7 @@ class BayesianActorCritic(StepEstimator):
                 num_paths=steps.num_paths,
             )
             m = self._metric_for(entry, metric, index)
-            mean, root, scale, size = self._one(entry, m)
+            mean, root, scale, size = self._one(entry, m, sparse)
             means.append(mean)
             roots.append(root)
             scales.append(scale)
@@ -169,9 +179,7 @@ class BayesianActorCritic(StepEstimator):
         if metric is not None:
             if not metric.batch_shape:
                 return metric
-            return as_metric(
-                metric.to_dense()[index] if metric.is_dense else _dense_at(metric, index)
-            )
+            return as_metric(metric.to_dense()[index])  # one matrix of a batch of them
         u, w = entry.scores, entry.weights
         trace = (w.unsqueeze(-1) * u.square()).sum() / entry.num_paths
         if not bool(trace > 0):
@@ -192,7 +200,7 @@ class BayesianActorCritic(StepEstimator):
         dense.diagonal().add_(damping)
         return as_metric(dense)
 
-    def _one(self, entry: _Entry, metric: Metric):
+    def _one(self, entry: _Entry, metric: Metric, sparse: bool):
         x, y = _standardised(entry.observations), entry.targets
         y_mean, y_std = y.mean(), y.std() if y.numel() > 1 else y.new_tensor(0.0)
         y_std = torch.where(y_std > 0, y_std, torch.ones_like(y_std))
@@ -203,7 +211,7 @@ class BayesianActorCritic(StepEstimator):
         gp.fit(x, y, fit_index, self.max_iterations)
         self.hyperparameters.append(gp.describe())
         with torch.no_grad():
-            if total <= self.max_exact and self.sparsify is None:
+            if not sparse:
                 mean, root = gp.exact_posterior(x, y)
                 size = None
             else:
@@ -246,7 +254,12 @@ class _Hyperparameters(torch.nn.Module):
         self.state = copy.deepcopy(state_kernel).to(dtype=x.dtype, device=x.device)
         self.metric, self.entry = metric, entry
         self.scores = entry.scores
-        diag = metric.inv_quad(entry.scores).mean().clamp_min(torch.finfo(x.dtype).tiny)
+        diag = metric.inv_quad(entry.scores).mean()
+        if not bool(diag > 0):
+            raise InputDataError(
+                "The per-step `scores` are all zero (or underflow): the Fisher kernel is zero "
+                "on every step, and the steps say nothing of the gradient."
+            )
         self.fisher_unit = diag  # s_F = exp(raw) / mean diag(K_F)
         self.raw_fisher = torch.nn.Parameter(_unbounded(0.5, x.dtype))
         self.raw_white = torch.nn.Parameter(_unbounded(0.1, x.dtype))
@@ -264,7 +277,9 @@ class _Hyperparameters(torch.nn.Module):
 
     def noise_matrix(self, index: Tensor) -> Tensor:
         """White noise on the returns to go of the steps ``index``."""
-        return self._white() * torch.eye(index.numel(), dtype=self.raw_white.dtype)
+        return self._white() * torch.eye(
+            index.numel(), dtype=self.raw_white.dtype, device=self.raw_white.device
+        )
 
     def state_gram(self, x1: Tensor, x2: Tensor | None = None) -> Tensor:
         out = self.state(x1, x1 if x2 is None else x2)
@@ -283,14 +298,22 @@ class _Hyperparameters(torch.nn.Module):
             params, lr=1.0, max_iter=iterations, line_search_fn="strong_wolfe"
         )
 
+        last = [torch.nn.utils.parameters_to_vector(params).detach().clone()]
+
         def closure():
             optimizer.zero_grad()
-            return self._negative_mll_backward(x, fisher_gram, y, index)
+            loss = self._negative_mll_backward(x, fisher_gram, y, index)
+            if bool(torch.isfinite(loss)):
+                last[0] = torch.nn.utils.parameters_to_vector(params).detach().clone()
+            return loss
 
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            with contextlib.suppress(NumericalError):  # keep the last finite hyperparameters
+            try:
                 optimizer.step(closure)
+            except NumericalError:  # a trial point of the line search: back to the last good one
+                with torch.no_grad():
+                    torch.nn.utils.vector_to_parameters(last[0], params)
         for p in self.parameters():
             if not bool(torch.isfinite(p).all()):
                 raise NumericalError(
@@ -308,7 +331,7 @@ class _Hyperparameters(torch.nn.Module):
         cov = self.kernel(x, fisher_gram) + self.noise_matrix(index)
         total = y.shape[0]
         with torch.no_grad():
-            chol = _cholesky(cov.detach(), 0.0)
+            chol = cholesky(cov.detach(), name="actor-critic kernel matrix plus noise")
             centred = y - self.constant
             alpha = torch.cholesky_solve(centred.unsqueeze(-1), chol).squeeze(-1)
             loss = 0.5 * ((centred * alpha).sum() + 2 * chol.diagonal().log().sum()) / total
@@ -332,7 +355,7 @@ class _Hyperparameters(torch.nn.Module):
         s, scores = self.fisher_scale, self.scores
         everything = torch.arange(x.shape[0])
         cov = self.kernel(x, self.metric.gram(scores)) + self.noise_matrix(everything)
-        chol = _cholesky(cov.detach(), 0.0)
+        chol = cholesky(cov.detach(), name="actor-critic kernel matrix plus noise")
         alpha = torch.cholesky_solve((y - self.constant.detach()).unsqueeze(-1), chol).squeeze(-1)
         mean = s * (scores.mT @ alpha)
         root = s * torch.linalg.solve_triangular(chol, scores, upper=False).mT  # n x T
@@ -343,17 +366,22 @@ class _Hyperparameters(torch.nn.Module):
 
         With :math:`A = K_{mm} + K_{mT} K_{Tm} / \sigma^2`: mean
         :math:`s_F U_m^\top A^{-1} K_{mT} (y - m) / \sigma^2` and covariance
-        :math:`s_F G - s_F^2 U_m^\top (K_{mm}^{-1} - A^{-1}) U_m`.
+        :math:`s_F G - s_F^2 U_m^\top (K_{mm}^{-1} - A^{-1}) U_m`, with ``K_mm`` ridged by
+        :data:`INDUCING_JITTER` times its mean diagonal.
         """
         s, scores = self.fisher_scale, self.scores
         u_m = scores[index]
         k_mt = self.state_gram(x[index], x).detach() + s * self.metric.gram(scores, u_m).mT
         k_mm = k_mt[:, index]
-        jitter = 1e-8 * k_mm.diagonal().mean()
-        l_mm = _cholesky(k_mm, jitter)
+        # a relative ridge on K_mm, as inducing-point methods take: the dictionary's steps are
+        # as close as their states and scores, and K_mm is only as well conditioned as that
+        k_mm = k_mm + INDUCING_JITTER * k_mm.diagonal().mean() * torch.eye(
+            index.numel(), dtype=k_mm.dtype, device=k_mm.device
+        )
+        l_mm = cholesky(k_mm, name="actor-critic kernel matrix of the dictionary")
         noise = self._white().detach()
         a = k_mm + k_mt @ k_mt.mT / noise
-        l_a = _cholesky(0.5 * (a + a.mT), jitter)
+        l_a = cholesky(0.5 * (a + a.mT), name="actor-critic dictionary system")
         r = k_mt @ (y - self.constant.detach()) / noise
         mean = s * (u_m.mT @ torch.cholesky_solve(r.unsqueeze(-1), l_a).squeeze(-1))
         eye = torch.eye(index.numel(), dtype=x.dtype, device=x.device)
@@ -401,23 +429,6 @@ def _constrained(module: torch.nn.Module, name: str, raw: Tensor) -> Tensor:
     return constraint.transform(raw) if constraint is not None else raw
 
 
-def _cholesky(cov: Tensor, noise) -> Tensor:
-    """Cholesky factor of ``cov + noise I``, with growing jitter; a clear error if it fails."""
-    cov = cov + noise * torch.eye(cov.shape[-1], dtype=cov.dtype, device=cov.device)
-    chol, info = torch.linalg.cholesky_ex(cov)
-    jitter = 1e-10 * cov.diagonal().mean().detach()
-    for _ in range(6):
-        if not bool(info.any()):
-            return chol
-        eye = torch.eye(cov.shape[-1], dtype=cov.dtype, device=cov.device)
-        chol, info = torch.linalg.cholesky_ex(cov + jitter * eye)
-        jitter = jitter * 100
-    raise NumericalError(
-        "The actor-critic's kernel matrix is not positive definite even with jitter (its "
-        "entries are not finite, or its scale is beyond the floating-point range)."
-    )
-
-
 def _standardised(x: Tensor) -> Tensor:
     mean = x.mean(0)
     std = x.std(0) if x.shape[0] > 1 else torch.ones_like(mean)
@@ -431,10 +442,6 @@ def _evenly_spaced(total: int, num: int, device) -> Tensor:
     return torch.linspace(0, total - 1, num, device=device).round().long().unique()
 
 
-def _dense_at(metric: Metric, index: tuple) -> Tensor:
-    return metric.to_dense()[index]
-
-
 def _assemble(batch, means, roots, scales, priors, metrics, sizes, num_paths) -> GradientPosterior:
     mean = torch.stack(means).reshape(*batch, -1)
     scale = torch.stack(scales).reshape(batch)
@@ -442,21 +449,15 @@ def _assemble(batch, means, roots, scales, priors, metrics, sizes, num_paths) ->
     width = max(r.shape[-1] for r in roots)
     root = torch.stack([torch.nn.functional.pad(r, (0, width - r.shape[-1])) for r in roots])
     root = root.reshape(*batch, *root.shape[-2:])
-    metric = (
-        metrics[0]
-        if len(metrics) == 1
-        else as_metric(
-            torch.stack([m.to_dense() for m in metrics]).reshape(*batch, *metrics[0].shape[-2:])
+    metric = _stacked(metrics, batch)
+    finite = [torch.isfinite(t).all() for t in (mean, root, scale, prior)]
+    if not all(bool(f) for f in finite):
+        raise NumericalError(
+            "The actor-critic's posterior is not finite (scores or returns beyond the "
+            "floating-point range)."
         )
-    )
-    if not batch:
-        metric = metrics[0]
     cov = metric.scaled(scale).linear_operator() - LowRankRootLinearOperator(root)
-    dictionary = None
-    if sizes[0] is not None:
-        dictionary = torch.tensor(sizes).reshape(batch)
-    if not (torch.isfinite(mean).all() and torch.isfinite(root).all()):
-        raise NumericalError("The actor-critic's posterior is not finite.")
+    dictionary = None if sizes[0] is None else torch.tensor(sizes).reshape(batch)
     return GradientPosterior(
         mean,
         cov,
@@ -466,3 +467,24 @@ def _assemble(batch, means, roots, scales, priors, metrics, sizes, num_paths) ->
         dictionary_size=dictionary,
         structure=(scale, root),
     )
+
+
+def _stacked(metrics: list[Metric], batch: torch.Size) -> Metric:
+    """One metric of batch ``batch`` from one per entry: shared, low-rank (roots padded with
+    zero columns, which add nothing) or dense."""
+    if not batch or all(m is metrics[0] for m in metrics):
+        return metrics[0]
+    if all(m.kind == "lowrank" for m in metrics):
+        width = max(m.parts[0].shape[-1] for m in metrics)
+        roots = [
+            torch.nn.functional.pad(m.parts[0], (0, width - m.parts[0].shape[-1])) for m in metrics
+        ]
+        root = torch.stack(roots).reshape(*batch, *roots[0].shape)
+        diag = torch.stack([m.parts[1] for m in metrics]).reshape(*batch, -1)
+        return as_metric(
+            LowRankRootAddedDiagLinearOperator(
+                LowRankRootLinearOperator(root), DiagLinearOperator(diag)
+            )
+        )
+    dense = torch.stack([m.to_dense() for m in metrics])
+    return as_metric(dense.reshape(*batch, *dense.shape[-2:]))

@@ -45,7 +45,7 @@ class MonteCarloBaseline(StepEstimator):
         discount: :math:`\gamma \in (0, 1]`; the gradient is that of
             :math:`E[\sum_t \gamma^t r_t]`.
         ridge: the ridge of the baseline's least squares, relative to the mean diagonal of the
-            regressors' Gram matrix.
+            regressors' Gram matrix (or to 1 where that is smaller).
         fisher: optional Fisher information kept on the posterior for natural steps.
     """
 

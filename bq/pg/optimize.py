@@ -63,10 +63,12 @@ class PathBatch:
                 raise InputDataError(
                     f"Expected `steps` to be a bq.pg.StepBatch, got {type(self.steps).__name__}."
                 )
-            if self.steps.scores.shape[-3] != self.scores.shape[-2]:
+            steps, lead = self.steps.scores.shape, self.scores.shape
+            if steps[:-3] != lead[:-2] or steps[-3] != lead[-2] or steps[-1] != lead[-1]:
                 raise InputDataError(
-                    f"Expected `steps` of the same {self.scores.shape[-2]} paths as `scores`, "
-                    f"got {self.steps.scores.shape[-3]}."
+                    f"Expected `steps` of the same `batch x M` = {tuple(lead[:-1])} paths and "
+                    f"n = {lead[-1]} parameters as `scores`, got per-step scores of shape "
+                    f"{tuple(steps)}."
                 )
 
     @classmethod
@@ -76,9 +78,11 @@ class PathBatch:
 
     def cat(self, other: PathBatch) -> PathBatch:
         """Both batches' paths side by side (``extras`` are dropped)."""
-        steps = None
-        if self.steps is not None and other.steps is not None:
-            steps = self.steps.cat(other.steps)
+        if (self.steps is None) != (other.steps is None):
+            raise InputDataError(
+                "Expected both batches to carry per-step `steps`, or neither; got one with them."
+            )
+        steps = None if self.steps is None else self.steps.cat(other.steps)
         return PathBatch(
             torch.cat([self.scores, other.scores], -2),
             torch.cat([self.returns, other.returns], -1),

@@ -42,7 +42,8 @@ class StepBatch:
         observations: ``batch x M x T x d`` observations before each action (the inputs of a
             state kernel or a value baseline).
         mask: ``batch x M x T`` bool, true for the steps that happened; ``None`` when every
-            episode runs all ``T`` steps. Scores and rewards of the other steps are ignored.
+            episode runs all ``T`` steps. Scores and rewards of the other steps are ignored (they
+            must still be finite numbers, e.g. zeros).
     """
 
     scores: Tensor

@@ -5,6 +5,7 @@ from __future__ import annotations
 import gpytorch
 import pytest
 import torch
+from linear_operator.operators import LowRankRootAddedDiagLinearOperator
 
 import bq
 import policies
@@ -276,3 +277,43 @@ def test_bad_steps_are_refused():
             good.observations,
             torch.zeros_like(good.weights, dtype=torch.bool),
         )
+
+
+def test_mixed_batches_share_one_posterior_kind_and_keep_low_rank_metrics():
+    long, short = (
+        random_steps(m=3, t=6, n=20, seed=6, ragged=False),
+        random_steps(m=3, t=6, n=20, seed=7),
+    )
+    both = bq.pg.StepBatch(
+        torch.stack([long.scores, short.scores]),
+        torch.stack([long.rewards, short.rewards]),
+        torch.stack([long.observations, short.observations]),
+        torch.stack([long.weights > 0, short.mask]),
+    )
+    post = bq.pg.BayesianActorCritic(max_iterations=3, max_exact=10, num_inducing=4).estimate_steps(
+        both
+    )
+    assert post.dictionary_size.tolist() == [4, 4]
+    assert isinstance(post.fisher, LowRankRootAddedDiagLinearOperator)
+    assert post.fisher.shape == (2, 20, 20)
+    with pytest.raises(InputDataError, match="batch"):
+        bq.pg.BayesianActorCritic(fisher=torch.eye(20, dtype=F64).expand(3, 20, 20)).estimate_steps(
+            both
+        )
+
+
+def test_zero_scores_with_a_given_fisher_are_refused():
+    good = random_steps(n=2)
+    zero = bq.pg.StepBatch(torch.zeros_like(good.scores), good.rewards * 1e3, good.observations)
+    with pytest.raises(InputDataError, match="all zero"):
+        bq.pg.BayesianActorCritic(fisher=torch.eye(2, dtype=F64)).estimate_steps(zero)
+
+
+def test_path_batches_check_their_steps():
+    steps = random_steps(m=4, n=3)
+    with pytest.raises(InputDataError, match="steps"):
+        bq.pg.PathBatch(torch.ones(4, 5, dtype=F64), torch.ones(4, dtype=F64), steps=steps)
+    with_steps = bq.pg.PathBatch.from_steps(steps)
+    without = bq.pg.PathBatch(steps.path_scores, steps.returns)
+    with pytest.raises(InputDataError, match="both batches"):
+        with_steps.cat(without)
