@@ -17,17 +17,11 @@ This module wires ``tasks.GymTask``, the MLP policies of ``policies`` and ``bq.p
 
 from __future__ import annotations
 
-import itertools
 import math
 import time
 from dataclasses import asdict, dataclass
 
 import torch
-from linear_operator.operators import (
-    DiagLinearOperator,
-    LowRankRootAddedDiagLinearOperator,
-    LowRankRootLinearOperator,
-)
 from torch import Tensor
 
 import bq
@@ -107,25 +101,6 @@ def step_batch(paths, task: tasks.GymTask) -> bq.pg.StepBatch:
     )
 
 
-def stack_steps(batches: list[bq.pg.StepBatch]) -> bq.pg.StepBatch:
-    """Step batches of one run each (``M x T_r x ...``), padded to a common ``T`` (mask false)
-    and stacked on a leading runs dimension."""
-    horizon = max(b.horizon for b in batches)
-    pad = torch.nn.functional.pad
-    scores, rewards, obs, mask = [], [], [], []
-    for b in batches:
-        extra = horizon - b.horizon
-        m = b.mask if b.mask is not None else torch.ones_like(b.rewards, dtype=torch.bool)
-        scores.append(pad(b.scores, (0, 0, 0, extra)))
-        rewards.append(pad(b.rewards, (0, extra)))
-        last = b.observations[..., -1:, :].expand(*b.observations.shape[:-2], extra, -1)
-        obs.append(torch.cat([b.observations, last], dim=-2))
-        mask.append(pad(m, (0, extra), value=False))
-    return bq.pg.StepBatch(
-        torch.stack(scores), torch.stack(rewards), torch.stack(obs), torch.stack(mask)
-    )
-
-
 @dataclass
 class GymSampler:
     """``bq.pg`` path sampler: ``sampler(theta, num_paths, generator) -> PathBatch``.
@@ -153,7 +128,7 @@ class GymSampler:
             paths = tasks.rollout(self.task, self.policy, num_paths, generator=generator)
             batches.append(step_batch(paths, self.task))
             lengths.append(paths.lengths)
-        steps = stack_steps(batches)
+        steps = bq.pg.StepBatch.stack(batches)
         lengths = torch.stack(lengths)
         if self.record is not None:
             self.record.append((steps.returns.detach().clone(), lengths))
@@ -162,41 +137,9 @@ class GymSampler:
 
 # --- estimators -----------------------------------------------------------------------------------
 def step_fisher(steps: bq.pg.StepBatch, damping: float = FISHER_DAMPING):
-    r"""The damped empirical Fisher information from per-step scores, ``batch x n x n``.
-
-    .. math::
-        \hat G = \frac1M \sum_i \sum_t u_{it} u_{it}^\top + \lambda I, \qquad
-        \lambda = \mathrm{damping} \cdot \mathrm{tr}(\hat G_0) / n,
-
-    over the steps that happened (padding scores are zero and add nothing). It is a
-    low-rank-plus-diagonal operator (root ``n x M T``) when the steps are fewer than the
-    parameters, and a dense matrix otherwise (its Woodbury solves would cost more than the
-    ``n x n`` factorisation).
-    """
-    scores = steps.scores * steps.weights.unsqueeze(-1)
-    flat = scores.flatten(-3, -2)  # batch x (M T) x n
-    m, n = steps.num_paths, steps.num_parameters
-    trace = flat.square().sum((-2, -1)) / m
-    lam = (damping * trace / n).clamp_min(torch.finfo(flat.dtype).tiny)
-    if steps.mask is not None:  # the steps that happened only: drop the padding rows
-        rows = steps.mask.flatten(-2, -1)
-        if rows.dim() == 1:
-            flat = flat[rows]
-        else:
-            width = int(rows.sum(-1).max())
-            keep = torch.zeros((*rows.shape[:-1], width, n), dtype=flat.dtype)
-            for index in itertools.product(*map(range, rows.shape[:-1])):
-                kept = flat[index][rows[index]]
-                keep[index][: kept.shape[0]] = kept
-            flat = keep
-    if flat.shape[-2] < n:
-        root = flat.mT / math.sqrt(m)
-        diag = lam.unsqueeze(-1).expand(*root.shape[:-1])
-        return LowRankRootAddedDiagLinearOperator(
-            LowRankRootLinearOperator(root), DiagLinearOperator(diag)
-        )
-    eye = torch.eye(n, dtype=flat.dtype, device=flat.device)
-    return flat.mT @ flat / m + lam[..., None, None] * eye
+    """The damped empirical Fisher information of the steps (:func:`bq.pg.damped_step_fisher`)
+    that Models 1 and 2 use here."""
+    return bq.pg.damped_step_fisher(steps, damping)
 
 
 def make_estimator(name: str) -> bq.pg.GradientEstimator:

@@ -169,8 +169,6 @@ class MountainCarSampler:
     discount: float = DISCOUNT
 
     def __call__(self, theta: Tensor, num_paths: int, generator) -> bq.pg.PathBatch:
-        from bpg.gym_experiments import stack_steps
-
         batches = []
         for row in theta:
             self.policy.theta = row
@@ -178,7 +176,7 @@ class MountainCarSampler:
             batches.append(
                 bq.pg.StepBatch(paths.step_scores, paths.rewards, paths.observations, paths.mask)
             )
-        steps = stack_steps(batches)
+        steps = bq.pg.StepBatch.stack(batches)
         gamma = self.discount ** torch.arange(steps.horizon, dtype=steps.rewards.dtype)
         returns = (steps.rewards * steps.weights * gamma).sum(-1)
         return bq.pg.PathBatch(steps.path_scores, returns, None, steps)

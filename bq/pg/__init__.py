@@ -11,6 +11,7 @@ from bq.pg.baseline import MonteCarloBaseline
 from bq.pg.estimators import GradientEstimator, Model1, Model2, MonteCarlo, RewardNoise
 from bq.pg.fisher import (
     damped_empirical_fisher,
+    damped_step_fisher,
     empirical_fisher,
     sherman_morrison_inverse,
     stepwise_fisher,
@@ -52,6 +53,7 @@ __all__ = [
     "UpdateRule",
     "VarianceScaled",
     "damped_empirical_fisher",
+    "damped_step_fisher",
     "empirical_fisher",
     "optimize",
     "sherman_morrison_inverse",

@@ -29,8 +29,6 @@ import gpytorch
 import torch
 from gpytorch.kernels import Kernel
 from linear_operator.operators import (
-    DiagLinearOperator,
-    LowRankRootAddedDiagLinearOperator,
     LowRankRootLinearOperator,
 )
 from torch import Tensor
@@ -40,6 +38,8 @@ from bq._metric import Metric, MetricLike, as_metric
 from bq._validation import check_int, check_real
 from bq.exceptions import InputDataError, NumericalError, UnsupportedError
 from bq.pg._checks import check_fisher, check_sparsify
+from bq.pg.estimators import _metric_at
+from bq.pg.fisher import damped_step_fisher
 from bq.pg.posterior import GradientPosterior
 from bq.pg.steps import StepBatch, StepEstimator, check_discount
 from bq.sparsify import ald_dictionary
@@ -148,58 +148,31 @@ class BayesianActorCritic(StepEstimator):
                 f"Expected `fisher` with no batch dimensions or the steps' batch {tuple(batch)}, "
                 f"got batch {tuple(metric.batch_shape)}."
             )
+        if metric is None:
+            metric = as_metric(damped_step_fisher(steps, self.damping, self.discount))
         returns_to_go = steps.returns_to_go(self.discount)
-        weights = steps.discounts(self.discount).expand_as(returns_to_go)
         mask = steps.weights > 0
         largest = int(mask.flatten(-2).sum(-1).max())
         sparse = self.sparsify is not None or largest > self.max_exact
         self.hyperparameters = []
-        means, roots, scales, priors, metrics, sizes = [], [], [], [], [], []
+        means, roots, scales, priors, sizes = [], [], [], [], []
         for index in itertools.product(*(range(b) for b in batch)):
             keep = mask[index]
             entry = _Entry(
                 scores=steps.scores[index][keep],
                 observations=steps.observations[index][keep],
                 targets=returns_to_go[index][keep],
-                weights=weights[index][keep],
-                num_paths=steps.num_paths,
             )
-            m = self._metric_for(entry, metric, index)
+            m = _metric_at(metric, index)
             mean, root, scale, size = self._one(entry, m, sparse)
             means.append(mean)
             roots.append(root)
             scales.append(scale)
             priors.append(scale * m.diagonal())
-            metrics.append(m)
             sizes.append(size)
-        return _assemble(batch, means, roots, scales, priors, metrics, sizes, steps.num_paths)
+        return _assemble(batch, means, roots, scales, priors, metric, sizes, steps.num_paths)
 
     # --- one batch entry ----------------------------------------------------------------------
-    def _metric_for(self, entry: _Entry, metric: Metric | None, index: tuple) -> Metric:
-        if metric is not None:
-            if not metric.batch_shape:
-                return metric
-            return as_metric(metric.to_dense()[index])  # one matrix of a batch of them
-        u, w = entry.scores, entry.weights
-        trace = (w.unsqueeze(-1) * u.square()).sum() / entry.num_paths
-        if not bool(trace > 0):
-            raise InputDataError(
-                "The per-step `scores` are all zero: the empirical Fisher information is zero "
-                "(give `fisher`, or steps where the policy depends on its parameters)."
-            )
-        damping = self.damping * trace / u.shape[-1]
-        root = u.mT * (w / entry.num_paths).sqrt()  # n x T
-        if u.shape[0] < u.shape[-1]:
-            diag = damping.expand(u.shape[-1]).clone()
-            return as_metric(
-                LowRankRootAddedDiagLinearOperator(
-                    LowRankRootLinearOperator(root), DiagLinearOperator(diag)
-                )
-            )
-        dense = root @ root.mT
-        dense.diagonal().add_(damping)
-        return as_metric(dense)
-
     def _one(self, entry: _Entry, metric: Metric, sparse: bool):
         x, y = _standardised(entry.observations), entry.targets
         y_mean, y_std = y.mean(), y.std() if y.numel() > 1 else y.new_tensor(0.0)
@@ -236,9 +209,8 @@ class BayesianActorCritic(StepEstimator):
 class _Entry:
     """The steps of one batch entry that happened, flattened."""
 
-    def __init__(self, scores, observations, targets, weights, num_paths):
-        self.scores, self.observations = scores, observations
-        self.targets, self.weights, self.num_paths = targets, weights, num_paths
+    def __init__(self, scores, observations, targets):
+        self.scores, self.observations, self.targets = scores, observations, targets
 
 
 class _Hyperparameters(torch.nn.Module):
@@ -442,14 +414,13 @@ def _evenly_spaced(total: int, num: int, device) -> Tensor:
     return torch.linspace(0, total - 1, num, device=device).round().long().unique()
 
 
-def _assemble(batch, means, roots, scales, priors, metrics, sizes, num_paths) -> GradientPosterior:
+def _assemble(batch, means, roots, scales, priors, metric, sizes, num_paths) -> GradientPosterior:
     mean = torch.stack(means).reshape(*batch, -1)
     scale = torch.stack(scales).reshape(batch)
     prior = torch.stack(priors).reshape(*batch, -1)
     width = max(r.shape[-1] for r in roots)
     root = torch.stack([torch.nn.functional.pad(r, (0, width - r.shape[-1])) for r in roots])
     root = root.reshape(*batch, *root.shape[-2:])
-    metric = _stacked(metrics, batch)
     finite = [torch.isfinite(t).all() for t in (mean, root, scale, prior)]
     if not all(bool(f) for f in finite):
         raise NumericalError(
@@ -467,24 +438,3 @@ def _assemble(batch, means, roots, scales, priors, metrics, sizes, num_paths) ->
         dictionary_size=dictionary,
         structure=(scale, root),
     )
-
-
-def _stacked(metrics: list[Metric], batch: torch.Size) -> Metric:
-    """One metric of batch ``batch`` from one per entry: shared, low-rank (roots padded with
-    zero columns, which add nothing) or dense."""
-    if not batch or all(m is metrics[0] for m in metrics):
-        return metrics[0]
-    if all(m.kind == "lowrank" for m in metrics):
-        width = max(m.parts[0].shape[-1] for m in metrics)
-        roots = [
-            torch.nn.functional.pad(m.parts[0], (0, width - m.parts[0].shape[-1])) for m in metrics
-        ]
-        root = torch.stack(roots).reshape(*batch, *roots[0].shape)
-        diag = torch.stack([m.parts[1] for m in metrics]).reshape(*batch, -1)
-        return as_metric(
-            LowRankRootAddedDiagLinearOperator(
-                LowRankRootLinearOperator(root), DiagLinearOperator(diag)
-            )
-        )
-    dense = torch.stack([m.to_dense() for m in metrics])
-    return as_metric(dense.reshape(*batch, *dense.shape[-2:]))

@@ -124,3 +124,47 @@ def sherman_morrison_inverse(
         denom = (1 - z) + z * (u.mT @ hu)
         inv = (inv - z * (hu @ hu.mT) / denom) / (1 - z)
     return 0.5 * (inv + inv.mT)
+
+
+def damped_step_fisher(steps, damping: float = 1e-3, discount: float = 1.0):
+    r"""The damped empirical Fisher information of per-step scores, ``batch x n x n``.
+
+    .. math::
+        \hat G = \frac1M \sum_i \sum_t \gamma^t u_{it} u_{it}^\top + \lambda I, \qquad
+        \lambda = \mathrm{damping} \cdot \mathrm{tr}(\hat G_0) / n,
+
+    over the steps that happened of a :class:`~bq.pg.StepBatch` (with :math:`\gamma = 1` the
+    path law's Fisher information in expectation; with :math:`\gamma < 1` the discounted
+    occupancy's, journal Algorithm 3). A low-rank-plus-diagonal operator (root ``n x`` the most
+    steps of a batch entry, padded with zero columns) when the steps are fewer than the
+    parameters, a dense matrix otherwise (its Woodbury solves would cost more than the ``n x n``
+    factorisation).
+
+    Raises:
+        InputDataError: ``damping`` is not positive, or a batch entry's scores are all zero.
+    """
+    damping = check_real(damping, "damping", minimum=0.0, strict=True)
+    weights = steps.weights * steps.discounts(discount)
+    flat = (steps.scores * weights.sqrt().unsqueeze(-1)).flatten(-3, -2)  # batch x (M T) x n
+    m, n = steps.num_paths, steps.num_parameters
+    trace = flat.square().sum((-2, -1)) / m
+    if not bool((trace > 0).all()):
+        raise InputDataError(
+            "The per-step `scores` are all zero (or underflow): their empirical Fisher "
+            "information is zero (give the Fisher information, or steps where the policy "
+            "depends on its parameters)."
+        )
+    lam = damping * trace / n
+    if steps.mask is not None:  # the steps that happened only: padding rows moved to the end
+        rows = steps.mask.flatten(-2, -1)
+        width = int(rows.sum(-1).max())
+        order = torch.argsort((~rows).to(torch.int8), dim=-1, stable=True)[..., :width]
+        flat = flat.gather(-2, order.unsqueeze(-1).expand(*order.shape, n))
+    if flat.shape[-2] < n:
+        root = flat.mT / math.sqrt(m)
+        diag = lam.unsqueeze(-1).expand(*root.shape[:-1]).clone()
+        return LowRankRootAddedDiagLinearOperator(
+            LowRankRootLinearOperator(root), DiagLinearOperator(diag)
+        )
+    eye = torch.eye(n, dtype=flat.dtype, device=flat.device)
+    return flat.mT @ flat / m + lam[..., None, None] * eye

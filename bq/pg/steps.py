@@ -154,13 +154,23 @@ class StepBatch:
         """Both batches' episodes side by side, padded to the longer horizon."""
         if not isinstance(other, StepBatch):
             raise UnsupportedError(f"Expected a StepBatch, got {type(other).__name__}.")
-        horizon = max(self.horizon, other.horizon)
-        parts = [_padded(b, horizon) for b in (self, other)]
-        fields = zip(*parts, strict=True)
-        scores, rewards, obs, mask = (
-            torch.cat(list(f), dim=d) for f, d in zip(fields, (-3, -2, -3, -2), strict=True)
-        )
-        return StepBatch(scores, rewards, obs, mask)
+        return _joined([self, other], torch.cat, (-3, -2, -3, -2))
+
+    @staticmethod
+    def stack(batches: list[StepBatch]) -> StepBatch:
+        """Batches of the same shape but their horizons, padded to the longest (mask false)
+        and stacked on a new leading dimension (e.g. one batch per run)."""
+        if not batches or not all(isinstance(b, StepBatch) for b in batches):
+            raise UnsupportedError("Expected a non-empty list of StepBatch.")
+        return _joined(batches, torch.stack, (0, 0, 0, 0))
+
+
+def _joined(batches: list[StepBatch], join, dims: tuple[int, ...]) -> StepBatch:
+    """``join`` (``torch.cat`` or ``torch.stack``) of the fields of ``batches`` along ``dims``,
+    each padded to the longest horizon."""
+    horizon = max(b.horizon for b in batches)
+    fields = zip(*(_padded(b, horizon) for b in batches), strict=True)
+    return StepBatch(*(join(list(f), dim=d) for f, d in zip(fields, dims, strict=True)))
 
 
 def _padded(batch: StepBatch, horizon: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
