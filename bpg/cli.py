@@ -371,7 +371,7 @@ def _reproduce_gym(args: argparse.Namespace, out_dir: Path, json_path: Path, sta
     else:
         config = gym.GymTrainConfig(
             env=args.env,
-            estimators=tuple(n for n in ("mc", "bac") if n in gym.available_estimators()),
+            estimators=("mc", "bac"),
             seed=args.seed,
         )
         if args.seeds is not None:
@@ -531,8 +531,6 @@ def _check_train(args: argparse.Namespace) -> None:
 
 
 def _check_train_gym(args: argparse.Namespace) -> None:
-    from bpg import gym_experiments as gym
-
     not_here = {
         "--policy": args.policy if args.policy != "mlp" else None,
         "--update": args.update,
@@ -551,11 +549,6 @@ def _check_train_gym(args: argparse.Namespace) -> None:
         if value is not None:
             reason = why.get(option, "checkpoints and resuming are for --task lqr only")
             raise UsageError(f"argument {option}: does not apply to --task {args.task} ({reason})")
-    if args.estimator == "bac" and "bac" not in gym.available_estimators():
-        raise UsageError(
-            "argument --estimator: bac needs bq.pg.BayesianActorCritic, which this version of "
-            "bq.pg does not provide"
-        )
     if args.learning_rate is not None and len(args.learning_rate) != 1:
         raise UsageError(
             f"argument --learning-rate: expected 1 argument (the step length) for a gym task, "

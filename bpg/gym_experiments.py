@@ -27,7 +27,7 @@ from torch import Tensor
 import bq
 import policies
 import tasks
-from bq.exceptions import InputDataError, NumericalError, UnsupportedError
+from bq.exceptions import InputDataError, NumericalError
 
 #: the estimators by command-line name, and their labels in tables and JSON
 ESTIMATORS = {
@@ -40,16 +40,6 @@ ESTIMATORS = {
 
 #: the relative damping of the empirical Fisher information of Models 1 and 2
 FISHER_DAMPING = 1e-3
-
-
-def bac_available() -> bool:
-    """Whether ``bq.pg`` provides the Bayesian actor-critic."""
-    return getattr(bq.pg, "BayesianActorCritic", None) is not None
-
-
-def available_estimators() -> tuple[str, ...]:
-    """The estimator names this installation can build (``bac`` only where ``bq.pg`` has it)."""
-    return tuple(name for name in ESTIMATORS if name != "bac" or bac_available())
 
 
 # --- task, policy, sampler -----------------------------------------------------------------------
@@ -158,11 +148,6 @@ def make_estimator(name: str) -> bq.pg.GradientEstimator:
         return bq.pg.Model1()
     if name == "model2":
         return bq.pg.Model2()
-    if not bac_available():
-        raise UnsupportedError(
-            "The estimator 'bac' needs bq.pg.BayesianActorCritic, which this version of bq.pg "
-            "does not provide."
-        )
     return bq.pg.BayesianActorCritic(discount=1.0)
 
 
@@ -292,7 +277,7 @@ def gym_gradient(config: GymGradientConfig = GymGradientConfig(), progress=None)
     estimator and every size sees the same episodes. ``progress(done, total, label)`` is called
     after the reference and after each run.
     """
-    names = config.estimators or available_estimators()
+    names = config.estimators or tuple(ESTIMATORS)
     for name in names:
         if name not in ESTIMATORS:
             raise InputDataError(f"Expected `estimators` among {list(ESTIMATORS)}, got {name!r}.")
@@ -572,12 +557,6 @@ def gym_train(config: GymTrainConfig = GymTrainConfig(), progress=None) -> dict:
     ``progress(done, total, label)`` is called after every update of every estimator.
     """
     _check_train_config(config)
-    for name in config.estimators:
-        if name == "bac" and not bac_available():
-            raise UnsupportedError(
-                "The estimator 'bac' needs bq.pg.BayesianActorCritic, which this version of "
-                "bq.pg does not provide."
-            )
     threshold = _threshold(config)
     total = len(config.estimators) * config.num_updates
     out = {

@@ -98,7 +98,7 @@ def test_estimator_factory():
     assert isinstance(gym.make_estimator("model2"), bq.pg.Model2)
     with pytest.raises(bq.exceptions.InputDataError, match="`estimator`"):
         gym.make_estimator("ppo")
-    assert ("bac" in gym.available_estimators()) == gym.bac_available()
+    assert isinstance(gym.make_estimator("bac"), bq.pg.BayesianActorCritic)
 
 
 TINY_GRADIENT = dict(
@@ -111,9 +111,9 @@ TINY_GRADIENT = dict(
 
 
 @pytest.mark.slow
-def test_gym_gradient_json_with_every_available_estimator(task):
+def test_gym_gradient_json_with_every_estimator(task):
     out = gym.gym_gradient(gym.GymGradientConfig(**TINY_GRADIENT))
-    labels = [gym.ESTIMATORS[n] for n in gym.available_estimators()]
+    labels = list(gym.ESTIMATORS.values())
     for key in ("cosine", "stderr", "relative_mse", "relative_mse_stderr"):
         assert list(out[key]) == labels
         assert all(len(v) == 2 and all(math.isfinite(x) for x in v) for v in out[key].values())
@@ -196,6 +196,6 @@ def test_cli_reproduce_gym_train(tmp_path, monkeypatch, capsys):
     assert cli.main([*argv, "--out", str(tmp_path)]) == 0
     out = json.loads(path.read_text())
     assert out["seeds"] == 2 and "MC" in out["curves"]
-    assert ("BAC" in out["curves"]) == gym.bac_available()
+    assert "BAC" in out["curves"]
     assert (tmp_path / "gym-train.png").stat().st_size > 0
     assert "median steps to threshold" in capsys.readouterr().out
