@@ -78,9 +78,26 @@ class BayesianActorCritic(StepEstimator):
     them (subset of regressors for the mean, the exact prior :math:`s_F G` for the covariance:
     journal Proposition 7).
 
+    With ``time_limit`` :math:`H`, the state kernel of every batch entry in which some
+    episode lasted :math:`H` steps (was cut off by the time limit) takes the steps left,
+    :math:`H - t`, as one more input column (standardised like the observations): under a time
+    limit the Markov state is :math:`(x, H - t)`, and the return to go depends on the steps left
+    as much as on :math:`x`. Any function of the state integrates to zero against the gradient
+    measure, so the gradient's prior is unchanged. Where no episode reached the limit, it never
+    bound, and the state kernel sees :math:`x` alone (the time index there only tells the
+    episodes' lengths apart, and fitting it costs accuracy when episodes are few).
+
+    With ``warm_start``, each fit starts from the hyperparameters the previous call fitted for
+    the same batch entry (when the batch's shape and the entry's parameters' shapes are the same):
+    along a policy optimisation the posterior moves little between updates, and few L-BFGS
+    iterations then suffice.
+
     Args:
         state_kernel: a GPyTorch kernel on observations; default a ``ScaleKernel(RBFKernel)``
             with one lengthscale per observation dimension. It is copied, never changed.
+        time_limit: the episodes' time limit :math:`H` (e.g. a gymnasium env's
+            ``max_episode_steps``), or ``None``. A given ``state_kernel`` must then accept
+            observations one column wider (no fixed ``ard_num_dims``).
         discount: :math:`\gamma \in (0, 1]`; the gradient is that of
             :math:`E[\sum_t \gamma^t r_t]`.
         fisher: the Fisher information (``batch x n x n``, dense or a ``linear_operator``
@@ -92,6 +109,7 @@ class BayesianActorCritic(StepEstimator):
         sparsify: an ALD threshold in ``[0, 1)`` (relative to :math:`k(z, z)`, see
             :func:`bq.ald_dictionary`), or ``None``.
         max_iterations: L-BFGS iterations of the fit.
+        warm_start: start each fit from the previous call's fitted hyperparameters.
     """
 
     def __init__(
@@ -106,13 +124,22 @@ class BayesianActorCritic(StepEstimator):
         num_inducing: int = 1024,
         sparsify: float | None = None,
         max_iterations: int = 50,
+        time_limit: int | None = None,
+        warm_start: bool = False,
     ) -> None:
         if state_kernel is not None and not isinstance(state_kernel, Kernel):
             raise UnsupportedError(
                 f"Expected `state_kernel` to be a gpytorch Kernel, got "
                 f"{type(state_kernel).__name__}."
             )
+        if not isinstance(warm_start, bool):
+            raise InputDataError(f"Expected `warm_start` a bool, got {warm_start!r}.")
         self.state_kernel = state_kernel
+        self.time_limit = (
+            None if time_limit is None else check_int(time_limit, "time_limit", minimum=1)
+        )
+        self.warm_start = warm_start
+        self._warm: tuple | None = None  # (batch shape, width, [state dict per entry])
         self.discount = check_discount(discount)
         self._metric = None if fisher is None else check_fisher(fisher)
         self.damping = check_real(damping, "damping", minimum=0.0, strict=True)
@@ -155,32 +182,51 @@ class BayesianActorCritic(StepEstimator):
         largest = int(mask.flatten(-2).sum(-1).max())
         sparse = self.sparsify is not None or largest > self.max_exact
         self.hyperparameters = []
+        times = torch.arange(steps.scores.shape[-2], dtype=steps.scores.dtype, device=mask.device)
+        times = times.expand(*steps.observations.shape[:-1])
+        lengths = mask.sum(-1)  # batch x M
+        width = steps.observations.shape[-1]
+        starts = None
+        if self.warm_start and self._warm is not None and self._warm[:2] == (batch, width):
+            starts = self._warm[2]
+        fitted = []
         means, roots, scales, priors, sizes = [], [], [], [], []
-        for index in itertools.product(*(range(b) for b in batch)):
+        for k, index in enumerate(itertools.product(*(range(b) for b in batch))):
             keep = mask[index]
             entry = _Entry(
                 scores=steps.scores[index][keep],
                 observations=steps.observations[index][keep],
                 targets=returns_to_go[index][keep],
+                times=times[index][keep],
+                truncated=self.time_limit is not None
+                and bool((lengths[index] >= self.time_limit).any()),
             )
             m = _metric_at(metric, index)
-            mean, root, scale, size = self._one(entry, m, sparse)
+            start = None if starts is None else starts[k]
+            mean, root, scale, size, state = self._one(entry, m, sparse, start)
+            fitted.append(state)
             means.append(mean)
             roots.append(root)
             scales.append(scale)
             priors.append(scale * m.diagonal())
             sizes.append(size)
+        self._warm = (batch, width, fitted) if self.warm_start else None
         return _assemble(batch, means, roots, scales, priors, metric, sizes, steps.num_paths)
 
     # --- one batch entry ----------------------------------------------------------------------
-    def _one(self, entry: _Entry, metric: Metric, sparse: bool):
+    def _one(self, entry: _Entry, metric: Metric, sparse: bool, start: dict | None):
         x, y = _standardised(entry.observations), entry.targets
+        if entry.truncated:  # the steps left as one more input (standardised: H - t ~ -t)
+            left = self.time_limit - entry.times.unsqueeze(-1)
+            x = torch.cat([x, _standardised(left)], dim=-1)
         y_mean, y_std = y.mean(), y.std() if y.numel() > 1 else y.new_tensor(0.0)
         y_std = torch.where(y_std > 0, y_std, torch.ones_like(y_std))
         y = (y - y_mean) / y_std
         total = y.shape[0]
         fit_index = _evenly_spaced(total, min(total, self.fit_size), y.device)
-        gp = _Hyperparameters(self.state_kernel, x, metric, entry)
+        gp = _Hyperparameters(self.state_kernel, x, metric, entry, fit_index)
+        if start is not None and _same_shapes(start, gp.state_dict()):
+            gp.load_state_dict(start)
         gp.fit(x, y, fit_index, self.max_iterations)
         self.hyperparameters.append(gp.describe())
         with torch.no_grad():
@@ -192,7 +238,8 @@ class BayesianActorCritic(StepEstimator):
                 mean, root = gp.sparse_posterior(x, y, index)
                 size = index.numel()
         scale = gp.fisher_scale * y_std**2
-        return mean * y_std, root * y_std, scale, size
+        state = {k: v.detach().clone() for k, v in gp.state_dict().items()}
+        return mean * y_std, root * y_std, scale, size, state
 
     def _dictionary(self, gp: _Hyperparameters, x: Tensor, scores: Tensor) -> Tensor:
         total = x.shape[0]
@@ -209,14 +256,15 @@ class BayesianActorCritic(StepEstimator):
 class _Entry:
     """The steps of one batch entry that happened, flattened."""
 
-    def __init__(self, scores, observations, targets):
+    def __init__(self, scores, observations, targets, times, truncated):
         self.scores, self.observations, self.targets = scores, observations, targets
+        self.times, self.truncated = times, truncated
 
 
 class _Hyperparameters(torch.nn.Module):
     """State kernel, Fisher scale, noise and constant mean of one fit, in standardised units."""
 
-    def __init__(self, state_kernel, x: Tensor, metric: Metric, entry):
+    def __init__(self, state_kernel, x: Tensor, metric: Metric, entry, fit_index: Tensor):
         super().__init__()
         d = x.shape[-1]
         if state_kernel is None:
@@ -226,7 +274,10 @@ class _Hyperparameters(torch.nn.Module):
         self.state = copy.deepcopy(state_kernel).to(dtype=x.dtype, device=x.device)
         self.metric, self.entry = metric, entry
         self.scores = entry.scores
-        diag = metric.inv_quad(entry.scores).mean()
+        # the Fisher kernel's unit: its mean diagonal on the fitted steps (on all, if zero there)
+        diag = metric.inv_quad(entry.scores[fit_index]).mean()
+        if not bool(diag > 0):
+            diag = metric.inv_quad(entry.scores).mean()
         if not bool(diag > 0):
             raise InputDataError(
                 "The per-step `scores` are all zero (or underflow): the Fisher kernel is zero "
@@ -254,18 +305,17 @@ class _Hyperparameters(torch.nn.Module):
         )
 
     def state_gram(self, x1: Tensor, x2: Tensor | None = None) -> Tensor:
-        out = self.state(x1, x1 if x2 is None else x2)
-        return out.to_dense() if hasattr(out, "to_dense") else out
+        return _dense(self.state(x1, x1 if x2 is None else x2))
 
     def kernel(self, x: Tensor, fisher_gram: Tensor) -> Tensor:
         return self.state_gram(x) + self._fisher() * fisher_gram
 
     def fit(self, x: Tensor, y: Tensor, index: Tensor, iterations: int) -> None:
+        if iterations == 0:
+            return
         x, y = x[index], y[index]
         fisher_gram = self.metric.gram(self.scores[index])
         params = [p for p in self.parameters() if p.requires_grad]
-        if iterations == 0:
-            return
         optimizer = torch.optim.LBFGS(
             params, lr=1.0, max_iter=iterations, line_search_fn="strong_wolfe"
         )
@@ -385,7 +435,7 @@ class _JointKernel(Kernel):
         gp, d = self._gp[0], self._d
         s = gp.fisher_scale
         if diag:
-            state = gp.state(x1[..., :d], x2[..., :d], diag=True)
+            state = _dense(gp.state(x1[..., :d], x2[..., :d], diag=True))
             fisher = (x1[..., d:] * gp.metric.solve(x2[..., d:].mT).mT).sum(-1)
             return state + s * fisher
         state = gp.state_gram(x1[..., :d], x2[..., :d])
@@ -399,6 +449,14 @@ def _constrained(module: torch.nn.Module, name: str, raw: Tensor) -> Tensor:
         owner = getattr(owner, part)
     constraint = getattr(owner, f"{leaf}_constraint", None)
     return constraint.transform(raw) if constraint is not None else raw
+
+
+def _same_shapes(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(a[k].shape == b[k].shape for k in a)
+
+
+def _dense(value) -> Tensor:
+    return value.to_dense() if hasattr(value, "to_dense") else value
 
 
 def _standardised(x: Tensor) -> Tensor:

@@ -194,6 +194,58 @@ def test_given_fisher_and_state_kernel_are_used_and_left_unchanged():
     assert torch.isfinite(post.mean).all()
 
 
+def test_time_limit_gives_truncated_entries_the_steps_left():
+    """Under a time limit, an entry with an episode that reached it sees the steps left as one
+    more observation column; an entry where none did sees the observations alone."""
+    steps = random_steps(m=4, t=6, n=3, d=2, seed=6)  # entry 0 lasts all 6 steps
+    left = (6 - torch.arange(6, dtype=F64)).expand(4, 6).unsqueeze(-1)
+    widened = bq.pg.StepBatch(
+        steps.scores, steps.rewards, torch.cat([steps.observations, left], -1), steps.mask
+    )
+    limited = bq.pg.BayesianActorCritic(time_limit=6, max_iterations=0).estimate_steps(steps)
+    plain = bq.pg.BayesianActorCritic(max_iterations=0)
+    wide = plain.estimate_steps(widened)
+    torch.testing.assert_close(limited.mean, wide.mean)
+    torch.testing.assert_close(limited.covariance, wide.covariance)
+    never = bq.pg.BayesianActorCritic(time_limit=7, max_iterations=0).estimate_steps(steps)
+    torch.testing.assert_close(never.mean, plain.estimate_steps(steps).mean)
+    assert not torch.allclose(never.mean, limited.mean)
+    # per entry: a batch of a truncated and an untruncated entry is the two estimates
+    short = random_steps(m=4, t=6, n=3, d=2, seed=8)
+    short = bq.pg.StepBatch(short.scores, short.rewards, short.observations, short.mask.clone())
+    short.mask[:, -1] = False
+    both = bq.pg.StepBatch.stack([steps, short])
+    fitted = bq.pg.BayesianActorCritic(time_limit=6, max_iterations=5)
+    post = fitted.estimate_steps(both)
+    widths = [len(h["state.base_kernel.lengthscale"]) for h in fitted.hyperparameters]
+    assert widths == [3, 2]
+    alone = bq.pg.BayesianActorCritic(time_limit=6, max_iterations=5).estimate_steps(short)
+    torch.testing.assert_close(post.mean[1], alone.mean)
+
+
+def test_warm_start_begins_where_the_last_fit_ended():
+    steps = random_steps(m=5, t=8, n=3, seed=7)
+    cold = bq.pg.BayesianActorCritic(max_iterations=20)
+    cold.estimate_steps(steps)
+    warm = bq.pg.BayesianActorCritic(max_iterations=20, warm_start=True)
+    warm.estimate_steps(steps)
+    assert warm.hyperparameters == cold.hyperparameters
+    warm.max_iterations = 0  # no iterations: the fit stays at its start
+    warm.estimate_steps(steps)
+    assert warm.hyperparameters == cold.hyperparameters
+    cold.max_iterations = 0
+    cold.estimate_steps(steps)
+    assert cold.hyperparameters != warm.hyperparameters
+    # another batch shape starts afresh
+    both = bq.pg.StepBatch(
+        *(torch.stack([t, t]) for t in (steps.scores, steps.rewards)),
+        torch.stack([steps.observations] * 2),
+        torch.stack([steps.mask] * 2),
+    )
+    warm.estimate_steps(both)
+    assert warm.hyperparameters == [cold.hyperparameters[0]] * 2
+
+
 def test_optimize_runs_the_actor_critic_on_per_step_batches():
     task = tasks.LQR()
 
@@ -233,6 +285,8 @@ def test_optimize_runs_the_actor_critic_on_per_step_batches():
     ("build", "match"),
     [
         (lambda: bq.pg.BayesianActorCritic(state_kernel="rbf"), "state_kernel"),
+        (lambda: bq.pg.BayesianActorCritic(time_limit=0), "time_limit"),
+        (lambda: bq.pg.BayesianActorCritic(warm_start=1), "warm_start"),
         (lambda: bq.pg.BayesianActorCritic(discount=0.0), "discount"),
         (lambda: bq.pg.BayesianActorCritic(discount=1.5), "discount"),
         (lambda: bq.pg.BayesianActorCritic(damping=0.0), "damping"),
