@@ -357,6 +357,9 @@ def _reproduce(args: argparse.Namespace) -> int:
 #: the experiments on gymnasium environments (``--env`` required)
 GYM_EXPERIMENTS = ("gym-gradient", "gym-train")
 
+#: the estimators of the gym experiments (``bpg.gym_experiments.ESTIMATORS``' names)
+GYM_ESTIMATORS = ("mc", "mc-baseline", "model1", "model2", "bac")
+
 
 def _reproduce_gym(args: argparse.Namespace, out_dir: Path, json_path: Path, start: float) -> int:
     from bpg import gym_experiments as gym
@@ -365,6 +368,8 @@ def _reproduce_gym(args: argparse.Namespace, out_dir: Path, json_path: Path, sta
         config = gym.GymGradientConfig(env=args.env, seed=args.seed)
         if args.runs is not None:
             config = dataclasses.replace(config, runs=args.runs)
+        if args.estimators is not None:
+            config = dataclasses.replace(config, estimators=_unique(args.estimators))
         with _Progress("run") as progress:
             out = gym.gym_gradient(config, progress=progress)
         print(gym.format_gym_gradient(out))
@@ -376,6 +381,10 @@ def _reproduce_gym(args: argparse.Namespace, out_dir: Path, json_path: Path, sta
         )
         if args.seeds is not None:
             config = dataclasses.replace(config, seeds=args.seeds)
+        if args.estimators is not None:
+            config = dataclasses.replace(config, estimators=_unique(args.estimators))
+        if args.updates is not None:
+            config = dataclasses.replace(config, num_updates=args.updates)
         with _Progress("update") as progress:
             out = gym.gym_train(config, progress=progress)
         print(gym.format_gym_train(out))
@@ -394,6 +403,11 @@ def _reproduce_mountain_car(args, out_dir: Path, json_path: Path, start: float) 
     print(mountain_car.format_table(out))
     _figure(args, mountain_car.plot, out, out_dir / "mountain-car.png")
     return _finish(args, out, json_path, start)
+
+
+def _unique(names: list[str]) -> tuple[str, ...]:
+    """``names`` in their order, each once."""
+    return tuple(dict.fromkeys(names))
 
 
 def _figure(args: argparse.Namespace, plot, out: dict, path: Path) -> None:
@@ -588,6 +602,15 @@ def _check_reproduce(args: argparse.Namespace) -> None:
             f"argument --sample-size: applies to `reproduce mountain-car` only, not "
             f"{args.experiment}"
         )
+    if args.estimators is not None and not gym:
+        raise UsageError(
+            f"argument --estimators: applies to gym-gradient and gym-train only, not "
+            f"{args.experiment}"
+        )
+    if args.updates is not None and args.experiment != "gym-train":
+        raise UsageError(
+            f"argument --updates: applies to `reproduce gym-train` only, not {args.experiment}"
+        )
     if args.runs is not None and args.experiment == "gym-train":
         raise UsageError("argument --runs: does not apply to `reproduce gym-train` (use --seeds)")
     if args.no_plot and args.experiment == "gym-gradient":
@@ -773,6 +796,21 @@ def build_parser() -> argparse.ArgumentParser:
         type=_positive,
         default=None,
         help="independent training runs of gym-train (default 5)",
+    )
+    rep.add_argument(
+        "--estimators",
+        nargs="+",
+        choices=list(GYM_ESTIMATORS),
+        default=None,
+        metavar="EST",
+        help="estimators of gym-gradient (default all) and gym-train (default mc bac), among "
+        f"{', '.join(GYM_ESTIMATORS)}",
+    )
+    rep.add_argument(
+        "--updates",
+        type=_positive,
+        default=None,
+        help="policy updates of every gym-train run (default 200)",
     )
     rep.add_argument(
         "--sample-size",

@@ -132,11 +132,28 @@ def step_fisher(steps: bq.pg.StepBatch, damping: float = FISHER_DAMPING):
     return bq.pg.damped_step_fisher(steps, damping)
 
 
-def make_estimator(name: str) -> bq.pg.GradientEstimator:
+#: the actor-critic's options along a policy optimisation (:func:`gym_train`): on CartPole-v1
+#: batches of 10 episodes (1700 to 4000 steps, 1282 parameters, one thread) its cost per
+#: update falls from 4-7 s to 0.7-1.1 s, and its mean keeps a cosine of at least 0.9988 to
+#: that of the default options
+TRAINING_BAC = {
+    "max_exact": 1024,
+    "fit_size": 256,
+    "num_inducing": 256,
+    "max_iterations": 10,
+    "warm_start": True,
+}
+
+
+def make_estimator(
+    name: str, time_limit: int | None = None, training: bool = False
+) -> bq.pg.GradientEstimator:
     """An estimator by name: ``mc``, ``mc-baseline``, ``model1``, ``model2`` or ``bac``.
 
     Models 1 and 2 take their Fisher information from the steps (:func:`step_fisher`, given by
-    :func:`fisher_source` or :func:`estimate`).
+    :func:`fisher_source` or :func:`estimate`). The actor-critic takes the env's ``time_limit``
+    (the steps left join its state kernel's inputs on batches an episode of which reached it)
+    and, with ``training``, the cheaper options :data:`TRAINING_BAC`.
     """
     if name not in ESTIMATORS:
         raise InputDataError(f"Expected `estimator` to be one of {list(ESTIMATORS)}, got {name!r}.")
@@ -148,7 +165,8 @@ def make_estimator(name: str) -> bq.pg.GradientEstimator:
         return bq.pg.Model1()
     if name == "model2":
         return bq.pg.Model2()
-    return bq.pg.BayesianActorCritic(discount=1.0)
+    options = TRAINING_BAC if training else {}
+    return bq.pg.BayesianActorCritic(discount=1.0, time_limit=time_limit, **options)
 
 
 def needs_fisher(name: str) -> bool:
@@ -288,7 +306,7 @@ def gym_gradient(config: GymGradientConfig = GymGradientConfig(), progress=None)
         raise InputDataError(f"Expected `sample_sizes` of integers >= 2, got {sizes}.")
     task = make_task(config.env)
     policy = mlp_policy(task, config.hidden_sizes, seed=config.seed)
-    estimators = {name: make_estimator(name) for name in names}
+    estimators = {name: make_estimator(name, task.horizon) for name in names}
     generator = torch.Generator().manual_seed(config.seed)
     total = config.runs + 1
     start = time.perf_counter()
@@ -481,7 +499,7 @@ def train_estimator(config: GymTrainConfig, name: str, callback=None) -> tuple[b
     )
     record: list = []
     sampler = GymSampler(task, policy, record)
-    estimator = make_estimator(name)
+    estimator = make_estimator(name, task.horizon, training=True)
     rate = config.learning_rate if config.learning_rate is not None else LEARNING_RATES[name]
     generator = torch.Generator().manual_seed(config.seed)
     evaluate = None
