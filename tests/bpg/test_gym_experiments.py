@@ -99,6 +99,10 @@ def test_estimator_factory():
     with pytest.raises(bq.exceptions.InputDataError, match="`estimator`"):
         gym.make_estimator("ppo")
     assert isinstance(gym.make_estimator("bac"), bq.pg.BayesianActorCritic)
+    bac = gym.make_estimator("bac", time_limit=500, training=True)
+    assert bac.time_limit == 500 and bac.warm_start and bac.max_exact == 1024
+    assert gym.make_estimator("bac").time_limit is None
+    assert tuple(gym.ESTIMATORS) == cli.GYM_ESTIMATORS  # the CLI's choices
 
 
 TINY_GRADIENT = dict(
@@ -172,6 +176,8 @@ def test_cli_reproduce_gym_gradient(tmp_path, monkeypatch, capsys):
     assert cli.main([*argv, str(path)]) == 0
     out = json.loads(path.read_text())
     assert out["config"]["runs"] == 3 and list(out["cosine"]) == ["MC", "Model 2"]
+    assert cli.main([*argv, str(path), "--estimators", "model2", "mc", "model2"]) == 0
+    assert list(json.loads(path.read_text())["cosine"]) == ["Model 2", "MC"]
     keys = {"env", "num_parameters", "sample_sizes", "reference_episodes", "cosine", "stderr"}
     assert keys | {"relative_mse", "relative_mse_stderr", "reference", "config"} <= set(out)
     assert all(len(v) == 2 for v in out["relative_mse"].values())
@@ -199,3 +205,7 @@ def test_cli_reproduce_gym_train(tmp_path, monkeypatch, capsys):
     assert "BAC" in out["curves"]
     assert (tmp_path / "gym-train.png").stat().st_size > 0
     assert "median steps to threshold" in capsys.readouterr().out
+    argv += ["--estimators", "mc-baseline", "--updates", "3", "--no-plot"]
+    assert cli.main(argv) == 0
+    out = json.loads(path.read_text())
+    assert list(out["curves"]) == ["MC-baseline"] and out["config"]["num_updates"] == 3

@@ -194,6 +194,22 @@ BAD = {
         ["reproduce", "gym-train", "--env", "CartPole-v1", "--seeds", "0"],
         "argument --seeds: expected an integer >= 1",
     ),
+    "reproduce-estimators-not-gym": (
+        ["reproduce", "fig3", "--estimators", "mc"],
+        "argument --estimators: applies to gym-gradient and gym-train only, not fig3",
+    ),
+    "reproduce-unknown-estimator": (
+        ["reproduce", "gym-train", "--env", "CartPole-v1", "--estimators", "ppo"],
+        "argument --estimators: invalid choice: 'ppo'",
+    ),
+    "reproduce-updates-not-gym-train": (
+        ["reproduce", "gym-gradient", "--env", "CartPole-v1", "--updates", "3"],
+        "argument --updates: applies to `reproduce gym-train` only, not gym-gradient",
+    ),
+    "reproduce-updates-zero": (
+        ["reproduce", "gym-train", "--env", "CartPole-v1", "--updates", "0"],
+        "argument --updates: expected an integer >= 1",
+    ),
     "reproduce-gym-train-runs": (
         ["reproduce", "gym-train", "--env", "CartPole-v1", "--runs", "4"],
         "argument --runs: does not apply to `reproduce gym-train` (use --seeds)",
