@@ -521,12 +521,6 @@ def train_estimator(config: GymTrainConfig, name: str, callback=None) -> tuple[b
                 out.append(paths.returns.mean())
             return torch.stack(out)
 
-    def shrink(j, history):
-        cov = history.gradient_covariance[-1]
-        history.gradient_covariance[-1] = cov.diagonal(dim1=-2, dim2=-1).clone()
-        if callback is not None:
-            callback(j, history)
-
     history = bq.pg.optimize(
         sampler,
         estimator,
@@ -540,7 +534,8 @@ def train_estimator(config: GymTrainConfig, name: str, callback=None) -> tuple[b
         maximize=True,
         evaluate=evaluate,
         generator=generator,
-        callback=shrink,
+        callback=callback,
+        covariance="diagonal",
     )
     records = {
         "returns": torch.stack([r for r, _ in record]),

@@ -135,7 +135,9 @@ class History:
     Attributes:
         theta: parameters before each update and after the last: ``(N + 1) x batch x n``.
         expected_return: exact expected return at each ``theta`` when an evaluator was given.
-        gradient_mean, gradient_covariance: the posterior of each update's gradient.
+        gradient_mean, gradient_covariance: the posterior of each update's gradient (the
+            covariance ``batch x n x n``, or its diagonal ``batch x n`` when
+            :func:`optimize` was given ``covariance="diagonal"``).
         num_paths: paths used by each update (``N x batch``).
         completed: number of updates done (less than ``N`` for an interrupted run).
     """
@@ -423,6 +425,7 @@ def optimize(
     resume: bool = False,
     fingerprint: dict | None = None,
     callback: Callable[[int, History], None] | None = None,
+    covariance: str = "full",
 ) -> History:
     r"""Policy-gradient ascent (or descent) with a gradient estimator: Algorithm 2.
 
@@ -460,6 +463,9 @@ def optimize(
             resume together with the loop's own (parameters' shape and initial values, sample
             size, learning rates, schedule, update rule, estimator and Fisher source types).
         callback: called as ``callback(j, history)`` after update ``j``.
+        covariance: what the history keeps of each posterior's covariance: ``"full"`` (the
+            ``n x n`` matrix) or ``"diagonal"`` (the variances; the matrix is then never
+            formed, which spares a large policy ``n^2`` memory and time per update).
 
     Returns:
         The :class:`History`. A ``KeyboardInterrupt`` ends the loop early with
@@ -484,6 +490,8 @@ def optimize(
         resume,
         callback,
     )
+    if covariance not in ("full", "diagonal"):
+        raise InputDataError(f"Expected `covariance` 'full' or 'diagonal', got {covariance!r}.")
     sign = 1.0 if maximize else -1.0
     path = Path(checkpoint) if checkpoint is not None else None
     fingerprint = {
@@ -501,6 +509,8 @@ def optimize(
             maximize=maximize,
             evaluate=evaluate,
             generator=generator is not None,
+            # only when not the default, so that checkpoints written before the option resume
+            **({} if covariance == "full" else {"covariance": covariance}),
         ),
     }
     if resume:
@@ -524,7 +534,8 @@ def optimize(
                 )
             history.theta.append(theta.clone())
             history.gradient_mean.append(posterior.mean.detach())
-            history.gradient_covariance.append(posterior.covariance.detach())
+            kept = posterior.covariance if covariance == "full" else posterior.variance
+            history.gradient_covariance.append(kept.detach())
             history.num_paths.append(used)
             if evaluate is not None:
                 history.expected_return.append(evaluate(theta).detach())

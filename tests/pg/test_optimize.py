@@ -117,6 +117,17 @@ def test_adaptive_sample_size_stops_when_the_direction_is_clear():
     assert used.double().mean() < 40  # far from the optimum the gradient's direction is clear
 
 
+def test_diagonal_covariance_keeps_the_variances_and_changes_nothing_else():
+    full = optimize(num_updates=4)
+    diagonal = optimize(num_updates=4, covariance="diagonal")
+    for a, b in zip(full.gradient_covariance, diagonal.gradient_covariance, strict=True):
+        assert a.shape == (8, 2, 2) and b.shape == (8, 2)
+        torch.testing.assert_close(a.diagonal(dim1=-2, dim2=-1).clamp_min(0), b)
+    torch.testing.assert_close(torch.stack(full.theta), torch.stack(diagonal.theta))
+    with pytest.raises(bq.exceptions.InputDataError, match="`covariance`"):
+        optimize(num_updates=1, covariance="lazy")
+
+
 def test_checkpoint_resume_continues_to_the_same_result(tmp_path):
     full = optimize(num_updates=12)
     checkpoint = tmp_path / "state.pt"
