@@ -389,27 +389,35 @@ class _Hyperparameters(torch.nn.Module):
         With :math:`A = K_{mm} + K_{mT} K_{Tm} / \sigma^2`: mean
         :math:`s_F U_m^\top A^{-1} K_{mT} (y - m) / \sigma^2` and covariance
         :math:`s_F G - s_F^2 U_m^\top (K_{mm}^{-1} - A^{-1}) U_m`, with ``K_mm`` ridged by
-        :data:`INDUCING_JITTER` times its mean diagonal.
+        :data:`INDUCING_JITTER` times its mean diagonal. Computed in the stable form of sparse
+        GP regression: :math:`K_{mm} = L L^\top`, :math:`Q = L^{-1} K_{mT}` and
+        :math:`B = I + Q Q^\top / \sigma^2 = V \Lambda V^\top` (eigenvalues at least 1), so
+        that :math:`A^{-1} = L^{-\top} B^{-1} L^{-1}` and
+        :math:`K_{mm}^{-1} - A^{-1} = L^{-\top} V (I - \Lambda^{-1}) V^\top L^{-1}`.
         """
         s, scores = self.fisher_scale, self.scores
         u_m = scores[index]
         k_mt = self.state_gram(x[index], x).detach() + s * self.metric.gram(scores, u_m).mT
-        k_mm = k_mt[:, index]
+        # K_mm from whitened scores, positive semi-definite by construction: taken from K_mT,
+        # the rounding of the solves with G can leave it indefinite
+        w_m = self.metric.whiten(u_m)
+        k_mm = self.state_gram(x[index]).detach() + s * (w_m @ w_m.mT)
+        k_mm = 0.5 * (k_mm + k_mm.mT)
         # a relative ridge on K_mm, as inducing-point methods take: the dictionary's steps are
         # as close as their states and scores, and K_mm is only as well conditioned as that
         k_mm = k_mm + INDUCING_JITTER * k_mm.diagonal().mean() * torch.eye(
             index.numel(), dtype=k_mm.dtype, device=k_mm.device
         )
-        l_mm = cholesky(k_mm, name="actor-critic kernel matrix of the dictionary")
+        chol = cholesky(k_mm, name="actor-critic kernel matrix of the dictionary")
         noise = self._white().detach()
-        a = k_mm + k_mt @ k_mt.mT / noise
-        l_a = cholesky(0.5 * (a + a.mT), name="actor-critic dictionary system")
-        r = k_mt @ (y - self.constant.detach()) / noise
-        mean = s * (u_m.mT @ torch.cholesky_solve(r.unsqueeze(-1), l_a).squeeze(-1))
-        eye = torch.eye(index.numel(), dtype=x.dtype, device=x.device)
-        inner = torch.cholesky_solve(eye, l_mm) - torch.cholesky_solve(eye, l_a)
-        vals, vecs = torch.linalg.eigh(0.5 * (inner + inner.mT))
-        root = s * (u_m.mT @ (vecs * vals.clamp_min(0).sqrt()))  # n x m
+        q = torch.linalg.solve_triangular(chol, k_mt, upper=False)  # m x T
+        b = q @ q.mT / noise
+        vals, vecs = torch.linalg.eigh(0.5 * (b + b.mT))
+        vals = 1.0 + vals.clamp_min(0.0)  # the eigenvalues of B = I + Q Q^T / noise
+        r = vecs.mT @ (q @ (y - self.constant.detach())) / noise
+        weights = torch.linalg.solve_triangular(chol.mT, vecs, upper=True)  # L^-T V
+        mean = s * (u_m.mT @ (weights @ (r / vals)))
+        root = s * (u_m.mT @ (weights * (1.0 - 1.0 / vals).sqrt()))  # n x m
         return mean, root
 
 
