@@ -106,6 +106,21 @@ def test_sparse_posterior_with_every_step_equals_the_exact_one():
     torch.testing.assert_close(post.covariance, exact.covariance, rtol=1e-5, atol=1e-8)
 
 
+def test_sparse_posterior_survives_a_degenerate_dictionary():
+    """Repeated steps, scores of magnitudes 1e-6 to 1 and a low-rank Fisher information: the
+    dictionary's kernel matrix is singular, and the posterior must still be finite, with a
+    positive semi-definite covariance."""
+    base = random_steps(m=3, t=8, n=12, d=2, seed=9, ragged=False)
+    g = torch.Generator().manual_seed(9)
+    magnitude = 10.0 ** -torch.randint(0, 7, (3, 8, 1), generator=g).double()
+    scores = (base.scores * magnitude).repeat(1, 3, 1)  # every step three times
+    steps = bq.pg.StepBatch(scores, base.rewards.repeat(1, 3), base.observations.repeat(1, 3, 1))
+    bac = bq.pg.BayesianActorCritic(max_iterations=5, max_exact=2, num_inducing=72)
+    post = bac.estimate_steps(steps)
+    assert torch.isfinite(post.mean).all() and int(post.dictionary_size) == 72
+    assert torch.linalg.eigvalsh(post.covariance).min() > -1e-8 * post.covariance.diagonal().max()
+
+
 def test_ald_dictionary_keeps_fewer_steps_and_a_close_mean():
     # seed 1 fits a state kernel of outputscale 0.07: the dictionary needs states as well as the
     # two score directions (seeds 0 and 2 fit it to ~1e-9 and keep 2 steps)
