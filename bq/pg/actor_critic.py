@@ -36,7 +36,7 @@ from torch import Tensor
 from bq._linalg import cholesky
 from bq._metric import Metric, MetricLike, as_metric
 from bq._validation import check_int, check_real
-from bq.exceptions import InputDataError, NumericalError, UnsupportedError
+from bq.exceptions import InputDataError, NumericalError, NumericalWarning, UnsupportedError
 from bq.pg._checks import check_fisher, check_sparsify
 from bq.pg.estimators import _metric_at
 from bq.pg.fisher import damped_step_fisher
@@ -408,17 +408,45 @@ class _Hyperparameters(torch.nn.Module):
         k_mm = k_mm + INDUCING_JITTER * k_mm.diagonal().mean() * torch.eye(
             index.numel(), dtype=k_mm.dtype, device=k_mm.device
         )
-        chol = cholesky(k_mm, name="actor-critic kernel matrix of the dictionary")
+        solve, solve_t = _root_solves(k_mm)
         noise = self._white().detach()
-        q = torch.linalg.solve_triangular(chol, k_mt, upper=False)  # m x T
+        q = solve(k_mt)  # m x T
         b = q @ q.mT / noise
         vals, vecs = torch.linalg.eigh(0.5 * (b + b.mT))
         vals = 1.0 + vals.clamp_min(0.0)  # the eigenvalues of B = I + Q Q^T / noise
         r = vecs.mT @ (q @ (y - self.constant.detach())) / noise
-        weights = torch.linalg.solve_triangular(chol.mT, vecs, upper=True)  # L^-T V
+        weights = solve_t(vecs)  # L^-T V
         mean = s * (u_m.mT @ (weights @ (r / vals)))
         root = s * (u_m.mT @ (weights * (1.0 - 1.0 / vals).sqrt()))  # n x m
         return mean, root
+
+
+def _root_solves(k_mm: Tensor):
+    """``(X -> L^-1 X, X -> L^-T X)`` for a square root ``L L^T = K_mm``: the Cholesky factor
+    (with jitter if needed) or, where even that fails (a kernel evaluated at near-duplicate
+    inputs with a tiny lengthscale rounds to an indefinite matrix), the eigendecomposition with
+    the eigenvalues raised to :data:`INDUCING_JITTER` times the mean diagonal, with a warning."""
+    try:
+        chol = cholesky(k_mm, name="actor-critic kernel matrix of the dictionary")
+    except NumericalError:
+        vals, vecs = torch.linalg.eigh(k_mm)
+        floor = INDUCING_JITTER * k_mm.diagonal().mean()
+        warnings.warn(
+            f"The actor-critic kernel matrix of the dictionary {tuple(k_mm.shape)} is indefinite "
+            f"(smallest eigenvalue {float(vals.min()):.1e}, mean diagonal "
+            f"{float(k_mm.diagonal().mean()):.1e}): its eigenvalues were raised to "
+            f"{float(floor):.1e}.",
+            NumericalWarning,
+            stacklevel=4,
+        )
+        inv_root = vals.clamp_min(floor).rsqrt()
+        return (lambda m: inv_root.unsqueeze(-1) * (vecs.mT @ m)), (
+            lambda m: vecs @ (inv_root.unsqueeze(-1) * m)
+        )
+    return (
+        lambda m: torch.linalg.solve_triangular(chol, m, upper=False),
+        lambda m: torch.linalg.solve_triangular(chol.mT, m, upper=True),
+    )
 
 
 def _bounded(raw: Tensor) -> Tensor:

@@ -386,3 +386,23 @@ def test_path_batches_check_their_steps():
     without = bq.pg.PathBatch(steps.path_scores, steps.returns)
     with pytest.raises(InputDataError, match="both batches"):
         with_steps.cat(without)
+
+
+def test_an_indefinite_dictionary_matrix_falls_back_to_clamped_eigenvalues():
+    from bq.exceptions import NumericalWarning
+    from bq.pg.actor_critic import _root_solves
+
+    g = torch.Generator().manual_seed(11)
+    v = torch.randn(6, 6, dtype=F64, generator=g)
+    k = v @ v.mT
+    solve, solve_t = _root_solves(k)  # positive definite: the Cholesky factor
+    m = torch.randn(6, 3, dtype=F64, generator=g)
+    torch.testing.assert_close(solve_t(solve(m)), torch.linalg.solve(k, m))
+    vals, vecs = torch.linalg.eigh(k)
+    vals[0] = -1e-3 * vals.mean()  # indefinite beyond any jitter's reach
+    bad = vecs @ torch.diag(vals) @ vecs.mT
+    with pytest.warns(NumericalWarning, match="indefinite"):
+        solve, solve_t = _root_solves(bad)
+    floor = 1e-8 * bad.diagonal().mean()
+    expected = vecs @ torch.diag(1 / vals.clamp_min(floor)) @ vecs.mT @ m
+    torch.testing.assert_close(solve_t(solve(m)), expected)
