@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shlex
 import signal
 import subprocess
@@ -201,19 +202,30 @@ def test_cli_resume_mismatch_is_one_error_line(written, tmp_path, capsys):
 
 
 # --- Ctrl-C on the real command line --------------------------------------------------------------
+#: updates of the interrupted run: enough that the interruption lands before the end even when
+#: the test process is slow to read the bar (the updates take about 50 ms each)
+UPDATES = 120
+
+
 def _train_args(out: Path, *extra: str) -> list[str]:
     return [
-        "train", "--runs", "400", "--updates", "40", "--sample-size", "10", "--seed", "3",
+        "train", "--runs", "400", "--updates", str(UPDATES), "--sample-size", "10", "--seed", "3",
         "--checkpoint-every", "1000", "--per-run", "--out", str(out), *extra,
     ]  # fmt: skip
 
 
 def _interrupt_after(command: list[str], updates: int) -> tuple[int, str]:
-    """Start ``command``, send SIGINT once its bar shows ``updates`` done; return code, stderr."""
+    """Start ``command``, send SIGINT once its bar shows ``updates`` done (or more); return
+    code, stderr."""
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     os.set_blocking(process.stderr.fileno(), False)
     seen, deadline = b"", time.monotonic() + 120
-    while f"| {updates}/40".encode() not in seen and time.monotonic() < deadline:
+
+    def done() -> int:
+        counts = re.findall(rb"\| (\d+)/" + str(UPDATES).encode(), seen)
+        return max((int(c) for c in counts), default=0)
+
+    while done() < updates and time.monotonic() < deadline:
         if process.poll() is not None:
             break
         seen += process.stderr.read() or b""
@@ -236,13 +248,13 @@ def test_ctrl_c_then_resume_gives_the_uninterrupted_history(tmp_path, capsys):
     assert "Traceback" not in err
     assert last.startswith("bpg: interrupted after ") and last.endswith("--resume"), last
     stopped_at = torch.load(run_dir / "checkpoint.pt", weights_only=True)["update"]
-    assert 3 <= stopped_at < 40  # written by the interruption: no periodic or final checkpoint
+    assert 3 <= stopped_at < UPDATES  # written by the interruption: no periodic or final checkpoint
     assert not (run_dir / "history.json").exists()
     resume = shlex.split(last.split("resume with: ", 1)[1])
     assert resume == ["bpg", *_train_args(run_dir), "--resume"]
     assert cli.main(resume[1:]) == 0
     ref = json.loads((tmp_path / "ref" / "history.json").read_text())
     got = json.loads((run_dir / "history.json").read_text())
-    assert got["completed"] == ref["completed"] == 40
+    assert got["completed"] == ref["completed"] == UPDATES
     assert got["per_run"] == ref["per_run"] and got["summary"] == ref["summary"]
     assert got["config"]["resumed"] and not ref["config"]["resumed"]
