@@ -202,9 +202,8 @@ def test_cli_resume_mismatch_is_one_error_line(written, tmp_path, capsys):
 
 
 # --- Ctrl-C on the real command line --------------------------------------------------------------
-#: updates of the interrupted run: enough that the interruption lands before the end even when
-#: the test process is slow to read the bar (the updates take about 50 ms each)
-UPDATES = 120
+#: updates of the interrupted run (about 50 ms each)
+UPDATES = 40
 
 
 def _train_args(out: Path, *extra: str) -> list[str]:
