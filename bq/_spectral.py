@@ -203,9 +203,14 @@ def gram_spectrum(gram: Tensor, y: Tensor, num_features: int | None = None) -> S
     )  # fmt: skip
 
 
-def fit_spectrum(spec: Spectrum, ratios: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+def fit_spectrum(
+    spec: Spectrum, ratios: Tensor | None, *, evidence: bool = False
+) -> tuple[Tensor, ...]:
     """The grid search of :func:`fit_feature_scale_and_noise` on a spectrum: ``(rho, scale)`` in
-    the user's units and the standardised ratio."""
+    the user's units and the standardised ratio; with ``evidence=True`` also the negative log
+    marginal likelihood at the fit (``batch``, in the units of the data the spectrum was built
+    from, up to the constant :math:`\\frac{Md}{2}(1 + \\log 2\\pi)`), which compares fits of
+    different data transformations of the same observations."""
     lam = spec.eigenvalues
     if ratios is None:
         ratios = torch.logspace(-8, 4, 61, dtype=lam.dtype, device=lam.device)
@@ -229,7 +234,12 @@ def fit_spectrum(spec: Spectrum, ratios: Tensor | None) -> tuple[Tensor, Tensor,
     fitted = torch.where(zero_y, 0.0, scale.gather(0, best.unsqueeze(0))[0])
     ratio = grid[best]
     unit_phi, unit_y = spec.unit_phi, spec.unit_y
-    return ratio * unit_phi.square(), fitted * (unit_y / unit_phi).square(), ratio
+    rho, scale = ratio * unit_phi.square(), fitted * (unit_y / unit_phi).square()
+    if not evidence:
+        return rho, scale, ratio
+    # the standardisation y_s = y / u_y adds M d log u_y to the likelihood of y
+    best_nll = neg_log_lik.gather(0, best.unsqueeze(0))[0] + m * d * unit_y.log()
+    return rho, scale, ratio, best_nll
 
 
 def _gram_unit(gram: Tensor, r: int) -> Tensor:

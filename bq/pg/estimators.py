@@ -58,6 +58,12 @@ PILOT = 64
 #: paths per chunk of the sufficient statistics (the chunk's rows stay in cache)
 STATISTICS_CHUNK = 32768
 
+#: exponents of the heteroscedastic noise profile :math:`k(\xi_i, \xi_i)^\gamma`, averaged with
+#: marginal-likelihood weights (``noise_model="heteroscedastic"``)
+PROFILE_EXPONENTS = (0.0, 0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0)
+
+NOISE_MODELS = ("homoscedastic", "heteroscedastic")
+
 
 @dataclass(frozen=True)
 class RewardNoise:
@@ -175,6 +181,19 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
     marginal likelihood (:func:`bq.fit_feature_scale`): a unit-scale prior would shrink the
     gradient towards zero.
 
+    Heteroscedastic noise (``noise_model="heteroscedastic"``, fitted noise only): path ``i``
+    has noise :math:`s^2 \\rho\\, h_i^\\gamma`, with :math:`h_i = k(\\xi_i, \\xi_i)` the kernel's
+    prior variance at the path (divided by its geometric mean over the sample), so the paths
+    with large scores, whose returns the kernel's features explain worst, are trusted less.
+    For each exponent of :data:`PROFILE_EXPONENTS` (``0`` is the homoscedastic model) the scale
+    and the ratio are fitted as above on the reweighted problem; the posteriors are averaged
+    with the exponents' marginal likelihoods as weights (Bayesian model averaging, a uniform
+    prior on the grid). The output scale is integrated out under the Jeffreys prior
+    :math:`p(s^2) \\propto 1 / s^2` instead of plugged in, which makes each posterior a
+    Student-t with :math:`\\nu = M d` degrees of freedom (``d`` outputs): the posterior's
+    covariance is the mixture's, and :meth:`GradientPosterior.interval` takes t quantiles.
+    ``docs/calibration.md`` measures the coverage this buys.
+
     Sparsification (``sparsify=threshold``, the seed's Algorithm 1 with a dictionary): the
     paths kept by online ALD (:func:`bq.ald_dictionary` with the model's kernel) span the
     kernel's features; every path's kernel is projected on them (a Nystrom kernel, so the
@@ -202,6 +221,7 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
         reward_noise: RewardNoise | None = None,
         *,
         sparsify: float | None = None,
+        noise_model: str = "homoscedastic",
     ) -> None:
         if reward_noise is not None and not isinstance(reward_noise, RewardNoise):
             raise InputDataError(
@@ -212,6 +232,7 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
         self.noise = check_noise_value(noise)
         self.reward_noise = reward_noise
         self.sparsify = check_sparsify(sparsify)
+        self.noise_model = _check_noise_model(noise_model, self.noise, reward_noise, sparsify)
 
     # -- the model: kernel pieces ------------------------------------------------------------
     @abc.abstractmethod
@@ -282,7 +303,14 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
         return scores, returns, metric, noise
 
     def estimate(self, scores, returns, *, fisher=None, noise=None) -> GradientPosterior:
+        if noise is not None and self.noise_model == "heteroscedastic":
+            raise InputDataError(
+                "A heteroscedastic estimator (`noise_model='heteroscedastic'`) fits its noise; "
+                "do not give `noise` to `estimate`."
+            )
         scores, returns, metric, noise = self._check(scores, returns, fisher, noise)
+        if self.noise_model == "heteroscedastic":
+            return self._heteroscedastic(scores, self._values(scores, returns), metric)
         if self.sparsify is not None:
             return self._sparse(scores, self._values(scores, returns), metric, noise)
         m, n = scores.shape[-2:]
@@ -358,6 +386,59 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
             term = buf @ buf.mT
             total = term if total is None else total.add_(term)
         return total
+
+    # -- heteroscedastic noise ----------------------------------------------------------------
+    def _heteroscedastic(self, scores, values, metric) -> GradientPosterior:
+        """The fitted heteroscedastic model: one spectral fit per profile exponent, averaged with
+        the marginal likelihoods as weights; each with the output scale integrated out."""
+        m, n = scores.shape[-2:]
+        d = values.shape[-1]
+        if m * d <= 2:
+            raise InputDataError(
+                f"A heteroscedastic estimator needs more than 2 observations to integrate its "
+                f"output scale out; `scores` has {m} path(s) with {d} output(s) each."
+            )
+        r = self._num_features(n)
+        weight = r < m
+        dt = values.dtype
+        ys = values.double()
+        if weight:
+            phi, a = self._features(scores, metric)
+            phi, a = phi.double(), a.double()
+            prior = phi.square().sum(-1)  # k(xi_i, xi_i) = |phi_i|^2
+        else:
+            gram, z = self._gram(scores, metric)
+            gram, z = gram.double(), z.double()
+            prior = gram.diagonal(dim1=-2, dim2=-1)
+        # the profile, geometric mean 1 (then its log-determinant is 0 in the likelihood)
+        prior = prior.clamp_min(1e-12 * prior.mean(-1, keepdim=True).clamp_min(1e-300))
+        log_profile = prior.log()
+        log_profile = log_profile - log_profile.mean(-1, keepdim=True)
+        df = m * d
+        inflate = df / (df - 2.0)  # the t's covariance from its scale
+        posts, nlls = [], []
+        for gamma in PROFILE_EXPONENTS:
+            h = (gamma * log_profile).exp()  # batch x M
+            root = h.rsqrt()
+            yw = ys * root.unsqueeze(-1)
+            if weight:
+                spec = feature_spectrum(phi * root.unsqueeze(-1), yw)
+                embedding = a
+            else:
+                spec = gram_spectrum(gram * root.unsqueeze(-1) * root.unsqueeze(-2), yw, r)
+                embedding = z * root.unsqueeze(-1)
+            rho, scale, _, nll = fit_spectrum(spec, None, evidence=True)
+            rho = rho.clamp_min(self.floor_noise)
+            ratio = rho / spec.unit_phi.square()
+            mean, part = spectral_posterior(spec, ratio, embedding)
+            noise_cols = (rho.unsqueeze(-1) * h).unsqueeze(-2).to(dt)  # batch x 1 x M
+            solve = None if weight else _weighted_solve(_spectral_solve(spec, ratio), root)
+            extra = (weight, noise_cols, solve, None)
+            mean, part, scale = mean.to(dt), part.to(dt).unsqueeze(-3), (scale * inflate).to(dt)
+            posts.append(self._posterior(mean, part, scale, metric, scores, extra))
+            nlls.append(nll)
+        weights = torch.softmax(-torch.stack(nlls), 0).to(dt)  # G x batch
+        return _mixture(posts, weights, metric, m, df)
 
     # -- solves ------------------------------------------------------------------------------
     def _solve(self, scores, values, metric, noise, dictionary=None) -> GradientPosterior:
@@ -580,6 +661,66 @@ def _cholesky_solve(chol: Tensor):
     return solve
 
 
+def _weighted_solve(solve, root: Tensor):
+    r""":math:`v \mapsto (K + \rho D)^{-1} v = D^{-1/2} (K_w + \rho I)^{-1} D^{-1/2} v` from the
+    reweighted problem's solve, with ``root`` :math:`= D^{-1/2}` (``batch x M``)."""
+
+    def weighted(v: Tensor) -> Tensor:
+        w = root.to(v.dtype)
+        return w * solve(w * v)
+
+    return weighted
+
+
+def _check_noise_model(noise_model, noise, reward_noise, sparsify) -> str:
+    if not isinstance(noise_model, str) or noise_model not in NOISE_MODELS:
+        raise InputDataError(
+            f"Expected `noise_model` to be one of {NOISE_MODELS}, got {noise_model!r}."
+        )
+    if noise_model == "heteroscedastic":
+        clash = {"noise": noise, "reward_noise": reward_noise, "sparsify": sparsify}
+        given = [name for name, value in clash.items() if value is not None]
+        if given:
+            raise InputDataError(
+                f"`noise_model='heteroscedastic'` fits the noise of the full posterior; it does "
+                f"not take `{given[0]}` (got {clash[given[0]]!r})."
+            )
+    return noise_model
+
+
+def _mixture(posts, weights: Tensor, metric: Metric, paths: int, df: int) -> GradientPosterior:
+    r"""The average of posteriors with ``G x batch`` weights: the mixture's mean and covariance
+    :math:`\sum_g w_g (\Sigma_g + m_g m_g^\top) - m m^\top`. A diagonal covariance (Model 1)
+    keeps the mixture's variances; a lazy one stays lazy, with the spread of the means as a
+    low-rank term."""
+    means = torch.stack([p.mean for p in posts])  # G x batch x n
+    w = weights.unsqueeze(-1)  # G x batch x 1
+    mean = (w * means).sum(0)
+    spread = means - mean  # G x batch x n
+    prior = (w * torch.stack([p.prior_variance for p in posts])).sum(0)
+    first = posts[0]._covariance
+    if isinstance(first, DiagLinearOperator):
+        var = torch.stack([p.variance for p in posts])
+        cov = DiagLinearOperator((w * (var + spread.square())).sum(0))
+    elif isinstance(first, Tensor):
+        covs = torch.stack([p._covariance for p in posts])  # G x batch x n x n
+        outer = spread.unsqueeze(-1) * spread.unsqueeze(-2)
+        cov = (w.unsqueeze(-1) * (covs + outer)).sum(0)
+        cov = 0.5 * (cov + cov.mT)
+    else:  # s_g^2 G - B_g B_g^T each: (sum w s^2) G - [sqrt(w) B] + the means' spread
+        scales = (weights * torch.stack([p._structure[0] for p in posts])).sum(0)
+        roots = torch.cat(
+            [p._structure[1] * weights[g].sqrt()[..., None, None] for g, p in enumerate(posts)], -1
+        )  # batch x n x (G k)
+        spread_root = (spread * w.sqrt()).permute(*range(1, spread.dim()), 0)  # batch x n x G
+        cov = (
+            metric.scaled(scales).linear_operator()
+            - LowRankRootLinearOperator(roots)
+            + LowRankRootLinearOperator(spread_root)
+        )
+    return GradientPosterior(mean, cov, metric, paths, prior, df=float(df))
+
+
 class Model1(_BayesianEstimator):
     r"""BPG Model 1: a vector-valued GP on :math:`f(\xi) = R(\xi) u(\xi)`, quadratic Fisher kernel.
 
@@ -599,6 +740,11 @@ class Model1(_BayesianEstimator):
             :math:`T \sigma_r^2 u_{ij}^2` is added to the noise of path ``i``.
         sparsify: an ALD threshold (see :func:`bq.ald_dictionary`) for Algorithm 1 with a
             dictionary, or ``None`` (default) for the full posterior.
+        noise_model: ``"homoscedastic"`` (default, the papers' noise) or ``"heteroscedastic"``:
+            per-path noise growing with the kernel's prior variance at the path, the output
+            scale integrated out (a Student-t posterior), for calibrated intervals (see
+            ``docs/calibration.md``). The mixture over the profile's exponent correlates the
+            components; those cross-covariances are dropped and the covariance stays diagonal.
     """
 
     def _num_features(self, n: int) -> int:
@@ -703,6 +849,8 @@ class Model2(_BayesianEstimator):
             ``docs/scripts/bias_choice.py``). ``0`` is the papers' kernel.
         sparsify: an ALD threshold for Algorithm 1 with a dictionary, as in :class:`Model1`.
             With a structured Fisher operator the sparsified covariance is kept lazy too.
+        noise_model: ``"homoscedastic"`` (default) or ``"heteroscedastic"``, as in
+            :class:`Model1`.
     """
 
     def __init__(
@@ -713,8 +861,9 @@ class Model2(_BayesianEstimator):
         *,
         bias: float | None = None,
         sparsify: float | None = None,
+        noise_model: str = "homoscedastic",
     ) -> None:
-        super().__init__(fisher, noise, reward_noise, sparsify=sparsify)
+        super().__init__(fisher, noise, reward_noise, sparsify=sparsify, noise_model=noise_model)
         self.bias = None if bias is None else check_real(bias, "bias", minimum=0.0)
 
     def constant(self, n: int) -> float:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import torch
@@ -11,9 +12,11 @@ from linear_operator.operators import (
     LinearOperator,
     LowRankRootLinearOperator,
 )
+from scipy.stats import t as student_t
 from torch import Tensor
 
 from bq._metric import Metric, MetricLike, as_metric
+from bq._validation import check_real
 from bq.exceptions import InputDataError, NumericalError
 
 #: ``draw(sample_shape, generator) -> sample_shape x batch x n`` centred draws of the posterior
@@ -45,6 +48,10 @@ class GradientPosterior:
         variance: the diagonal of the covariance, when known in closed form.
         structure: ``(s2, B)`` when the covariance is :math:`s^2 G - B B^\top` (``B`` of size
             ``batch x n x k``, ``G`` the Fisher information), which the natural gradient keeps.
+        df: degrees of freedom of a Student-t posterior (the output scale integrated out), a
+            number or ``batch``; ``None`` for a Gaussian. The covariance is then the t's
+            covariance, :math:`\nu / (\nu - 2)` times its scale matrix, and :meth:`interval`
+            takes the t's quantiles.
     """
 
     def __init__(
@@ -59,8 +66,10 @@ class GradientPosterior:
         sampler: Sampler | None = None,
         variance: Tensor | None = None,
         structure: tuple[Tensor, Tensor] | None = None,
+        df: Tensor | float | None = None,
     ) -> None:
         self.mean = mean
+        self.df = df
         self._covariance = covariance
         self._metric = fisher if isinstance(fisher, Metric) else None
         self.fisher = fisher.operator if isinstance(fisher, Metric) else fisher
@@ -97,6 +106,29 @@ class GradientPosterior:
     @property
     def stddev(self) -> Tensor:
         return self.variance.sqrt()
+
+    def interval(self, level: float = 0.9) -> tuple[Tensor, Tensor]:
+        """Central marginal credible intervals of probability ``level``: ``(lower, upper)``, each
+        ``batch x n``. Gaussian quantiles, or Student-t ones when the posterior has :attr:`df`
+        (the t with the same variance)."""
+        half = self.stddev * self.quantile_factor(level)
+        return self.mean - half, self.mean + half
+
+    def quantile_factor(self, level: float = 0.9) -> Tensor:
+        """Half-width of the central ``level`` interval in standard deviations (``batch x 1``, or
+        a 0-d tensor for a Gaussian): 1.645 for a Gaussian at 90 %; wider for a t."""
+        level = check_real(level, "level")
+        if not 0.0 < level < 1.0:
+            raise InputDataError(f"Expected `level` in (0, 1), got {level}.")
+        like = self.mean
+        if self.df is None:
+            q = math.sqrt(2.0) * torch.erfinv(torch.tensor(level, dtype=torch.float64)).item()
+            return torch.tensor(q, dtype=like.dtype, device=like.device)
+        df = torch.as_tensor(self.df, dtype=torch.float64).cpu()
+        q = torch.as_tensor(student_t.ppf(0.5 + level / 2, df.numpy()), dtype=torch.float64)
+        q = q * ((df - 2) / df).sqrt()  # the t's scale from its standard deviation
+        q = q.to(dtype=like.dtype, device=like.device)
+        return q.unsqueeze(-1) if q.dim() else q
 
     def fisher_metric(self) -> Metric:
         """The Fisher information as a checked :class:`bq._metric.Metric` (for solves)."""
@@ -162,6 +194,7 @@ class GradientPosterior:
             sampler=sampler,
             variance=variance,
             structure=structure,
+            df=self.df,
         )
 
     def direction_confidence(self) -> Tensor:

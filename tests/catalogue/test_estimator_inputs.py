@@ -77,6 +77,37 @@ ESTIMATOR_CASES = [
     ("model2-noise-negative-entry", lambda: bq.pg.Model2(noise=-torch.ones(6)), "noise"),
     ("model2-noise-nan-entry", lambda: bq.pg.Model2(noise=with_entry(torch.ones(6), NAN)), "noise"),
     ("model2-reward-noise-type", lambda: bq.pg.Model2(reward_noise=0.5), "reward_noise"),
+    ("model1-noise-model-unknown", lambda: bq.pg.Model1(noise_model="robust"), "noise_model"),
+    ("model2-noise-model-type", lambda: bq.pg.Model2(noise_model=1), "noise_model"),
+    (
+        "model2-heteroscedastic-with-noise",
+        lambda: bq.pg.Model2(noise=0.1, noise_model="heteroscedastic"),
+        "noise",
+    ),
+    (
+        "model1-heteroscedastic-with-sparsify",
+        lambda: bq.pg.Model1(sparsify=0.1, noise_model="heteroscedastic"),
+        "sparsify",
+    ),
+    (
+        "model2-heteroscedastic-with-reward-noise",
+        lambda: bq.pg.Model2(
+            reward_noise=bq.pg.RewardNoise(1.0, 20), noise_model="heteroscedastic"
+        ),
+        "reward_noise",
+    ),
+    (
+        "model2-heteroscedastic-estimate-noise",
+        lambda: bq.pg.Model2(noise_model="heteroscedastic").estimate(
+            scores(), returns(), noise=0.1
+        ),
+        "noise",
+    ),
+    (
+        "model2-heteroscedastic-two-paths",
+        lambda: bq.pg.Model2(eye(), noise_model="heteroscedastic").estimate(scores(2), returns(2)),
+        "scores",
+    ),
     ("reward-noise-negative", lambda: bq.pg.RewardNoise(-1.0, 20), "RewardNoise.variance"),
     ("reward-noise-nan", lambda: bq.pg.RewardNoise(NAN, 20), "RewardNoise.variance"),
     ("reward-noise-str", lambda: bq.pg.RewardNoise("loud", 20), "RewardNoise.variance"),
