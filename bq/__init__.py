@@ -12,7 +12,7 @@ and the closed-form kernel embeddings of ``(kernel, measure)`` (see ``docs/mathe
 (torch.Size([]), torch.Size([]))
 """
 
-from bq import embeddings, exceptions, kernels, measures, pg, testing
+from bq import embeddings, exceptions, genz, kernels, measures, pg, testing
 from bq.design import AdaptiveResult, adaptive_integrate, integral_variance, select_points
 from bq.fitting import (
     FitResult,
@@ -38,6 +38,7 @@ __all__ = [
     "fit_feature_scale",
     "fit_feature_scale_and_noise",
     "fit_hyperparameters",
+    "genz",
     "inducing_points",
     "integral_variance",
     "integrate",

@@ -495,6 +495,11 @@ DESIGN = {
         lambda: bq.adaptive_integrate(lambda x: x[:, 0] * NAN, rbf(), BOX, fit=False),
         r"`f\(x\)` must be finite",
     ),
+    "genz-unknown-family": (lambda: bq.genz.genz("peak", [1.0], [0.5]), "`family`"),
+    "genz-a-negative": (lambda: bq.genz.genz("gaussian", [-1.0], [0.5]), "`a` > 0"),
+    "genz-u-outside": (lambda: bq.genz.genz("continuous", [1.0], [1.5]), "`u` in"),
+    "genz-sizes-differ": (lambda: bq.genz.genz("oscillatory", [1.0, 2.0], [0.5]), "`a` and `u`"),
+    "genz-a-nan": (lambda: bq.genz.genz("corner_peak", [NAN], [0.5]), "`a`"),
 }
 
 
