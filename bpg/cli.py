@@ -336,6 +336,8 @@ def _reproduce(args: argparse.Namespace) -> int:
         return _reproduce_gym(args, out_dir, json_path, start)
     if args.experiment == "mountain-car":
         return _reproduce_mountain_car(args, out_dir, json_path, start)
+    if args.experiment == "calibration":
+        return _reproduce_calibration(args, out_dir, json_path, start)
     with _Progress() as progress:
         if args.experiment in ("fig3", "fig4", "fig5"):
             from bpg import optimization_experiments as opt
@@ -402,6 +404,19 @@ def _reproduce_mountain_car(args, out_dir: Path, json_path: Path, start: float) 
         out = mountain_car.run(config, progress=progress)
     print(mountain_car.format_table(out))
     _figure(args, mountain_car.plot, out, out_dir / "mountain-car.png")
+    return _finish(args, out, json_path, start)
+
+
+def _reproduce_calibration(args, out_dir: Path, json_path: Path, start: float) -> int:
+    from bpg import calibration
+
+    config = calibration.CalibrationConfig(seed=args.seed)
+    if args.runs is not None:
+        config = dataclasses.replace(config, runs=args.runs)
+    with _Progress("size") as progress:
+        out = calibration.run(config, progress=progress)
+    print(calibration.format_table(out))
+    _figure(args, calibration.plot, out, out_dir / "calibration.png")
     return _finish(args, out, json_path, start)
 
 
@@ -772,17 +787,20 @@ def build_parser() -> argparse.ArgumentParser:
             "fig5",
             *GYM_EXPERIMENTS,
             "mountain-car",
+            "calibration",
         ],
         help="table2: bandit; fig1: LQR gradient errors; noisy: fig1 with noisy "
         "rewards (journal Figure 2); fig3-5: policy optimisation; gym-gradient: gradient "
         "quality of an MLP policy on a gymnasium env; gym-train: learning curves there; "
-        "mountain-car: BAC against MCPG on the journal's mountain car (Figure 8, reduced budget)",
+        "mountain-car: BAC against MCPG on the journal's mountain car (Figure 8, reduced "
+        "budget); calibration: coverage of the gradient posteriors' intervals on the LQR and "
+        "the bandit",
     )
     rep.add_argument(
         "--runs",
         type=_integer(2),
         default=None,
-        help="independent runs (default 10000; gym-gradient: 10)",
+        help="independent runs (default 10000; gym-gradient: 10; calibration: 1500)",
     )
     rep.add_argument(
         "--env",

@@ -222,6 +222,14 @@ BAD = {
         ["reproduce", "mountain-car", "--sample-size", "3"],
         "argument --sample-size: invalid choice: 3 (choose from 5, 10, 20, 40)",
     ),
+    "reproduce-calibration-runs-one": (
+        ["reproduce", "calibration", "--runs", "1"],
+        "argument --runs",
+    ),
+    "reproduce-calibration-env": (
+        ["reproduce", "calibration", "--env", "CartPole-v1"],
+        "argument --env: applies to gym-gradient and gym-train only, not calibration",
+    ),
     "reproduce-mountain-car-env": (
         ["reproduce", "mountain-car", "--env", "CartPole-v1"],
         "argument --env: applies to gym-gradient and gym-train only, not mountain-car",
