@@ -339,14 +339,14 @@ def _reproduce(args: argparse.Namespace) -> int:
     if args.experiment == "calibration":
         return _reproduce_calibration(args, out_dir, json_path, start)
     with _Progress() as progress:
-        if args.experiment in ("fig3", "fig4", "fig5"):
+        if args.experiment in OPTIMIZATION_FIGURES:
             from bpg import optimization_experiments as opt
 
             config = opt.FigureConfig(figure=args.experiment, runs=_runs(args), seed=args.seed)
             out = opt.run(config, progress=progress)
         else:
             out = _reproduce_gradient(args, progress)
-    if args.experiment in ("fig3", "fig4", "fig5"):
+    if args.experiment in OPTIMIZATION_FIGURES:
         print(opt.format_summary(out))
         if not args.no_plot:
             opt.plot(out, str(out_dir / f"{args.experiment}.png"))
@@ -355,6 +355,9 @@ def _reproduce(args: argparse.Namespace) -> int:
         _report_gradient(args, out, out_dir)
     return _finish(args, out, json_path, start)
 
+
+#: the policy-optimisation figures (``bpg.optimization_experiments.FIGURES``)
+OPTIMIZATION_FIGURES = ("fig3", "fig4", "fig5", "fig5-het")
 
 #: the experiments on gymnasium environments (``--env`` required)
 GYM_EXPERIMENTS = ("gym-gradient", "gym-train")
@@ -785,12 +788,14 @@ def build_parser() -> argparse.ArgumentParser:
             "fig3",
             "fig4",
             "fig5",
+            "fig5-het",
             *GYM_EXPERIMENTS,
             "mountain-car",
             "calibration",
         ],
         help="table2: bandit; fig1: LQR gradient errors; noisy: fig1 with noisy "
-        "rewards (journal Figure 2); fig3-5: policy optimisation; gym-gradient: gradient "
+        "rewards (journal Figure 2); fig3-5: policy optimisation; fig5-het: Figure 5's rules "
+        "on the calibrated (heteroscedastic) Model 1; gym-gradient: gradient "
         "quality of an MLP policy on a gymnasium env; gym-train: learning curves there; "
         "mountain-car: BAC against MCPG on the journal's mountain car (Figure 8, reduced "
         "budget); calibration: coverage of the gradient posteriors' intervals on the LQR and "

@@ -18,6 +18,8 @@ FIGURES = {
     "fig3": ("MCPG", "BPG", "BPNG"),
     "fig4": ("MCPG", "BPG-ML", "BPG-MC", "BPNG-ML", "BPNG-MC"),
     "fig5": ("MCPG", "BPG", "BPG-var", "BPG-snr", "BPG-adaptive"),
+    # Figure 5's covariance-aware rules on the calibrated (heteroscedastic) Model 1
+    "fig5-het": ("MCPG", "BPG-het", "BPG-var-het", "BPG-snr-het", "BPG-adaptive-het"),
 }
 
 

@@ -92,9 +92,12 @@ class Algorithm:
     fisher: str = "exact"  # exact | mc | ml
     rates_from: str | None = None  # the Table 3 row that gives its learning rates
     adaptive: bq.pg.AdaptiveSampleSize | None = None
+    noise_model: str = "homoscedastic"  # of a Bayesian estimator: or "heteroscedastic"
 
     def make_estimator(self) -> bq.pg.GradientEstimator:
-        return self.estimator()
+        if self.noise_model == "homoscedastic":
+            return self.estimator()
+        return self.estimator(noise_model=self.noise_model)
 
 
 _BPNG = Algorithm(
@@ -118,6 +121,11 @@ ALGORITHMS = {
     "BPG-snr": Algorithm("BPG-snr", update=bq.pg.SignalToNoise(), rates_from="BPG"),
     "BPG-adaptive": replace(_BPG, name="BPG-adaptive", adaptive=bq.pg.AdaptiveSampleSize()),
 }
+# the covariance-aware algorithms with the calibrated (heteroscedastic) Model 1
+for _name in ("BPG", "BPG-var", "BPG-snr", "BPG-adaptive"):
+    ALGORITHMS[f"{_name}-het"] = replace(
+        ALGORITHMS[_name], name=f"{_name}-het", noise_model="heteroscedastic"
+    )
 
 
 def fisher_source(sampler: LQRSampler, algorithm: Algorithm, estimator):
