@@ -3,9 +3,10 @@
 For each family, dimension and number of points, random problems are drawn (shape ``a`` with
 entries uniform in [1, 5] scaled to the family's usual difficulty, shift ``u`` uniform in the cube)
 and integrated over ``[0, 1]^D`` from uniform random points with an RBF kernel (ARD) whose
-hyperparameters are fitted by marginal likelihood. Printed: the fraction of nominal-90 % intervals
-(mean +- 1.645 standard deviations) that contain the exact integral, and the median of |z|
-(0.67 for a calibrated Gaussian posterior).
+hyperparameters are fitted by marginal likelihood (``--kernel matern12`` or ``matern32`` for
+a product of one-dimensional Matern kernels instead). Printed: the fraction of nominal-90 %
+intervals (mean +- 1.645 standard deviations) that contain the exact integral, and the median
+of |z| (0.67 for a calibrated Gaussian posterior).
 
 Run: ``python docs/scripts/genz_coverage.py`` (a few minutes on two cores).
 """
@@ -45,28 +46,53 @@ def coverage(family, dim, size, count, seed, integrate):
     return (z.abs() <= Z90).double().mean().item(), z.abs().median().item()
 
 
-def fitted(measure, x, y):
-    kernel = gpytorch.kernels.ScaleKernel(gpytorch.kernels.RBFKernel(ard_num_dims=x.shape[-1]))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        return bq.integrate_fitted(kernel, measure, x, y, constant_mean=True)
+def rbf(dim):
+    return gpytorch.kernels.ScaleKernel(gpytorch.kernels.RBFKernel(ard_num_dims=dim))
+
+
+def product_matern(nu):
+    """Product Matern: one one-dimensional Matern kernel per coordinate."""
+
+    def make(dim):
+        parts = [gpytorch.kernels.MaternKernel(nu=nu, active_dims=[d]) for d in range(dim)]
+        return gpytorch.kernels.ScaleKernel(gpytorch.kernels.ProductKernel(*parts))
+
+    return make
+
+
+KERNELS = {"rbf": rbf, "matern12": product_matern(0.5), "matern32": product_matern(1.5)}
+
+
+def fitted(make_kernel):
+    def integrate(measure, x, y):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return bq.integrate_fitted(make_kernel(x.shape[-1]), measure, x, y, constant_mean=True)
+
+    return integrate
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--problems", type=int, default=25, help="problems per cell (25)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--kernel", choices=list(KERNELS), default="rbf")
     args = parser.parse_args()
     torch.set_num_threads(1)
     sizes = (8, 16, 32)
     for dim in (1, 2):
-        print(f"\nD = {dim}: nominal-90 % coverage (median |z|), {args.problems} problems each")
+        print(
+            f"\nD = {dim}, {args.kernel}: nominal-90 % coverage (median |z|), "
+            f"{args.problems} problems each"
+        )
         print("| family | " + " | ".join(f"n = {n}" for n in sizes) + " |")
         print("|---" * (len(sizes) + 1) + "|")
         for family in GENZ_FAMILIES:
             cells = []
             for n in sizes:
-                rate, med = coverage(family, dim, n, args.problems, args.seed, fitted)
+                rate, med = coverage(
+                    family, dim, n, args.problems, args.seed, fitted(KERNELS[args.kernel])
+                )
                 cells.append(f"{rate:.0%} ({med:.2f})")
             print(f"| {family} | " + " | ".join(cells) + " |", flush=True)
 
