@@ -126,6 +126,17 @@ for _name in ("BPG", "BPG-var", "BPG-snr", "BPG-adaptive"):
     ALGORITHMS[f"{_name}-het"] = replace(
         ALGORITHMS[_name], name=f"{_name}-het", noise_model="heteroscedastic"
     )
+# BPG and BPG-var with the default Model 2 (c = n), homoscedastic and heteroscedastic
+for _name in ("BPG", "BPG-var"):
+    ALGORITHMS[f"{_name}-M2"] = replace(
+        ALGORITHMS[_name], name=f"{_name}-M2", estimator=bq.pg.Model2
+    )
+    ALGORITHMS[f"{_name}-M2-het"] = replace(
+        ALGORITHMS[_name],
+        name=f"{_name}-M2-het",
+        estimator=bq.pg.Model2,
+        noise_model="heteroscedastic",
+    )
 
 
 def fisher_source(sampler: LQRSampler, algorithm: Algorithm, estimator):
