@@ -12,6 +12,7 @@ import time
 import pytest
 import torch
 
+import bq
 from bpg import cli, demo, optimization_experiments, training
 
 
@@ -23,6 +24,21 @@ def test_algorithms_run_batched_and_improve():
         costs = torch.stack(history.expected_return)
         assert costs.shape == (16, 40)
         assert costs[-1].mean() < costs[0].mean() / 3, name
+
+
+def test_heteroscedastic_and_model2_algorithms():
+    for name in ("BPG-var-het", "BPG-adaptive-het", "BPG-M2", "BPG-var-M2-het"):
+        algorithm = training.ALGORITHMS[name]
+        estimator = algorithm.make_estimator()
+        model = bq.pg.Model2 if "M2" in name else bq.pg.Model1
+        assert type(estimator) is model
+        assert estimator.noise_model == ("heteroscedastic" if "het" in name else "homoscedastic")
+        history = training.run(
+            training.RunConfig(algorithm=name, sample_size=10, runs=30, num_updates=10, seed=1)
+        )
+        costs = torch.stack(history.expected_return)
+        assert costs[-1].mean() < costs[0].mean() / 3, name
+    assert set(optimization_experiments.FIGURES["fig5-het"]) <= set(training.ALGORITHMS)
 
 
 def test_fisher_sources_agree_roughly():
