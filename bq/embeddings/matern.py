@@ -76,9 +76,10 @@ class MaternUniformEmbedding(Embedding):
     def check(self, kernel: MaternKernel, measure: UniformMeasure) -> None:
         if measure.dim != 1:
             raise UnsupportedError(
-                f"The Matern kernel has a closed-form embedding on an interval only; the measure "
-                f"lives on R^{measure.dim}. Use a ProductKernel of one-dimensional MaternKernels "
-                f"with active_dims=[0], [1], ... for product Matern on a box."
+                f"No closed-form embedding for kernel MaternKernel under measure UniformMeasure "
+                f"on R^{measure.dim}: the Matern kernel has one on an interval only. Use a "
+                f"ProductKernel of one-dimensional MaternKernels with active_dims=[0], [1], ... "
+                f"for product Matern on a box."
             )
 
     def kernel_mean(self, kernel: MaternKernel, measure: UniformMeasure, x: Tensor) -> Tensor:
