@@ -6,7 +6,8 @@ and integrated over ``[0, 1]^D`` from uniform random points with an RBF kernel (
 hyperparameters are fitted by marginal likelihood (``--kernel matern12`` or ``matern32`` for
 a product of one-dimensional Matern kernels instead). Printed: the fraction of nominal-90 %
 intervals (mean +- 1.645 standard deviations) that contain the exact integral, and the median
-of |z| (0.67 for a calibrated Gaussian posterior).
+of |z| (0.67 for a calibrated Gaussian posterior); a fit that fails with a ``NumericalError`` is
+counted apart.
 
 Run: ``python docs/scripts/genz_coverage.py`` (a few minutes on two cores).
 """
@@ -37,13 +38,17 @@ def problems(family, dim, count, generator):
 def coverage(family, dim, size, count, seed, integrate):
     generator = torch.Generator().manual_seed(seed)
     measure = bq.measures.UniformMeasure(torch.zeros(dim, dtype=torch.float64), torch.ones(dim))
-    z = []
+    z, failed = [], 0
     for f, exact in problems(family, dim, count, generator):
         x = torch.rand(size, dim, dtype=torch.float64, generator=generator)
-        post = integrate(measure, x, f(x))
+        try:
+            post = integrate(measure, x, f(x))
+        except bq.exceptions.NumericalError:  # a fit that diverged, reported as such
+            failed += 1
+            continue
         z.append((float(post.mean) - exact) / max(float(post.stddev), 1e-300))
     z = torch.tensor(z)
-    return (z.abs() <= Z90).double().mean().item(), z.abs().median().item()
+    return (z.abs() <= Z90).double().mean().item(), z.abs().median().item(), failed
 
 
 def rbf(dim):
@@ -90,10 +95,10 @@ def main() -> None:
         for family in GENZ_FAMILIES:
             cells = []
             for n in sizes:
-                rate, med = coverage(
+                rate, med, failed = coverage(
                     family, dim, n, args.problems, args.seed, fitted(KERNELS[args.kernel])
                 )
-                cells.append(f"{rate:.0%} ({med:.2f})")
+                cells.append(f"{rate:.0%} ({med:.2f})" + (f" [{failed} failed]" if failed else ""))
             print(f"| {family} | " + " | ".join(cells) + " |", flush=True)
 
 
