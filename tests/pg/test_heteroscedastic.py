@@ -91,6 +91,20 @@ def test_batch_equals_loop_and_paths_permute(model, m, n):
     torch.testing.assert_close(post.variance, cov.diagonal(dim1=-2, dim2=-1))
 
 
+@pytest.mark.parametrize(
+    ("model", "m", "n"),
+    [(bq.pg.Model1, 30, 2), (bq.pg.Model2, 30, 2), (bq.pg.Model1, 5, 2), (bq.pg.Model2, 5, 8)],
+)
+def test_natural_gradient_of_the_mixture(model, m, n):
+    scores = torch.randn(2, m, n, dtype=F64, generator=_gen(10))
+    returns = scores.square().sum(-1) + scores[..., 0]
+    post = model(2 * torch.eye(n, dtype=F64), **HET).estimate(scores, returns)
+    natural = post.natural
+    assert natural.df == post.df
+    torch.testing.assert_close(natural.mean, post.mean / 2)
+    torch.testing.assert_close(natural.covariance, post.covariance / 4)
+
+
 def test_kernel_space_draws_have_the_mixture_covariance():
     scores = torch.randn(6, 8, dtype=F64, generator=_gen(7))
     returns = scores.square().sum(-1) * (1 + scores[:, 0])
