@@ -398,29 +398,28 @@ def _reproduce_gym(args: argparse.Namespace, out_dir: Path, json_path: Path, sta
 
 
 def _reproduce_mountain_car(args, out_dir: Path, json_path: Path, start: float) -> int:
-    from bpg import mountain_car
+    from bpg import mountain_car as module
 
-    config = mountain_car.MountainCarConfig(sample_size=args.sample_size or 5, seed=args.seed)
-    if args.runs is not None:
-        config = dataclasses.replace(config, runs=args.runs)
-    with _Progress("update") as progress:
-        out = mountain_car.run(config, progress=progress)
-    print(mountain_car.format_table(out))
-    _figure(args, mountain_car.plot, out, out_dir / "mountain-car.png")
-    return _finish(args, out, json_path, start)
+    config = module.MountainCarConfig(sample_size=args.sample_size or 5, seed=args.seed)
+    return _run_config(args, module, config, "update", out_dir / "mountain-car.png", start)
 
 
 def _reproduce_calibration(args, out_dir: Path, json_path: Path, start: float) -> int:
-    from bpg import calibration
+    from bpg import calibration as module
 
-    config = calibration.CalibrationConfig(seed=args.seed)
+    config = module.CalibrationConfig(seed=args.seed)
+    return _run_config(args, module, config, "size", out_dir / "calibration.png", start)
+
+
+def _run_config(args, module, config, unit: str, figure: Path, start: float) -> int:
+    """``module.run(config)`` (with ``--runs``), its table, its figure and its JSON."""
     if args.runs is not None:
         config = dataclasses.replace(config, runs=args.runs)
-    with _Progress("size") as progress:
-        out = calibration.run(config, progress=progress)
-    print(calibration.format_table(out))
-    _figure(args, calibration.plot, out, out_dir / "calibration.png")
-    return _finish(args, out, json_path, start)
+    with _Progress(unit) as progress:
+        out = module.run(config, progress=progress)
+    print(module.format_table(out))
+    _figure(args, module.plot, out, figure)
+    return _finish(args, out, _json_path(args), start)
 
 
 def _unique(names: list[str]) -> tuple[str, ...]:
