@@ -414,6 +414,10 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
         prior = prior.clamp_min(1e-12 * prior.mean(-1, keepdim=True).clamp_min(1e-300))
         log_profile = prior.log()
         log_profile = log_profile - log_profile.mean(-1, keepdim=True)
+        if d > 1:  # Model 1: each component its own scale, ratio and exponent weights
+            return self._heteroscedastic_components(ys, log_profile, metric, m, n, r, weight,
+                                                    phi if weight else gram,
+                                                    a if weight else z, dt)  # fmt: skip
         df = m * d
         inflate = df / (df - 2.0)  # the t's covariance from its scale
         posts, nlls = [], []
@@ -439,6 +443,49 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
             nlls.append(nll)
         weights = torch.softmax(-torch.stack(nlls), 0).to(dt)  # G x batch
         return _mixture(posts, weights, metric, m, df)
+
+    def _heteroscedastic_components(
+        self, ys, log_profile, metric, m, n, r, weight, basis, embedding, dt
+    ) -> GradientPosterior:
+        """:meth:`_heteroscedastic` with every output fitted on its own (the outputs become a
+        batch dimension): for Model 1, whose components have noise of different sizes, a shared
+        scale and ratio would over-cover one component and under-cover another. Each output's
+        posterior is a mixture of Student-t's with ``nu = M``; the covariance is diagonal."""
+        yb = ys.mT.unsqueeze(-1)  # batch x d x M x 1
+        z0 = self._prior_variance_unit(n)
+        inflate = m / (m - 2.0)
+        means, variances, scales, nlls = [], [], [], []
+        for gamma in PROFILE_EXPONENTS:
+            root = (-0.5 * gamma * log_profile).exp().unsqueeze(-2)  # batch x 1 x M
+            yw = yb * root.unsqueeze(-1)
+            if weight:
+                phi = basis.unsqueeze(-3) * root.unsqueeze(-1)  # batch x 1 x M x r
+                spec = feature_spectrum(phi, yw)
+                emb = embedding
+            else:
+                gram = (basis * root.mT * root).unsqueeze(-3)  # batch x 1 x M x M
+                spec = gram_spectrum(gram, yw, r)
+                emb = embedding.unsqueeze(-3) * root.unsqueeze(-1)
+            rho, scale, _, nll = fit_spectrum(spec, None, evidence=True)  # batch x d
+            ratio = rho.clamp_min(self.floor_noise) / spec.unit_phi.square()
+            mean, part = spectral_posterior(spec, ratio, emb)
+            unit = part[..., 0, 0] if weight else z0 - part.square().sum((-2, -1))
+            means.append(mean[..., 0, 0])
+            variances.append(unit.clamp_min(0.0) * scale * inflate)
+            scales.append(scale * inflate)
+            nlls.append(nll)
+        w = torch.softmax(-torch.stack(nlls), 0)  # G x batch x d
+        means, variances = torch.stack(means), torch.stack(variances)
+        mean = (w * means).sum(0)
+        var = (w * (variances + (means - mean).square())).sum(0)
+        prior = (w * torch.stack(scales)).sum(0) * z0
+        return GradientPosterior(
+            mean.to(dt), DiagLinearOperator(var.to(dt)), metric, m, prior.to(dt), df=float(m)
+        )
+
+    def _prior_variance_unit(self, n: int) -> float:
+        """The prior variance of one output's integral under the unit-scale prior."""
+        return float(1 + n)
 
     # -- solves ------------------------------------------------------------------------------
     def _solve(self, scores, values, metric, noise, dictionary=None) -> GradientPosterior:

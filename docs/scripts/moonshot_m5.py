@@ -18,7 +18,7 @@ import torch
 
 from bpg import optimization_experiments, training, tuning
 
-DEFAULT = ("MCPG", "BPG-M2", "BPG-M2-het", "BPG-var-M2-het", "BPG-var-het")
+DEFAULT = ("MCPG", "BPG-M2", "BPG-M2-het", "BPG-var-M2-het")
 
 
 def main() -> None:

@@ -43,23 +43,50 @@ def test_evidence_is_the_negative_log_marginal_likelihood():
     torch.testing.assert_close(nll + constant, direct, rtol=1e-9, atol=1e-8)
 
 
-@pytest.mark.parametrize("model", [bq.pg.Model1, bq.pg.Model2])
-def test_a_constant_profile_gives_the_homoscedastic_student_t(model):
+class _OneComponent(bq.pg.Model1):
+    """Model 1 on one gradient component only (its homoscedastic fit is that component's)."""
+
+    component = 0
+
+    def _values(self, scores, returns):
+        return (returns * scores[..., self.component]).unsqueeze(-1)
+
+
+def _circle_problem():
     # scores of one norm under G = I: every path has the same prior variance, so every
     # exponent fits the same model and the average is the homoscedastic posterior, its
-    # covariance that of a t with nu = M d degrees of freedom
+    # covariance that of a t
     angle = torch.rand(2, 40, generator=_gen(3), dtype=F64) * 2 * math.pi
     scores = 1.3 * torch.stack([angle.cos(), angle.sin()], -1)
-    returns = scores @ torch.tensor([2.0, -1.0], dtype=F64) + torch.randn(
-        2, 40, dtype=F64, generator=_gen(4)
-    )
-    fisher = torch.eye(2, dtype=F64)
-    het = model(fisher, **HET).estimate(scores, returns)
-    homo = model(fisher).estimate(scores, returns)
-    nu = 40 * (2 if model is bq.pg.Model1 else 1)
-    assert het.df == nu
+    noise = torch.randn(2, 40, dtype=F64, generator=_gen(4))
+    return scores, scores @ torch.tensor([2.0, -1.0], dtype=F64) + noise, torch.eye(2, dtype=F64)
+
+
+def test_a_constant_profile_gives_the_homoscedastic_student_t():
+    scores, returns, fisher = _circle_problem()
+    het = bq.pg.Model2(fisher, **HET).estimate(scores, returns)
+    homo = bq.pg.Model2(fisher).estimate(scores, returns)
+    assert het.df == 40
     torch.testing.assert_close(het.mean, homo.mean, rtol=1e-9, atol=1e-12)
-    torch.testing.assert_close(het.covariance, homo.covariance * nu / (nu - 2), rtol=1e-8, atol=0)
+    torch.testing.assert_close(het.covariance, homo.covariance * 40 / 38, rtol=1e-8, atol=0)
+
+
+def test_model1_fits_each_component_on_its_own():
+    scores, returns, fisher = _circle_problem()
+    returns = returns * (1 + 3 * scores[..., 0].abs())  # components of different noise
+    het = bq.pg.Model1(fisher, **HET).estimate(scores, returns)
+    assert het.df == 40
+    for j in range(2):
+        one = _OneComponent(fisher)
+        one.component = j
+        # that component's homoscedastic fit, by the same (direct) route: under autograd the
+        # estimator skips its sufficient statistics
+        homo = one.estimate(scores, returns.clone().requires_grad_())
+        torch.testing.assert_close(
+            het.mean[..., j], homo.mean[..., 0].detach(), rtol=1e-9, atol=1e-12
+        )
+        expected = homo.variance[..., 0].detach() * 40 / 38
+        torch.testing.assert_close(het.variance[..., j], expected, rtol=1e-8, atol=0)
 
 
 @pytest.mark.parametrize(
