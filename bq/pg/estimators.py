@@ -190,8 +190,9 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
     with the exponents' marginal likelihoods as weights (Bayesian model averaging, a uniform
     prior on the grid). The output scale is integrated out under the Jeffreys prior
     :math:`p(s^2) \\propto 1 / s^2` instead of plugged in, which makes each posterior a
-    Student-t with :math:`\\nu = M d` degrees of freedom (``d`` outputs): the posterior's
-    covariance is the mixture's, and :meth:`GradientPosterior.interval` takes t quantiles.
+    Student-t with :math:`\\nu = M` degrees of freedom: the posterior's covariance is the
+    mixture's, and :meth:`GradientPosterior.interval` takes t quantiles. Model 1 fits each
+    gradient component on its own (its own scale, ratio and exponent weights).
     ``docs/calibration.md`` measures the coverage this buys.
 
     Sparsification (``sparsify=threshold``, the seed's Algorithm 1 with a dictionary): the
@@ -737,19 +738,14 @@ def _check_noise_model(noise_model, noise, reward_noise, sparsify) -> str:
 
 def _mixture(posts, weights: Tensor, metric: Metric, paths: int, df: int) -> GradientPosterior:
     r"""The average of posteriors with ``G x batch`` weights: the mixture's mean and covariance
-    :math:`\sum_g w_g (\Sigma_g + m_g m_g^\top) - m m^\top`. A diagonal covariance (Model 1)
-    keeps the mixture's variances; a lazy one stays lazy, with the spread of the means as a
-    low-rank term."""
+    :math:`\sum_g w_g (\Sigma_g + m_g m_g^\top) - m m^\top` (Model 2's: dense, or lazy
+    with the spread of the means as a low-rank term)."""
     means = torch.stack([p.mean for p in posts])  # G x batch x n
     w = weights.unsqueeze(-1)  # G x batch x 1
     mean = (w * means).sum(0)
     spread = means - mean  # G x batch x n
     prior = (w * torch.stack([p.prior_variance for p in posts])).sum(0)
-    first = posts[0]._covariance
-    if isinstance(first, DiagLinearOperator):
-        var = torch.stack([p.variance for p in posts])
-        cov = DiagLinearOperator((w * (var + spread.square())).sum(0))
-    elif isinstance(first, Tensor):
+    if isinstance(posts[0]._covariance, Tensor):
         covs = torch.stack([p._covariance for p in posts])  # G x batch x n x n
         outer = spread.unsqueeze(-1) * spread.unsqueeze(-2)
         cov = (w.unsqueeze(-1) * (covs + outer)).sum(0)
@@ -790,8 +786,8 @@ class Model1(_BayesianEstimator):
         noise_model: ``"homoscedastic"`` (default, the papers' noise) or ``"heteroscedastic"``:
             per-path noise growing with the kernel's prior variance at the path, the output
             scale integrated out (a Student-t posterior), for calibrated intervals (see
-            ``docs/calibration.md``). The mixture over the profile's exponent correlates the
-            components; those cross-covariances are dropped and the covariance stays diagonal.
+            ``docs/calibration.md``). Each component is fitted on its own, so the covariance
+            stays diagonal.
     """
 
     def _num_features(self, n: int) -> int:
