@@ -238,8 +238,10 @@ def run(
     size = config.sample_size
     if algorithm.adaptive is not None:  # the sample size is the budget cap of each update
         step = max(2, size // 4)
+        # a heteroscedastic (Student-t) posterior needs 3 paths
+        first = max(step, 3) if algorithm.noise_model == "heteroscedastic" else step
         size = bq.pg.AdaptiveSampleSize(
-            initial=min(step, size), increment=step, max_paths=size, z=algorithm.adaptive.z
+            initial=min(first, size), increment=step, max_paths=size, z=algorithm.adaptive.z
         )
     return bq.pg.optimize(
         sampler,

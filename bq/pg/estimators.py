@@ -394,10 +394,11 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
         the marginal likelihoods as weights; each with the output scale integrated out."""
         m, n = scores.shape[-2:]
         d = values.shape[-1]
-        if m * d <= 2:
+        if m <= 2:
             raise InputDataError(
-                f"A heteroscedastic estimator needs more than 2 observations to integrate its "
-                f"output scale out; `scores` has {m} path(s) with {d} output(s) each."
+                f"A heteroscedastic estimator needs at least 3 paths to integrate its output "
+                f"scale out (a Student-t with nu = M degrees of freedom has a variance for "
+                f"nu > 2); `scores` has {m}."
             )
         r = self._num_features(n)
         weight = r < m
