@@ -209,8 +209,9 @@ def fit_spectrum(
     """The grid search of :func:`fit_feature_scale_and_noise` on a spectrum: ``(rho, scale)`` in
     the user's units and the standardised ratio; with ``evidence=True`` also the negative log
     marginal likelihood at the fit (``batch``, in the units of the data the spectrum was built
-    from, up to the constant :math:`\\frac{Md}{2}(1 + \\log 2\\pi)`), which compares fits of
-    different data transformations of the same observations."""
+    from, up to the constant :math:`\\frac{Md}{2}(1 + \\log 2\\pi)`), maximised over the
+    grid of ratios: it compares fits of reweighted observations whose reweighting has a zero
+    log-Jacobian."""
     lam = spec.eigenvalues
     if ratios is None:
         ratios = torch.logspace(-8, 4, 61, dtype=lam.dtype, device=lam.device)

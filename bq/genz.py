@@ -12,6 +12,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Callable
+from fractions import Fraction
 
 import torch
 from torch import Tensor
@@ -20,6 +21,9 @@ from bq._validation import as_tensor, check_finite
 from bq.exceptions import InputDataError
 
 __all__ = ["GENZ_FAMILIES", "genz"]
+
+#: the largest dimension of the corner peak's exact integral (a sum over the 2^D corners)
+MAX_CORNER_DIM = 12
 
 GENZ_FAMILIES = (
     "oscillatory",
@@ -75,12 +79,19 @@ def _corner_peak(a, u):
     def f(x):
         return (1 + (x * a.to(x)).sum(-1)) ** (-(d + 1))
 
-    # inclusion-exclusion over the cube's corners
-    total = 0.0
+    if d > MAX_CORNER_DIM:
+        raise InputDataError(
+            f"The corner peak's exact integral sums 2^D terms; expected D <= {MAX_CORNER_DIM}, "
+            f"got {d}."
+        )
+    # inclusion-exclusion over the cube's corners, in exact rational arithmetic: the
+    # alternating sum cancels for small `a`
+    coefficients = [Fraction(ak) for ak in a.tolist()]
+    total = Fraction(0)
     for corner in itertools.product((0, 1), repeat=d):
-        s = sum(c * ak for c, ak in zip(corner, a.tolist(), strict=True))
+        s = sum((ak for c, ak in zip(corner, coefficients, strict=True) if c), Fraction(0))
         total += (-1) ** sum(corner) / (1 + s)
-    return f, total / (math.factorial(d) * float(a.prod()))
+    return f, float(total / (math.factorial(d) * math.prod(coefficients)))
 
 
 def _gaussian(a, u):

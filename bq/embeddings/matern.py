@@ -74,6 +74,12 @@ class MaternUniformEmbedding(Embedding):
     uniform law on an interval."""
 
     def check(self, kernel: MaternKernel, measure: UniformMeasure) -> None:
+        if kernel.lengthscale.shape[-1] != 1:
+            raise UnsupportedError(
+                f"No closed-form embedding for kernel MaternKernel with "
+                f"{kernel.lengthscale.shape[-1]} lengthscales under measure UniformMeasure: use "
+                f"one-dimensional MaternKernels (one lengthscale each, active_dims=[d])."
+            )
         if measure.dim != 1:
             raise UnsupportedError(
                 f"No closed-form embedding for kernel MaternKernel under measure UniformMeasure "
@@ -84,20 +90,23 @@ class MaternUniformEmbedding(Embedding):
 
     def kernel_mean(self, kernel: MaternKernel, measure: UniformMeasure, x: Tensor) -> Tensor:
         self.check(kernel, measure)
-        c = _rate(kernel, x).unsqueeze(-2)  # kernel_batch x 1 x 1
-        lower, upper = measure.lower.to(x).unsqueeze(-2), measure.upper.to(x).unsqueeze(-2)
-        z = _primitive(kernel.nu, c, upper - x) - _primitive(kernel.nu, c, lower - x)
+        # in float64 whatever the inputs' dtype: the closed forms cancel for long lengthscales
+        xd = x.double()
+        c = _rate(kernel, xd).unsqueeze(-2)  # kernel_batch x 1 x 1
+        lower, upper = measure.lower.to(xd).unsqueeze(-2), measure.upper.to(xd).unsqueeze(-2)
+        z = _primitive(kernel.nu, c, upper - xd) - _primitive(kernel.nu, c, lower - xd)
         if measure.normalized:
-            z = z / measure.volume.to(x).unsqueeze(-1).unsqueeze(-1)
-        return z  # ... x M x 1
+            z = z / measure.volume.to(xd).unsqueeze(-1).unsqueeze(-1)
+        return z.to(x.dtype)  # ... x M x 1
 
     def initial_variance(self, kernel: MaternKernel, measure: UniformMeasure) -> Tensor:
         self.check(kernel, measure)
-        c = _rate(kernel, measure.lower)
-        z0 = _double_integral(kernel.nu, c, measure.upper - measure.lower)[..., 0]
+        lower, upper = measure.lower.double(), measure.upper.double()
+        c = _rate(kernel, lower)
+        z0 = _double_integral(kernel.nu, c, upper - lower)[..., 0]
         if measure.normalized:
-            z0 = z0 / measure.volume.square()
-        return z0[..., None, None]
+            z0 = z0 / measure.volume.double().square()
+        return z0[..., None, None].to(measure.lower.dtype)
 
     def examples(self):
         out = []

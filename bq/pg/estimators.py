@@ -64,6 +64,9 @@ PROFILE_EXPONENTS = (0.0, 0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0)
 
 NOISE_MODELS = ("homoscedastic", "heteroscedastic")
 
+#: the heteroscedastic profile's floor, relative to its mean over the sample
+PROFILE_FLOOR = 1e-2
+
 
 @dataclass(frozen=True)
 class RewardNoise:
@@ -214,6 +217,9 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
 
     #: noise kept under a known reward noise, and the smallest fitted ratio
     floor_noise: float = 1e-8
+
+    #: whether a heteroscedastic fit treats each output on its own (Model 1's components)
+    _per_output: bool = False
 
     def __init__(
         self,
@@ -412,11 +418,14 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
             gram, z = self._gram(scores, metric)
             gram, z = gram.double(), z.double()
             prior = gram.diagonal(dim1=-2, dim2=-1)
-        # the profile, geometric mean 1 (then its log-determinant is 0 in the likelihood)
-        prior = prior.clamp_min(1e-12 * prior.mean(-1, keepdim=True).clamp_min(1e-300))
+        # the profile, geometric mean 1 (then its log-determinant is 0 in the likelihood); a
+        # floor keeps paths of (near) zero prior variance, e.g. zero scores under the papers'
+        # kernel, from being fitted as noise-free
+        floor = PROFILE_FLOOR * prior.mean(-1, keepdim=True).clamp_min(1e-300)
+        prior = torch.maximum(prior, floor)
         log_profile = prior.log()
         log_profile = log_profile - log_profile.mean(-1, keepdim=True)
-        if d > 1:  # Model 1: each component its own scale, ratio and exponent weights
+        if self._per_output:  # Model 1: each component its own scale, ratio and weights
             return self._heteroscedastic_components(ys, log_profile, metric, m, n, r, weight,
                                                     phi if weight else gram,
                                                     a if weight else z, dt)  # fmt: skip
@@ -790,6 +799,8 @@ class Model1(_BayesianEstimator):
             ``docs/calibration.md``). Each component is fitted on its own, so the covariance
             stays diagonal.
     """
+
+    _per_output = True
 
     def _num_features(self, n: int) -> int:
         return (n + 1) * (n + 2) // 2

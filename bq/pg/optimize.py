@@ -578,10 +578,19 @@ def _estimate(sampler, estimator, theta, sample_size, fisher, generator):
             None
             if new.prior_variance is None
             else torch.where(keep, post.prior_variance, new.prior_variance),
+            df=_merged_df(post.df, new.df, done),
         )
         used = torch.where(done, used, torch.full_like(used, batch.scores.shape[-2]))
         done = done | (new.direction_confidence() >= rule.z)
     return post, used
+
+
+def _merged_df(old, new, done: Tensor):
+    """The degrees of freedom of an adaptive merge: per problem, those of the kept posterior."""
+    if old is None or new is None:
+        return None
+    old, new = (torch.as_tensor(v, dtype=torch.float64).expand(done.shape) for v in (old, new))
+    return torch.where(done.cpu(), old, new)
 
 
 def _posterior(estimator, theta, batch: PathBatch, fisher) -> GradientPosterior:

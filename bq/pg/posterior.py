@@ -27,7 +27,7 @@ DENSE_SAMPLING_LIMIT = 2048
 
 
 class GradientPosterior:
-    r"""Gaussian belief about the gradient :math:`\nabla_\theta \eta(\theta)`.
+    r"""Gaussian (or Student-t) belief about the gradient :math:`\nabla_\theta \eta(\theta)`.
 
     The covariance may be lazy (a ``linear_operator`` operator): Model 2 with a structured Fisher
     information keeps :math:`s^2 (G - B^\top B)` as an operator, so :attr:`variance`, the natural
@@ -69,7 +69,7 @@ class GradientPosterior:
         df: Tensor | float | None = None,
     ) -> None:
         self.mean = mean
-        self.df = df
+        self.df = _check_df(df)
         self._covariance = covariance
         self._metric = fisher if isinstance(fisher, Metric) else None
         self.fisher = fisher.operator if isinstance(fisher, Metric) else fisher
@@ -115,8 +115,8 @@ class GradientPosterior:
         return self.mean - half, self.mean + half
 
     def quantile_factor(self, level: float = 0.9) -> Tensor:
-        """Half-width of the central ``level`` interval in standard deviations (``batch x 1``, or
-        a 0-d tensor for a Gaussian): 1.645 for a Gaussian at 90 %; wider for a t."""
+        """Half-width of the central ``level`` interval in standard deviations (``batch x 1`` for
+        a per-problem ``df``, else a 0-d tensor): 1.645 for a Gaussian at 90 %; wider for a t."""
         level = check_real(level, "level")
         if not 0.0 < level < 1.0:
             raise InputDataError(f"Expected `level` in (0, 1), got {level}.")
@@ -237,3 +237,15 @@ class GradientPosterior:
 
     def __repr__(self) -> str:
         return f"GradientPosterior(batch_shape={tuple(self.batch_shape)}, n={self.mean.shape[-1]})"
+
+
+def _check_df(df):
+    """``None``, or degrees of freedom above 2 (a number or a tensor), for a t with a variance."""
+    if df is None:
+        return None
+    values = torch.as_tensor(df, dtype=torch.float64)
+    if not bool(torch.isfinite(values).all()) or not bool((values > 2).all()):
+        raise InputDataError(
+            f"Expected `df` above 2 and finite (a Student-t with a variance), got {df!r}."
+        )
+    return df

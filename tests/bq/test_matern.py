@@ -69,10 +69,23 @@ def test_product_matern_on_a_box_is_the_product_of_intervals():
 
 
 def test_radial_matern_in_several_dimensions_is_unsupported():
-    kernel = gpytorch.kernels.MaternKernel(nu=1.5, ard_num_dims=2).double()
+    kernel = gpytorch.kernels.MaternKernel(nu=1.5).double()
     box = bq.measures.UniformMeasure([0.0, 0.0], [1.0, 1.0])
     with pytest.raises(UnsupportedError, match="ProductKernel"):
         bq.embeddings.kernel_mean(kernel, box, torch.zeros(3, 2, dtype=F64))
+    ard = gpytorch.kernels.MaternKernel(nu=1.5, ard_num_dims=2).double()
+    interval = bq.measures.UniformMeasure([0.0], [1.0])
+    with pytest.raises(UnsupportedError, match="2 lengthscales"):
+        bq.embeddings.kernel_mean(ard, interval, torch.zeros(3, 1, dtype=F64))
+
+
+def test_long_lengthscales_keep_their_precision_in_float32():
+    kernel = gpytorch.kernels.MaternKernel(nu=1.5)
+    kernel.lengthscale = torch.tensor([300.0])
+    interval = bq.measures.UniformMeasure(torch.tensor([0.0]), torch.tensor([1.0]))
+    with torch.no_grad():
+        z0 = bq.embeddings.initial_variance(kernel, interval)
+    assert z0.dtype == torch.float32 and 0.9999 < float(z0) <= 1.0
 
 
 def test_fitted_product_matern_integrates_a_kinked_function():

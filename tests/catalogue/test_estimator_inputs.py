@@ -104,6 +104,11 @@ ESTIMATOR_CASES = [
         "noise",
     ),
     (
+        "posterior-df-two",
+        lambda: bq.pg.GradientPosterior(torch.zeros(2), torch.eye(2), df=2.0),
+        "df",
+    ),
+    (
         "model2-heteroscedastic-two-paths",
         lambda: bq.pg.Model2(eye(), noise_model="heteroscedastic").estimate(scores(2), returns(2)),
         "scores",

@@ -207,3 +207,19 @@ def test_heteroscedastic_intervals_cover_on_the_lqr():
 
 def test_profile_exponents_include_the_homoscedastic_model():
     assert PROFILE_EXPONENTS[0] == 0.0 and list(PROFILE_EXPONENTS) == sorted(PROFILE_EXPONENTS)
+
+
+def test_one_parameter_and_zero_score_paths():
+    gen = _gen(11)
+    scores = torch.randn(20, 1, dtype=F64, generator=gen)
+    post = bq.pg.Model1(torch.eye(1, dtype=F64), **HET).estimate(scores, 2 * scores[:, 0] ** 2)
+    assert post.mean.shape == (1,) and bool(torch.isfinite(post.variance).all())
+    # the papers' kernel has zero prior variance at zero scores: the profile's floor keeps such
+    # paths from being fitted as noise-free (without it the mean moved to (5.2, -3.2))
+    scores = torch.randn(40, 2, dtype=F64, generator=gen)
+    returns = scores @ torch.tensor([2.0, -1.0], dtype=F64)
+    returns = returns + 0.3 * torch.randn(40, dtype=F64, generator=gen)
+    scores[:4], returns[:4] = 0.0, 0.0
+    het = bq.pg.Model2(torch.eye(2, dtype=F64), bias=0.0, **HET).estimate(scores, returns)
+    homo = bq.pg.Model2(torch.eye(2, dtype=F64), bias=0.0).estimate(scores, returns)
+    assert (het.mean - homo.mean).abs().max() < 2 * homo.stddev.max()
