@@ -288,12 +288,18 @@ def _train_gym(args: argparse.Namespace) -> int:
         hidden_sizes=tuple(args.hidden or (32, 32)),
         learning_rate=args.learning_rate[0] if args.learning_rate else None,
         seed=args.seed,
+        workers=args.workers,
+        async_envs=args.async_envs,
+        address=args.address,
     )
     with _Progress("update") as progress:
         out = gym.gym_train(config, progress=progress)
     out_dir = Path(args.out)
-    out["config"] |= {"task": args.task, "policy": "mlp", "argv": args.argv}
+    # history.json holds what the run computed, the same for any sampler; run.json how it ran
+    run = {"argv": args.argv, "sampler": out.pop("sampler"), "seconds": out.pop("seconds")}
+    out["config"] |= {"task": args.task, "policy": "mlp"}
     _write_json(out, out_dir / "history.json", compact=True)
+    _write_json(run, out_dir / "run.json")
     gym.plot_gym_train(out, str(out_dir / "learning_curve.png"))
     print(f"wrote {out_dir / 'learning_curve.png'}")
     print(gym.format_gym_train(out))
@@ -524,6 +530,9 @@ def _check_train(args: argparse.Namespace) -> None:
             "the LQR's policy is linear",
         ),
         ("--hidden", args.hidden, "the LQR's policy is linear, with no hidden layers"),
+        ("--workers", args.workers or None, "the LQR's paths are sampled in process, batched"),
+        ("--async-envs", args.async_envs or None, "the LQR is not a gymnasium env"),
+        ("--address", args.address, "the LQR's paths are sampled in process, batched"),
     ):
         if value is not None:
             raise UsageError(f"argument {option}: does not apply to --task lqr ({why})")
@@ -585,6 +594,17 @@ def _check_train_gym(args: argparse.Namespace) -> None:
             f"argument --learning-rate: expected 1 argument (the step length) for a gym task, "
             f"got {len(args.learning_rate)}"
         )
+    if args.workers and args.async_envs:
+        raise UsageError("argument --async-envs: not allowed with --workers (choose one)")
+    if args.address is not None and not args.workers:
+        raise UsageError("argument --address: applies with --workers N (N > 0) only")
+    if args.workers:
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            raise UsageError(
+                'argument --workers: needs Ray; install it with pip install -e ".[distributed]"'
+            ) from None
     _check_gym_task(args.task, "--task")
     _writable_folder(Path(args.out), "--out")
 
@@ -740,6 +760,28 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="RATE",
         help="positive: K1 K2, the initial rates of the LQR (default: the journal's Table 3); "
         "one step length for gym tasks (default: bpg.gym_experiments.LEARNING_RATES)",
+    )
+    train.add_argument(
+        "--workers",
+        type=_integer(0),
+        default=0,
+        metavar="N",
+        help="gym tasks: run the episodes on N Ray actors (0: in process; needs the "
+        "distributed extra); the results are the same for any N",
+    )
+    train.add_argument(
+        "--address",
+        default=None,
+        help="with --workers: the Ray cluster to join ('auto', or ray://HOST:10001); "
+        "default: start a local Ray",
+    )
+    train.add_argument(
+        "--async-envs",
+        type=_integer(0),
+        default=0,
+        metavar="N",
+        help="gym tasks: run the episodes on N subprocesses of gymnasium's AsyncVectorEnv "
+        "(0: in process); the results are the same for any N",
     )
     train.add_argument("--out", default="results/train", help="output folder (results/train)")
     train.add_argument("--checkpoint", default=None, help="checkpoint file (OUT/checkpoint.pt)")

@@ -95,16 +95,26 @@ def step_batch(paths, task: tasks.GymTask) -> bq.pg.StepBatch:
 class GymSampler:
     """``bq.pg`` path sampler: ``sampler(theta, num_paths, generator) -> PathBatch``.
 
-    ``theta`` is ``runs x n``; each run's policy is rolled out in turn (a gym rollout takes one
-    policy), and the runs' episodes are padded to a common length. The batch carries the
-    per-step samples (``steps``) and, in ``extras``, the ``runs x M`` episode lengths. With
-    ``record`` a list, every call appends ``(returns, lengths)`` (both ``runs x M``) to it: the
-    learning curves of :func:`gym_train` read them.
+    ``theta`` is ``runs x n``. The episodes run on ``episodes`` (an
+    :class:`tasks.samplers.EpisodeSampler`; by default in process), and their seeds derive from
+    ``(seed, call, episode index)`` (:func:`tasks.episode_seeds`), the index counting over the
+    runs' episodes: the ``k``-th call draws the same episodes whichever sampler runs them, and
+    ``generator`` is not used. The runs' episodes are padded to a common length. The batch
+    carries the per-step samples (``steps``) and, in ``extras``, the ``runs x M`` episode
+    lengths. With ``record`` a list, every call appends ``(returns, lengths)`` (both ``runs x
+    M``) to it: the learning curves of :func:`gym_train` read them.
     """
 
     task: tasks.GymTask
     policy: policies.Policy
     record: list | None = None
+    episodes: tasks.samplers.EpisodeSampler | None = None
+    seed: int = 0
+    calls: int = 0
+
+    def __post_init__(self) -> None:
+        if self.episodes is None:
+            self.episodes = tasks.samplers.InProcessSampler(self.task, self.policy)
 
     def __call__(self, theta: Tensor, num_paths: int, generator) -> bq.pg.PathBatch:
         if theta.dim() != 2 or theta.shape[-1] != self.policy.num_parameters:
@@ -112,17 +122,39 @@ class GymSampler:
                 f"Expected `theta` of shape `runs x {self.policy.num_parameters}`, got "
                 f"{tuple(theta.shape)}."
             )
-        batches, lengths = [], []
-        for row in theta:
-            self.policy.theta = row
-            paths = tasks.rollout(self.task, self.policy, num_paths, generator=generator)
-            batches.append(step_batch(paths, self.task))
-            lengths.append(paths.lengths)
-        steps = bq.pg.StepBatch.stack(batches)
-        lengths = torch.stack(lengths)
+        seeds = [
+            tasks.episode_seeds(self.seed, self.calls, num_paths, start=r * num_paths)
+            for r in range(theta.shape[0])
+        ]
+        self.calls += 1
+        paths = self.episodes.sample(theta, seeds)
+        steps = step_batch(paths, self.task)
+        lengths = paths.lengths
         if self.record is not None:
             self.record.append((steps.returns.detach().clone(), lengths))
         return bq.pg.PathBatch.from_steps(steps, extras={"lengths": lengths})
+
+
+def episode_sampler(
+    task: tasks.GymTask,
+    policy: policies.Policy,
+    workers: int = 0,
+    async_envs: int = 0,
+    address: str | None = None,
+) -> tasks.samplers.EpisodeSampler:
+    """In process (``workers = async_envs = 0``), on ``async_envs`` subprocesses of
+    gymnasium's ``AsyncVectorEnv``, or on ``workers`` Ray actors (joining ``address``)."""
+    if workers and async_envs:
+        raise InputDataError(
+            f"Expected Ray `workers` or `async_envs`, not both; got {workers} and {async_envs}."
+        )
+    if workers:
+        return tasks.samplers.RaySampler(task, policy, workers, address=address)
+    if address is not None:
+        raise InputDataError(f"`address` ({address!r}) applies to Ray workers only (workers > 0).")
+    if async_envs:
+        return tasks.samplers.VectorEnvSampler(task, policy, async_envs)
+    return tasks.samplers.InProcessSampler(task, policy)
 
 
 # --- estimators -----------------------------------------------------------------------------------
@@ -439,6 +471,10 @@ class GymTrainConfig:
     ``learning_rate`` (the step length) overrides :data:`LEARNING_RATES` for every estimator;
     ``evaluation_episodes > 0`` adds the mean return of that many fresh episodes (no scores)
     after every update; ``threshold`` defaults to the env's ``spec.reward_threshold``.
+
+    The episodes run in process, on ``async_envs`` subprocesses (gymnasium's ``AsyncVectorEnv``)
+    or on ``workers`` Ray actors (joining the cluster at ``address``); the results are the same
+    bit for bit (:func:`episode_sampler`).
     """
 
     env: str = "CartPole-v1"
@@ -451,6 +487,13 @@ class GymTrainConfig:
     evaluation_episodes: int = 0
     threshold: float | None = None
     seed: int = 0
+    workers: int = 0
+    async_envs: int = 0
+    address: str | None = None
+
+
+#: the fields of :class:`GymTrainConfig` that say where the episodes run, not what is computed
+SAMPLER_FIELDS = ("workers", "async_envs", "address")
 
 
 def _threshold(config: GymTrainConfig) -> float | None:
@@ -473,12 +516,24 @@ def _check_train_config(config: GymTrainConfig) -> None:
         ("sample_size", config.sample_size, 2),
         ("num_updates", config.num_updates, 1),
         ("evaluation_episodes", config.evaluation_episodes, 0),
+        ("workers", config.workers, 0),
+        ("async_envs", config.async_envs, 0),
     ):
         if not isinstance(value, int) or value < minimum:
             raise InputDataError(f"Expected `{name}` an integer >= {minimum}, got {value!r}.")
     rate = config.learning_rate
     if rate is not None and not (math.isfinite(rate) and rate > 0):
         raise InputDataError(f"Expected `learning_rate` a finite number > 0, got {rate!r}.")
+    if config.workers and config.async_envs:
+        raise InputDataError(
+            f"Expected Ray `workers` or `async_envs`, not both; got {config.workers} and "
+            f"{config.async_envs}."
+        )
+    if config.address is not None and not (isinstance(config.address, str) and config.workers):
+        raise InputDataError(
+            f"`address` ({config.address!r}) applies to Ray workers only (a string, with "
+            f"workers > 0)."
+        )
 
 
 def train_estimator(config: GymTrainConfig, name: str, callback=None) -> tuple[bq.pg.History, dict]:
@@ -498,45 +553,45 @@ def train_estimator(config: GymTrainConfig, name: str, callback=None) -> tuple[b
         ]
     )
     record: list = []
-    sampler = GymSampler(task, policy, record)
+    episodes = episode_sampler(task, policy, config.workers, config.async_envs, config.address)
+    sampler = GymSampler(task, policy, record, episodes, seed=config.seed)
     estimator = make_estimator(name, task.horizon, training=True)
     rate = config.learning_rate if config.learning_rate is not None else LEARNING_RATES[name]
     generator = torch.Generator().manual_seed(config.seed)
     evaluate = None
     if config.evaluation_episodes > 0:
-        eval_generator = torch.Generator().manual_seed(config.seed + 1)
-        eval_policy = mlp_policy(task, config.hidden_sizes, seed=config.seed)
+        evaluations = [0]
 
         def evaluate(theta: Tensor) -> Tensor:
-            out = []
-            for row in theta:
-                eval_policy.theta = row
-                paths = tasks.rollout(
-                    task,
-                    eval_policy,
-                    config.evaluation_episodes,
-                    generator=eval_generator,
-                    scores=False,
+            m = config.evaluation_episodes
+            seeds = [
+                tasks.episode_seeds(
+                    config.seed, evaluations[0], m, start=r * m, stream="evaluation"
                 )
-                out.append(paths.returns.mean())
-            return torch.stack(out)
+                for r in range(theta.shape[0])
+            ]
+            evaluations[0] += 1
+            return episodes.sample(theta, seeds, scores=False).returns.mean(-1)
 
-    history = bq.pg.optimize(
-        sampler,
-        estimator,
-        theta0,
-        num_updates=config.num_updates,
-        sample_size=config.sample_size,
-        learning_rate=rate,
-        schedule=bq.pg.ConstantSchedule(),
-        update=NormalisedStep(),
-        fisher=fisher_source if needs_fisher(name) else None,
-        maximize=True,
-        evaluate=evaluate,
-        generator=generator,
-        callback=callback,
-        covariance="diagonal",
-    )
+    try:
+        history = bq.pg.optimize(
+            sampler,
+            estimator,
+            theta0,
+            num_updates=config.num_updates,
+            sample_size=config.sample_size,
+            learning_rate=rate,
+            schedule=bq.pg.ConstantSchedule(),
+            update=NormalisedStep(),
+            fisher=fisher_source if needs_fisher(name) else None,
+            maximize=True,
+            evaluate=evaluate,
+            generator=generator,
+            callback=callback,
+            covariance="diagonal",
+        )
+    finally:
+        episodes.close()
     records = {
         "returns": torch.stack([r for r, _ in record]),
         "lengths": torch.stack([n for _, n in record]),
@@ -626,7 +681,8 @@ def gym_train(config: GymTrainConfig = GymTrainConfig(), progress=None) -> dict:
         out["learning_rate"][label] = (
             config.learning_rate if config.learning_rate is not None else LEARNING_RATES[name]
         )
-    out["config"] = asdict(config) | {
+    out["sampler"] = {key: getattr(config, key) for key in SAMPLER_FIELDS}
+    out["config"] = {k: v for k, v in asdict(config).items() if k not in SAMPLER_FIELDS} | {
         "estimators": list(config.estimators),
         "hidden_sizes": list(config.hidden_sizes),
         "update": "NormalisedStep (step length = learning_rate), constant schedule",

@@ -125,10 +125,11 @@ class _MLPPolicy(Policy):
     def _net(self, states: Tensor) -> Tensor:
         """The network's output ``... x output_dim`` (no checks)."""
         act = ACTIVATIONS[self.activation]
+        *hidden, last = self.layers  # no slicing: a sliced ModuleList is a new module per call
         h = states
-        for layer in self.layers[:-1]:
-            h = act(layer(h))
-        return self.layers[-1](h)
+        for layer in hidden:
+            h = act(functional.linear(h, layer.weight, layer.bias))
+        return functional.linear(h, last.weight, last.bias)
 
     # --- checks ----------------------------------------------------------------------------
     def _check_states(self, states, values: bool = True) -> Tensor:

@@ -1,12 +1,26 @@
 """Environments that turn a policy into sampled paths."""
 
+from tasks import samplers
 from tasks.bandit import Bandit
 from tasks.base import Task
+from tasks.episodes import episode_seeds, run_episode
 from tasks.gym import GymTask
 from tasks.lqr import LQR, fit_lqr
 from tasks.rollout import Paths, rollout
 
-__all__ = ["LQR", "Bandit", "GymTask", "Paths", "Task", "fit_lqr", "mountain_car_task", "rollout"]
+__all__ = [
+    "LQR",
+    "Bandit",
+    "GymTask",
+    "Paths",
+    "Task",
+    "episode_seeds",
+    "fit_lqr",
+    "mountain_car_task",
+    "rollout",
+    "run_episode",
+    "samplers",
+]
 
 
 def __getattr__(name: str):

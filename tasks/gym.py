@@ -189,6 +189,12 @@ class GymTask:
         return torch.nn.functional.one_hot(index, self.observation_dim).to(observations.dtype)
 
     # -- stepping ----------------------------------------------------------------------------
+    def make_env(self):
+        """One environment: a fresh ``gymnasium.make`` of the id, or a copy of the ``Env``."""
+        if self.env_id is not None:
+            return _gymnasium().make(self.env_id, **self.make_kwargs)
+        return copy.deepcopy(self._env)
+
     def make_vector_env(self, num_envs: int):
         """``num_envs`` sub-environments as one gymnasium vector env."""
         gym = _gymnasium()

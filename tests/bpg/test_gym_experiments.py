@@ -52,14 +52,19 @@ def test_sampler_pads_the_runs_to_one_length_with_a_mask(task, policy):
     assert (steps.scores[~steps.mask] == 0).all() and (steps.rewards[~steps.mask] == 0).all()
     assert torch.allclose(batch.scores, steps.path_scores)
     assert torch.equal(sampler.record[0][1], lengths)
-    # run r is the rollout of theta[r], in turn, from the same generator
-    generator = torch.Generator().manual_seed(0)
+    # run r's episodes are those of theta[r] from the seeds of (seed, call 0, index r * M + i)
+    env = task.make_env()
     for r in range(2):
         policy.theta = theta[r]
-        paths = tasks.rollout(task, policy, 3, generator=generator)
-        t = paths.rewards.shape[-1]
-        assert torch.equal(steps.scores[r, :, :t], paths.step_scores)
-        assert torch.equal(steps.mask[r, :, :t], paths.mask) and not steps.mask[r, :, t:].any()
+        for i, seed in enumerate(tasks.episode_seeds(0, 0, 3, start=3 * r)):
+            episode = tasks.run_episode(task, env, policy, seed)
+            t = episode["rewards"].shape[0]
+            assert torch.equal(steps.scores[r, i, :t], episode["step_scores"])
+            assert steps.mask[r, i, :t].all() and not steps.mask[r, i, t:].any()
+    # the next call draws the next update's episodes
+    assert sampler.calls == 1
+    again = sampler(theta, 3, torch.Generator().manual_seed(0))
+    assert not torch.equal(again.returns, batch.returns)
 
 
 def test_reference_gradient_matches_monte_carlo_within_its_stated_error(task, policy):

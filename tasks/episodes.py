@@ -1,0 +1,196 @@
+"""One episode as a pure function of the policy's parameters and the episode's seed.
+
+This is the unit of work of the episode samplers (:mod:`tasks.samplers`). An episode of a
+:class:`~tasks.GymTask` depends on nothing but its seed: the environment is reset with it, and the
+policy's actions are drawn from a ``torch.Generator`` seeded from it. Every step computes the
+policy on that episode's observation alone, and the scores of an episode are computed on its own
+steps, so an episode comes out bit for bit the same whichever process, worker or sub-environment
+runs it, and whatever other episodes run beside it. (Batched matrix products are not invariant to
+the batch they are part of: a row's result can differ in the last bit.)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from bq._validation import check_int
+from bq.exceptions import InputDataError
+from tasks.rollout import Paths
+
+__all__ = ["EpisodeRecorder", "collate_episodes", "episode_seeds", "run_episode"]
+
+#: episode seeds are non-negative integers below this bound (63 bits: a torch seed and a numpy one)
+SEED_BOUND = 2**63
+
+#: the streams of episode seeds: the training episodes and the evaluation episodes of a run
+STREAMS = {"train": 0, "evaluation": 1}
+
+
+def episode_seeds(
+    seed: int, update: int, count: int, *, start: int = 0, stream: str = "train"
+) -> list[int]:
+    """The seeds of episodes ``start, ..., start + count - 1`` of update ``update`` of a run
+    seeded ``seed``.
+
+    Each is drawn by ``numpy.random.SeedSequence`` from the tuple ``(stream, seed, update,
+    index)``, so that episodes of different updates, indices or streams are independent and an
+    episode's seed does not depend on how the episodes are shared out.
+
+    Example:
+        >>> episode_seeds(0, 3, 2) == episode_seeds(0, 3, 3)[:2]
+        True
+        >>> episode_seeds(0, 3, 1, start=1) == episode_seeds(0, 3, 2)[1:]
+        True
+    """
+    seed = check_int(seed, "seed", minimum=0)
+    update = check_int(update, "update", minimum=0)
+    count = check_int(count, "count", minimum=0)
+    start = check_int(start, "start", minimum=0)
+    if stream not in STREAMS:
+        raise InputDataError(f"Expected `stream` to be one of {sorted(STREAMS)}, got {stream!r}.")
+    out = []
+    for index in range(start, start + count):
+        words = np.random.SeedSequence((STREAMS[stream], seed, update, index)).generate_state(2)
+        out.append(_join(words))
+    return out
+
+
+def _join(words: np.ndarray) -> int:
+    """Two 32-bit words as one integer below :data:`SEED_BOUND`."""
+    return ((int(words[0]) << 32) | int(words[1])) % SEED_BOUND
+
+
+def check_seed(seed, name: str = "seed") -> int:
+    """``seed`` as an ``int`` in ``[0, 2**63)``."""
+    if isinstance(seed, np.integer):
+        seed = int(seed)
+    seed = check_int(seed, name, minimum=0)
+    if seed >= SEED_BOUND:
+        raise InputDataError(f"Expected `{name}` below 2**63, got {seed}.")
+    return seed
+
+
+class EpisodeRecorder:
+    """One episode of ``task`` in progress: the seeded draws of its actions and its records.
+
+    A sampler resets an environment with :attr:`env_seed`, passes the observation to
+    :meth:`start`, then alternates :meth:`act` (the action to step the environment with) and
+    :meth:`record` (what the step returned) until :attr:`done`; :meth:`result` gives the
+    episode's tensors. The policy is evaluated on this episode's observation alone.
+    """
+
+    def __init__(self, task, seed: int, dtype: torch.dtype) -> None:
+        self.task = task
+        self.seed = check_seed(seed)
+        self.env_seed = self.seed
+        words = np.random.SeedSequence(self.seed).generate_state(2)
+        self.generator = torch.Generator().manual_seed(_join(words))
+        self.dtype = dtype
+        self.observations: list[Tensor] = []
+        self.actions: list[Tensor] = []
+        self.rewards: list[float] = []
+        self.done = False
+
+    def start(self, observation) -> None:
+        """The observation the reset returned."""
+        self.observations.append(self._record(observation))
+
+    def _record(self, observation) -> Tensor:
+        return self.task.record_observation(np.asarray(observation)[None], self.dtype)
+
+    def act(self, policy):
+        """Draw the next action; return what the environment is stepped with."""
+        state = self.task.features(self.observations[-1])
+        action = policy.sample(state, generator=self.generator)
+        if not self.actions:
+            expected = (1, self.task.action_dim)
+            if not isinstance(action, Tensor) or tuple(action.shape) != expected:
+                got = tuple(action.shape) if isinstance(action, Tensor) else type(action).__name__
+                raise InputDataError(
+                    f"`policy` gave an action of shape {got} for one observation; expected "
+                    f"{expected}."
+                )
+            self.task.check_actions(action)
+        self.actions.append(action)
+        return self.task.env_action(action)[0]
+
+    def record(self, observation, reward, terminated, truncated) -> None:
+        """What ``env.step`` returned for the last action."""
+        self.observations.append(self._record(observation))
+        self.rewards.append(float(reward))
+        if bool(terminated) or bool(truncated) or len(self.rewards) >= self.task.horizon:
+            self.done = True
+
+    def result(self, policy, scores: bool = True) -> dict[str, Tensor]:
+        """The episode's ``visited`` (``(T + 1) x S``), ``actions`` (``T x A``), ``rewards``
+        (``T``) and ``step_scores`` (``T x n``, or ``T x 0`` without ``scores``)."""
+        if not self.done:
+            raise InputDataError("The episode has not ended yet.")
+        visited = torch.cat(self.observations)
+        actions = torch.cat(self.actions)
+        rewards = torch.tensor(self.rewards, dtype=self.dtype)
+        if scores:
+            with torch.enable_grad():
+                step_scores = policy.scores(self.task.features(visited[:-1]), actions).detach()
+        else:
+            step_scores = visited.new_zeros((actions.shape[0], 0))
+        return {
+            "visited": visited,
+            "actions": actions,
+            "rewards": rewards,
+            "step_scores": step_scores,
+        }
+
+
+def run_episode(task, env, policy, seed: int, scores: bool = True) -> dict[str, Tensor]:
+    """Run one episode of ``task`` in ``env`` (one gymnasium environment) under ``policy``.
+
+    Returns :meth:`EpisodeRecorder.result`.
+    """
+    dtype = next(iter(policy.parameters())).dtype
+    episode = EpisodeRecorder(task, seed, dtype)
+    observation, _ = env.reset(seed=episode.env_seed)
+    episode.start(observation)
+    with torch.no_grad():
+        while not episode.done:
+            observation, reward, terminated, truncated, _ = env.step(episode.act(policy))
+            episode.record(observation, reward, terminated, truncated)
+    return episode.result(policy, scores)
+
+
+def collate_episodes(episodes: Sequence[dict[str, Tensor]], shape: tuple[int, ...]) -> Paths:
+    """Episodes (in row-major order of ``shape``) as :class:`~tasks.Paths` of that shape,
+    padded to the longest: the padding repeats the last state, with zero rewards and scores,
+    and the ``mask`` marks the steps that happened."""
+    if len(episodes) != int(np.prod(shape)) or not episodes:
+        raise InputDataError(
+            f"Expected {int(np.prod(shape))} episodes for paths of shape {shape}, got "
+            f"{len(episodes)}."
+        )
+    steps = max(e["rewards"].shape[0] for e in episodes)
+    first = episodes[0]
+    count = len(episodes)
+    visited = first["visited"].new_zeros((count, steps + 1, first["visited"].shape[-1]))
+    actions = first["actions"].new_zeros((count, steps, first["actions"].shape[-1]))
+    rewards = first["rewards"].new_zeros((count, steps))
+    step_scores = first["step_scores"].new_zeros((count, steps, first["step_scores"].shape[-1]))
+    mask = torch.zeros((count, steps), dtype=torch.bool)
+    for i, e in enumerate(episodes):
+        t = e["rewards"].shape[0]
+        visited[i, : t + 1] = e["visited"]
+        visited[i, t + 1 :] = e["visited"][-1]
+        actions[i, :t] = e["actions"]
+        rewards[i, :t] = e["rewards"]
+        step_scores[i, :t] = e["step_scores"]
+        mask[i, :t] = True
+    return Paths(
+        visited.reshape(*shape, *visited.shape[1:]),
+        actions.reshape(*shape, *actions.shape[1:]),
+        rewards.reshape(*shape, steps),
+        step_scores.reshape(*shape, *step_scores.shape[1:]),
+        mask.reshape(*shape, steps),
+    )

@@ -1,0 +1,193 @@
+"""Episodes on Ray actors: one environment per actor, kept alive between calls."""
+
+from __future__ import annotations
+
+import math
+import os
+from collections import deque
+
+import torch
+from torch import Tensor
+
+from bq._validation import check_int, check_real
+from bq.exceptions import InputDataError, UnsupportedError
+from tasks.episodes import run_episode
+from tasks.samplers.base import EpisodeSampler
+
+__all__ = ["RaySampler"]
+
+
+def _ray():
+    try:
+        import ray
+    except ImportError as exc:
+        raise UnsupportedError(
+            'tasks.samplers.RaySampler needs Ray: pip install -e ".[distributed]"'
+        ) from exc
+    return ray
+
+
+class EpisodeWorker:
+    """The body of a Ray actor: one environment and one copy of the policy, alive between
+    calls; each call runs a list of episodes under one row of the parameters it is sent."""
+
+    def __init__(self, task, policy, threads: int = 1) -> None:
+        torch.set_num_threads(threads)
+        self.task, self.policy = task, policy
+        self.env = task.make_env()
+
+    def run(self, theta: Tensor, row: int, seeds: list[int], scores: bool) -> list[dict]:
+        self.policy.theta = theta[row]
+        return [run_episode(self.task, self.env, self.policy, s, scores) for s in seeds]
+
+    def pid(self) -> int:
+        return os.getpid()
+
+
+class RaySampler(EpisodeSampler):
+    """Episodes on ``num_workers`` Ray actors, each keeping one environment alive.
+
+    Each call puts the parameters in Ray's object store once (``ray.put``), shares the episodes
+    out in chunks to the actors as they become free, and gets back what the estimators need:
+    each episode's observations, actions, rewards and per-step scores (computed on the worker).
+    An episode is a function of its parameters and its seed, so the paths are those of
+    :class:`~tasks.samplers.InProcessSampler`, bit for bit, for any number of workers.
+
+    A worker that dies (its process killed, its node lost) has its unfinished episodes re-run
+    on the others and is replaced by a new actor: nothing is lost, and the result is the same.
+    After ``max_failures`` such losses in one call the call fails.
+
+    With Ray not yet initialised, the sampler calls ``ray.init(address=address)``: a local Ray
+    on this machine with no ``address``, or a running cluster (``"auto"`` or
+    ``"ray://host:10001"``), and shuts it down on :meth:`close`.
+
+    Args:
+        task: a :class:`~tasks.GymTask` (sent to every actor; its environment must be
+            constructible there).
+        policy: the policy whose architecture the episodes run under (copied to every actor).
+        num_workers: actors, an integer >= 1.
+        address: the cluster to join, or ``None`` for a local Ray.
+        cpus_per_worker: the CPUs Ray reserves for each actor (> 0; 1 by default).
+        threads: torch threads in each actor (1).
+        chunk_size: episodes per actor call; by default about a quarter of an even share,
+            so that free actors take over the episodes of slow ones.
+        max_failures: lost workers tolerated per call (by default ``2 * num_workers``).
+    """
+
+    def __init__(
+        self,
+        task,
+        policy,
+        num_workers: int = 2,
+        *,
+        address: str | None = None,
+        cpus_per_worker: float = 1.0,
+        threads: int = 1,
+        chunk_size: int | None = None,
+        max_failures: int | None = None,
+    ) -> None:
+        super().__init__(task, policy)
+        self.num_workers = check_int(num_workers, "num_workers", minimum=1)
+        if address is not None and not isinstance(address, str):
+            raise InputDataError(f"Expected `address` a string or None, got {address!r}.")
+        self.cpus_per_worker = check_real(
+            cpus_per_worker, "cpus_per_worker", minimum=0, strict=True
+        )
+        self.threads = check_int(threads, "threads", minimum=1)
+        self.chunk_size = (
+            None if chunk_size is None else check_int(chunk_size, "chunk_size", minimum=1)
+        )
+        self.max_failures = (
+            2 * self.num_workers
+            if max_failures is None
+            else check_int(max_failures, "max_failures", minimum=0)
+        )
+        ray = _ray()
+        self._owns_ray = not ray.is_initialized()
+        if self._owns_ray:
+            ray.init(address=address, include_dashboard=False, configure_logging=False)
+        self._remote = ray.remote(EpisodeWorker).options(
+            num_cpus=self.cpus_per_worker, max_restarts=0
+        )
+        self.actors = [self._spawn() for _ in range(self.num_workers)]
+        #: workers lost and replaced so far (over all calls)
+        self.failures = 0
+
+    def _spawn(self):
+        return self._remote.remote(self.task, self.policy, self.threads)
+
+    def _chunks(self, jobs) -> list[tuple[int, list[int], list[int]]]:
+        """``(row, job indices, seeds)`` of at most ``chunk_size`` jobs of one row each."""
+        size = self.chunk_size or max(1, math.ceil(len(jobs) / (4 * self.num_workers)))
+        chunks, start = [], 0
+        while start < len(jobs):
+            row = jobs[start][0]
+            stop = start
+            while stop < len(jobs) and stop - start < size and jobs[stop][0] == row:
+                stop += 1
+            chunks.append((row, list(range(start, stop)), [s for _, s in jobs[start:stop]]))
+            start = stop
+        return chunks
+
+    def _run(self, theta: Tensor, jobs, scores: bool):
+        ray = _ray()
+        lost = (ray.exceptions.RayActorError, ray.exceptions.WorkerCrashedError)
+        theta_ref = ray.put(theta)
+        chunks = self._chunks(jobs)
+        waiting = deque(range(len(chunks)))
+        inflight: dict = {}  # object ref -> (worker slot, actor handle, chunk index)
+        results: list = [None] * len(jobs)
+        failures = 0
+
+        def submit(slot: int) -> None:
+            if waiting:
+                c = waiting.popleft()
+                row, _, seeds = chunks[c]
+                actor = self.actors[slot]
+                inflight[actor.run.remote(theta_ref, row, seeds, scores)] = (slot, actor, c)
+
+        for _ in range(2):  # two calls in flight per actor: the next is queued while one runs
+            for slot in range(self.num_workers):
+                submit(slot)
+        while inflight:
+            (ref,), _ = ray.wait(list(inflight), num_returns=1)
+            slot, actor, c = inflight.pop(ref)
+            try:
+                episodes = ray.get(ref)
+            except lost as exc:
+                waiting.appendleft(c)
+                if self.actors[slot] is actor:  # the first loss seen of this actor: replace it
+                    failures += 1
+                    self.failures += 1
+                    if failures > self.max_failures:
+                        raise UnsupportedError(
+                            f"RaySampler lost {failures} workers in one call (more than "
+                            f"`max_failures` = {self.max_failures}); the last error: {exc}"
+                        ) from exc
+                    ray.kill(actor, no_restart=True)
+                    self.actors[slot] = self._spawn()
+                    submit(slot)
+                    submit(slot)
+                continue
+            for k, episode in zip(chunks[c][1], episodes, strict=True):
+                results[k] = episode
+            submit(slot)
+        return results
+
+    def worker_pids(self) -> list[int]:
+        """The process ids of the actors (one remote call each)."""
+        ray = _ray()
+        return ray.get([a.pid.remote() for a in self.actors])
+
+    def close(self) -> None:
+        if not self.closed:
+            ray = _ray()
+            for actor in self.actors:
+                ray.kill(actor, no_restart=True)
+            self.actors = []
+            if self._owns_ray and ray.is_initialized():
+                ray.shutdown()
+        super().close()
+
+    def __repr__(self) -> str:
+        return f"RaySampler({self.task!r}, num_workers={self.num_workers})"
