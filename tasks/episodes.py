@@ -116,7 +116,11 @@ class EpisodeRecorder:
                 )
             self.task.check_actions(action)
         self.actions.append(action)
-        return self.task.env_action(action)[0]
+        env_action = self.task.env_action(action)[0]
+        n = self.task.num_actions
+        if n is not None and not 0 <= env_action < n:  # every step: cheap on the index
+            self.task.check_actions(action)
+        return env_action
 
     def record(self, observation, reward, terminated, truncated) -> None:
         """What ``env.step`` returned for the last action."""

@@ -12,7 +12,6 @@ from linear_operator.operators import (
     LinearOperator,
     LowRankRootLinearOperator,
 )
-from scipy.stats import t as student_t
 from torch import Tensor
 
 from bq._metric import Metric, MetricLike, as_metric
@@ -125,6 +124,8 @@ class GradientPosterior:
             q = math.sqrt(2.0) * torch.erfinv(torch.tensor(level, dtype=torch.float64)).item()
             return torch.tensor(q, dtype=like.dtype, device=like.device)
         df = torch.as_tensor(self.df, dtype=torch.float64).cpu()
+        from scipy.stats import t as student_t  # scipy.stats takes a second to import
+
         q = torch.as_tensor(student_t.ppf(0.5 + level / 2, df.numpy()), dtype=torch.float64)
         q = q * ((df - 2) / df).sqrt()  # the t's scale from its standard deviation
         q = q.to(dtype=like.dtype, device=like.device)

@@ -72,6 +72,12 @@ class RaySampler(EpisodeSampler):
         chunk_size: episodes per actor call; by default about a quarter of an even share,
             so that free actors take over the episodes of slow ones.
         max_failures: lost workers tolerated per call (by default ``2 * num_workers``).
+        start_timeout: seconds to wait for the actors to start (they wait for free CPUs).
+
+    Raises:
+        InputDataError: a bad option.
+        UnsupportedError: Ray is not installed, or the actors did not start in time (too few
+            free CPUs), or more than ``max_failures`` workers were lost in one call.
     """
 
     def __init__(
@@ -85,6 +91,7 @@ class RaySampler(EpisodeSampler):
         threads: int = 1,
         chunk_size: int | None = None,
         max_failures: int | None = None,
+        start_timeout: float = 300.0,
     ) -> None:
         super().__init__(task, policy)
         self.num_workers = check_int(num_workers, "num_workers", minimum=1)
@@ -102,6 +109,8 @@ class RaySampler(EpisodeSampler):
             if max_failures is None
             else check_int(max_failures, "max_failures", minimum=0)
         )
+        self.start_timeout = check_real(start_timeout, "start_timeout", minimum=0, strict=True)
+        self.actors: list = []
         ray = _ray()
         self._owns_ray = not ray.is_initialized()
         if self._owns_ray:
@@ -109,12 +118,28 @@ class RaySampler(EpisodeSampler):
         self._remote = ray.remote(EpisodeWorker).options(
             num_cpus=self.cpus_per_worker, max_restarts=0
         )
-        self.actors = [self._spawn() for _ in range(self.num_workers)]
+        self.actors = self._start(self.num_workers)
         #: workers lost and replaced so far (over all calls)
         self.failures = 0
 
-    def _spawn(self):
-        return self._remote.remote(self.task, self.policy, self.threads)
+    def _start(self, count: int) -> list:
+        """``count`` new actors, once each has started (its environment made)."""
+        ray = _ray()
+        actors = [self._remote.remote(self.task, self.policy, self.threads) for _ in range(count)]
+        try:
+            ray.get([a.pid.remote() for a in actors], timeout=self.start_timeout)
+        except ray.exceptions.GetTimeoutError:
+            for actor in actors:
+                ray.kill(actor, no_restart=True)
+            free = ray.available_resources().get("CPU", 0.0)
+            total = ray.cluster_resources().get("CPU", 0.0)
+            self._shutdown()
+            raise UnsupportedError(
+                f"Ray did not start {count} worker(s) of {self.cpus_per_worker:g} CPU each "
+                f"within {self.start_timeout:g} s; the cluster has {free:g} of {total:g} CPUs "
+                f"free. Lower `num_workers` or `cpus_per_worker`."
+            ) from None
+        return actors
 
     def _chunks(self, jobs) -> list[tuple[int, list[int], list[int]]]:
         """``(row, job indices, seeds)`` of at most ``chunk_size`` jobs of one row each."""
@@ -165,7 +190,7 @@ class RaySampler(EpisodeSampler):
                             f"`max_failures` = {self.max_failures}); the last error: {exc}"
                         ) from exc
                     ray.kill(actor, no_restart=True)
-                    self.actors[slot] = self._spawn()
+                    self.actors[slot] = self._start(1)[0]
                     submit(slot)
                     submit(slot)
                 continue
@@ -179,14 +204,18 @@ class RaySampler(EpisodeSampler):
         ray = _ray()
         return ray.get([a.pid.remote() for a in self.actors])
 
+    def _shutdown(self) -> None:
+        ray = _ray()
+        for actor in self.actors:
+            ray.kill(actor, no_restart=True)
+        self.actors = []
+        if self._owns_ray and ray.is_initialized():
+            ray.shutdown()
+        self.closed = True
+
     def close(self) -> None:
         if not self.closed:
-            ray = _ray()
-            for actor in self.actors:
-                ray.kill(actor, no_restart=True)
-            self.actors = []
-            if self._owns_ray and ray.is_initialized():
-                ray.shutdown()
+            self._shutdown()
         super().close()
 
     def __repr__(self) -> str:
