@@ -389,6 +389,9 @@ def _reproduce_gym(args: argparse.Namespace, out_dir: Path, json_path: Path, sta
             env=args.env,
             estimators=("mc", "bac"),
             seed=args.seed,
+            workers=args.workers,
+            async_envs=args.async_envs,
+            address=args.address,
         )
         if args.seeds is not None:
             config = dataclasses.replace(config, seeds=args.seeds)
@@ -594,6 +597,38 @@ def _check_train_gym(args: argparse.Namespace) -> None:
             f"argument --learning-rate: expected 1 argument (the step length) for a gym task, "
             f"got {len(args.learning_rate)}"
         )
+    _check_sampler(args)
+    _check_gym_task(args.task, "--task")
+    _writable_folder(Path(args.out), "--out")
+
+
+def _sampler_arguments(parser: argparse.ArgumentParser) -> None:
+    """Where the episodes of a gym task run: --workers, --address, --async-envs."""
+    parser.add_argument(
+        "--workers",
+        type=_integer(0),
+        default=0,
+        metavar="N",
+        help="gym tasks: run the episodes on N Ray actors (0: in process; needs the "
+        "distributed extra); the results are the same for any N",
+    )
+    parser.add_argument(
+        "--address",
+        default=None,
+        help="with --workers: the Ray cluster to join ('auto', or ray://HOST:10001); "
+        "default: start a local Ray",
+    )
+    parser.add_argument(
+        "--async-envs",
+        type=_integer(0),
+        default=0,
+        metavar="N",
+        help="gym tasks: run the episodes on N subprocesses of gymnasium's AsyncVectorEnv "
+        "(0: in process); the results are the same for any N",
+    )
+
+
+def _check_sampler(args: argparse.Namespace) -> None:
     if args.workers and args.async_envs:
         raise UsageError("argument --async-envs: not allowed with --workers (choose one)")
     if args.address is not None and not args.workers:
@@ -605,8 +640,6 @@ def _check_train_gym(args: argparse.Namespace) -> None:
             raise UsageError(
                 'argument --workers: needs Ray; install it with pip install -e ".[distributed]"'
             ) from None
-    _check_gym_task(args.task, "--task")
-    _writable_folder(Path(args.out), "--out")
 
 
 def _check_gym_task(env_id: str, option: str) -> None:
@@ -648,6 +681,14 @@ def _check_reproduce(args: argparse.Namespace) -> None:
         raise UsageError(
             f"argument --updates: applies to `reproduce gym-train` only, not {args.experiment}"
         )
+    sampler = {"--workers": args.workers, "--async-envs": args.async_envs}
+    sampler["--address"] = args.address
+    for option, value in sampler.items():
+        if value and args.experiment != "gym-train":
+            raise UsageError(
+                f"argument {option}: applies to `reproduce gym-train` only, not {args.experiment}"
+            )
+    _check_sampler(args)
     if args.runs is not None and args.experiment == "gym-train":
         raise UsageError("argument --runs: does not apply to `reproduce gym-train` (use --seeds)")
     if args.no_plot and args.experiment == "gym-gradient":
@@ -761,28 +802,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="positive: K1 K2, the initial rates of the LQR (default: the journal's Table 3); "
         "one step length for gym tasks (default: bpg.gym_experiments.LEARNING_RATES)",
     )
-    train.add_argument(
-        "--workers",
-        type=_integer(0),
-        default=0,
-        metavar="N",
-        help="gym tasks: run the episodes on N Ray actors (0: in process; needs the "
-        "distributed extra); the results are the same for any N",
-    )
-    train.add_argument(
-        "--address",
-        default=None,
-        help="with --workers: the Ray cluster to join ('auto', or ray://HOST:10001); "
-        "default: start a local Ray",
-    )
-    train.add_argument(
-        "--async-envs",
-        type=_integer(0),
-        default=0,
-        metavar="N",
-        help="gym tasks: run the episodes on N subprocesses of gymnasium's AsyncVectorEnv "
-        "(0: in process); the results are the same for any N",
-    )
+    _sampler_arguments(train)
     train.add_argument("--out", default="results/train", help="output folder (results/train)")
     train.add_argument("--checkpoint", default=None, help="checkpoint file (OUT/checkpoint.pt)")
     train.add_argument(
@@ -876,6 +896,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="policy updates of every gym-train run (default 200)",
     )
+    _sampler_arguments(rep)
     rep.add_argument(
         "--sample-size",
         type=int,

@@ -214,3 +214,30 @@ def test_cli_reproduce_gym_train(tmp_path, monkeypatch, capsys):
     assert cli.main(argv) == 0
     out = json.loads(path.read_text())
     assert list(out["curves"]) == ["MC-baseline"] and out["config"]["num_updates"] == 3
+
+
+@pytest.mark.parametrize(
+    ("fields", "match"),
+    [
+        ({"workers": -1}, "`workers` an integer >= 0"),
+        ({"async_envs": 1.5}, "`async_envs` an integer >= 0"),
+        ({"workers": 2, "async_envs": 2}, "not both"),
+        ({"address": "auto"}, "`address`"),
+        ({"workers": 2, "address": 7}, "`address`"),
+    ],
+)
+def test_train_config_checks_where_the_episodes_run(fields, match):
+    config = gym.GymTrainConfig(num_updates=1, seeds=1, **fields)
+    with pytest.raises(bq.exceptions.InputDataError, match=match):
+        gym.gym_train(config)
+
+
+def test_the_episode_sampler_follows_the_options(task, policy):
+    with gym.episode_sampler(task, policy) as sampler:
+        assert isinstance(sampler, tasks.samplers.InProcessSampler)
+    with gym.episode_sampler(task, policy, async_envs=2) as sampler:
+        assert isinstance(sampler, tasks.samplers.VectorEnvSampler) and sampler.num_envs == 2
+    with pytest.raises(bq.exceptions.InputDataError, match="not both"):
+        gym.episode_sampler(task, policy, workers=1, async_envs=1)
+    with pytest.raises(bq.exceptions.InputDataError, match="`address`"):
+        gym.episode_sampler(task, policy, address="auto")

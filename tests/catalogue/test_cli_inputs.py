@@ -141,6 +141,34 @@ BAD = {
         ["train", "--task", "CartPole-v1", "--policy", "linear"],
         "argument --policy: does not apply to --task CartPole-v1",
     ),
+    "train-workers-negative": (
+        ["train", "--task", "CartPole-v1", "--workers", "-1"],
+        "argument --workers: expected an integer >= 0",
+    ),
+    "train-workers-lqr": (
+        ["train", "--workers", "2"],
+        "argument --workers: does not apply to --task lqr",
+    ),
+    "train-async-envs-lqr": (
+        ["train", "--async-envs", "2"],
+        "argument --async-envs: does not apply to --task lqr",
+    ),
+    "train-workers-and-async-envs": (
+        ["train", "--task", "CartPole-v1", "--workers", "2", "--async-envs", "2"],
+        "argument --async-envs: not allowed with --workers",
+    ),
+    "train-address-without-workers": (
+        ["train", "--task", "CartPole-v1", "--address", "auto"],
+        "argument --address: applies with --workers N (N > 0) only",
+    ),
+    "reproduce-workers-not-gym-train": (
+        ["reproduce", "gym-gradient", "--env", "CartPole-v1", "--workers", "2"],
+        "argument --workers: applies to `reproduce gym-train` only, not gym-gradient",
+    ),
+    "reproduce-async-envs-not-gym-train": (
+        ["reproduce", "fig3", "--async-envs", "2"],
+        "argument --async-envs: applies to `reproduce gym-train` only, not fig3",
+    ),
     "train-lqr-mc-baseline": (
         ["train", "--estimator", "mc-baseline"],
         "argument --estimator: mc-baseline needs per-step samples of a gym task",
