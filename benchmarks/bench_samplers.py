@@ -9,15 +9,16 @@ Run from the repository root on a quiet machine (Ray from ``pip install -e ".[di
 For each environment cost (``--step-cost-ms``: 0 is the bare environment; a positive cost adds
 that much busy work to every ``env.step``, standing in for a physics simulator) and each sampler
 (in process; gymnasium's ``AsyncVectorEnv`` with N subprocesses; N Ray actors on a local Ray
-started with this machine's CPUs), the script starts the sampler (its start-up time), runs one
-warm-up update, then times ``--updates`` updates of ``--episodes`` episodes each, every update
-with new episode seeds, under one fixed MLP policy (32, 32). It prints the mean wall time per
-update, episodes and environment steps per second, the speed-up over the in-process sampler and
-the overhead per update, ``wall(N) - wall(in process) / N``: the time beyond a perfect split of
-the in-process work over N workers. Every sampler's paths are checked equal to the in-process
-ones. For comparison, ``tasks.rollout`` runs the same number of episodes batched (one policy
-evaluation per step for all episodes, draws from one generator: other episodes, and not
-worker-invariant). Torch runs one thread in this process and in every worker.
+started with this machine's CPUs), the script starts the sampler and runs one warm-up update
+(together, the start-up time), then times ``--updates`` updates of ``--episodes`` episodes
+each, every update with new episode seeds, under one fixed MLP policy (32, 32). It prints the
+mean wall time per update, episodes and environment steps per second, the speed-up over the
+in-process sampler and the overhead per update, ``wall(N) - wall(in process) / N``: the time
+beyond a perfect split of the in-process work over N workers. Every sampler's paths are checked
+equal to the in-process ones. For comparison, ``tasks.rollout`` runs the same number of
+episodes batched (one policy evaluation per step for all episodes, draws from one generator:
+other episodes, and not worker-invariant). Torch runs one thread in this process and in every
+worker.
 """
 
 from __future__ import annotations
@@ -103,9 +104,9 @@ def samplers(task, policy, workers, cpus: float) -> list:
 def measure(factory, policy, episodes: int, updates: int) -> dict:
     start = time.perf_counter()
     sampler = factory()
-    startup = time.perf_counter() - start
     try:
         sampler.sample(policy.theta, tasks.episode_seeds(0, 0, episodes))  # warm-up
+        startup = time.perf_counter() - start
         walls, steps, returns = [], 0, []
         for u in range(1, updates + 1):
             t0 = time.perf_counter()
@@ -158,8 +159,8 @@ def main(argv=None) -> int:
         base = None
         print(f"\nstep cost {cost:g} ms")
         print(
-            "| sampler | N | start-up (s) | wall per update (s) | episodes/s | steps/s | "
-            "speed-up | overhead per update (s) |"
+            "| sampler | N | start-up + first update (s) | wall per update (s) | episodes/s | "
+            "steps/s | speed-up | overhead per update (s) |"
         )
         print("|---|---|---|---|---|---|---|---|")
         for label, n, factory in cases:
