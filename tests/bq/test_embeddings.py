@@ -239,9 +239,9 @@ def test_bayes_hermite_kernel_uses_the_rbf_embedding():
 
 # --- errors ------------------------------------------------------------------------------------
 def test_unsupported_pair_names_both_types_and_lists_the_supported():
-    kernel = gpytorch.kernels.MaternKernel()
+    kernel = gpytorch.kernels.RQKernel()
     measure = GaussianMeasure(torch.zeros(1, dtype=F64), 1.0)
-    with pytest.raises(UnsupportedError, match=r"MaternKernel.*GaussianMeasure") as info:
+    with pytest.raises(UnsupportedError, match=r"RQKernel.*GaussianMeasure") as info:
         kernel_mean(kernel, measure, torch.zeros(2, 1, dtype=F64))
     assert "(RBFKernel, UniformMeasure)" in str(info.value)
 

@@ -98,3 +98,100 @@ def test_fitted_product_matern_integrates_a_kinked_function():
     post = bq.integrate_fitted(kernel, box, x, f(x), constant_mean=True)
     assert abs(float(post.mean) - exact) < 3 * float(post.stddev)
     assert abs(float(post.mean) - exact) < 0.02 * exact
+
+
+# --- under a Gaussian ----------------------------------------------------------------------------
+def _gaussian_reference(nu, ell, mean, var, xi):
+    sd = math.sqrt(var)
+
+    def density(t):
+        return math.exp(-0.5 * ((t - mean) / sd) ** 2) / (sd * math.sqrt(2 * math.pi))
+
+    pieces = [(-math.inf, xi), (xi, math.inf)]  # the kink at t = xi
+    return sum(
+        integrate.quad(lambda t: _matern(nu, ell, xi - t) * density(t), a, b, epsabs=1e-15)[0]
+        for a, b in pieces
+    )
+
+
+@pytest.mark.parametrize("nu", [0.5, 1.5, 2.5])
+@pytest.mark.parametrize("ell", [0.05, 0.37, 20.0])
+@pytest.mark.parametrize(("mean", "var"), [(0.0, 1.0), (1.5, 0.3), (-2.0, 4.0)])
+def test_gaussian_embedding_matches_quadrature(nu, ell, mean, var):
+    kernel, measure = _kernel(nu, ell), bq.measures.GaussianMeasure([mean], [var])
+    x = torch.tensor([[-4.0], [-1.0], [0.0], [0.7], [1.5], [5.0]], dtype=F64)
+    with torch.no_grad():
+        z = bq.embeddings.kernel_mean(kernel, measure, x)[..., 0]
+        z0 = bq.embeddings.initial_variance(kernel, measure).reshape(())
+    ref = torch.tensor(
+        [_gaussian_reference(nu, ell, mean, var, float(v)) for v in x[:, 0]], dtype=F64
+    )
+    torch.testing.assert_close(z, ref, rtol=1e-9, atol=1e-14)
+    # Z0 = E k(|D|), D = X - X' ~ N(0, 2 var): an independent one-dimensional integral
+    ref0 = _gaussian_reference(nu, ell, 0.0, 2 * var, 0.0)
+    torch.testing.assert_close(z0, torch.tensor(ref0, dtype=F64), rtol=1e-9, atol=1e-14)
+
+
+@pytest.mark.parametrize("nu", [0.5, 1.5, 2.5])
+def test_short_lengthscales_far_from_the_mean_neither_overflow_nor_underflow(nu):
+    # c sigma = sqrt(2 nu) * 1e4: e^{c^2 sigma^2 / 2} alone would overflow
+    kernel, measure = _kernel(nu, 1e-4), bq.measures.GaussianMeasure([0.0], [1.0])
+    x = torch.tensor([[0.0], [3.0], [-8.0], [30.0]], dtype=F64)
+    with torch.no_grad():
+        z = bq.embeddings.kernel_mean(kernel, measure, x)[..., 0]
+        z0 = bq.embeddings.initial_variance(kernel, measure)
+    assert torch.isfinite(z).all() and torch.isfinite(z0).all() and (z >= 0).all()
+    # a short kernel integrates to about its area times the density at x
+    area = {0.5: 2.0, 1.5: 4.0, 2.5: 16.0 / 3.0}[nu] * 1e-4 / math.sqrt(2 * nu)
+    density = torch.exp(-0.5 * x[:, 0].square()) / math.sqrt(2 * math.pi)
+    torch.testing.assert_close(z[:3], area * density[:3], rtol=1e-6, atol=0.0)
+    assert 0 <= float(z[3]) < 1e-190
+
+
+def test_product_matern_under_a_diagonal_gaussian_is_the_product_of_its_marginals():
+    k1, k2 = _kernel(1.5, 0.6, active_dims=[0]), _kernel(0.5, 1.1, active_dims=[1])
+    product = gpytorch.kernels.ProductKernel(k1, k2)
+    gauss = bq.measures.GaussianMeasure([0.5, -1.0], [0.8, 2.0])
+    x = torch.randn(6, 2, dtype=F64, generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        z = bq.embeddings.kernel_mean(product, gauss, x)
+        z1 = bq.embeddings.kernel_mean(
+            _kernel(1.5, 0.6), bq.measures.GaussianMeasure([0.5], [0.8]), x[:, :1]
+        )
+        z2 = bq.embeddings.kernel_mean(
+            _kernel(0.5, 1.1), bq.measures.GaussianMeasure([-1.0], [2.0]), x[:, 1:]
+        )
+    torch.testing.assert_close(z, z1 * z2)
+    bq.testing.check_embedding(product, gauss, generator=torch.Generator().manual_seed(4))
+    correlated = bq.measures.GaussianMeasure(torch.zeros(2), [[1.0, 0.5], [0.5, 1.0]])
+    with pytest.raises(UnsupportedError):
+        bq.embeddings.kernel_mean(product, correlated, x)
+
+
+def test_gaussian_embedding_follows_batches_of_measures_and_kernels():
+    measure = bq.measures.GaussianMeasure([[0.0], [1.0]], [[1.0], [0.5]])  # batch of 2
+    kernel = gpytorch.kernels.MaternKernel(nu=2.5, batch_shape=torch.Size([2])).double()
+    kernel.lengthscale = torch.tensor([[[0.3]], [[2.0]]], dtype=F64)
+    x = torch.linspace(-2, 2, 5, dtype=F64).reshape(5, 1)
+    with torch.no_grad():
+        z = bq.embeddings.kernel_mean(kernel, measure, x)
+        z0 = bq.embeddings.initial_variance(kernel, measure)
+    assert z.shape == (2, 5, 1) and z0.shape == (2, 1, 1)
+    for b, (ell, mean, var) in enumerate(((0.3, 0.0, 1.0), (2.0, 1.0, 0.5))):
+        one = _kernel(2.5, ell)
+        single = bq.measures.GaussianMeasure([mean], [var])
+        with torch.no_grad():
+            torch.testing.assert_close(z[b], bq.embeddings.kernel_mean(one, single, x))
+            torch.testing.assert_close(z0[b], bq.embeddings.initial_variance(one, single))
+
+
+def test_fitted_matern_integrates_a_kinked_function_under_a_gaussian():
+    gen = torch.Generator().manual_seed(5)
+    measure = bq.measures.GaussianMeasure([0.0], [1.0])
+    x = measure.sample(30, generator=gen)
+    y = x[:, 0].abs()  # E|X| = sqrt(2 / pi)
+    kernel = gpytorch.kernels.ScaleKernel(gpytorch.kernels.MaternKernel(nu=1.5))
+    post = bq.integrate_fitted(kernel, measure, x, y, constant_mean=True)
+    exact = math.sqrt(2 / math.pi)
+    assert abs(float(post.mean) - exact) < 3 * float(post.stddev)
+    assert abs(float(post.mean) - exact) < 0.02
