@@ -19,7 +19,7 @@ from torch import Tensor
 
 from bq._validation import check_int
 from bq.exceptions import InputDataError
-from tasks.rollout import Paths
+from tasks.rollout import Paths, unflatten_paths
 
 __all__ = ["EpisodeRecorder", "collate_episodes", "episode_seeds", "run_episode"]
 
@@ -191,10 +191,4 @@ def collate_episodes(episodes: Sequence[dict[str, Tensor]], shape: tuple[int, ..
         rewards[i, :t] = e["rewards"]
         step_scores[i, :t] = e["step_scores"]
         mask[i, :t] = True
-    return Paths(
-        visited.reshape(*shape, *visited.shape[1:]),
-        actions.reshape(*shape, *actions.shape[1:]),
-        rewards.reshape(*shape, steps),
-        step_scores.reshape(*shape, *step_scores.shape[1:]),
-        mask.reshape(*shape, steps),
-    )
+    return unflatten_paths(shape, visited, actions, rewards, step_scores, mask)

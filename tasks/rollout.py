@@ -233,17 +233,22 @@ def _check_step(shape, state: Tensor, action: Tensor, reward: Tensor, visited: T
             )
 
 
-def _gym_rollout(task, policy, num_paths, generator, batch_shape, scores) -> Paths:
-    """One episode per sub-environment of a gymnasium vector env, seeded from ``generator``."""
+def check_one_policy(policy, who: str, hint: str = "") -> None:
+    """Raise unless ``policy`` is one :class:`~policies.Policy` (no batch of parameters)."""
     if not isinstance(policy, Policy):
         raise UnsupportedError(
             f"Expected `policy` to be a policies.Policy, got {type(policy).__name__}."
         )
     if policy.batch_shape:
         raise UnsupportedError(
-            f"A GymTask is rolled out with one policy; got a batch of policies of shape "
-            f"{tuple(policy.batch_shape)} (use `batch_shape` for repetitions)."
+            f"{who} with one policy; got a batch of policies of shape "
+            f"{tuple(policy.batch_shape)}{hint}."
         )
+
+
+def _gym_rollout(task, policy, num_paths, generator, batch_shape, scores) -> Paths:
+    """One episode per sub-environment of a gymnasium vector env, seeded from ``generator``."""
+    check_one_policy(policy, "A GymTask is rolled out", " (use `batch_shape` for repetitions)")
     num_paths = check_int(num_paths, "num_paths", minimum=1)
     check_generator(generator)
     policy.check_parameters("policy")
@@ -299,10 +304,15 @@ def _gym_rollout(task, policy, num_paths, generator, batch_shape, scores) -> Pat
         step_scores[mask] = policy.scores(
             task.features(visited[:, :-1][mask]), actions[mask]
         ).detach()
+    return unflatten_paths(shape, visited, actions, rewards, step_scores, mask)
+
+
+def unflatten_paths(shape, visited, actions, rewards, step_scores, mask) -> Paths:
+    """:class:`Paths` of shape ``shape`` from per-path tensors stacked along one first axis."""
     return Paths(
         visited.reshape(*shape, *visited.shape[1:]),
         actions.reshape(*shape, *actions.shape[1:]),
-        rewards.reshape(*shape, steps),
+        rewards.reshape(*shape, *rewards.shape[1:]),
         step_scores.reshape(*shape, *step_scores.shape[1:]),
-        mask.reshape(*shape, steps),
+        mask.reshape(*shape, *mask.shape[1:]),
     )

@@ -13,7 +13,7 @@ from bq.exceptions import InputDataError, UnsupportedError
 from policies.base import Policy
 from tasks.episodes import check_seed, collate_episodes
 from tasks.gym import GymTask
-from tasks.rollout import Paths
+from tasks.rollout import Paths, check_one_policy
 
 __all__ = ["EpisodeSampler"]
 
@@ -40,15 +40,7 @@ class EpisodeSampler(abc.ABC):
             raise UnsupportedError(
                 f"Expected `task` to be a tasks.GymTask, got {type(task).__name__}."
             )
-        if not isinstance(policy, Policy):
-            raise UnsupportedError(
-                f"Expected `policy` to be a policies.Policy, got {type(policy).__name__}."
-            )
-        if policy.batch_shape:
-            raise UnsupportedError(
-                f"An episode sampler takes one policy; got a batch of policies of shape "
-                f"{tuple(policy.batch_shape)}."
-            )
+        check_one_policy(policy, "An episode sampler runs")
         self.task = task
         self.policy = copy.deepcopy(policy)
         self.closed = False

@@ -13,10 +13,9 @@ from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 import tasks
 from bq.exceptions import InputDataError, UnsupportedError
 from policies.mlp import CategoricalMLPPolicy
+from tests.tasks._paths import assert_same_paths
 
 ray = pytest.importorskip("ray")
-
-FIELDS = ("visited", "actions", "rewards", "step_scores", "mask")
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -48,11 +47,6 @@ def _policy(seed: int = 0):
 def _reference(task, policy, theta, seeds):
     with tasks.samplers.InProcessSampler(task, policy) as sampler:
         return sampler.sample(theta, seeds)
-
-
-def assert_same_paths(a, b) -> None:
-    for field in FIELDS:
-        assert torch.equal(getattr(a, field), getattr(b, field)), field
 
 
 @pytest.fixture(scope="module")

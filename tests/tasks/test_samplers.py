@@ -14,8 +14,7 @@ from bq.exceptions import InputDataError, UnsupportedError
 from policies import LinearGaussianPolicy
 from policies.mlp import CategoricalMLPPolicy, GaussianMLPPolicy
 from tasks.episodes import SEED_BOUND, collate_episodes
-
-FIELDS = ("visited", "actions", "rewards", "step_scores", "mask")
+from tests.tasks._paths import assert_same_paths
 
 
 def _policy(task: tasks.GymTask, seed: int = 0):
@@ -27,11 +26,6 @@ def _policy(task: tasks.GymTask, seed: int = 0):
     return GaussianMLPPolicy(
         task.observation_dim, task.action_dim, hidden_sizes=(8,), generator=generator
     )
-
-
-def assert_same_paths(a: tasks.Paths, b: tasks.Paths) -> None:
-    for field in FIELDS:
-        assert torch.equal(getattr(a, field), getattr(b, field)), field
 
 
 @pytest.fixture(scope="module")
