@@ -68,26 +68,34 @@ def select_points(
     kernel: Kernel,
     measure: Measure,
     x: Tensor,
-    num_points: int = 1,
+    num_points: int | None = None,
     *,
+    batch_size: int | None = None,
     noise: float = 0.0,
     candidates: Tensor | None = None,
     num_candidates: int = 1024,
     refine_steps: int = 30,
     generator: torch.Generator | None = None,
 ) -> Tensor:
-    """Choose ``num_points`` new points that minimise the integral's posterior variance.
+    """Choose ``num_points`` new points that minimise the integral's posterior variance: a
+    batch to evaluate in parallel.
 
-    Points are chosen greedily, one at a time (the variance does not depend on the unseen values,
-    so the greedy batch is exact for each step). Each point is the best of ``candidates`` (by
-    default ``num_candidates`` draws from the measure's sampling law), then refined by gradient
-    descent on the variance for ``refine_steps`` Adam steps (kept inside a box measure).
+    Points are chosen greedily, one at a time, each as if the ones before it had been observed
+    (fantasised observations: the variance does not depend on the unseen values, so nothing is
+    guessed). With fixed hyperparameters the batch is therefore exactly the points that
+    sequential design would choose one evaluation at a time; it differs from sequential design
+    only in that the hyperparameters cannot be refitted inside the batch. Each point is the best
+    of ``candidates`` (by default ``num_candidates`` draws from the measure's sampling law), then
+    refined by gradient descent on the variance for ``refine_steps`` Adam steps (kept inside a
+    box measure).
 
     Args:
         kernel: the GP kernel.
         measure: a scalar measure.
         x: ``M x D`` current design (``M`` may be 0).
-        num_points: how many points to add (an integer >= 1).
+        num_points: how many points to add (an integer >= 1; 1 by default).
+        batch_size: the same as ``num_points``, by its name in parallel evaluation (give one of
+            the two).
         noise: noise variance of every evaluation (>= 0).
         candidates: ``N x D`` candidate points (``N >= 1``); by default fresh draws of the measure.
         num_candidates: how many draws when ``candidates`` is not given (>= 1).
@@ -101,7 +109,14 @@ def select_points(
     x = _points(x, "x", measure)
     if candidates is not None:
         candidates = _points(candidates, "candidates", measure, like=x, allow_empty=False)
-    num_points = check_int(num_points, "num_points", minimum=1)
+    if num_points is not None and batch_size is not None:
+        raise InputDataError(
+            f"Expected `num_points` or `batch_size`, not both; got {num_points!r} and "
+            f"{batch_size!r}."
+        )
+    if batch_size is not None:
+        num_points = check_int(batch_size, "batch_size", minimum=1)
+    num_points = check_int(1 if num_points is None else num_points, "num_points", minimum=1)
     noise = check_real(noise, "noise", minimum=0.0)
     num_candidates = check_int(num_candidates, "num_candidates", minimum=1)
     refine_steps = check_int(refine_steps, "refine_steps", minimum=0)
@@ -213,7 +228,9 @@ def adaptive_integrate(
         num_initial: initial design size.
         budget: total number of evaluations of ``f``.
         target_std: stop once the posterior standard deviation is at most this.
-        batch_size: points added per round.
+        batch_size: points added per round, chosen together by :func:`select_points` and
+            evaluated as one call of ``f`` (with ``N = batch_size`` points: ``f`` may evaluate
+            them in parallel); the hyperparameters are refitted between rounds.
         fit: refit hyperparameters (and noise) every round.
         noise: the noise variance when ``fit`` is false (or its floor when it is true).
         generator: random generator for the initial design and candidates.
@@ -260,7 +277,9 @@ def adaptive_integrate(
         if converged or x.shape[0] >= budget:
             return AdaptiveResult(posterior, x, y, history, converged)
         q = min(batch_size, budget - x.shape[0])
-        new = select_points(kernel, measure, x, q, noise=current_noise, generator=generator)
+        new = select_points(
+            kernel, measure, x, batch_size=q, noise=current_noise, generator=generator
+        )
         x = torch.cat([x, new.detach()], dim=0)
         y = torch.cat([y, _evaluate(f, new.detach())], dim=0)
 

@@ -52,6 +52,25 @@ def test_selected_points_beat_random_ones():
     assert v_designed < v_random
 
 
+def test_a_batch_is_the_points_sequential_design_would_choose_one_at_a_time():
+    # fixed hyperparameters: the variance does not depend on y, so fantasising is exact
+    measure = bq.measures.GaussianMeasure(torch.zeros(2, dtype=F64), [1.0, 0.5])
+    kernel = kernel_2d()
+    x = measure.sample(3, generator=torch.Generator().manual_seed(0))
+    pool = measure.sample(200, generator=torch.Generator().manual_seed(1))
+    options = {"noise": 1e-6, "candidates": pool, "refine_steps": 0}
+    batch = bq.select_points(kernel, measure, x, batch_size=6, **options)
+    design = x
+    for _ in range(6):
+        design = torch.cat([design, bq.select_points(kernel, measure, design, **options)])
+    torch.testing.assert_close(batch, design[3:], rtol=0, atol=0)
+    assert torch.equal(batch, bq.select_points(kernel, measure, x, 6, **options))
+    with pytest.raises(InputDataError, match="not both"):
+        bq.select_points(kernel, measure, x, 2, batch_size=2, **options)
+    with pytest.raises(InputDataError, match="batch_size"):
+        bq.select_points(kernel, measure, x, batch_size=0, **options)
+
+
 def test_adaptive_integration_reaches_the_target():
     measure = bq.measures.GaussianMeasure(torch.zeros(1, dtype=F64), 1.0)
 
