@@ -192,7 +192,8 @@ class RaySampler(EpisodeSampler):
                     ray.kill(actor, no_restart=True)
                     self.actors[slot] = self._start(1)[0]
                     submit(slot)
-                    submit(slot)
+                # another call lost with the same actor: its replacement takes it too
+                submit(slot)
                 continue
             for k, episode in zip(chunks[c][1], episodes, strict=True):
                 results[k] = episode
