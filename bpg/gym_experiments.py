@@ -544,6 +544,7 @@ def train_estimator(config: GymTrainConfig, name: str, callback=None) -> tuple[b
     covariances of an MLP would fill the memory) and the per-update records ``{"returns":
     updates x seeds x M, "lengths": ..., "evaluation": (updates + 1) x seeds or None}``.
     """
+    _check_train_config(config)
     task = make_task(config.env)
     policy = mlp_policy(task, config.hidden_sizes, seed=config.seed)
     theta0 = torch.stack(
@@ -553,10 +554,10 @@ def train_estimator(config: GymTrainConfig, name: str, callback=None) -> tuple[b
         ]
     )
     record: list = []
-    episodes = episode_sampler(task, policy, config.workers, config.async_envs, config.address)
-    sampler = GymSampler(task, policy, record, episodes, seed=config.seed)
     estimator = make_estimator(name, task.horizon, training=True)
     rate = config.learning_rate if config.learning_rate is not None else LEARNING_RATES[name]
+    episodes = episode_sampler(task, policy, config.workers, config.async_envs, config.address)
+    sampler = GymSampler(task, policy, record, episodes, seed=config.seed)
     generator = torch.Generator().manual_seed(config.seed)
     evaluate = None
     if config.evaluation_episodes > 0:

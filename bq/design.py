@@ -82,12 +82,12 @@ def select_points(
 
     Points are chosen greedily, one at a time, each as if the ones before it had been observed
     (fantasised observations: the variance does not depend on the unseen values, so nothing is
-    guessed). With fixed hyperparameters the batch is therefore exactly the points that
-    sequential design would choose one evaluation at a time; it differs from sequential design
-    only in that the hyperparameters cannot be refitted inside the batch. Each point is the best
-    of ``candidates`` (by default ``num_candidates`` draws from the measure's sampling law), then
-    refined by gradient descent on the variance for ``refine_steps`` Adam steps (kept inside a
-    box measure).
+    guessed). With fixed hyperparameters and the same candidates the batch is therefore exactly
+    the points that sequential design would choose one evaluation at a time; it differs from
+    sequential design only in that the hyperparameters cannot be refitted inside the batch.
+    Each point is the best of ``candidates`` (by default ``num_candidates`` draws from the
+    measure's sampling law), then refined by gradient descent on the variance for
+    ``refine_steps`` Adam steps (kept inside a box measure).
 
     Args:
         kernel: the GP kernel.

@@ -65,9 +65,12 @@ def _join(words: np.ndarray) -> int:
 
 
 def check_seed(seed, name: str = "seed") -> int:
-    """``seed`` as an ``int`` in ``[0, 2**63)``."""
+    """``seed`` as an ``int`` in ``[0, 2**63)``: an integer, never a float (a float above
+    ``2**53`` would be another seed)."""
     if isinstance(seed, np.integer):
         seed = int(seed)
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise InputDataError(f"Expected `{name}` to hold integers, got {seed!r}.")
     seed = check_int(seed, name, minimum=0)
     if seed >= SEED_BOUND:
         raise InputDataError(f"Expected `{name}` below 2**63, got {seed}.")
@@ -100,7 +103,9 @@ class EpisodeRecorder:
         self.observations.append(self._record(observation))
 
     def _record(self, observation) -> Tensor:
-        return self.task.record_observation(np.asarray(observation)[None], self.dtype)
+        # in the space's dtype, as a vector env would store it
+        array = np.asarray(observation, dtype=self.task.observation_space.dtype)
+        return self.task.record_observation(array[None], self.dtype)
 
     def act(self, policy):
         """Draw the next action; return what the environment is stepped with."""

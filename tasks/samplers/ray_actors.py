@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 from collections import deque
@@ -53,9 +54,11 @@ class RaySampler(EpisodeSampler):
     An episode is a function of its parameters and its seed, so the paths are those of
     :class:`~tasks.samplers.InProcessSampler`, bit for bit, for any number of workers.
 
-    A worker that dies (its process killed, its node lost) has its unfinished episodes re-run
-    on the others and is replaced by a new actor: nothing is lost, and the result is the same.
-    After ``max_failures`` such losses in one call the call fails.
+    A worker that dies (its process killed, its node lost) is replaced by a new actor (the call
+    waits for it to start, at most ``start_timeout``), and its unfinished episodes are re-run on
+    the replacement and the others: nothing is lost, and the result is the same. If no new actor
+    can start, the call goes on with the workers left. After ``max_failures`` losses in one call
+    the call fails.
 
     With Ray not yet initialised, the sampler calls ``ray.init(address=address)``: a local Ray
     on this machine with no ``address``, or a running cluster (``"auto"`` or
@@ -110,17 +113,26 @@ class RaySampler(EpisodeSampler):
             else check_int(max_failures, "max_failures", minimum=0)
         )
         self.start_timeout = check_real(start_timeout, "start_timeout", minimum=0, strict=True)
-        self.actors: list = []
+        self.actors: list = []  # None where a lost worker could not be replaced
         ray = _ray()
         self._owns_ray = not ray.is_initialized()
+        if not self._owns_ray and address is not None:
+            raise InputDataError(
+                f"Ray is already initialised, so `address` ({address!r}) cannot apply: call "
+                f"ray.init(address=...) yourself, or leave `address` out."
+            )
         if self._owns_ray:
             ray.init(address=address, include_dashboard=False, configure_logging=False)
         self._remote = ray.remote(EpisodeWorker).options(
             num_cpus=self.cpus_per_worker, max_restarts=0
         )
-        self.actors = self._start(self.num_workers)
-        #: workers lost and replaced so far (over all calls)
+        #: workers lost so far (over all calls)
         self.failures = 0
+        try:
+            self.actors = self._start(self.num_workers)
+        except BaseException:
+            self._shutdown()
+            raise
 
     def _start(self, count: int) -> list:
         """``count`` new actors, once each has started (its environment made)."""
@@ -133,12 +145,15 @@ class RaySampler(EpisodeSampler):
                 ray.kill(actor, no_restart=True)
             free = ray.available_resources().get("CPU", 0.0)
             total = ray.cluster_resources().get("CPU", 0.0)
-            self._shutdown()
             raise UnsupportedError(
                 f"Ray did not start {count} worker(s) of {self.cpus_per_worker:g} CPU each "
                 f"within {self.start_timeout:g} s; the cluster has {free:g} of {total:g} CPUs "
                 f"free. Lower `num_workers` or `cpus_per_worker`."
             ) from None
+        except ray.exceptions.RayError as exc:  # the environment or the policy failed there
+            for actor in actors:
+                ray.kill(actor, no_restart=True)
+            raise UnsupportedError(f"A Ray worker failed to start: {exc}") from exc
         return actors
 
     def _chunks(self, jobs) -> list[tuple[int, list[int], list[int]]]:
@@ -156,7 +171,17 @@ class RaySampler(EpisodeSampler):
 
     def _run(self, theta: Tensor, jobs, scores: bool):
         ray = _ray()
-        lost = (ray.exceptions.RayActorError, ray.exceptions.WorkerCrashedError)
+        lost = (
+            ray.exceptions.RayActorError,
+            ray.exceptions.WorkerCrashedError,
+            ray.exceptions.ObjectLostError,
+        )
+        for slot, actor in enumerate(self.actors):  # workers lost earlier and not replaced
+            if actor is None:
+                with contextlib.suppress(UnsupportedError):
+                    self.actors[slot] = self._start(1)[0]
+        if all(actor is None for actor in self.actors):
+            raise UnsupportedError("RaySampler has no live worker and could start no new one.")
         theta_ref = ray.put(theta)
         chunks = self._chunks(jobs)
         waiting = deque(range(len(chunks)))
@@ -165,7 +190,7 @@ class RaySampler(EpisodeSampler):
         failures = 0
 
         def submit(slot: int) -> None:
-            if waiting:
+            if waiting and self.actors[slot] is not None:
                 c = waiting.popleft()
                 row, _, seeds = chunks[c]
                 actor = self.actors[slot]
@@ -190,10 +215,21 @@ class RaySampler(EpisodeSampler):
                             f"`max_failures` = {self.max_failures}); the last error: {exc}"
                         ) from exc
                     ray.kill(actor, no_restart=True)
-                    self.actors[slot] = self._start(1)[0]
+                    try:
+                        self.actors[slot] = self._start(1)[0]
+                    except UnsupportedError:  # no room for a new one: the others go on
+                        self.actors[slot] = None
                     submit(slot)
                 # another call lost with the same actor: its replacement takes it too
                 submit(slot)
+                if not inflight:
+                    live = [i for i, a in enumerate(self.actors) if a is not None]
+                    if not live:
+                        raise UnsupportedError(
+                            "RaySampler lost every worker and could start no new one."
+                        ) from exc
+                    for i in live:
+                        submit(i)
                 continue
             for k, episode in zip(chunks[c][1], episodes, strict=True):
                 results[k] = episode
@@ -201,14 +237,15 @@ class RaySampler(EpisodeSampler):
         return results
 
     def worker_pids(self) -> list[int]:
-        """The process ids of the actors (one remote call each)."""
+        """The process ids of the live actors (one remote call each)."""
         ray = _ray()
-        return ray.get([a.pid.remote() for a in self.actors])
+        return ray.get([a.pid.remote() for a in self.actors if a is not None])
 
     def _shutdown(self) -> None:
         ray = _ray()
         for actor in self.actors:
-            ray.kill(actor, no_restart=True)
+            if actor is not None:
+                ray.kill(actor, no_restart=True)
         self.actors = []
         if self._owns_ray and ray.is_initialized():
             ray.shutdown()

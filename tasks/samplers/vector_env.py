@@ -63,7 +63,17 @@ class VectorEnvSampler(EpisodeSampler):
         return self._env
 
     def _run(self, theta: Tensor, jobs, scores: bool):
-        env = self._vector_env()
+        try:
+            return self._episodes(self._vector_env(), theta, jobs, scores)
+        except BaseException:
+            # a sub-environment that raised, or an interrupted step, leaves the vector env
+            # unusable: the next call starts new ones
+            if self._env is not None:
+                self._env.close(terminate=True)
+                self._env = None
+            raise
+
+    def _episodes(self, env, theta: Tensor, jobs, scores: bool):
         n = self.num_envs
         dtype = self.policy.theta.dtype
         rows = {}  # one policy per row of theta met in this call

@@ -141,6 +141,7 @@ def test_more_lost_workers_than_allowed_fail_the_call(tmp_path):
         ({"chunk_size": 0}, "chunk_size"),
         ({"max_failures": -1}, "max_failures"),
         ({"start_timeout": 0}, "start_timeout"),
+        ({"address": "auto"}, "already initialised"),
     ],
 )
 def test_ray_sampler_rejects_bad_options(cartpole, kwargs, match):

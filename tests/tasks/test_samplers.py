@@ -185,6 +185,8 @@ def test_without_scores_the_paths_carry_none(cartpole):
         (None, [-1], "seeds"),
         (None, [2**63], "seeds"),
         (None, [1.5], "seeds"),
+        (None, [3.0], "integers"),
+        (None, torch.tensor([3.0]), "integers"),
         ("nan", [1], "finite"),
         ("rows", [[1], [2], [3]], "one row of `seeds` per row"),
     ],
