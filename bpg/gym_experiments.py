@@ -135,6 +135,18 @@ class GymSampler:
         return bq.pg.PathBatch.from_steps(steps, extras={"lengths": lengths})
 
 
+def check_sampler_options(workers: int, async_envs: int, address: str | None) -> None:
+    """Ray ``workers`` or ``async_envs``, not both; an ``address`` only with workers."""
+    if workers and async_envs:
+        raise InputDataError(
+            f"Expected Ray `workers` or `async_envs`, not both; got {workers} and {async_envs}."
+        )
+    if address is not None and not (isinstance(address, str) and workers):
+        raise InputDataError(
+            f"`address` ({address!r}) applies to Ray workers only (a string, with workers > 0)."
+        )
+
+
 def episode_sampler(
     task: tasks.GymTask,
     policy: policies.Policy,
@@ -144,14 +156,9 @@ def episode_sampler(
 ) -> tasks.samplers.EpisodeSampler:
     """In process (``workers = async_envs = 0``), on ``async_envs`` subprocesses of
     gymnasium's ``AsyncVectorEnv``, or on ``workers`` Ray actors (joining ``address``)."""
-    if workers and async_envs:
-        raise InputDataError(
-            f"Expected Ray `workers` or `async_envs`, not both; got {workers} and {async_envs}."
-        )
+    check_sampler_options(workers, async_envs, address)
     if workers:
         return tasks.samplers.RaySampler(task, policy, workers, address=address)
-    if address is not None:
-        raise InputDataError(f"`address` ({address!r}) applies to Ray workers only (workers > 0).")
     if async_envs:
         return tasks.samplers.VectorEnvSampler(task, policy, async_envs)
     return tasks.samplers.InProcessSampler(task, policy)
@@ -524,16 +531,7 @@ def _check_train_config(config: GymTrainConfig) -> None:
     rate = config.learning_rate
     if rate is not None and not (math.isfinite(rate) and rate > 0):
         raise InputDataError(f"Expected `learning_rate` a finite number > 0, got {rate!r}.")
-    if config.workers and config.async_envs:
-        raise InputDataError(
-            f"Expected Ray `workers` or `async_envs`, not both; got {config.workers} and "
-            f"{config.async_envs}."
-        )
-    if config.address is not None and not (isinstance(config.address, str) and config.workers):
-        raise InputDataError(
-            f"`address` ({config.address!r}) applies to Ray workers only (a string, with "
-            f"workers > 0)."
-        )
+    check_sampler_options(config.workers, config.async_envs, config.address)
 
 
 def train_estimator(config: GymTrainConfig, name: str, callback=None) -> tuple[bq.pg.History, dict]:
