@@ -24,6 +24,7 @@ from bq.fitting import (
 from bq.integrate import integrate
 from bq.posterior import IntegralPosterior
 from bq.sparsify import ald_dictionary, inducing_points
+from bq.wsabi import WarpedIntegralPosterior, wsabi_integrate
 
 __version__ = "0.1.0"
 
@@ -31,6 +32,7 @@ __all__ = [
     "AdaptiveResult",
     "FitResult",
     "IntegralPosterior",
+    "WarpedIntegralPosterior",
     "adaptive_integrate",
     "ald_dictionary",
     "embeddings",
@@ -48,4 +50,5 @@ __all__ = [
     "pg",
     "select_points",
     "testing",
+    "wsabi_integrate",
 ]

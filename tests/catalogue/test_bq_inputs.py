@@ -1,9 +1,10 @@
 """Bad inputs to the BQ layer: each raises a ``bq.exceptions`` error naming the argument.
 
 Covers ``bq.integrate``, the measures, the posterior's methods, the design functions
-(``select_points``, ``integral_variance``, ``adaptive_integrate``), the embedding functions and
-``bq.testing.check_embedding``. The ``bq.integrate`` cases run with a kernel that counts its
-evaluations: none may happen before the error (validation comes before any work).
+(``select_points``, ``integral_variance``, ``adaptive_integrate``), warped BQ
+(``wsabi_integrate``), the embedding functions and ``bq.testing.check_embedding``. The
+``bq.integrate`` and ``wsabi_integrate`` cases run with a kernel that counts its evaluations:
+none may happen before the error (validation comes before any work).
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ GAUSS = GaussianMeasure(torch.zeros(2, dtype=F64), 1.0)
 BOX = UniformMeasure([0.0, 0.0], [1.0, 1.0])
 X = torch.randn(5, 2, dtype=F64, generator=torch.Generator().manual_seed(0))
 Y = torch.sin(X[:, 0])
+POSITIVE = torch.exp(-X.square().sum(-1))
 XB = torch.randn(4, 5, 2, dtype=F64, generator=torch.Generator().manual_seed(1))
 YB = torch.zeros(4, 5, dtype=F64)
 FISHER = torch.diag(torch.tensor([1.0, 2.0], dtype=F64))
@@ -528,6 +530,58 @@ def test_design_rejects_unsupported_measures(call):
         call()
 
 
+def counting_scaled():
+    return gpytorch.kernels.ScaleKernel(counting_kernel())
+
+
+WSABI = {
+    "wsabi-negative-y": ({"y": POSITIVE - 0.5}, "non-negative integrand"),
+    "wsabi-nan-y": ({"y": with_nan(POSITIVE)}, "`y`"),
+    "wsabi-y-short": ({"y": POSITIVE[:4]}, "`y` of shape `batch x 5`"),
+    "wsabi-x-wrong-dim": ({"x": X[:, :1]}, "`x` of shape `batch x M x 2`"),
+    "wsabi-x-empty": ({"x": X[:0], "y": POSITIVE[:0]}, "empty sample"),
+    "wsabi-x-nan": ({"x": with_nan(X)}, "`x`"),
+    "wsabi-method": ({"method": "Z"}, "`method` to be 'L'"),
+    "wsabi-method-not-a-string": ({"method": 1}, "`method` to be 'L'"),
+    "wsabi-alpha-above-min": ({"alpha": 1.0}, "`alpha` <= min"),
+    "wsabi-alpha-negative": ({"alpha": -0.1}, "0 <= `alpha`"),
+    "wsabi-alpha-bool": ({"alpha": True}, "`alpha` to be a number"),
+    "wsabi-alpha-nan": ({"alpha": NAN}, "`alpha`"),
+    "wsabi-alpha-shape": ({"alpha": torch.zeros(3, dtype=F64)}, "`alpha` to be a number or of"),
+    "wsabi-box-measure": ({"measure": BOX}, "GaussianMeasure"),
+    "wsabi-matern": ({"kernel": gpytorch.kernels.MaternKernel(nu=2.5)}, "RBFKernel or"),
+    "wsabi-lengthscales": (
+        {"kernel": gpytorch.kernels.RBFKernel(ard_num_dims=3)},
+        "3 lengthscales but the measure lives on R.2",
+    ),
+    "wsabi-active-dims": (
+        {"kernel": gpytorch.kernels.RBFKernel(active_dims=[0])},
+        "act on every coordinate",
+    ),
+    "wsabi-batch-with-fit": ({"x": XB, "y": YB + 1.0}, "one problem at a time"),
+    "wsabi-fit-not-bool": ({"fit": 1}, "`fit` to be True or False"),
+    "wsabi-fit-options-without-fit": ({"fit": False, "max_iter": 3}, "Fitting options"),
+    "wsabi-noise-negative": ({"noise": -1.0}, "`noise`"),
+    "wsabi-measure-batch": (
+        {"measure": GaussianMeasure(torch.zeros(3, 2, dtype=F64), 1.0), "fit": False, "x": XB},
+        "do not broadcast",
+    ),
+}
+
+
+@pytest.mark.parametrize(("changes", "match"), WSABI.values(), ids=WSABI.keys())
+def test_wsabi_rejects_bad_input_before_any_work(changes, match):
+    args = {"kernel": counting_scaled(), "measure": GAUSS, "x": X, "y": POSITIVE}
+    options = {k: v for k, v in changes.items() if k not in args}
+    args.update({k: v for k, v in changes.items() if k in args})
+    if "y" not in changes and args["x"].dim() == 3:
+        args["y"] = torch.ones(args["x"].shape[:-1], dtype=F64)
+    CountingRBF.calls = 0
+    with pytest.raises(InputDataError, match=match):
+        bq.wsabi_integrate(args["kernel"], args["measure"], args["x"], args["y"], **options)
+    assert CountingRBF.calls == 0
+
+
 # a generator of the wrong type is an UnsupportedError (a TypeError), as everywhere
 NOT_A_GENERATOR = {
     "gaussian-sample-not-a-generator": lambda p: GAUSS.sample(3, generator=5),
@@ -649,5 +703,6 @@ def test_the_catalogue_is_as_large_as_promised():
         + len(CHECK)
         + len(NOT_A_GENERATOR)
         + len(EMBEDDING_FUNCTIONS)
+        + len(WSABI)
     )
     assert len(INTEGRATE) >= 35 and total >= 100

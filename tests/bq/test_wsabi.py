@@ -1,0 +1,204 @@
+"""Warped Bayesian quadrature (WSABI-L and WSABI-M) for non-negative integrands."""
+
+from __future__ import annotations
+
+import math
+
+import gpytorch
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy import integrate
+
+import bq
+from bq.wsabi import warped_embeddings
+
+F64 = torch.float64
+
+
+def rbf(outputscale=1.7, lengthscale=(0.6,)):
+    kernel = gpytorch.kernels.ScaleKernel(
+        gpytorch.kernels.RBFKernel(ard_num_dims=len(lengthscale))
+    ).double()
+    kernel.outputscale = torch.tensor(outputscale, dtype=F64)
+    kernel.base_kernel.lengthscale = torch.tensor(lengthscale, dtype=F64)
+    return kernel.requires_grad_(False)
+
+
+def gaussian_1d(mean=0.3, var=0.8):
+    return bq.measures.GaussianMeasure(torch.tensor([mean], dtype=F64), var)
+
+
+def test_pair_and_triple_embeddings_match_quadrature_in_one_dimension():
+    kernel, (mu, var) = rbf(), (0.3, 0.8)
+    measure = gaussian_1d(mu, var)
+    x = torch.tensor([[-0.5], [0.2], [1.4]], dtype=F64)
+    psi, triple, q = warped_embeddings(kernel, measure, x)
+    s, ell = kernel.outputscale.item(), kernel.base_kernel.lengthscale.item()
+
+    def k(a, b):
+        return s * np.exp(-0.5 * (a - b) ** 2 / ell**2)
+
+    def pi(z):
+        return np.exp(-0.5 * (z - mu) ** 2 / var) / np.sqrt(2 * np.pi * var)
+
+    pts = x[:, 0].tolist()
+    tol = {"epsabs": 1e-14, "epsrel": 1e-12}
+    for i, xi in enumerate(pts):
+        for j, xj in enumerate(pts):
+            ref = integrate.quad(lambda z, xi=xi, xj=xj: k(xi, z) * k(z, xj) * pi(z), -12, 12)[0]
+            assert psi[i, j].item() == pytest.approx(ref, rel=1e-10)
+            ref_t = integrate.dblquad(
+                lambda b, a, xi=xi, xj=xj: k(xi, a) * k(a, b) * k(b, xj) * pi(a) * pi(b),
+                -12,
+                12,
+                -12,
+                12,
+                **tol,
+            )[0]
+            assert triple[i, j].item() == pytest.approx(ref_t, rel=1e-10)
+    ref_q = integrate.dblquad(lambda b, a: k(a, b) ** 2 * pi(a) * pi(b), -12, 12, -12, 12, **tol)
+    assert q.item() == pytest.approx(ref_q[0], rel=1e-10)
+
+
+def test_embeddings_factorise_over_the_coordinates_of_a_diagonal_gaussian():
+    kernel = rbf(1.3, (0.6, 1.1))
+    measure = bq.measures.GaussianMeasure(torch.tensor([0.2, -0.4], dtype=F64), [0.7, 1.5])
+    x = measure.sample(5, generator=torch.Generator().manual_seed(0))
+    psi, triple, q = warped_embeddings(kernel, measure, x)
+    parts = []
+    for d, (ell, var) in enumerate([(0.6, 0.7), (1.1, 1.5)]):
+        mean = measure.mean[d].item()
+        scale = 1.3 if d == 0 else 1.0  # the output scale enters once
+        parts.append(warped_embeddings(rbf(scale, (ell,)), gaussian_1d(mean, var), x[:, d : d + 1]))
+    for full, a, b in zip((psi, triple, q), *parts, strict=True):
+        torch.testing.assert_close(full, a * b, rtol=1e-12, atol=0)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    angle=st.floats(0.0, math.pi),
+    variances=st.tuples(st.floats(0.2, 3.0), st.floats(0.2, 3.0)),
+    ell=st.floats(0.3, 2.0),
+    seed=st.integers(0, 2**16),
+)
+def test_embeddings_are_invariant_under_rotations_for_an_isotropic_kernel(
+    angle, variances, ell, seed
+):
+    """A full covariance: rotating the points and the measure about its mean changes nothing."""
+    kernel = rbf(0.9, (ell,))
+    mean = torch.tensor([0.5, -1.0], dtype=F64)
+    diagonal = bq.measures.GaussianMeasure(mean, list(variances))
+    c, s = math.cos(angle), math.sin(angle)
+    rot = torch.tensor([[c, -s], [s, c]], dtype=F64)
+    rotated = bq.measures.GaussianMeasure(
+        mean, rot @ torch.diag(torch.tensor(variances, dtype=F64)) @ rot.T
+    )
+    x = diagonal.sample(4, generator=torch.Generator().manual_seed(seed))
+    x_rot = mean + (x - mean) @ rot.T
+    for a, b in zip(
+        warped_embeddings(kernel, diagonal, x),
+        warped_embeddings(kernel, rotated, x_rot),
+        strict=True,
+    ):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-300)
+
+
+def brute_force_moments(post, measure_mean=0.0, measure_var=1.0, nodes=120):
+    """The WSABI-L/M moments by Gauss-Hermite quadrature of m and C (one dimension)."""
+    z, w = np.polynomial.hermite_e.hermegauss(nodes)
+    grid = torch.tensor(measure_mean + math.sqrt(measure_var) * z, dtype=F64).unsqueeze(-1)
+    weights = torch.tensor(w / math.sqrt(2 * math.pi), dtype=F64)
+    kernel, x = post.kernel, post.x
+    with torch.no_grad():
+        gram = kernel(x, x).to_dense() + post.noise * torch.eye(x.shape[0], dtype=F64)
+        cross = kernel(grid, x).to_dense()
+        m = cross @ torch.linalg.solve(gram, post.g)
+        cov = kernel(grid, grid).to_dense() - cross @ torch.linalg.solve(gram, cross.T)
+    pair = weights[:, None] * weights[None, :]
+    mean = post.alpha + 0.5 * (weights * m.square()).sum()
+    var = (pair * m[:, None] * cov * m[None, :]).sum()
+    if post.method == "M":
+        mean = mean + 0.5 * (weights * cov.diagonal()).sum()
+        var = var + 0.5 * (pair * cov.square()).sum()
+    return mean, var
+
+
+@pytest.mark.parametrize("method", ["L", "M"])
+def test_posterior_moments_match_quadrature_of_the_warped_gp(method):
+    measure = gaussian_1d(0.0, 1.0)
+    x = torch.linspace(-2.5, 2.5, 9, dtype=F64).unsqueeze(-1)
+    f = torch.exp(-2 * (x[:, 0] - 0.5) ** 2) + 0.05
+    post = bq.wsabi_integrate(rbf(0.5, (0.8,)), measure, x, f, method=method, fit=False, noise=1e-4)
+    mean, var = brute_force_moments(post)
+    assert post.mean.item() == pytest.approx(mean.item(), rel=1e-10)
+    assert post.variance.item() == pytest.approx(var.item(), rel=1e-8)
+    assert post.alpha.item() == pytest.approx(0.8 * f.min().item())
+
+
+@pytest.mark.parametrize("method", ["L", "M"])
+def test_fitted_wsabi_recovers_a_gaussian_evidence(method):
+    """Likelihood N(0.5; x, 0.5^2/ 4) under a N(0, 1) prior: the evidence is known."""
+    measure = gaussian_1d(0.0, 1.0)
+    x = torch.linspace(-3, 3, 12, dtype=F64).unsqueeze(-1)
+    f = torch.exp(-2 * (x[:, 0] - 0.5) ** 2)
+    exact = math.sqrt(0.2) * math.exp(-0.1)
+    post = bq.wsabi_integrate(
+        gpytorch.kernels.ScaleKernel(gpytorch.kernels.RBFKernel()), measure, x, f, method=method
+    )
+    assert abs(post.mean.item() - exact) < 3 * post.stddev.item() + 1e-6
+    assert abs(post.mean.item() - exact) < 1e-3
+    low, high = post.confidence_interval(0.95)
+    assert low.item() < post.mean.item() < high.item()
+
+
+def test_moment_matching_adds_the_variance_of_g_to_the_mean():
+    measure = gaussian_1d(0.0, 1.0)
+    x = torch.linspace(-2, 2, 6, dtype=F64).unsqueeze(-1)
+    f = torch.exp(-(x[:, 0] ** 2))
+    kwargs = {"fit": False, "noise": 1e-6}
+    lin = bq.wsabi_integrate(rbf(0.5, (0.7,)), measure, x, f, method="L", **kwargs)
+    mom = bq.wsabi_integrate(rbf(0.5, (0.7,)), measure, x, f, method="M", **kwargs)
+    assert mom.mean.item() > lin.mean.item()
+    assert mom.variance.item() > lin.variance.item()
+
+
+def test_predict_integrates_to_the_posterior_mean():
+    measure = gaussian_1d(0.0, 1.0)
+    x = torch.linspace(-2.5, 2.5, 8, dtype=F64).unsqueeze(-1)
+    f = 1.0 / (1.0 + x[:, 0] ** 2)
+    z, w = np.polynomial.hermite_e.hermegauss(120)
+    grid = torch.tensor(z, dtype=F64).unsqueeze(-1)
+    weights = torch.tensor(w / math.sqrt(2 * math.pi), dtype=F64)
+    moments = {}
+    for method in "LM":
+        post = bq.wsabi_integrate(
+            rbf(0.4, (0.9,)), measure, x, f, method=method, fit=False, noise=1e-5
+        )
+        mean, var = post.predict(grid)
+        assert (var >= 0).all()
+        assert (weights * mean).sum().item() == pytest.approx(post.mean.item(), rel=1e-10)
+        at_data, _ = post.predict(x)
+        assert (at_data - f).abs().max().item() < 1e-3  # up to the noise
+        moments[method] = post.predict(grid)
+    # WSABI-M adds C / 2 to the mean and C^2 / 2 to the variance of WSABI-L
+    half_c = moments["M"][0] - moments["L"][0]
+    assert (half_c >= 0).all()
+    torch.testing.assert_close(moments["M"][1] - moments["L"][1], 2 * half_c.square())
+
+
+def test_a_batch_without_fitting_equals_separate_calls():
+    measure = gaussian_1d(0.0, 1.0)
+    gen = torch.Generator().manual_seed(3)
+    x = torch.randn(3, 7, 1, dtype=F64, generator=gen)
+    f = torch.exp(-((x[..., 0] - 0.3) ** 2))
+    batched = bq.wsabi_integrate(rbf(0.6, (0.8,)), measure, x, f, method="M", fit=False, noise=1e-6)
+    assert batched.mean.shape == (3,) and batched.variance.shape == (3,)
+    for b in range(3):
+        one = bq.wsabi_integrate(
+            rbf(0.6, (0.8,)), measure, x[b], f[b], method="M", fit=False, noise=1e-6
+        )
+        assert one.mean.item() == pytest.approx(batched.mean[b].item(), rel=1e-12)
+        assert one.variance.item() == pytest.approx(batched.variance[b].item(), rel=1e-10)
