@@ -24,7 +24,7 @@ from bq.fitting import (
 from bq.integrate import integrate
 from bq.posterior import IntegralPosterior
 from bq.sparsify import ald_dictionary, inducing_points
-from bq.wsabi import WarpedIntegralPosterior, wsabi_integrate
+from bq.wsabi import WarpedIntegralPosterior, wsabi_adaptive, wsabi_integrate
 
 __version__ = "0.1.0"
 
@@ -50,5 +50,6 @@ __all__ = [
     "pg",
     "select_points",
     "testing",
+    "wsabi_adaptive",
     "wsabi_integrate",
 ]

@@ -46,14 +46,23 @@ from gpytorch.kernels import Kernel, RBFKernel, ScaleKernel
 from torch import Tensor
 
 from bq import _linalg
-from bq._validation import as_tensor, broadcast_batch, check_finite, check_real
+from bq._validation import (
+    as_tensor,
+    broadcast_batch,
+    check_callable,
+    check_finite,
+    check_generator,
+    check_int,
+    check_real,
+)
+from bq.design import AdaptiveResult, _evaluate
 from bq.exceptions import InputDataError
 from bq.fitting import fit_hyperparameters
 from bq.integrate import _clamp_diagonal, _kernel_like
 from bq.measures import GaussianMeasure
 from bq.posterior import IntegralPosterior
 
-__all__ = ["WarpedIntegralPosterior", "wsabi_integrate"]
+__all__ = ["WarpedIntegralPosterior", "wsabi_adaptive", "wsabi_integrate"]
 
 #: the approximations of the warped GP, by name
 METHODS = ("L", "M")
@@ -103,21 +112,13 @@ class WarpedIntegralPosterior(IntegralPosterior):
             raise InputDataError(
                 f"Expected `x` of shape `batch x N x {self.x.shape[-1]}`, got {tuple(x.shape)}."
             )
-        with torch.no_grad():
-            gram = _dense(self.kernel, self.x, self.x)
-            chol = _factor(gram, self.noise)
-            cross = _dense(self.kernel, self.x, x)  # batch x M x N
-            w = torch.linalg.solve_triangular(chol, cross, upper=False)
-            r = torch.linalg.solve_triangular(chol, self.g.unsqueeze(-1), upper=False)
-            m = (w.mT @ r).squeeze(-1)  # batch x N
-            prior = _outputscale(self.kernel, x).unsqueeze(-1)
-            c = (prior - w.square().sum(-2)).clamp_min(0.0)
-            alpha = self.alpha.unsqueeze(-1)
-            mean = alpha + 0.5 * m.square()
-            var = m.square() * c
-            if self.method == "M":
-                mean = mean + 0.5 * c
-                var = var + 0.5 * c.square()
+        m, c = _conditional(self.kernel, self.noise, self.x, self.g, x)
+        alpha = self.alpha.unsqueeze(-1)
+        mean = alpha + 0.5 * m.square()
+        var = m.square() * c
+        if self.method == "M":
+            mean = mean + 0.5 * c
+            var = var + 0.5 * c.square()
         return mean, var
 
 
@@ -246,6 +247,117 @@ def wsabi_integrate(
     )
 
 
+def wsabi_adaptive(
+    f,
+    kernel: Kernel,
+    measure: GaussianMeasure,
+    *,
+    method: str = "L",
+    num_initial: int = 5,
+    budget: int = 50,
+    target_std: float | None = None,
+    batch_size: int = 1,
+    num_candidates: int = 1024,
+    generator: torch.Generator | None = None,
+    callback=None,
+) -> AdaptiveResult:
+    r"""Integrate a non-negative black box by WSABI with active sampling (Gunter et al., 2014).
+
+    Starts from ``num_initial`` draws of the measure. Every round refits the warped GP
+    (:func:`wsabi_integrate`, from data-driven initial hyperparameters), then
+    adds the ``batch_size`` points of largest :math:`V(x)\, \pi(x)^2`, the variance of the
+    integrand's approximate GP times the squared density: where the integral is least known.
+    Points of a batch are chosen one at a time, each as if the ones before it had been observed
+    at the warped GP's mean (which leaves the mean unchanged and shrinks the variance). The
+    candidates are ``num_candidates`` points: half drawn from the measure, half from Gaussians
+    about the evaluated points with the largest values (the fitted lengthscales as standard
+    deviations), so that the search also looks closely where the mass is.
+
+    Args:
+        f: maps ``N x D`` points to ``N`` non-negative values.
+        kernel: ``RBFKernel`` or ``ScaleKernel(RBFKernel)``, fitted in place.
+        measure: a Gaussian measure without batch dimensions.
+        method: ``"L"`` or ``"M"``, for the posterior and the acquisition.
+        num_initial: initial draws of the measure (an integer >= 2).
+        budget: total number of evaluations of ``f``.
+        target_std: stop once the posterior standard deviation is at most this.
+        batch_size: points per round, evaluated as one call of ``f``.
+        num_candidates: candidate points per chosen point (>= 2).
+        generator: random generator for the initial design and the candidates.
+        callback: called as ``callback(num_evaluations, posterior)`` after every round.
+
+    Returns:
+        An :class:`~bq.AdaptiveResult` whose ``posterior`` is a :class:`WarpedIntegralPosterior`.
+    """
+    check_callable(f, "f")
+    method = _check_method(method)
+    if not isinstance(measure, GaussianMeasure):
+        raise InputDataError(
+            "Expected `measure` to be a bq.measures.GaussianMeasure (WSABI's embeddings are in "
+            f"closed form under a Gaussian), got {type(measure).__name__}."
+        )
+    if measure.batch_shape != torch.Size():
+        raise InputDataError(
+            "Expected a measure without batch dimensions, got batch shape "
+            f"{tuple(measure.batch_shape)}."
+        )
+    _check_kernel(kernel, measure.dim)
+    num_initial = check_int(num_initial, "num_initial", minimum=2)
+    budget = check_int(budget, "budget", minimum=num_initial)
+    batch_size = check_int(batch_size, "batch_size", minimum=1)
+    num_candidates = check_int(num_candidates, "num_candidates", minimum=2)
+    if target_std is not None:
+        target_std = check_real(target_std, "target_std", minimum=0.0)
+    check_generator(generator)
+    check_callable(callback, "callback", optional=True)
+    x = measure.sample(num_initial, generator=generator)
+    y = _evaluate(f, x)
+    history: list[dict] = []
+    while True:
+        # a fresh data-driven start every round: a warm start keeps a lengthscale that an early
+        # fit on a few small values sent to infinity there, where its gradient vanishes
+        post = wsabi_integrate(kernel, measure, x, y, method=method, max_iter=100)
+        std = float(post.stddev)
+        history.append({"num_evaluations": x.shape[0], "mean": float(post.mean), "std": std})
+        if callback is not None:
+            callback(x.shape[0], post)
+        converged = target_std is not None and std <= target_std
+        if converged or x.shape[0] >= budget:
+            return AdaptiveResult(post, x, y, history, converged)
+        new = _select(
+            post, measure, y, min(batch_size, budget - x.shape[0]), num_candidates, generator
+        )
+        x = torch.cat([x, new])
+        values = _evaluate(f, new)
+        if bool((values < 0).any()):
+            raise InputDataError(
+                f"Expected `f` to be non-negative, got {float(values.min()):.3g} at a new point."
+            )
+        y = torch.cat([y, values])
+
+
+def _select(post, measure, y, count, num_candidates, generator):
+    """``count`` points of largest ``V(x) pi(x)^2``, greedily with mean-valued fantasies."""
+    x_obs, g_obs = post.x, post.g
+    ell = _squared_lengthscales(post.kernel, measure.dim, x_obs).detach().sqrt()
+    top = x_obs[y.argsort(descending=True)[: min(10, len(y))]]
+    chosen = []
+    for _ in range(count):
+        local = num_candidates // 2
+        pool = measure.sample(num_candidates - local, generator=generator).to(x_obs)
+        centres = top[torch.randint(len(top), (local,), generator=generator)]
+        eps = torch.randn(local, measure.dim, dtype=x_obs.dtype, generator=generator)
+        pool = torch.cat([pool, centres + eps * ell])
+        m, c = _conditional(post.kernel, post.noise, x_obs, g_obs, pool)
+        var = m.square() * c + (0.5 * c.square() if post.method == "M" else 0.0)
+        score = var.clamp_min(1e-300).log() + 2.0 * measure.log_density(pool)
+        best = pool[score.argmax()].unsqueeze(0)
+        chosen.append(best)
+        m_best, _ = _conditional(post.kernel, post.noise, x_obs, g_obs, best)
+        x_obs, g_obs = torch.cat([x_obs, best]), torch.cat([g_obs, m_best])
+    return torch.cat(chosen)
+
+
 # --- closed forms -------------------------------------------------------------------------------
 def warped_embeddings(kernel: Kernel, measure: GaussianMeasure, x: Tensor):
     """``(Psi, T, q)``: the pair and triple embeddings of the points and :math:`\\iint k^2`.
@@ -319,6 +431,17 @@ def _moments(kernel, measure, x, g, alpha, noise, method):
         mean = mean + 0.5 * (s - trace_psi).clamp_min(0.0)
         var = var + 0.5 * (q - 2 * trace_t + trace_pp).clamp_min(0.0)
     return mean, var.clamp_min(0.0)
+
+
+def _conditional(kernel, noise, x_obs, g_obs, x):
+    """The GP posterior of ``g`` at ``x``: mean and variance, each ``batch x N``."""
+    with torch.no_grad():
+        chol = _factor(_dense(kernel, x_obs, x_obs), noise)
+        w = torch.linalg.solve_triangular(chol, _dense(kernel, x_obs, x), upper=False)
+        r = torch.linalg.solve_triangular(chol, g_obs.unsqueeze(-1), upper=False)
+        m = (w.mT @ r).squeeze(-1)
+        prior = _outputscale(kernel, x).unsqueeze(-1)
+        return m, (prior - w.square().sum(-2)).clamp_min(0.0)
 
 
 def _dense(kernel, x1, x2):

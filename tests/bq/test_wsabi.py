@@ -202,3 +202,61 @@ def test_a_batch_without_fitting_equals_separate_calls():
         )
         assert one.mean.item() == pytest.approx(batched.mean[b].item(), rel=1e-12)
         assert one.variance.item() == pytest.approx(batched.variance[b].item(), rel=1e-10)
+
+
+def gaussian_likelihood_2d():
+    """A Gaussian likelihood N(b; x, S) under N(0, I) in 2-D: the evidence is N(b; 0, I + S)."""
+    b = torch.tensor([0.8, -0.5], dtype=F64)
+    s = torch.tensor([0.15, 0.3], dtype=F64)
+
+    def f(x):
+        return torch.exp(-0.5 * ((x - b).square() / s).sum(-1))
+
+    exact = torch.exp(-0.5 * (b.square() / (1 + s)).sum()) * torch.sqrt(s / (1 + s)).prod()
+    return f, exact.item()
+
+
+def test_active_wsabi_finds_the_peak_and_the_evidence():
+    f, exact = gaussian_likelihood_2d()
+    measure = bq.measures.GaussianMeasure(torch.zeros(2, dtype=F64), 1.0)
+    seen = []
+    result = bq.wsabi_adaptive(
+        f,
+        gpytorch.kernels.ScaleKernel(gpytorch.kernels.RBFKernel(ard_num_dims=2)),
+        measure,
+        num_initial=6,
+        budget=30,
+        batch_size=4,
+        generator=torch.Generator().manual_seed(0),
+        callback=lambda n, post: seen.append(n),
+    )
+    assert seen == [6, 10, 14, 18, 22, 26, 30]
+    assert [h["num_evaluations"] for h in result.history] == seen
+    assert result.x.shape == (30, 2) and result.y.shape == (30,)
+    torch.testing.assert_close(result.y, f(result.x))
+    post = result.posterior
+    assert isinstance(post, bq.WarpedIntegralPosterior)
+    assert abs(post.mean.item() - exact) < 3 * post.stddev.item() + 1e-4
+    assert abs(post.mean.item() / exact - 1) < 0.01
+    # the chosen points gather where the likelihood is: above the initial draws of the prior
+    assert f(result.x[6:]).median() > 10 * f(result.x[:6]).median()
+    assert torch.cdist(result.x, result.x).add(torch.eye(30, dtype=F64)).min() > 1e-6
+
+
+def test_active_wsabi_stops_at_the_target():
+    f, _ = gaussian_likelihood_2d()
+    measure = bq.measures.GaussianMeasure(torch.zeros(2, dtype=F64), 1.0)
+    result = bq.wsabi_adaptive(
+        f,
+        gpytorch.kernels.ScaleKernel(gpytorch.kernels.RBFKernel(ard_num_dims=2)),
+        measure,
+        method="M",
+        num_initial=6,
+        budget=60,
+        target_std=1e-2,
+        batch_size=2,
+        generator=torch.Generator().manual_seed(1),
+    )
+    assert result.converged and result.x.shape[0] < 60
+    assert result.posterior.stddev.item() <= 1e-2 < result.history[-2]["std"]
+    assert result.posterior.method == "M"

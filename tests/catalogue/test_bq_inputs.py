@@ -582,6 +582,66 @@ def test_wsabi_rejects_bad_input_before_any_work(changes, match):
     assert CountingRBF.calls == 0
 
 
+class CountingIntegrand:
+    """A non-negative integrand that counts its calls."""
+
+    def __init__(self):
+        self.calls = 0
+
+    def __call__(self, x):
+        self.calls += 1
+        return torch.exp(-x.square().sum(-1))
+
+
+WSABI_ADAPTIVE = {
+    "wsabi-adaptive-f-not-callable": ({"f": 3.0}, UnsupportedError, "`f` to be a callable"),
+    "wsabi-adaptive-box": ({"measure": BOX}, InputDataError, "GaussianMeasure"),
+    "wsabi-adaptive-batched-measure": (
+        {"measure": GaussianMeasure(torch.zeros(3, 2, dtype=F64), 1.0)},
+        InputDataError,
+        "without batch dimensions",
+    ),
+    "wsabi-adaptive-matern": (
+        {"kernel": gpytorch.kernels.MaternKernel()},
+        InputDataError,
+        "RBFKernel or",
+    ),
+    "wsabi-adaptive-method": ({"method": "X"}, InputDataError, "`method` to be 'L'"),
+    "wsabi-adaptive-one-initial": ({"num_initial": 1}, InputDataError, "`num_initial`"),
+    "wsabi-adaptive-budget-below-initial": (
+        {"num_initial": 5, "budget": 4},
+        InputDataError,
+        "`budget`",
+    ),
+    "wsabi-adaptive-batch-zero": ({"batch_size": 0}, InputDataError, "`batch_size`"),
+    "wsabi-adaptive-candidates": ({"num_candidates": 1}, InputDataError, "`num_candidates`"),
+    "wsabi-adaptive-target": ({"target_std": -1.0}, InputDataError, "`target_std`"),
+    "wsabi-adaptive-generator": ({"generator": 0}, UnsupportedError, "`generator`"),
+    "wsabi-adaptive-callback": ({"callback": 1}, UnsupportedError, "`callback`"),
+}
+
+
+@pytest.mark.parametrize(
+    ("changes", "error", "match"), WSABI_ADAPTIVE.values(), ids=WSABI_ADAPTIVE.keys()
+)
+def test_wsabi_adaptive_rejects_bad_input_before_any_evaluation(changes, error, match):
+    f = CountingIntegrand()
+    args = {"f": f, "kernel": counting_scaled(), "measure": GAUSS}
+    options = {k: v for k, v in changes.items() if k not in args}
+    args.update({k: v for k, v in changes.items() if k in args})
+    with pytest.raises(error, match=match):
+        bq.wsabi_adaptive(args["f"], args["kernel"], args["measure"], **options)
+    assert f.calls == 0
+
+
+def test_wsabi_adaptive_rejects_a_negative_value_when_it_comes():
+    def f(x):
+        return torch.cos(3 * x[:, 0])
+
+    with pytest.raises(InputDataError, match="non-negative"):
+        bq.wsabi_adaptive(f, counting_scaled(), GAUSS, num_initial=4, budget=6)
+
+
 # a generator of the wrong type is an UnsupportedError (a TypeError), as everywhere
 NOT_A_GENERATOR = {
     "gaussian-sample-not-a-generator": lambda p: GAUSS.sample(3, generator=5),
@@ -704,5 +764,6 @@ def test_the_catalogue_is_as_large_as_promised():
         + len(NOT_A_GENERATOR)
         + len(EMBEDDING_FUNCTIONS)
         + len(WSABI)
+        + len(WSABI_ADAPTIVE)
     )
     assert len(INTEGRATE) >= 35 and total >= 100
