@@ -260,3 +260,27 @@ def test_active_wsabi_stops_at_the_target():
     assert result.converged and result.x.shape[0] < 60
     assert result.posterior.stddev.item() <= 1e-2 < result.history[-2]["std"]
     assert result.posterior.method == "M"
+
+
+def test_embeddings_match_seeded_monte_carlo_under_a_full_covariance_in_three_dimensions():
+    kernel = rbf(0.8, (0.7, 1.2, 0.9))
+    cov = torch.tensor([[1.0, 0.4, -0.2], [0.4, 0.8, 0.1], [-0.2, 0.1, 0.6]], dtype=F64)
+    measure = bq.measures.GaussianMeasure(torch.tensor([0.3, -0.2, 0.5], dtype=F64), cov)
+    x = measure.sample(4, generator=torch.Generator().manual_seed(0))
+    psi, triple, q = warped_embeddings(kernel, measure, x)
+    n = 200_000
+    a = measure.sample(n, generator=torch.Generator().manual_seed(1))
+    b = measure.sample(n, generator=torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        ka, kb = kernel(x, a).to_dense(), kernel(x, b).to_dense()  # 4 x n
+        kab = kernel(a, b, diag=True)  # n
+    samples = {
+        "Psi": ka.unsqueeze(1) * ka.unsqueeze(0),  # 4 x 4 x n
+        "T": ka.unsqueeze(1) * kab * kb.unsqueeze(0),
+        "Q": kab.square().unsqueeze(0).unsqueeze(0),
+    }
+    for name, exact in (("Psi", psi), ("T", triple), ("Q", q.reshape(1, 1))):
+        draws = samples[name]
+        mean, se = draws.mean(-1), draws.std(-1) / math.sqrt(n)
+        z = ((mean - exact) / se).abs().max().item()
+        assert z < 4.5, f"{name}: {z:.1f} standard errors off"
