@@ -25,10 +25,10 @@ with :math:`s` the output scale, :math:`\Lambda = \mathrm{diag}(\ell^2)`, :math:
 
     T_{ij} = \iint k(x_i, x) k(x, x') k(x', x_j) \, d\pi \, d\pi
       = s^3 \Big(\frac{|\Lambda|^2}{|\Lambda + \Sigma| |\Lambda + 3\Sigma|}\Big)^{1/2}
-        e^{-\frac12 u_i^\top Q u_i - \frac12 u_j^\top Q u_j + u_i^\top R u_j},
+        e^{-\frac14 (u_i + u_j)^\top (\Lambda + \Sigma)^{-1} (u_i + u_j)
+           - \frac14 (u_i - u_j)^\top N (u_i - u_j)},
 
-with :math:`Q, R = \tfrac13 \Lambda^{-1} \pm \tfrac12 (\Lambda + \Sigma)^{-1}
-+ \tfrac1{18} (\Lambda/3 + \Sigma)^{-1}`, and
+with :math:`N = \tfrac23 \Lambda^{-1} + \tfrac19 (\Lambda/3 + \Sigma)^{-1}`, and
 
 .. math::
     E_L[F] = \alpha + \tfrac12 a^\top \Psi a, \qquad
@@ -41,8 +41,11 @@ with :math:`Q, R = \tfrac13 \Lambda^{-1} \pm \tfrac12 (\Lambda + \Sigma)^{-1}
 
 from __future__ import annotations
 
+import warnings
+from dataclasses import dataclass, replace
+
 import torch
-from gpytorch.kernels import Kernel, RBFKernel, ScaleKernel
+from gpytorch.kernels import Kernel, RBFKernel, RBFKernelGrad, ScaleKernel
 from torch import Tensor
 
 from bq import _linalg
@@ -56,7 +59,7 @@ from bq._validation import (
     check_real,
 )
 from bq.design import AdaptiveResult, _evaluate
-from bq.exceptions import InputDataError
+from bq.exceptions import InputDataError, NumericalWarning
 from bq.fitting import fit_hyperparameters
 from bq.integrate import _clamp_diagonal, _kernel_like
 from bq.measures import GaussianMeasure
@@ -66,6 +69,9 @@ __all__ = ["WarpedIntegralPosterior", "wsabi_adaptive", "wsabi_integrate"]
 
 #: the approximations of the warped GP, by name
 METHODS = ("L", "M")
+
+#: the options of :func:`bq.fit_hyperparameters` that a fit of the warped GP takes
+FIT_OPTIONS = ("min_noise", "max_iter", "initialize")
 
 #: the default offset is this fraction of the smallest observation (Gunter et al., 2014)
 ALPHA_FRACTION = 0.8
@@ -85,7 +91,7 @@ class WarpedIntegralPosterior(IntegralPosterior):
         x: the inputs; ``g``: the warped observations :math:`\\sqrt{2(f - \\alpha)}`.
     """
 
-    def __init__(self, mean, covariance, *, method, alpha, kernel, noise, x, g) -> None:
+    def __init__(self, mean, covariance, *, method, alpha, kernel, noise, x, g, scale) -> None:
         super().__init__(mean, covariance, torch.Size(), torch.Size())
         self.method = method
         self.alpha = alpha
@@ -93,12 +99,13 @@ class WarpedIntegralPosterior(IntegralPosterior):
         self.noise = noise
         self.x = x
         self.g = g
+        self._scale = scale  # batch: the power of two that brought y to order one
 
     def predict(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """The approximate GP of the integrand at new points: mean and variance.
 
         Args:
-            x: ``batch x N x D`` points.
+            x: ``batch x N x D`` points (the batch broadcasts against the posterior's).
 
         Returns:
             ``(mean, variance)``, each ``batch x N``: :math:`\\alpha + \\tfrac12 m^2` and
@@ -112,14 +119,10 @@ class WarpedIntegralPosterior(IntegralPosterior):
             raise InputDataError(
                 f"Expected `x` of shape `batch x N x {self.x.shape[-1]}`, got {tuple(x.shape)}."
             )
-        m, c = _conditional(self.kernel, self.noise, self.x, self.g, x)
-        alpha = self.alpha.unsqueeze(-1)
-        mean = alpha + 0.5 * m.square()
-        var = m.square() * c
-        if self.method == "M":
-            mean = mean + 0.5 * c
-            var = var + 0.5 * c.square()
-        return mean, var
+        broadcast_batch(x.shape[:-2], self.batch_shape, names=("x", "the posterior"))
+        state = _State.of(self.kernel, self.noise, self.x, self.g, self.alpha, self._scale)
+        mean, var = state.predict(x.to(torch.float64), self.method)
+        return mean.to(x.dtype), var.to(x.dtype)
 
 
 def wsabi_integrate(
@@ -216,11 +219,26 @@ def wsabi_integrate(
         raise InputDataError(
             f"Fitting options {sorted(fit_kwargs)} were given with `fit=False`; drop them or fit."
         )
+    unknown = set(fit_kwargs) - set(FIT_OPTIONS)
+    if unknown:
+        raise InputDataError(
+            f"Unknown fitting option(s) {sorted(unknown)} of `wsabi_integrate`; expected some of "
+            f"{', '.join(FIT_OPTIONS)} (the GP of g has a zero mean and its noise is `noise`)."
+        )
+    if fit and kernel.batch_shape != torch.Size():
+        raise InputDataError(
+            "Hyperparameters are fitted to one problem at a time: with `fit=True`, expected a "
+            f"kernel without batch dimensions, got batch shape {tuple(kernel.batch_shape)}."
+        )
     if noise is not None:
         noise = check_real(noise, "noise", minimum=0.0)
     alpha = _alpha(alpha, y)
     batch = broadcast_batch(
-        x.shape[:-2], y.shape[:-1], measure.batch_shape, names=("x", "y", "measure")
+        x.shape[:-2],
+        y.shape[:-1],
+        measure.batch_shape,
+        kernel.batch_shape,
+        names=("x", "y", "measure", "kernel"),
     )
     g = torch.sqrt((2.0 * (y - alpha.unsqueeze(-1))).clamp_min(0.0))
 
@@ -230,11 +248,11 @@ def wsabi_integrate(
     else:
         kernel = _kernel_like(kernel, x)
         noise_value = 0.0 if noise is None else noise
-    measure = measure.to(dtype=x.dtype, device=x.device)
-    with torch.no_grad():
-        mean, var = _moments(kernel, measure, x, g, alpha, noise_value, method)
-    mean = mean.expand(batch).reshape(*batch, 1, 1)
-    cov = _clamp_diagonal(var.expand(batch).reshape(*batch, 1, 1, 1))
+    scale = _power_of_two(y.amax(-1))
+    state = _State.of(kernel, noise_value, x, g, alpha, scale)
+    mean, var = state.moments(measure, method)
+    mean = mean.to(x.dtype).expand(batch).reshape(*batch, 1, 1)
+    cov = _clamp_diagonal(var.to(x.dtype).expand(batch).reshape(*batch, 1, 1, 1))
     return WarpedIntegralPosterior(
         mean,
         cov,
@@ -244,6 +262,7 @@ def wsabi_integrate(
         noise=noise_value,
         x=x,
         g=g,
+        scale=scale,
     )
 
 
@@ -268,7 +287,8 @@ def wsabi_adaptive(
     adds the ``batch_size`` points of largest :math:`V(x)\, \pi(x)^2`, the variance of the
     integrand's approximate GP times the squared density: where the integral is least known.
     Points of a batch are chosen one at a time, each as if the ones before it had been observed
-    at the warped GP's mean (which leaves the mean unchanged and shrinks the variance). The
+    with :math:`g` at its posterior mean (which leaves that mean unchanged and shrinks the
+    variance; under WSABI-M the warped mean falls with it). The
     candidates are ``num_candidates`` points: half drawn from the measure, half from Gaussians
     about the evaluated points with the largest values (the fitted lengthscales as standard
     deviations), so that the search also looks closely where the mass is.
@@ -280,7 +300,9 @@ def wsabi_adaptive(
         method: ``"L"`` or ``"M"``, for the posterior and the acquisition.
         num_initial: initial draws of the measure (an integer >= 2).
         budget: total number of evaluations of ``f``.
-        target_std: stop once the posterior standard deviation is at most this.
+        target_std: stop once the posterior standard deviation is at most this, from the
+            second round on (the first posterior has seen only draws of the prior, which may
+            all miss the peak: it can be confident and wrong).
         batch_size: points per round, evaluated as one call of ``f``.
         num_candidates: candidate points per chosen point (>= 2).
         generator: random generator for the initial design and the candidates.
@@ -311,7 +333,7 @@ def wsabi_adaptive(
     check_generator(generator)
     check_callable(callback, "callback", optional=True)
     x = measure.sample(num_initial, generator=generator)
-    y = _evaluate(f, x)
+    y = _nonnegative(_evaluate(f, x))
     history: list[dict] = []
     while True:
         # a fresh data-driven start every round: a warm start keeps a lengthscale that an early
@@ -321,147 +343,235 @@ def wsabi_adaptive(
         history.append({"num_evaluations": x.shape[0], "mean": float(post.mean), "std": std})
         if callback is not None:
             callback(x.shape[0], post)
-        converged = target_std is not None and std <= target_std
+        # the first posterior has seen only draws of the prior, which may all miss the peak:
+        # it can be confident and wrong, so it never ends the loop
+        converged = target_std is not None and len(history) > 1 and std <= target_std
         if converged or x.shape[0] >= budget:
             return AdaptiveResult(post, x, y, history, converged)
         new = _select(
             post, measure, y, min(batch_size, budget - x.shape[0]), num_candidates, generator
         )
         x = torch.cat([x, new])
-        values = _evaluate(f, new)
-        if bool((values < 0).any()):
-            raise InputDataError(
-                f"Expected `f` to be non-negative, got {float(values.min()):.3g} at a new point."
-            )
-        y = torch.cat([y, values])
+        y = torch.cat([y, _nonnegative(_evaluate(f, new))])
+
+
+def _nonnegative(values: Tensor) -> Tensor:
+    if bool((values < 0).any()):
+        raise InputDataError(
+            f"Expected `f` to be non-negative, got {float(values.min()):.3g}; WSABI's warping "
+            "f = alpha + g^2 / 2 cannot represent negative values."
+        )
+    return values
 
 
 def _select(post, measure, y, count, num_candidates, generator):
     """``count`` points of largest ``V(x) pi(x)^2``, greedily with mean-valued fantasies."""
-    x_obs, g_obs = post.x, post.g
-    ell = _squared_lengthscales(post.kernel, measure.dim, x_obs).detach().sqrt()
-    top = x_obs[y.argsort(descending=True)[: min(10, len(y))]]
+    state = _State.of(post.kernel, post.noise, post.x, post.g, post.alpha, post._scale)
+    x = post.x
+    ell = state.ell.to(x)
+    top = x[y.argsort(descending=True)[: min(10, len(y))]]
     chosen = []
     for _ in range(count):
         local = num_candidates // 2
-        pool = measure.sample(num_candidates - local, generator=generator).to(x_obs)
-        centres = top[torch.randint(len(top), (local,), generator=generator)]
-        eps = torch.randn(local, measure.dim, dtype=x_obs.dtype, generator=generator)
+        pool = measure.sample(num_candidates - local, generator=generator).to(x)
+        centres = top[torch.randint(len(top), (local,), generator=generator, device=x.device)]
+        eps = torch.randn(local, measure.dim, dtype=x.dtype, device=x.device, generator=generator)
         pool = torch.cat([pool, centres + eps * ell])
-        m, c = _conditional(post.kernel, post.noise, x_obs, g_obs, pool)
-        var = m.square() * c + (0.5 * c.square() if post.method == "M" else 0.0)
-        score = var.clamp_min(1e-300).log() + 2.0 * measure.log_density(pool)
+        _, var = state.predict(pool.to(torch.float64), post.method)
+        tiny = torch.finfo(var.dtype).tiny
+        score = var.clamp_min(tiny).log() + 2.0 * measure.log_density(pool).to(var)
         best = pool[score.argmax()].unsqueeze(0)
         chosen.append(best)
-        m_best, _ = _conditional(post.kernel, post.noise, x_obs, g_obs, best)
-        x_obs, g_obs = torch.cat([x_obs, best]), torch.cat([g_obs, m_best])
+        state = state.with_mean_observation(best.to(torch.float64))
     return torch.cat(chosen)
 
 
 # --- closed forms -------------------------------------------------------------------------------
-def warped_embeddings(kernel: Kernel, measure: GaussianMeasure, x: Tensor):
-    """``(Psi, T, q)``: the pair and triple embeddings of the points and :math:`\\iint k^2`.
+def _pair_sq(a: Tensor, b: Tensor) -> Tensor:
+    """Squared distances of every row of ``a`` to every row of ``b``, without cancellation."""
+    return torch.cdist(a, b, compute_mode="donot_use_mm_for_euclid_dist").square()
 
-    ``Psi`` and ``T`` are ``batch x M x M`` (see the module docstring), ``q`` is ``batch``.
+
+def _logdet(matrix: Tensor) -> Tensor:
+    chol = _linalg.cholesky(matrix, name="measure covariance plus lengthscale matrix")
+    return 2 * chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+
+
+def _unit_embeddings(ell: Tensor, measure: GaussianMeasure, x: Tensor):
+    """``(Psi, T, Q)`` of the unit-scale RBF kernel (lengthscales ``ell``, ``kb x D``).
+
+    Every exponent is a negative sum of squares (differences and sums of whitened points), so
+    none can come out positive by cancellation, whatever the lengthscales.
     """
-    s = _outputscale(kernel, x)  # kb
-    lam = _squared_lengthscales(kernel, measure.dim, x)  # kb x D
-    sigma = measure.covariance_matrix.to(x)  # mb x D x D
-    u = x - measure.mean.to(x).unsqueeze(-2)  # b x M x D
+    lam = ell.square()
     lam_mat = torch.diag_embed(lam)
     log_lam = lam.log().sum(-1)
+    sigma = measure.covariance_matrix.to(x)
+    u = x - measure.mean.to(x).unsqueeze(-2)  # b x M x D
 
-    def logdet(matrix):
-        return 2 * _linalg.cholesky(matrix, name="measure plus lengthscale matrix").diagonal(
-            dim1=-2, dim2=-1
-        ).log().sum(-1)
+    def whiten(matrix):  # rows L^-1 u_i with L L^T = matrix
+        chol = _linalg.cholesky(matrix, name="measure covariance plus lengthscale matrix")
+        return torch.linalg.solve_triangular(chol, u.mT, upper=False).mT
 
-    def inverse(matrix):
-        return torch.cholesky_inverse(_linalg.cholesky(matrix, name="measure matrix"))
-
-    def form(left, matrix, right):  # u_i^T A u_j for every pair: b x M x M
-        return left @ matrix @ right.mT
-
-    # Psi
-    w = inverse(0.5 * lam_mat + sigma)
-    p = torch.diag_embed(1.0 / lam)
-    cross_w = form(u, w, u)
-    quad_w = cross_w.diagonal(dim1=-2, dim2=-1)  # u_i^T W u_i
-    quad_p = (u.square() / lam.unsqueeze(-2)).sum(-1)
-    cross_p = form(u, p, u)
-    delta = quad_p.unsqueeze(-1) + quad_p.unsqueeze(-2) - 2 * cross_p
-    centre = 0.25 * (quad_w.unsqueeze(-1) + quad_w.unsqueeze(-2) + 2 * cross_w)
-    log_det_psi = 0.5 * (logdet(lam_mat + 2 * sigma) - log_lam)
-    s2 = s.square()
-    psi = s2[..., None, None] * torch.exp(
-        -0.25 * delta - 0.5 * centre - log_det_psi[..., None, None]
+    # Psi: exp(-|d|^2_{Lambda^-1} / 4 - |c|^2_{(Lambda/2 + Sigma)^-1} / 8),
+    # d = u_i - u_j and c = u_i + u_j
+    scaled = u / ell.unsqueeze(-2)
+    half = whiten(0.5 * lam_mat + sigma)
+    log_psi = -0.25 * _pair_sq(scaled, scaled) - 0.125 * _pair_sq(half, -half)
+    log_psi = log_psi - 0.5 * (_logdet(lam_mat + 2 * sigma) - log_lam)[..., None, None]
+    # T: exp(-|c|^2_{(Lambda + Sigma)^-1} / 4 - |d|^2_M / 4),
+    # M = 2/3 Lambda^-1 + 1/9 (Lambda/3 + Sigma)^-1
+    sums = whiten(lam_mat + sigma)
+    third = torch.cholesky_inverse(
+        _linalg.cholesky(lam_mat / 3 + sigma, name="measure covariance plus lengthscale matrix")
     )
-
-    # T
-    e = inverse(lam_mat + sigma)
-    f = inverse(lam_mat / 3.0 + sigma)
-    q_mat = p / 3.0 + 0.5 * e + f / 18.0
-    r_mat = p / 3.0 - 0.5 * e + f / 18.0
-    quad_q = form(u, q_mat, u).diagonal(dim1=-2, dim2=-1)
-    log_det_t = 0.5 * (logdet(lam_mat + sigma) + logdet(lam_mat + 3 * sigma) - 2 * log_lam)
-    expo = -0.5 * quad_q.unsqueeze(-1) - 0.5 * quad_q.unsqueeze(-2) + form(u, r_mat, u)
-    t = (s2 * s)[..., None, None] * torch.exp(expo - log_det_t[..., None, None])
-
-    # the double integral of k^2 (an RBF kernel with half the squared lengthscales)
-    q = s2 * torch.exp(-0.5 * (logdet(lam_mat + 4 * sigma) - log_lam))
-    return psi, t, q
+    diff_metric = torch.diag_embed(2.0 / (3.0 * lam)) + third / 9.0
+    root = _linalg.cholesky(diff_metric, name="difference metric of the triple embedding")
+    diffs = u @ root  # (u_i - u_j)^T root root^T (u_i - u_j) = |root^T (u_i - u_j)|^2
+    log_t = -0.25 * _pair_sq(sums, -sums) - 0.25 * _pair_sq(diffs, diffs)
+    log_det_t = 0.5 * (_logdet(lam_mat + sigma) + _logdet(lam_mat + 3 * sigma) - 2 * log_lam)
+    log_t = log_t - log_det_t[..., None, None]
+    # Q: the unit kernel squared has squared lengthscales Lambda / 2
+    q = torch.exp(-0.5 * (_logdet(lam_mat + 4 * sigma) - log_lam))
+    return log_psi.exp(), log_t.exp(), q
 
 
-def _moments(kernel, measure, x, g, alpha, noise, method):
-    psi, t, q = warped_embeddings(kernel, measure, x)
-    gram = _dense(kernel, x, x)
-    chol = _factor(gram, noise)
-    a = torch.cholesky_solve(g.unsqueeze(-1), chol)  # b x M x 1
-    psi_a = psi @ a
-    mean = alpha + 0.5 * (a.mT @ psi_a).reshape(a.shape[:-2])
-    proj = torch.linalg.solve_triangular(chol, psi_a, upper=False)
-    var = (a.mT @ t @ a).reshape(a.shape[:-2]) - proj.square().sum((-2, -1))
-    if method == "M":
-        s = _outputscale(kernel, x)
-        k_psi = torch.cholesky_solve(psi, chol)  # K^-1 Psi
-        k_t = torch.cholesky_solve(t, chol)
-        trace_psi = k_psi.diagonal(dim1=-2, dim2=-1).sum(-1)
-        trace_t = k_t.diagonal(dim1=-2, dim2=-1).sum(-1)
-        trace_pp = (k_psi * k_psi.mT).sum((-2, -1))
-        mean = mean + 0.5 * (s - trace_psi).clamp_min(0.0)
-        var = var + 0.5 * (q - 2 * trace_t + trace_pp).clamp_min(0.0)
-    return mean, var.clamp_min(0.0)
+def warped_embeddings(kernel: Kernel, measure: GaussianMeasure, x: Tensor):
+    """``(Psi, T, Q)``: the pair and triple embeddings of the points and :math:`\\iint k^2`.
 
-
-def _conditional(kernel, noise, x_obs, g_obs, x):
-    """The GP posterior of ``g`` at ``x``: mean and variance, each ``batch x N``."""
+    ``Psi`` and ``T`` are ``batch x M x M`` (see the module docstring), ``Q`` is ``batch``; they
+    are computed in float64 and returned in ``x``'s dtype.
+    """
     with torch.no_grad():
-        chol = _factor(_dense(kernel, x_obs, x_obs), noise)
-        w = torch.linalg.solve_triangular(chol, _dense(kernel, x_obs, x), upper=False)
-        r = torch.linalg.solve_triangular(chol, g_obs.unsqueeze(-1), upper=False)
+        x64 = x.to(torch.float64)
+        s = _outputscale(kernel, x64)
+        ell = _squared_lengthscales(kernel, measure.dim, x64).sqrt()
+        psi, t, q = _unit_embeddings(ell, measure.to(dtype=torch.float64, device=x.device), x64)
+        s2 = s.square()
+        out = (s2[..., None, None] * psi, (s2 * s)[..., None, None] * t, s2 * q)
+    return tuple(v.to(x.dtype) for v in out)
+
+
+@dataclass(frozen=True)
+class _State:
+    """The GP of ``g`` in float64 and in units where ``y`` is of order one.
+
+    With ``y = c y'`` (``c`` a power of two), ``g = sqrt(c) g'``; the kernel is
+    ``s k_1`` with ``k_1`` the unit-scale RBF kernel, and ``B = K_1 + (noise / s) I``. Then
+    ``m = k_1(x, X) B^-1 g`` and ``C = s (k_1(x, x) - k_1(x, X) B^-1 k_1(X, x))``, and in the
+    scaled units the output scale is ``s' = s / c``: no power of ``s`` or ``y`` beyond the
+    second is ever formed, so tiny or huge likelihoods neither underflow nor overflow on the
+    way (only the variance of the result, ``c^2`` times its scaled value, can).
+    """
+
+    x: Tensor  # b x M x D
+    g: Tensor  # b x M, scaled
+    alpha: Tensor  # b, scaled
+    ell: Tensor  # kb x D
+    s: Tensor  # b: the output scale, scaled
+    ratio: Tensor  # b: noise / s
+    scale: Tensor  # b: c
+
+    @classmethod
+    def of(cls, kernel, noise, x, g, alpha, scale):
+        with torch.no_grad():
+            f64 = torch.float64
+            scale = scale.to(f64)
+            s = _outputscale(kernel, x).to(f64)
+            ell = _squared_lengthscales(kernel, x.shape[-1], x).to(f64).sqrt()
+            ratio = torch.as_tensor(noise, dtype=f64, device=x.device) / s
+            return cls(
+                x=x.to(f64),
+                g=g.to(f64) / scale.sqrt().unsqueeze(-1),
+                alpha=alpha.to(f64) / scale,
+                ell=ell,
+                s=s / scale,
+                ratio=ratio,
+                scale=scale,
+            )
+
+    def _unit(self, a: Tensor, b: Tensor) -> Tensor:
+        e = self.ell.unsqueeze(-2)
+        return torch.exp(-0.5 * _pair_sq(a / e, b / e))
+
+    def _factor(self) -> Tensor:
+        gram = self._unit(self.x, self.x)
+        eye = torch.eye(gram.shape[-1], dtype=gram.dtype, device=gram.device)
+        return _linalg.cholesky(gram + self.ratio[..., None, None] * eye, name="kernel matrix of g")
+
+    def conditional(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """``g``'s posterior mean and variance at ``x`` (``batch x N``), scaled."""
+        chol = self._factor()
+        w = torch.linalg.solve_triangular(chol, self._unit(self.x, x), upper=False)
+        r = torch.linalg.solve_triangular(chol, self.g.unsqueeze(-1), upper=False)
         m = (w.mT @ r).squeeze(-1)
-        prior = _outputscale(kernel, x).unsqueeze(-1)
-        return m, (prior - w.square().sum(-2)).clamp_min(0.0)
+        c = self.s.unsqueeze(-1) * (1.0 - w.square().sum(-2)).clamp_min(0.0)
+        return m, c
+
+    def predict(self, x: Tensor, method: str) -> tuple[Tensor, Tensor]:
+        """The warped GP's mean and variance at ``x``, in the units of ``y``."""
+        m, c = self.conditional(x)
+        mean = self.alpha.unsqueeze(-1) + 0.5 * m.square()
+        var = m.square() * c
+        if method == "M":
+            mean = mean + 0.5 * c
+            var = var + 0.5 * c.square()
+        scale = self.scale.unsqueeze(-1)
+        return torch.broadcast_tensors(mean * scale, var * scale.square())
+
+    def with_mean_observation(self, x: Tensor) -> _State:
+        """The state with ``g`` observed at ``x`` at its posterior mean (a fantasy: the mean of
+        ``g`` stays as it is, its variance shrinks)."""
+        m, _ = self.conditional(x)
+        return replace(self, x=torch.cat([self.x, x], dim=-2), g=torch.cat([self.g, m], dim=-1))
+
+    def moments(self, measure: GaussianMeasure, method: str) -> tuple[Tensor, Tensor]:
+        """The integral's mean and variance (module docstring), in the units of ``y``."""
+        with torch.no_grad():
+            measure = measure.to(dtype=torch.float64, device=self.x.device)
+            psi, t, q = _unit_embeddings(self.ell, measure, self.x)
+            chol = self._factor()
+            a = torch.cholesky_solve(self.g.unsqueeze(-1), chol)  # B^-1 g
+            psi_a = psi @ a
+            mean = self.alpha + 0.5 * (a.mT @ psi_a)[..., 0, 0]
+            proj = torch.linalg.solve_triangular(chol, psi_a, upper=False)
+            var = self.s * ((a.mT @ t @ a)[..., 0, 0] - proj.square().sum((-2, -1)))
+            if method == "M":
+                b_psi = torch.cholesky_solve(psi, chol)
+                b_t = torch.cholesky_solve(t, chol)
+                trace_psi = b_psi.diagonal(dim1=-2, dim2=-1).sum(-1)
+                trace_t = b_t.diagonal(dim1=-2, dim2=-1).sum(-1)
+                trace_pp = (b_psi * b_psi.mT).sum((-2, -1))
+                mean = mean + 0.5 * self.s * (1.0 - trace_psi).clamp_min(0.0)
+                var = var + 0.5 * self.s.square() * (q - 2 * trace_t + trace_pp).clamp_min(0.0)
+            var = var.clamp_min(0.0)
+            mean, var = mean * self.scale, var * self.scale.square()
+        if bool(((var == 0) & (self.s > 0)).any()) or not bool(torch.isfinite(var).all()):
+            warnings.warn(
+                "The posterior variance of the integral is not representable in float64 at the "
+                f"scale of `y` (largest value {float(self.scale.max()):.3g}): it is "
+                f"{float(var.min()):.3g}; the mean is exact. Scale `y` to order one.",
+                NumericalWarning,
+                stacklevel=4,
+            )
+        return mean, var
 
 
-def _dense(kernel, x1, x2):
-    return kernel(x1, x2).to_dense()
-
-
-def _factor(gram, noise):
-    matrix = gram + noise * torch.eye(gram.shape[-1], dtype=gram.dtype, device=gram.device)
-    return _linalg.cholesky(matrix, name="kernel matrix of g plus noise")
+def _power_of_two(largest: Tensor) -> Tensor:
+    """``2**round(log2(largest))``, or 1 where ``largest`` is 0."""
+    exponent = torch.where(largest > 0, largest.clamp_min(torch.finfo(largest.dtype).tiny), 1.0)
+    return torch.exp2(torch.round(torch.log2(exponent.to(torch.float64))))
 
 
 def _outputscale(kernel, like: Tensor) -> Tensor:
     if isinstance(kernel, ScaleKernel):
-        return kernel.outputscale.to(like)
+        return kernel.outputscale.detach().to(like)
     return torch.ones(kernel.batch_shape, dtype=like.dtype, device=like.device)
 
 
 def _squared_lengthscales(kernel, dim, like):
     base = kernel.base_kernel if isinstance(kernel, ScaleKernel) else kernel
-    ell = base.lengthscale.to(like).squeeze(-2)
+    ell = base.lengthscale.detach().to(like).squeeze(-2)
     return ell.square().expand(*ell.shape[:-1], dim)
 
 
@@ -476,7 +586,7 @@ def _check_method(method) -> str:
 
 def _check_kernel(kernel, dim: int) -> None:
     base = kernel.base_kernel if isinstance(kernel, ScaleKernel) else kernel
-    if not isinstance(base, RBFKernel):
+    if not isinstance(base, RBFKernel) or isinstance(base, RBFKernelGrad):
         raise InputDataError(
             "Expected `kernel` to be gpytorch's RBFKernel or ScaleKernel(RBFKernel) (WSABI's "
             f"embeddings are in closed form for it), got {_describe(kernel)}."

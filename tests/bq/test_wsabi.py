@@ -140,7 +140,7 @@ def test_posterior_moments_match_quadrature_of_the_warped_gp(method):
 
 @pytest.mark.parametrize("method", ["L", "M"])
 def test_fitted_wsabi_recovers_a_gaussian_evidence(method):
-    """Likelihood N(0.5; x, 0.5^2/ 4) under a N(0, 1) prior: the evidence is known."""
+    """The likelihood exp(-2 (x - 0.5)^2) under a N(0, 1) prior: its integral is known."""
     measure = gaussian_1d(0.0, 1.0)
     x = torch.linspace(-3, 3, 12, dtype=F64).unsqueeze(-1)
     f = torch.exp(-2 * (x[:, 0] - 0.5) ** 2)
@@ -205,7 +205,7 @@ def test_a_batch_without_fitting_equals_separate_calls():
 
 
 def gaussian_likelihood_2d():
-    """A Gaussian likelihood N(b; x, S) under N(0, I) in 2-D: the evidence is N(b; 0, I + S)."""
+    """exp(-|x - b|^2_S / 2) under N(0, I) in 2-D, whose integral is known."""
     b = torch.tensor([0.8, -0.5], dtype=F64)
     s = torch.tensor([0.15, 0.3], dtype=F64)
 
@@ -284,3 +284,123 @@ def test_embeddings_match_seeded_monte_carlo_under_a_full_covariance_in_three_di
         mean, se = draws.mean(-1), draws.std(-1) / math.sqrt(n)
         z = ((mean - exact) / se).abs().max().item()
         assert z < 4.5, f"{name}: {z:.1f} standard errors off"
+
+
+def brute_force_moments_2d(post, nodes=50):
+    """WSABI-L/M moments under N(0, I) in 2-D by a Gauss-Hermite product grid."""
+    z, w = np.polynomial.hermite_e.hermegauss(nodes)
+    grid = torch.tensor(np.stack(np.meshgrid(z, z, indexing="ij"), -1).reshape(-1, 2), dtype=F64)
+    weights = torch.tensor(np.outer(w, w).reshape(-1) / (2 * math.pi), dtype=F64)
+    kernel, x = post.kernel, post.x
+    with torch.no_grad():
+        gram = kernel(x, x).to_dense() + post.noise * torch.eye(x.shape[0], dtype=F64)
+        cross = kernel(grid, x).to_dense()
+        m = cross @ torch.linalg.solve(gram, post.g)
+        cov = kernel(grid, grid).to_dense() - cross @ torch.linalg.solve(gram, cross.T)
+    mean = post.alpha + 0.5 * (weights * m.square()).sum()
+    wm = weights * m
+    var = wm @ cov @ wm
+    if post.method == "M":
+        mean = mean + 0.5 * (weights * cov.diagonal()).sum()
+        var = var + 0.5 * weights @ cov.square() @ weights
+    return mean, var
+
+
+@pytest.mark.parametrize("method", ["L", "M"])
+def test_posterior_moments_match_quadrature_in_two_dimensions(method):
+    measure = bq.measures.GaussianMeasure(torch.zeros(2, dtype=F64), 1.0)
+    x = measure.sample(10, generator=torch.Generator().manual_seed(4))
+    f = torch.exp(-((x - 0.3) ** 2).sum(-1))
+    kernel = rbf(0.6, (0.9, 1.3))
+    post = bq.wsabi_integrate(kernel, measure, x, f, method=method, fit=False, noise=1e-3)
+    mean, var = brute_force_moments_2d(post)  # the grid's error is about 1e-11 here
+    assert post.mean.item() == pytest.approx(mean.item(), rel=1e-10)
+    assert post.variance.item() == pytest.approx(var.item(), rel=1e-9)
+
+
+@pytest.mark.parametrize("factor", [1e-150, 1e-40, 1e40, 1e150])
+def test_the_posterior_scales_with_the_integrand(factor):
+    """Likelihoods of 1e-150 are ordinary: the mean scales exactly, the standard deviation too."""
+    measure = gaussian_1d(0.0, 1.0)
+    x = torch.linspace(-3, 3, 12, dtype=F64).unsqueeze(-1)
+    f = torch.exp(-2 * (x[:, 0] - 0.5) ** 2)
+    kwargs = {"method": "M", "fit": False}
+    base = bq.wsabi_integrate(rbf(0.3, (0.7,)), measure, x, f, noise=1e-6, **kwargs)
+    scaled = bq.wsabi_integrate(
+        rbf(0.3 * factor, (0.7,)), measure, x, factor * f, noise=1e-6 * factor, **kwargs
+    )
+    assert scaled.mean.item() == pytest.approx(factor * base.mean.item(), rel=1e-10)
+    assert scaled.stddev.item() == pytest.approx(factor * base.stddev.item(), rel=1e-8)
+    grid = torch.linspace(-2, 2, 5, dtype=F64).unsqueeze(-1)
+    (mean, var), (mean_1, var_1) = scaled.predict(grid), base.predict(grid)
+    torch.testing.assert_close(mean, factor * mean_1, rtol=1e-10, atol=0)
+    assert torch.isfinite(var).all()
+    if 1e-100 < factor < 1e100:  # the variance itself is representable
+        torch.testing.assert_close(var.sqrt(), factor * var_1.sqrt(), rtol=1e-8, atol=0)
+
+
+def test_a_variance_below_float64_is_reported():
+    measure = gaussian_1d(0.0, 1.0)
+    x = torch.linspace(-3, 3, 12, dtype=F64).unsqueeze(-1)
+    f = 1e-160 * torch.exp(-2 * (x[:, 0] - 0.5) ** 2)
+    with pytest.warns(bq.exceptions.NumericalWarning, match="not representable"):
+        post = bq.wsabi_integrate(rbf(1e-160, (0.7,)), measure, x, f, fit=False, noise=1e-166)
+    assert post.mean.item() > 0
+
+
+def test_short_lengthscales_give_no_spurious_mass():
+    """Exponents are sums of squares: with tiny lengthscales nothing grows above its bound."""
+    for dtype, ell in ((F64, 1e-6), (torch.float32, 1e-4)):
+        kernel = rbf(1.0, (ell,))
+        measure = bq.measures.GaussianMeasure(torch.zeros(1, dtype=dtype), 1.0)
+        x = torch.tensor([[-3.0], [0.0], [1e-3], [3.0]], dtype=dtype)
+        psi, triple, q = warped_embeddings(kernel, measure, x)
+        assert psi.dtype == dtype and torch.isfinite(psi).all() and torch.isfinite(triple).all()
+        torch.testing.assert_close(triple, triple.mT)
+        # |k| <= s: each embedding is at most the measure's mass times s^2 (or s^3)
+        assert psi.max() <= 1.0 and triple.max() <= 1.0 and q <= 1.0
+        # the closed forms stay accurate: Psi_ii for an isolated point, in float64
+        if dtype == F64:
+            u = x[:, 0]
+            exact = torch.exp(-u.square() / (2 * (ell**2 / 2 + 1))) / math.sqrt(1 + 2 / ell**2)
+            torch.testing.assert_close(psi.diagonal(), exact, rtol=1e-9, atol=0)
+
+
+def test_float32_inputs_are_computed_in_float64():
+    measure32 = bq.measures.GaussianMeasure(torch.zeros(1), 1.0)
+    measure64 = gaussian_1d(0.0, 1.0)
+    x = torch.linspace(-3, 3, 12, dtype=F64).unsqueeze(-1)
+    f = torch.exp(-2 * (x[:, 0] - 0.5) ** 2)
+    kernel = rbf(0.3, (0.7,))
+    post64 = bq.wsabi_integrate(kernel, measure64, x, f, fit=False, noise=1e-8)
+    post32 = bq.wsabi_integrate(
+        kernel.float(), measure32, x.float(), f.float(), fit=False, noise=1e-8
+    )
+    assert post32.mean.dtype == torch.float32
+    assert post32.stddev.item() > 0
+    assert post32.stddev.item() == pytest.approx(post64.stddev.item(), rel=1e-2)
+
+
+def test_batched_measures_and_kernels_broadcast_against_one_design():
+    x = torch.linspace(-2, 2, 7, dtype=F64).unsqueeze(-1)
+    f = torch.exp(-((x[:, 0] - 0.3) ** 2))
+    means = torch.tensor([[0.0], [0.5], [-0.4]], dtype=F64)
+    batched = bq.measures.GaussianMeasure(means, torch.tensor([[1.0], [0.5], [2.0]], dtype=F64))
+    kernel = gpytorch.kernels.ScaleKernel(
+        gpytorch.kernels.RBFKernel(batch_shape=torch.Size([2, 1])), batch_shape=torch.Size([2, 1])
+    ).double()
+    kernel.outputscale = torch.tensor([[0.4], [0.9]], dtype=F64)
+    kernel.base_kernel.lengthscale = torch.tensor([0.6, 1.1], dtype=F64).reshape(2, 1, 1, 1)
+    kernel.requires_grad_(False)
+    post = bq.wsabi_integrate(kernel, batched, x, f, method="M", fit=False, noise=1e-6)
+    assert post.mean.shape == (2, 3) and post.alpha.shape == (2, 3)
+    for i, (scale, ell) in enumerate(((0.4, 0.6), (0.9, 1.1))):
+        for j in range(3):
+            one = bq.measures.GaussianMeasure(means[j], batched.covariance[j])
+            single = bq.wsabi_integrate(
+                rbf(scale, (ell,)), one, x, f, method="M", fit=False, noise=1e-6
+            )
+            assert post.mean[i, j].item() == pytest.approx(single.mean.item(), rel=1e-10)
+            assert post.variance[i, j].item() == pytest.approx(single.variance.item(), rel=1e-8)
+    mean, var = post.predict(x)
+    assert mean.shape == var.shape == (2, 3, 7)

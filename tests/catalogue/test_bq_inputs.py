@@ -562,6 +562,21 @@ WSABI = {
     "wsabi-fit-not-bool": ({"fit": 1}, "`fit` to be True or False"),
     "wsabi-fit-options-without-fit": ({"fit": False, "max_iter": 3}, "Fitting options"),
     "wsabi-noise-negative": ({"noise": -1.0}, "`noise`"),
+    "wsabi-fit-constant-mean": ({"constant_mean": True}, "Unknown fitting option"),
+    "wsabi-fit-unknown-option": ({"lr": 0.1}, "Unknown fitting option"),
+    "wsabi-batched-kernel-with-fit": (
+        {"kernel": gpytorch.kernels.RBFKernel(batch_shape=torch.Size([3]))},
+        "kernel without batch dimensions",
+    ),
+    "wsabi-batched-kernel-mismatch": (
+        {
+            "kernel": gpytorch.kernels.RBFKernel(batch_shape=torch.Size([3])),
+            "x": XB,
+            "fit": False,
+        },
+        "kernel",
+    ),
+    "wsabi-rbf-grad-kernel": ({"kernel": gpytorch.kernels.RBFKernelGrad()}, "RBFKernel or"),
     "wsabi-measure-batch": (
         {"measure": GaussianMeasure(torch.zeros(3, 2, dtype=F64), 1.0), "fit": False, "x": XB},
         "do not broadcast",
@@ -634,11 +649,19 @@ def test_wsabi_adaptive_rejects_bad_input_before_any_evaluation(changes, error, 
     assert f.calls == 0
 
 
+def test_wsabi_predict_rejects_points_of_another_batch():
+    post = bq.wsabi_integrate(rbf(), GAUSS, XB, torch.ones(4, 5, dtype=F64), fit=False, noise=1e-6)
+    with pytest.raises(InputDataError, match="`x`"):
+        post.predict(torch.zeros(3, 2, 2, dtype=F64))
+    with pytest.raises(InputDataError, match="`x` of shape `batch x N x 2`"):
+        post.predict(torch.zeros(3, 1, dtype=F64))
+
+
 def test_wsabi_adaptive_rejects_a_negative_value_when_it_comes():
     def f(x):
         return torch.cos(3 * x[:, 0])
 
-    with pytest.raises(InputDataError, match="non-negative"):
+    with pytest.raises(InputDataError, match="`f` to be non-negative"):
         bq.wsabi_adaptive(f, counting_scaled(), GAUSS, num_initial=4, budget=6)
 
 
