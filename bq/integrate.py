@@ -76,17 +76,8 @@ def integrate(
         raise InputDataError(
             f"Expected `measure` to be a bq Measure, got {type(measure).__name__}."
         )
-    x = check_finite(as_tensor(x, "x"), "x")
-    if x.dim() == 1 and measure.dim == 1:
-        x = x.unsqueeze(-1)
-    if x.dim() < 2 or x.shape[-1] != measure.dim:
-        raise InputDataError(
-            f"Expected `x` of shape `batch x M x {measure.dim}` for a measure on "
-            f"R^{measure.dim}, got shape {tuple(x.shape)}."
-        )
+    x = _sample_points(x, measure)
     num_points = x.shape[-2]
-    if num_points == 0:
-        raise InputDataError("`x` is an empty sample (M = 0); give at least one point.")
     y = check_finite(as_tensor(y, "y", dtype=x.dtype, device=x.device), "y")
     Y, output_shape = _outputs(y, x)
     _check_kernel(kernel)
@@ -255,6 +246,22 @@ def _weight_space_posterior(phi, a, noise_diag, resid):
         t = torch.linalg.solve_triangular(chol, proj.mT.unsqueeze(-1), upper=False)
         mean = (v.mT @ t).squeeze(-1)
     return mean, v.mT @ v
+
+
+def _sample_points(x, measure: Measure) -> Tensor:
+    """``x`` as a finite, non-empty ``batch x M x D`` tensor for a measure on ``R^D`` (``M``
+    points of a one-dimensional measure may come without their last axis)."""
+    x = check_finite(as_tensor(x, "x"), "x")
+    if x.dim() == 1 and measure.dim == 1:
+        x = x.unsqueeze(-1)
+    if x.dim() < 2 or x.shape[-1] != measure.dim:
+        raise InputDataError(
+            f"Expected `x` of shape `batch x M x {measure.dim}` for a measure on "
+            f"R^{measure.dim}, got shape {tuple(x.shape)}."
+        )
+    if x.shape[-2] == 0:
+        raise InputDataError("`x` is an empty sample (M = 0); give at least one point.")
+    return x
 
 
 def _outputs(y: Tensor, x: Tensor) -> tuple[Tensor, torch.Size]:

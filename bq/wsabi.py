@@ -61,7 +61,7 @@ from bq._validation import (
 from bq.design import AdaptiveResult, _evaluate
 from bq.exceptions import InputDataError, NumericalWarning
 from bq.fitting import fit_hyperparameters
-from bq.integrate import _clamp_diagonal, _kernel_like
+from bq.integrate import _clamp_diagonal, _kernel_like, _sample_points
 from bq.measures import GaussianMeasure
 from bq.posterior import IntegralPosterior
 
@@ -186,16 +186,7 @@ def wsabi_integrate(
             f"closed form under a Gaussian), got {type(measure).__name__}."
         )
     _check_kernel(kernel, measure.dim)
-    x = check_finite(as_tensor(x, "x"), "x")
-    if x.dim() == 1 and measure.dim == 1:
-        x = x.unsqueeze(-1)
-    if x.dim() < 2 or x.shape[-1] != measure.dim:
-        raise InputDataError(
-            f"Expected `x` of shape `batch x M x {measure.dim}` for a measure on "
-            f"R^{measure.dim}, got shape {tuple(x.shape)}."
-        )
-    if x.shape[-2] == 0:
-        raise InputDataError("`x` is an empty sample (M = 0); give at least one point.")
+    x = _sample_points(x, measure)
     y = check_finite(as_tensor(y, "y", dtype=x.dtype, device=x.device), "y")
     if y.dim() < 1 or y.shape[-1] != x.shape[-2]:
         raise InputDataError(

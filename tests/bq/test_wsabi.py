@@ -106,23 +106,29 @@ def test_embeddings_are_invariant_under_rotations_for_an_isotropic_kernel(
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-300)
 
 
-def brute_force_moments(post, measure_mean=0.0, measure_var=1.0, nodes=120):
-    """The WSABI-L/M moments by Gauss-Hermite quadrature of m and C (one dimension)."""
+def gauss_hermite(dim, nodes):
+    """Nodes and weights of the product Gauss-Hermite rule for N(0, I) on R^dim."""
     z, w = np.polynomial.hermite_e.hermegauss(nodes)
-    grid = torch.tensor(measure_mean + math.sqrt(measure_var) * z, dtype=F64).unsqueeze(-1)
-    weights = torch.tensor(w / math.sqrt(2 * math.pi), dtype=F64)
+    grid = np.stack(np.meshgrid(*[z] * dim, indexing="ij"), -1).reshape(-1, dim)
+    weights = np.prod(np.stack(np.meshgrid(*[w] * dim, indexing="ij"), -1), -1).reshape(-1)
+    return torch.tensor(grid, dtype=F64), torch.tensor(weights / (2 * math.pi) ** (dim / 2))
+
+
+def brute_force_moments(post, dim=1, nodes=120):
+    """The WSABI-L/M moments under N(0, I) by Gauss-Hermite quadrature of m and C themselves."""
+    grid, weights = gauss_hermite(dim, nodes)
     kernel, x = post.kernel, post.x
     with torch.no_grad():
         gram = kernel(x, x).to_dense() + post.noise * torch.eye(x.shape[0], dtype=F64)
         cross = kernel(grid, x).to_dense()
         m = cross @ torch.linalg.solve(gram, post.g)
         cov = kernel(grid, grid).to_dense() - cross @ torch.linalg.solve(gram, cross.T)
-    pair = weights[:, None] * weights[None, :]
     mean = post.alpha + 0.5 * (weights * m.square()).sum()
-    var = (pair * m[:, None] * cov * m[None, :]).sum()
+    wm = weights * m
+    var = wm @ cov @ wm
     if post.method == "M":
         mean = mean + 0.5 * (weights * cov.diagonal()).sum()
-        var = var + 0.5 * (pair * cov.square()).sum()
+        var = var + 0.5 * weights @ cov.square() @ weights
     return mean, var
 
 
@@ -169,9 +175,7 @@ def test_predict_integrates_to_the_posterior_mean():
     measure = gaussian_1d(0.0, 1.0)
     x = torch.linspace(-2.5, 2.5, 8, dtype=F64).unsqueeze(-1)
     f = 1.0 / (1.0 + x[:, 0] ** 2)
-    z, w = np.polynomial.hermite_e.hermegauss(120)
-    grid = torch.tensor(z, dtype=F64).unsqueeze(-1)
-    weights = torch.tensor(w / math.sqrt(2 * math.pi), dtype=F64)
+    grid, weights = gauss_hermite(1, 120)
     moments = {}
     for method in "LM":
         post = bq.wsabi_integrate(
@@ -286,26 +290,6 @@ def test_embeddings_match_seeded_monte_carlo_under_a_full_covariance_in_three_di
         assert z < 4.5, f"{name}: {z:.1f} standard errors off"
 
 
-def brute_force_moments_2d(post, nodes=50):
-    """WSABI-L/M moments under N(0, I) in 2-D by a Gauss-Hermite product grid."""
-    z, w = np.polynomial.hermite_e.hermegauss(nodes)
-    grid = torch.tensor(np.stack(np.meshgrid(z, z, indexing="ij"), -1).reshape(-1, 2), dtype=F64)
-    weights = torch.tensor(np.outer(w, w).reshape(-1) / (2 * math.pi), dtype=F64)
-    kernel, x = post.kernel, post.x
-    with torch.no_grad():
-        gram = kernel(x, x).to_dense() + post.noise * torch.eye(x.shape[0], dtype=F64)
-        cross = kernel(grid, x).to_dense()
-        m = cross @ torch.linalg.solve(gram, post.g)
-        cov = kernel(grid, grid).to_dense() - cross @ torch.linalg.solve(gram, cross.T)
-    mean = post.alpha + 0.5 * (weights * m.square()).sum()
-    wm = weights * m
-    var = wm @ cov @ wm
-    if post.method == "M":
-        mean = mean + 0.5 * (weights * cov.diagonal()).sum()
-        var = var + 0.5 * weights @ cov.square() @ weights
-    return mean, var
-
-
 @pytest.mark.parametrize("method", ["L", "M"])
 def test_posterior_moments_match_quadrature_in_two_dimensions(method):
     measure = bq.measures.GaussianMeasure(torch.zeros(2, dtype=F64), 1.0)
@@ -313,7 +297,7 @@ def test_posterior_moments_match_quadrature_in_two_dimensions(method):
     f = torch.exp(-((x - 0.3) ** 2).sum(-1))
     kernel = rbf(0.6, (0.9, 1.3))
     post = bq.wsabi_integrate(kernel, measure, x, f, method=method, fit=False, noise=1e-3)
-    mean, var = brute_force_moments_2d(post)  # the grid's error is about 1e-11 here
+    mean, var = brute_force_moments(post, dim=2, nodes=50)  # the grid's error: about 1e-11
     assert post.mean.item() == pytest.approx(mean.item(), rel=1e-10)
     assert post.variance.item() == pytest.approx(var.item(), rel=1e-9)
 
