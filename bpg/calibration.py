@@ -23,8 +23,10 @@ import tasks
 ESTIMATORS = {
     "Model 1": lambda fisher: bq.pg.Model1(fisher),
     "Model 1 (heteroscedastic)": lambda fisher: bq.pg.Model1(fisher, noise_model="heteroscedastic"),
+    "Model 1 (sandwich)": lambda fisher: bq.pg.Model1(fisher, noise_model="sandwich"),
     "Model 2": lambda fisher: bq.pg.Model2(fisher),
     "Model 2 (heteroscedastic)": lambda fisher: bq.pg.Model2(fisher, noise_model="heteroscedastic"),
+    "Model 2 (sandwich)": lambda fisher: bq.pg.Model2(fisher, noise_model="sandwich"),
     "Model 2 (papers' kernel)": lambda fisher: bq.pg.Model2(fisher, bias=0.0),
     "Monte Carlo": lambda fisher: bq.pg.MonteCarlo(fisher),
 }

@@ -62,7 +62,13 @@ STATISTICS_CHUNK = 32768
 #: marginal-likelihood weights (``noise_model="heteroscedastic"``)
 PROFILE_EXPONENTS = (0.0, 0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0)
 
-NOISE_MODELS = ("homoscedastic", "heteroscedastic")
+NOISE_MODELS = ("homoscedastic", "heteroscedastic", "sandwich")
+
+#: the fewest degrees of freedom of a sandwich posterior's Student-t intervals
+SANDWICH_MIN_DF = 3.0
+
+#: the fitted noise models: they take no `noise`, `reward_noise` or `sparsify`
+FITTED_NOISE_MODELS = ("heteroscedastic", "sandwich")
 
 #: the heteroscedastic profile's floor, relative to its mean over the sample
 PROFILE_FLOOR = 1e-2
@@ -310,14 +316,16 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
         return scores, returns, metric, noise
 
     def estimate(self, scores, returns, *, fisher=None, noise=None) -> GradientPosterior:
-        if noise is not None and self.noise_model == "heteroscedastic":
+        if noise is not None and self.noise_model in FITTED_NOISE_MODELS:
             raise InputDataError(
-                "A heteroscedastic estimator (`noise_model='heteroscedastic'`) fits its noise; "
-                "do not give `noise` to `estimate`."
+                f"An estimator with `noise_model={self.noise_model!r}` fits its noise; do not "
+                "give `noise` to `estimate`."
             )
         scores, returns, metric, noise = self._check(scores, returns, fisher, noise)
         if self.noise_model == "heteroscedastic":
             return self._heteroscedastic(scores, self._values(scores, returns), metric)
+        if self.noise_model == "sandwich":
+            return self._sandwich(scores, self._values(scores, returns), metric)
         if self.sparsify is not None:
             return self._sparse(scores, self._values(scores, returns), metric, noise)
         m, n = scores.shape[-2:]
@@ -493,6 +501,96 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
         return GradientPosterior(
             mean.to(dt), DiagLinearOperator(var.to(dt)), metric, m, prior.to(dt), df=float(m)
         )
+
+    def _sandwich(self, scores, values, metric, weight=None) -> GradientPosterior:
+        r"""The GP's posterior mean with the sandwich covariance (``noise_model="sandwich"``).
+
+        The mean is the homoscedastic model's, :math:`W^\top y` with
+        :math:`W = (K + \rho I)^{-1} Z` (unit-scale kernel, fitted ratio :math:`\rho` and
+        scale :math:`s^2`). Its error is :math:`(W^\top f(X) - \int f) + W^\top \varepsilon`:
+        the first term's variance under the prior is :math:`s^2 (Z_0 - 2 W^\top Z +
+        W^\top K W)`; the second's is estimated from the data, path by path, as
+        :math:`\sum_i W_i W_i^\top \hat e_i^2` with :math:`\hat e_i` the leave-one-out
+        residual, instead of being read off the model's one noise level (a sandwich variance:
+        Muller, 2013). It needs no noise model to be right: the heavy-tailed, heteroscedastic
+        returns of a policy gradient are what the data say they are. Model 1 fits each
+        component on its own. The covariance is dense (``n x n`` for Model 2).
+        """
+        m, n = scores.shape[-2:]
+        if m <= 2:
+            raise InputDataError(
+                f"A sandwich estimator needs at least 3 paths (a leave-one-out residual per "
+                f"path of a fitted model); `scores` has {m}."
+            )
+        r = self._num_features(n)
+        weight = r < m if weight is None else weight  # (kernel space forced by the tests)
+        dt = values.dtype
+        per = self._per_output
+        ys = values.double()
+        y = ys.mT.unsqueeze(-1) if per else ys  # batch x d x M x 1, or batch x M x 1
+        if weight:
+            phi, a = self._features(scores, metric)
+            basis, emb = phi.double(), a.double()
+            spec = feature_spectrum(basis.unsqueeze(-3) if per else basis, y)
+        else:
+            gram, z = self._gram(scores, metric)
+            basis, emb = gram.double(), z.double()
+            spec = gram_spectrum(basis.unsqueeze(-3) if per else basis, y, r)
+        if per:
+            basis, emb = basis.unsqueeze(-3), emb.unsqueeze(-3)
+        rho, scale, _ = fit_spectrum(spec, None)
+        lam = rho.clamp_min(self.floor_noise)[..., None, None]
+        size = basis.shape[-1]
+        eye = torch.eye(size, dtype=basis.dtype, device=basis.device)
+        if weight:  # W = Phi (Phi^T Phi + rho I)^-1 a; leverages from the same factor
+            chol = _linalg.cholesky(basis.mT @ basis + lam * eye, name="sandwich precision")
+            w = basis @ torch.cholesky_solve(emb, chol)  # ... x M x k
+            beta = torch.cholesky_solve(basis.mT @ y, chol)
+            leverage = (basis * torch.cholesky_solve(basis.mT, chol).mT).sum(-1)
+            loo = (y - basis @ beta) / (1.0 - leverage).clamp_min(1e-12).unsqueeze(-1)
+            gap = emb - basis.mT @ w
+            bias = gap.mT @ gap
+            residual_df = m - leverage.sum(-1)  # M - tr(H), H the hat matrix
+        else:  # W = (K + rho I)^-1 Z; leave-one-out residuals [C y]_i / C_ii
+            chol = _linalg.cholesky(basis + lam * eye, name="sandwich kernel matrix")
+            w = torch.cholesky_solve(emb, chol)
+            inv_diag = torch.cholesky_inverse(chol).diagonal(dim1=-2, dim2=-1)
+            loo = torch.cholesky_solve(y, chol) / inv_diag.unsqueeze(-1)
+            residual_df = lam[..., 0, 0] * inv_diag.sum(-1)  # M - tr(K (K + rho I)^-1)
+            z0 = self._sandwich_prior(metric, n, basis)
+            cross = w.mT @ emb
+            bias = z0 - cross - cross.mT + w.mT @ basis @ w
+        mean = (w.mT @ y)[..., 0]  # ... x k
+        # no path is taken as quieter than the fit's noise floor (an exact fit has no residual,
+        # and its error is the floor's shrinkage)
+        noise = loo.square().clamp_min((self.floor_noise * scale)[..., None, None])
+        cov = scale[..., None, None] * bias + w.mT @ (noise * w)
+        # intervals: Student-t with the residual degrees of freedom (the fewest of Model 1's
+        # components), whose variance is the sandwich's times df / (df - 2)
+        if per:
+            residual_df = residual_df.amin(-1)
+        df = residual_df.clamp_min(SANDWICH_MIN_DF)
+        inflate = (df / (df - 2.0))[(...,) + (None,) * (3 if per else 2)]
+        cov = 0.5 * (cov + cov.mT) * inflate
+        df = df.to(dt)
+        df = float(df) if df.dim() == 0 else df
+        if per:  # Model 1: one variance per component
+            var = cov[..., 0, 0].clamp_min(0.0)
+            prior = scale * self._prior_variance_unit(n)
+            return GradientPosterior(
+                mean[..., 0].to(dt),
+                DiagLinearOperator(var.to(dt)),
+                metric,
+                m,
+                prior.to(dt),
+                df=df,
+            )
+        prior = scale.unsqueeze(-1) * metric.diagonal()
+        return GradientPosterior(mean.to(dt), cov.to(dt), metric, m, prior.to(dt), df=df)
+
+    def _sandwich_prior(self, metric: Metric, n: int, like: Tensor) -> Tensor:
+        """The unit-scale prior variance of the integral (``k x k``)."""
+        return torch.full((1, 1), float(self._prior_variance_unit(n)), dtype=like.dtype)
 
     def _prior_variance_unit(self, n: int) -> float:
         """The prior variance of one output's integral under the unit-scale prior."""
@@ -735,12 +833,12 @@ def _check_noise_model(noise_model, noise, reward_noise, sparsify) -> str:
         raise InputDataError(
             f"Expected `noise_model` to be one of {NOISE_MODELS}, got {noise_model!r}."
         )
-    if noise_model == "heteroscedastic":
+    if noise_model in FITTED_NOISE_MODELS:
         clash = {"noise": noise, "reward_noise": reward_noise, "sparsify": sparsify}
         given = [name for name, value in clash.items() if value is not None]
         if given:
             raise InputDataError(
-                f"`noise_model='heteroscedastic'` fits the noise of the full posterior; it does "
+                f"`noise_model={noise_model!r}` fits the noise of the full posterior; it does "
                 f"not take `{given[0]}` (got {clash[given[0]]!r})."
             )
     return noise_model
@@ -793,11 +891,12 @@ class Model1(_BayesianEstimator):
             :math:`T \sigma_r^2 u_{ij}^2` is added to the noise of path ``i``.
         sparsify: an ALD threshold (see :func:`bq.ald_dictionary`) for Algorithm 1 with a
             dictionary, or ``None`` (default) for the full posterior.
-        noise_model: ``"homoscedastic"`` (default, the papers' noise) or ``"heteroscedastic"``:
-            per-path noise growing with the kernel's prior variance at the path, the output
-            scale integrated out (a Student-t posterior), for calibrated intervals (see
-            ``docs/calibration.md``). Each component is fitted on its own, so the covariance
-            stays diagonal.
+        noise_model: ``"homoscedastic"`` (default, the papers' noise), ``"heteroscedastic"``
+            (per-path noise growing with the kernel's prior variance at the path, the output
+            scale integrated out: a Student-t posterior) or ``"sandwich"`` (the homoscedastic
+            mean with a leave-one-out sandwich variance and Student-t intervals: the best
+            calibrated, see ``docs/calibration.md``). The last two fit each component on its
+            own, so the covariance stays diagonal.
     """
 
     _per_output = True
@@ -904,8 +1003,9 @@ class Model2(_BayesianEstimator):
             ``docs/scripts/bias_choice.py``). ``0`` is the papers' kernel.
         sparsify: an ALD threshold for Algorithm 1 with a dictionary, as in :class:`Model1`.
             With a structured Fisher operator the sparsified covariance is kept lazy too.
-        noise_model: ``"homoscedastic"`` (default) or ``"heteroscedastic"``, as in
-            :class:`Model1`.
+        noise_model: ``"homoscedastic"`` (default), ``"heteroscedastic"`` or ``"sandwich"``,
+            as in :class:`Model1` (one fit for the whole gradient; the sandwich covariance is a
+            dense ``n x n`` matrix).
     """
 
     def __init__(
@@ -969,6 +1069,9 @@ class Model2(_BayesianEstimator):
 
     def _lazy_dictionary(self, metric: Metric) -> bool:
         return not metric.is_dense
+
+    def _sandwich_prior(self, metric: Metric, n: int, like: Tensor) -> Tensor:
+        return metric.to_dense().to(like)
 
     def _gram(self, scores, metric):
         gram = metric.gram(scores)

@@ -10,8 +10,8 @@ Prints three measurements behind ``docs/calibration.md``:
    Student-t quantile alone; a Student-t likelihood (per-path scales, variational EM); and, as a
    frequentist yardstick, the least-squares estimator with the leverage-corrected sandwich
    variance (HC3);
-4. the held-out check of the chosen fix: nominal-90 % coverage and MSE on LQR policies that
-   played no part in choosing it.
+4. the held-out check of the chosen fixes (heteroscedastic and sandwich): nominal-90 % coverage
+   and MSE on LQR policies that played no part in choosing them.
 
 Run: ``python docs/scripts/calibration_diagnosis.py`` (about a minute on two cores).
 """
@@ -191,6 +191,8 @@ def held_out(task, seed, runs=600):
             "Model 1 het.": bq.pg.Model1(fisher, noise_model="heteroscedastic"),
             "Model 2": bq.pg.Model2(fisher),
             "Model 2 het.": bq.pg.Model2(fisher, noise_model="heteroscedastic"),
+            "Model 1 sandwich": bq.pg.Model1(fisher, noise_model="sandwich"),
+            "Model 2 sandwich": bq.pg.Model2(fisher, noise_model="sandwich"),
             "Monte Carlo": bq.pg.MonteCarlo(fisher),
         }
         print(f"gain {gain}, std {std}:")

@@ -104,6 +104,31 @@ ESTIMATOR_CASES = [
         "noise",
     ),
     (
+        "model1-sandwich-with-noise",
+        lambda: bq.pg.Model1(noise=0.1, noise_model="sandwich"),
+        "noise",
+    ),
+    (
+        "model2-sandwich-with-sparsify",
+        lambda: bq.pg.Model2(sparsify=0.1, noise_model="sandwich"),
+        "sparsify",
+    ),
+    (
+        "model1-sandwich-with-reward-noise",
+        lambda: bq.pg.Model1(reward_noise=bq.pg.RewardNoise(1.0, 20), noise_model="sandwich"),
+        "reward_noise",
+    ),
+    (
+        "model2-sandwich-estimate-noise",
+        lambda: bq.pg.Model2(noise_model="sandwich").estimate(scores(), returns(), noise=0.1),
+        "noise",
+    ),
+    (
+        "model2-sandwich-two-paths",
+        lambda: bq.pg.Model2(noise_model="sandwich").estimate(scores()[:2], returns()[:2]),
+        "scores",
+    ),
+    (
         "posterior-df-two",
         lambda: bq.pg.GradientPosterior(torch.zeros(2), torch.eye(2), df=2.0),
         "df",
