@@ -505,16 +505,16 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
     def _sandwich(self, scores, values, metric, weight=None) -> GradientPosterior:
         r"""The GP's posterior mean with the sandwich covariance (``noise_model="sandwich"``).
 
-        The mean is the homoscedastic model's, :math:`W^\top y` with
-        :math:`W = (K + \rho I)^{-1} Z` (unit-scale kernel, fitted ratio :math:`\rho` and
-        scale :math:`s^2`). Its error is :math:`(W^\top f(X) - \int f) + W^\top \varepsilon`:
-        the first term's variance under the prior is :math:`s^2 (Z_0 - 2 W^\top Z +
-        W^\top K W)`; the second's is estimated from the data, path by path, as
-        :math:`\sum_i W_i W_i^\top \hat e_i^2` with :math:`\hat e_i` the leave-one-out
-        residual, instead of being read off the model's one noise level (a sandwich variance:
-        Muller, 2013). It needs no noise model to be right: the heavy-tailed, heteroscedastic
-        returns of a policy gradient are what the data say they are. Model 1 fits each
-        component on its own. The covariance is dense (``n x n`` for Model 2).
+        The mean is the homoscedastic model's (Model 1's fitted per component),
+        :math:`W^\top y` with :math:`W = (K + \rho I)^{-1} Z` (unit-scale kernel, fitted ratio
+        :math:`\rho` and scale :math:`s^2`). Its error is
+        :math:`(W^\top f(X) - \int f) + W^\top \varepsilon`. The first term's variance under
+        the prior is :math:`s^2 (Z_0 - 2 W^\top Z + W^\top K W)`; the second's is estimated
+        from the data, path by path, as :math:`\sum_i W_i W_i^\top \hat e_i^2` with
+        :math:`\hat e_i` the leave-one-out residual, instead of being read off the model's one
+        noise level (a sandwich variance: Muller, 2013). It needs no noise model to be right:
+        the heavy-tailed, heteroscedastic returns of a policy gradient are what the data say
+        they are. The covariance is dense (``n x n`` for Model 2).
         """
         m, n = scores.shape[-2:]
         if m <= 2:
