@@ -363,7 +363,7 @@ def _reproduce(args: argparse.Namespace) -> int:
 
 
 #: the policy-optimisation figures (``bpg.optimization_experiments.FIGURES``)
-OPTIMIZATION_FIGURES = ("fig3", "fig4", "fig5", "fig5-het")
+OPTIMIZATION_FIGURES = ("fig3", "fig4", "fig5", "fig5-het", "fig5-sandwich")
 
 #: the experiments on gymnasium environments (``--env`` required)
 GYM_EXPERIMENTS = ("gym-gradient", "gym-train")
@@ -850,14 +850,15 @@ def build_parser() -> argparse.ArgumentParser:
             "fig4",
             "fig5",
             "fig5-het",
+            "fig5-sandwich",
             *GYM_EXPERIMENTS,
             "mountain-car",
             "calibration",
         ],
         help="table2: bandit; fig1: LQR gradient errors; noisy: fig1 with noisy "
         "rewards (journal Figure 2); fig3-5: policy optimisation; fig5-het: Figure 5's rules "
-        "on the calibrated (heteroscedastic) Model 1; gym-gradient: gradient "
-        "quality of an MLP policy on a gymnasium env; gym-train: learning curves there; "
+        "on the heteroscedastic Model 1; fig5-sandwich: on the sandwich Model 1; gym-gradient: "
+        "gradient quality of an MLP policy on a gymnasium env; gym-train: learning curves there; "
         "mountain-car: BAC against MCPG on the journal's mountain car (Figure 8, reduced "
         "budget); calibration: coverage of the gradient posteriors' intervals on the LQR and "
         "the bandit",

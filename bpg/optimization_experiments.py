@@ -20,6 +20,8 @@ FIGURES = {
     "fig5": ("MCPG", "BPG", "BPG-var", "BPG-snr", "BPG-adaptive"),
     # Figure 5's covariance-aware rules on the calibrated (heteroscedastic) Model 1
     "fig5-het": ("MCPG", "BPG-het", "BPG-var-het", "BPG-snr-het", "BPG-adaptive-het"),
+    # ... and on the sandwich Model 1
+    "fig5-sandwich": ("MCPG", "BPG-sw", "BPG-var-sw", "BPG-snr-sw", "BPG-adaptive-sw"),
 }
 
 

@@ -92,7 +92,7 @@ class Algorithm:
     fisher: str = "exact"  # exact | mc | ml
     rates_from: str | None = None  # the Table 3 row that gives its learning rates
     adaptive: bq.pg.AdaptiveSampleSize | None = None
-    noise_model: str = "homoscedastic"  # of a Bayesian estimator: or "heteroscedastic"
+    noise_model: str = "homoscedastic"  # of a Bayesian estimator, or "heteroscedastic", "sandwich"
 
     def make_estimator(self) -> bq.pg.GradientEstimator:
         if self.noise_model == "homoscedastic":
@@ -125,6 +125,11 @@ ALGORITHMS = {
 for _name in ("BPG", "BPG-var", "BPG-snr", "BPG-adaptive"):
     ALGORITHMS[f"{_name}-het"] = replace(
         ALGORITHMS[_name], name=f"{_name}-het", noise_model="heteroscedastic"
+    )
+# ... and with the sandwich Model 1 (calibrated at every M >= 10 on the LQR)
+for _name in ("BPG", "BPG-var", "BPG-snr", "BPG-adaptive"):
+    ALGORITHMS[f"{_name}-sw"] = replace(
+        ALGORITHMS[_name], name=f"{_name}-sw", noise_model="sandwich"
     )
 # BPG and BPG-var with the default Model 2 (c = n), homoscedastic and heteroscedastic
 for _name in ("BPG", "BPG-var"):
@@ -238,8 +243,8 @@ def run(
     size = config.sample_size
     if algorithm.adaptive is not None:  # the sample size is the budget cap of each update
         step = max(2, size // 4)
-        # a heteroscedastic (Student-t) posterior needs 3 paths
-        first = max(step, 3) if algorithm.noise_model == "heteroscedastic" else step
+        # a heteroscedastic or sandwich (Student-t) posterior needs 3 paths
+        first = max(step, 3) if algorithm.noise_model != "homoscedastic" else step
         size = bq.pg.AdaptiveSampleSize(
             initial=min(first, size), increment=step, max_paths=size, z=algorithm.adaptive.z
         )

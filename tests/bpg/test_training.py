@@ -39,6 +39,7 @@ def test_heteroscedastic_and_model2_algorithms():
         costs = torch.stack(history.expected_return)
         assert costs[-1].mean() < costs[0].mean() / 3, name
     assert set(optimization_experiments.FIGURES["fig5-het"]) <= set(training.ALGORITHMS)
+    assert set(optimization_experiments.FIGURES["fig5-sandwich"]) <= set(training.ALGORITHMS)
 
 
 def test_fisher_sources_agree_roughly():
