@@ -574,9 +574,11 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
         cov = 0.5 * (cov + cov.mT) * inflate
         df = df.to(dt)
         df = float(df) if df.dim() == 0 else df
+        # a posterior is never wider than its prior: where few paths of high leverage make the
+        # sandwich wider (M = 5 for Model 1), it is capped at the prior (in the Loewner order)
         if per:  # Model 1: one variance per component
-            var = cov[..., 0, 0].clamp_min(0.0)
             prior = scale * self._prior_variance_unit(n)
+            var = torch.minimum(cov[..., 0, 0].clamp_min(0.0), prior)
             return GradientPosterior(
                 mean[..., 0].to(dt),
                 DiagLinearOperator(var.to(dt)),
@@ -585,12 +587,14 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
                 prior.to(dt),
                 df=df,
             )
+        cov = _capped(cov, scale[..., None, None] * self._sandwich_prior(metric, n, cov))
         prior = scale.unsqueeze(-1) * metric.diagonal()
         return GradientPosterior(mean.to(dt), cov.to(dt), metric, m, prior.to(dt), df=df)
 
     def _sandwich_prior(self, metric: Metric, n: int, like: Tensor) -> Tensor:
         """The unit-scale prior variance of the integral (``k x k``)."""
-        return torch.full((1, 1), float(self._prior_variance_unit(n)), dtype=like.dtype)
+        value = float(self._prior_variance_unit(n))
+        return torch.full((1, 1), value, dtype=like.dtype, device=like.device)
 
     def _prior_variance_unit(self, n: int) -> float:
         """The prior variance of one output's integral under the unit-scale prior."""
@@ -826,6 +830,19 @@ def _weighted_solve(solve, root: Tensor):
         return w * solve(w * v)
 
     return weighted
+
+
+def _capped(cov: Tensor, prior: Tensor) -> Tensor:
+    """``cov`` with its eigenvalues relative to ``prior`` (SPD) capped at 1: the largest matrix
+    below both in the Loewner order that shares ``cov``'s generalised eigenvectors."""
+    chol = torch.linalg.cholesky(prior)
+    inner = torch.linalg.solve_triangular(chol, cov, upper=False)
+    inner = torch.linalg.solve_triangular(chol, inner.mT, upper=False)  # L^-1 Cov L^-T
+    evals, evecs = torch.linalg.eigh(0.5 * (inner + inner.mT))
+    if not bool((evals > 1.0).any()):
+        return cov
+    root = chol @ evecs
+    return (root * evals.clamp(0.0, 1.0).unsqueeze(-2)) @ root.mT
 
 
 def _check_noise_model(noise_model, noise, reward_noise, sparsify) -> str:

@@ -119,10 +119,6 @@ class Natural(UpdateRule):
         return step
 
 
-#: BPG-var's factor counts as positive semi-definite up to this much (relative to the identity)
-SHRINK_TOLERANCE = 1e-9
-
-
 @dataclass(frozen=True)
 class VarianceScaled(UpdateRule):
     """BPG-var (journal 6.2.2): the mean times :math:`[(1 + n) I - \\mathrm{Cov}] / (1 + n)`.
@@ -141,14 +137,6 @@ class VarianceScaled(UpdateRule):
         root = prior.sqrt()
         eye = torch.eye(n, dtype=posterior.mean.dtype, device=posterior.mean.device)
         shrink = eye - posterior.covariance / (root.unsqueeze(-1) * root.unsqueeze(-2))
-        # a Bayesian posterior is never wider than its prior, but a sandwich covariance can be
-        # (few paths of high leverage): the rule would turn the step around in such directions;
-        # it takes no step there instead (a no-op whenever Cov <= Cov_0)
-        _, info = torch.linalg.cholesky_ex(shrink + SHRINK_TOLERANCE * eye)
-        if bool((info > 0).any()):
-            evals, evecs = torch.linalg.eigh(0.5 * (shrink + shrink.mT))
-            clamped = (evecs * evals.clamp_min(0.0).unsqueeze(-2)) @ evecs.mT
-            shrink = torch.where((info > 0)[..., None, None], clamped, shrink)
         return (shrink @ posterior.mean.unsqueeze(-1)).squeeze(-1)
 
 

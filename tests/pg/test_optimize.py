@@ -151,13 +151,3 @@ def test_checkpoint_resume_continues_to_the_same_result(tmp_path):
 def test_resume_needs_a_checkpoint(tmp_path):
     with pytest.raises(FileNotFoundError, match="No checkpoint"):
         optimize(checkpoint=tmp_path / "missing.pt", resume=True)
-
-
-def test_bpg_var_takes_no_step_where_the_covariance_exceeds_the_prior():
-    """A sandwich covariance can be wider than the prior; BPG-var must not reverse the step."""
-    mean = torch.tensor([[1.0, 1.0], [1.0, -2.0]], dtype=torch.float64)
-    cov = torch.stack([torch.diag(torch.tensor([2.0, 0.5])), 0.25 * torch.eye(2)]).double()
-    post = bq.pg.GradientPosterior(mean, cov, prior_variance=torch.ones(2, 2, dtype=torch.float64))
-    step = bq.pg.VarianceScaled().direction(post)
-    torch.testing.assert_close(step[0], torch.tensor([0.0, 0.5], dtype=torch.float64))
-    torch.testing.assert_close(step[1], 0.75 * mean[1])  # within the prior: the journal's rule

@@ -127,3 +127,19 @@ def test_sandwich_intervals_cover_the_lqr_gradient():
         lo, hi = plain.interval(0.9)
         assert inside > ((lo <= exact) & (exact <= hi)).double().mean().item() + 0.05
         assert 0.82 < inside < 0.97
+
+
+@pytest.mark.parametrize("model", [bq.pg.Model1, bq.pg.Model2])
+def test_the_sandwich_is_never_wider_than_the_prior(model):
+    """With 5 paths (fewer than Model 1's features) the leave-one-out residuals are large."""
+    scores, returns, fisher = lqr_sample(5, batch=(200,), seed=9)
+    post = model(fisher, noise_model="sandwich").estimate(scores, returns)
+    if model is bq.pg.Model1:
+        assert (post.variance <= post.prior_variance * (1 + 1e-12)).all()
+        return
+    scale = post.prior_variance / fisher.diagonal()  # s^2 per problem
+    prior = scale[..., :1, None] * fisher
+    chol = torch.linalg.cholesky(prior)
+    inner = torch.linalg.solve_triangular(chol, post.covariance, upper=False)
+    inner = torch.linalg.solve_triangular(chol, inner.mT, upper=False)
+    assert torch.linalg.eigvalsh(0.5 * (inner + inner.mT)).max() <= 1 + 1e-9
