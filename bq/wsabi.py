@@ -59,6 +59,7 @@ from bq._validation import (
     check_real,
 )
 from bq.design import AdaptiveResult, _evaluate
+from bq.embeddings.rbf import squared_lengthscales
 from bq.exceptions import InputDataError, NumericalWarning
 from bq.fitting import fit_hyperparameters
 from bq.integrate import _clamp_diagonal, _kernel_like, _sample_points
@@ -180,12 +181,7 @@ def wsabi_integrate(
         True
     """
     method = _check_method(method)
-    if not isinstance(measure, GaussianMeasure):
-        raise InputDataError(
-            "Expected `measure` to be a bq.measures.GaussianMeasure (WSABI's embeddings are in "
-            f"closed form under a Gaussian), got {type(measure).__name__}."
-        )
-    _check_kernel(kernel, measure.dim)
+    _check_pair(kernel, measure)
     x = _sample_points(x, measure)
     y = check_finite(as_tensor(y, "y", dtype=x.dtype, device=x.device), "y")
     if y.dim() < 1 or y.shape[-1] != x.shape[-2]:
@@ -304,17 +300,12 @@ def wsabi_adaptive(
     """
     check_callable(f, "f")
     method = _check_method(method)
-    if not isinstance(measure, GaussianMeasure):
-        raise InputDataError(
-            "Expected `measure` to be a bq.measures.GaussianMeasure (WSABI's embeddings are in "
-            f"closed form under a Gaussian), got {type(measure).__name__}."
-        )
+    _check_pair(kernel, measure)
     if measure.batch_shape != torch.Size():
         raise InputDataError(
             "Expected a measure without batch dimensions, got batch shape "
             f"{tuple(measure.batch_shape)}."
         )
-    _check_kernel(kernel, measure.dim)
     num_initial = check_int(num_initial, "num_initial", minimum=2)
     budget = check_int(budget, "budget", minimum=num_initial)
     batch_size = check_int(batch_size, "batch_size", minimum=1)
@@ -562,8 +553,7 @@ def _outputscale(kernel, like: Tensor) -> Tensor:
 
 def _squared_lengthscales(kernel, dim, like):
     base = kernel.base_kernel if isinstance(kernel, ScaleKernel) else kernel
-    ell = base.lengthscale.detach().to(like).squeeze(-2)
-    return ell.square().expand(*ell.shape[:-1], dim)
+    return squared_lengthscales(base, dim, like).detach()
 
 
 # --- checks -------------------------------------------------------------------------------------
@@ -573,6 +563,16 @@ def _check_method(method) -> str:
             f"Expected `method` to be 'L' (linearised) or 'M' (moment-matched), got {method!r}."
         )
     return method.upper()
+
+
+def _check_pair(kernel, measure) -> None:
+    """A Gaussian measure and an RBF kernel on all of its coordinates (the closed forms)."""
+    if not isinstance(measure, GaussianMeasure):
+        raise InputDataError(
+            "Expected `measure` to be a bq.measures.GaussianMeasure (WSABI's embeddings are in "
+            f"closed form under a Gaussian), got {type(measure).__name__}."
+        )
+    _check_kernel(kernel, measure.dim)
 
 
 def _check_kernel(kernel, dim: int) -> None:
