@@ -485,6 +485,7 @@ def integrate_fitted(
         mean = post._mean * std.y_scale
         cov = post._cov * std.y_scale * std.y_scale
     _to_user_units(fit, options["noise"])
+    _warn_if_constant(y_t, options["constant_mean"])
     if not torch.isfinite(cov).all():
         warnings.warn(
             f"The posterior variance of the integral overflows {cov.dtype} (`y` has a scale of "
@@ -493,6 +494,21 @@ def integrate_fitted(
             stacklevel=2,
         )
     return IntegralPosterior(mean, cov, post.output_shape, post.component_shape)
+
+
+def _warn_if_constant(y: Tensor, constant_mean: bool) -> None:
+    """Say so when an output of ``y`` carries no information on the output scale."""
+    Y = y.reshape(y.shape[0], -1)
+    flat = (Y[:1] == Y).all(0) if constant_mean else (Y == 0).all(0)
+    if bool(flat.any()):
+        which = "every value equal" if constant_mean else "every value zero"
+        warnings.warn(
+            f"`y` is constant ({which}) for {int(flat.sum())} of {Y.shape[-1]} output(s): "
+            "its output scale fits to the lower bound, so the posterior variance of the "
+            "integral is near zero. It is not a certainty about the integrand away from `x`.",
+            NumericalWarning,
+            stacklevel=3,
+        )
 
 
 def _fit_defaults() -> dict:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import gpytorch
 import pytest
@@ -72,3 +73,18 @@ def test_fit_rejects_bad_inputs():
         bq.fit_hyperparameters(kernel, torch.zeros(3, 1), torch.tensor([0.0, math.nan, 1.0]))
     with pytest.raises(InputDataError, match=r"`noise` >= 0"):
         bq.fit_hyperparameters(kernel, torch.rand(3, 1), torch.rand(3), noise=-1.0)
+
+
+@pytest.mark.parametrize(("constant_mean", "value"), [(True, 2.5), (False, 0.0)])
+def test_a_constant_y_is_reported_not_passed_off_as_certainty(constant_mean, value):
+    measure = bq.measures.UniformMeasure(torch.zeros(1, dtype=F64), torch.ones(1, dtype=F64))
+    x = torch.linspace(0.1, 0.9, 6, dtype=F64).unsqueeze(-1)
+    kernel = gpytorch.kernels.ScaleKernel(gpytorch.kernels.RBFKernel())
+    y = torch.full((6,), value, dtype=F64)
+    with pytest.warns(bq.exceptions.NumericalWarning, match="`y` is constant"):
+        post = bq.integrate_fitted(kernel, measure, x, y, constant_mean=constant_mean)
+    assert float(post.mean) == pytest.approx(value, abs=1e-9)
+    varied = y + torch.tensor([0.0, 0.1, 0.0, 0.0, 0.0, 0.0], dtype=F64)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", bq.exceptions.NumericalWarning)
+        bq.integrate_fitted(kernel, measure, x, varied, constant_mean=constant_mean)
