@@ -22,6 +22,7 @@ from bq.fitting import (
     integrate_fitted,
 )
 from bq.integrate import integrate
+from bq.marginal import MarginalIntegralPosterior, integrate_marginal
 from bq.posterior import IntegralPosterior
 from bq.sparsify import ald_dictionary, inducing_points
 from bq.wsabi import WarpedIntegralPosterior, wsabi_adaptive, wsabi_integrate
@@ -32,6 +33,7 @@ __all__ = [
     "AdaptiveResult",
     "FitResult",
     "IntegralPosterior",
+    "MarginalIntegralPosterior",
     "WarpedIntegralPosterior",
     "adaptive_integrate",
     "ald_dictionary",
@@ -45,6 +47,7 @@ __all__ = [
     "integral_variance",
     "integrate",
     "integrate_fitted",
+    "integrate_marginal",
     "kernels",
     "measures",
     "pg",

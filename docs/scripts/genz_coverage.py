@@ -1,13 +1,16 @@
-"""Coverage of ``bq.integrate_fitted`` on Genz's test integrands (``bq.genz``).
+"""Coverage of ``bq.integrate_fitted`` and ``bq.integrate_marginal`` on Genz's test integrands.
 
-For each family, dimension and number of points, random problems are drawn (shape ``a`` with
-entries uniform in [1, 5] scaled to the family's usual difficulty, shift ``u`` uniform in the cube)
-and integrated over ``[0, 1]^D`` from uniform random points with an RBF kernel (ARD) whose
-hyperparameters are fitted by marginal likelihood (``--kernel matern12`` or ``matern32`` for
-a product of one-dimensional Matern kernels instead). Printed: the fraction of nominal-90 %
-intervals (mean +- 1.645 standard deviations) that contain the exact integral, and the median
-of |z| (0.67 for a calibrated Gaussian posterior); a fit that fails with a ``NumericalError`` is
-counted apart.
+For each family, dimension and number of points, random problems are drawn (``bq.genz``: shape
+``a`` with entries uniform in [1, 5] scaled to the family's usual difficulty, shift ``u``
+uniform in the cube) and integrated over ``[0, 1]^D`` from uniform random points with an RBF
+kernel (ARD) or, with ``--kernel matern12`` or ``matern32``, a product of one-dimensional Matern
+kernels. ``--method fitted`` (default) fits the hyperparameters and a constant mean by marginal
+likelihood (``integrate_fitted``); ``--method marginal`` integrates them out
+(``integrate_marginal``). Printed: the fraction of nominal-90 % equal-tailed intervals
+(``confidence_interval(0.9)``) that contain the exact integral, and the median of |z| (0.67
+for a calibrated Gaussian posterior). A fit that fails with a ``NumericalError`` is counted
+apart, and so is a problem whose values are all equal (every point missed the support of the
+discontinuous family): no method can tell its integral from those values.
 
 Run: ``python docs/scripts/genz_coverage.py`` (a few minutes on two cores).
 """
@@ -38,17 +41,21 @@ def problems(family, dim, count, generator):
 def coverage(family, dim, size, count, seed, integrate):
     generator = torch.Generator().manual_seed(seed)
     measure = bq.measures.UniformMeasure(torch.zeros(dim, dtype=torch.float64), torch.ones(dim))
-    z, failed = [], 0
+    z, hits, failed, blind = [], [], 0, 0
     for f, exact in problems(family, dim, count, generator):
         x = torch.rand(size, dim, dtype=torch.float64, generator=generator)
+        y = f(x)
+        blind += bool((y == y[0]).all())  # every point missed the support: no method can tell
         try:
-            post = integrate(measure, x, f(x))
+            post = integrate(measure, x, y)
         except bq.exceptions.NumericalError:  # a fit that diverged, reported as such
             failed += 1
             continue
+        lower, upper = post.confidence_interval(0.9)
+        hits.append(float(lower) <= exact <= float(upper))
         z.append((float(post.mean) - exact) / max(float(post.stddev), 1e-300))
     z = torch.tensor(z)
-    return (z.abs() <= Z90).double().mean().item(), z.abs().median().item(), failed
+    return sum(hits) / len(hits), z.abs().median().item(), failed, blind
 
 
 def rbf(dim):
@@ -77,17 +84,35 @@ def fitted(make_kernel):
     return integrate
 
 
+def marginal(make_kernel):
+    def integrate(measure, x, y):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the point-mass warning of a constant y
+            return bq.integrate_marginal(make_kernel(x.shape[-1]), measure, x, y)
+
+    return integrate
+
+
+METHODS = {"fitted": fitted, "marginal": marginal}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--problems", type=int, default=25, help="problems per cell (25)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--kernel", choices=list(KERNELS), default="rbf")
+    parser.add_argument(
+        "--method",
+        choices=list(METHODS),
+        default="fitted",
+        help="fitted: integrate_fitted (marginal likelihood); marginal: integrate_marginal",
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
     sizes = (8, 16, 32)
     for dim in (1, 2):
         print(
-            f"\nD = {dim}, {args.kernel}: nominal-90 % coverage (median |z|), "
+            f"\nD = {dim}, {args.kernel}, {args.method}: nominal-90 % coverage (median |z|), "
             f"{args.problems} problems each"
         )
         print("| family | " + " | ".join(f"n = {n}" for n in sizes) + " |")
@@ -95,10 +120,14 @@ def main() -> None:
         for family in GENZ_FAMILIES:
             cells = []
             for n in sizes:
-                rate, med, failed = coverage(
-                    family, dim, n, args.problems, args.seed, fitted(KERNELS[args.kernel])
+                integrate = METHODS[args.method](KERNELS[args.kernel])
+                rate, med, failed, blind = coverage(
+                    family, dim, n, args.problems, args.seed, integrate
                 )
-                cells.append(f"{rate:.0%} ({med:.2f})" + (f" [{failed} failed]" if failed else ""))
+                notes = [f"{failed} failed"] * bool(failed) + [f"{blind} constant"] * bool(blind)
+                cells.append(
+                    f"{rate:.0%} ({med:.2f})" + (f" [{', '.join(notes)}]" if notes else "")
+                )
             print(f"| {family} | " + " | ".join(cells) + " |", flush=True)
 
 

@@ -2,7 +2,8 @@
 
 Covers ``bq.integrate``, the measures, the posterior's methods, the design functions
 (``select_points``, ``integral_variance``, ``adaptive_integrate``), warped BQ
-(``wsabi_integrate``), the embedding functions and ``bq.testing.check_embedding``. The
+(``wsabi_integrate``), ``integrate_marginal``, the embedding functions and
+``bq.testing.check_embedding``. The
 ``bq.integrate`` and ``wsabi_integrate`` cases run with a kernel that counts its evaluations:
 none may happen before the error (validation comes before any work).
 """
@@ -790,3 +791,47 @@ def test_the_catalogue_is_as_large_as_promised():
         + len(WSABI_ADAPTIVE)
     )
     assert len(INTEGRATE) >= 35 and total >= 100
+
+
+MARGINAL = {
+    "marginal-y-short": ({"y": Y[:4]}, "`y` of shape `5`"),
+    "marginal-y-two-dims": ({"y": torch.zeros(5, 2, dtype=F64)}, "`y` of shape `5`"),
+    "marginal-y-nan": ({"y": with_nan(Y)}, "`y` must be finite"),
+    "marginal-x-nan": ({"x": with_nan(X)}, "`x` must be finite"),
+    "marginal-x-wrong-dim": ({"x": X[:, :1]}, "`x` of shape `M x 2`"),
+    "marginal-x-batch": ({"x": XB, "y": YB}, "no batch dimensions"),
+    "marginal-too-few-points": ({"x": X[:3], "y": Y[:3]}, "at least 4 points"),
+    "marginal-too-few-points-zero-mean": (
+        {"x": X[:2], "y": Y[:2], "constant_mean": False},
+        "at least 3 points",
+    ),
+    "marginal-constant-mean-not-bool": ({"constant_mean": 1}, "`constant_mean` to be a bool"),
+    "marginal-num-samples-odd": ({"num_samples": 7}, "even `num_samples`"),
+    "marginal-num-samples-zero": ({"num_samples": 0}, "`num_samples` >= 2"),
+    "marginal-num-samples-fraction": ({"num_samples": 2.5}, "`num_samples` to be an integer"),
+    "marginal-num-samples-bool": ({"num_samples": True}, "`num_samples` to be an integer"),
+    "marginal-range-not-pair": ({"lengthscale_range": (1.0,)}, "`lengthscale_range` as a pair"),
+    "marginal-range-number": ({"lengthscale_range": 1.0}, "`lengthscale_range` as a pair"),
+    "marginal-range-zero": ({"lengthscale_range": (0.0, 1.0)}, r"`lengthscale_range\[0\]` > 0"),
+    "marginal-range-reversed": ({"lengthscale_range": (2.0, 1.0)}, r"`lengthscale_range\[1\]` >"),
+    "marginal-range-nan": ({"lengthscale_range": (0.1, NAN)}, r"`lengthscale_range\[1\]`"),
+    "marginal-range-string": ({"lengthscale_range": ("a", 1.0)}, r"`lengthscale_range\[0\]`"),
+    "marginal-nugget-negative": ({"nugget": -1e-8}, "`nugget` >= 0"),
+    "marginal-nugget-inf": ({"nugget": INF}, "`nugget` to be finite"),
+    "marginal-measure-not-a-measure": ({"measure": "box"}, "`measure` to be a bq Measure"),
+    "marginal-lengthscales-vs-dim": (
+        {"kernel": CountingRBF(ard_num_dims=3).double()},
+        "3 lengthscales but the measure lives on R.2",
+    ),
+}
+
+
+@pytest.mark.parametrize(("changes", "match"), MARGINAL.values(), ids=MARGINAL.keys())
+def test_integrate_marginal_rejects_bad_input_before_any_work(changes, match):
+    args = {"kernel": counting_kernel(), "measure": BOX, "x": X, "y": Y}
+    options = {k: v for k, v in changes.items() if k not in args}
+    args.update({k: v for k, v in changes.items() if k in args})
+    CountingRBF.calls = 0
+    with pytest.raises(InputDataError, match=match):
+        bq.integrate_marginal(args["kernel"], args["measure"], args["x"], args["y"], **options)
+    assert CountingRBF.calls == 0
