@@ -6,7 +6,8 @@ uniform in the cube) and integrated over ``[0, 1]^D`` from uniform random points
 kernel (ARD) or, with ``--kernel matern12`` or ``matern32``, a product of one-dimensional Matern
 kernels. ``--method fitted`` (default) fits the hyperparameters and a constant mean by marginal
 likelihood (``integrate_fitted``); ``--method marginal`` integrates them out
-(``integrate_marginal``). Printed: the fraction of nominal-90 % equal-tailed intervals
+(``integrate_marginal``); ``--method mc`` gives Monte Carlo's t-interval on the same points,
+as a yardstick. Printed: the fraction of nominal-90 % equal-tailed intervals
 (``confidence_interval(0.9)``) that contain the exact integral, and the median of |z| (0.67
 for a calibrated Gaussian posterior). A fit that fails with a ``NumericalError`` is counted
 apart, and so is a problem whose values are all equal (every point missed the support of the
@@ -93,7 +94,30 @@ def marginal(make_kernel):
     return integrate
 
 
-METHODS = {"fitted": fitted, "marginal": marginal}
+class _MonteCarlo:
+    """The sample mean of the values with its Student-t interval, as a yardstick."""
+
+    def __init__(self, measure, y):
+        count = y.shape[0]
+        self.mean = measure.mass * y.mean()
+        self.stddev = measure.mass * y.std() / count**0.5
+        self.df = count - 1
+
+    def confidence_interval(self, level):
+        from scipy.stats import t
+
+        half = t.ppf(0.5 + level / 2, self.df) * self.stddev
+        return self.mean - half, self.mean + half
+
+
+def monte_carlo(make_kernel):
+    def integrate(measure, x, y):
+        return _MonteCarlo(measure, y)
+
+    return integrate
+
+
+METHODS = {"fitted": fitted, "marginal": marginal, "mc": monte_carlo}
 
 
 def main() -> None:
@@ -105,7 +129,8 @@ def main() -> None:
         "--method",
         choices=list(METHODS),
         default="fitted",
-        help="fitted: integrate_fitted (marginal likelihood); marginal: integrate_marginal",
+        help="fitted: integrate_fitted (marginal likelihood); marginal: integrate_marginal; "
+        "mc: the sample mean with its t-interval (the kernel is not used)",
     )
     args = parser.parse_args()
     torch.set_num_threads(1)
