@@ -131,7 +131,7 @@ for _name in ("BPG", "BPG-var", "BPG-snr", "BPG-adaptive"):
     ALGORITHMS[f"{_name}-sw"] = replace(
         ALGORITHMS[_name], name=f"{_name}-sw", noise_model="sandwich"
     )
-# BPG and BPG-var with the default Model 2 (c = n), homoscedastic and heteroscedastic
+# BPG and BPG-var with the default Model 2 (c = n): homoscedastic, heteroscedastic, sandwich
 for _name in ("BPG", "BPG-var"):
     ALGORITHMS[f"{_name}-M2"] = replace(
         ALGORITHMS[_name], name=f"{_name}-M2", estimator=bq.pg.Model2
@@ -141,6 +141,9 @@ for _name in ("BPG", "BPG-var"):
         name=f"{_name}-M2-het",
         estimator=bq.pg.Model2,
         noise_model="heteroscedastic",
+    )
+    ALGORITHMS[f"{_name}-M2-sw"] = replace(
+        ALGORITHMS[_name], name=f"{_name}-M2-sw", estimator=bq.pg.Model2, noise_model="sandwich"
     )
 
 

@@ -27,12 +27,13 @@ def test_algorithms_run_batched_and_improve():
 
 
 def test_heteroscedastic_and_model2_algorithms():
-    for name in ("BPG-var-het", "BPG-adaptive-het", "BPG-M2", "BPG-var-M2-het"):
+    for name in ("BPG-var-het", "BPG-adaptive-het", "BPG-M2", "BPG-var-M2-het", "BPG-var-M2-sw"):
         algorithm = training.ALGORITHMS[name]
         estimator = algorithm.make_estimator()
         model = bq.pg.Model2 if "M2" in name else bq.pg.Model1
         assert type(estimator) is model
-        assert estimator.noise_model == ("heteroscedastic" if "het" in name else "homoscedastic")
+        noise_model = {"het": "heteroscedastic", "sw": "sandwich"}.get(name.split("-")[-1])
+        assert estimator.noise_model == (noise_model or "homoscedastic")
         history = training.run(
             training.RunConfig(algorithm=name, sample_size=10, runs=30, num_updates=10, seed=1)
         )
