@@ -496,10 +496,17 @@ def integrate_fitted(
     return IntegralPosterior(mean, cov, post.output_shape, post.component_shape)
 
 
+def _constant_outputs(y: Tensor, constant_mean: bool) -> Tensor:
+    """Which outputs of ``M`` or ``M x d`` values carry no information on the output scale:
+    every value equal under a constant mean, every value zero under a zero mean."""
+    Y = y.reshape(y.shape[0], -1)
+    return (Y[:1] == Y).all(0) if constant_mean else (Y == 0).all(0)
+
+
 def _warn_if_constant(y: Tensor, constant_mean: bool) -> None:
     """Say so when an output of ``y`` carries no information on the output scale."""
     Y = y.reshape(y.shape[0], -1)
-    flat = (Y[:1] == Y).all(0) if constant_mean else (Y == 0).all(0)
+    flat = _constant_outputs(Y, constant_mean)
     if bool(flat.any()):
         which = "every value equal" if constant_mean else "every value zero"
         warnings.warn(

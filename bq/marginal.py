@@ -49,11 +49,11 @@ from gpytorch.kernels import Kernel, ScaleKernel
 from torch import Tensor
 
 from bq._spectral import CHUNK_ENTRIES
-from bq._validation import as_tensor, check_finite, check_int, check_real
+from bq._validation import as_tensor, check_finite, check_generator, check_int, check_real
 from bq.embeddings import initial_variance, kernel_mean
 from bq.embeddings.registry import check_pair
 from bq.exceptions import InputDataError, NumericalError, NumericalWarning, UnsupportedError
-from bq.fitting import _lengthscale_modules, _spread
+from bq.fitting import _constant_outputs, _lengthscale_modules, _spread
 from bq.measures import Measure
 from bq.posterior import IntegralPosterior, _sample_shape
 
@@ -148,8 +148,6 @@ class MarginalIntegralPosterior(IntegralPosterior):
         draw from it (by inversion)."""
         from scipy.special import stdtrit
 
-        from bq._validation import check_generator
-
         sample_shape = _sample_shape(sample_shape)
         check_generator(generator)
         count = math.prod(sample_shape)
@@ -243,7 +241,7 @@ def integrate_marginal(
     spreads = _lengthscale_spreads(kernel, x)
     log_low = math.log(low) + spreads.log()  # L
     width = math.log(high) - math.log(low)
-    constant = bool((y == y[0]).all()) if constant_mean else bool((y == 0).all())
+    constant = bool(_constant_outputs(y, constant_mean).all())
     # y in units of order one: the posterior is affine-equivariant, so it is mapped back exactly
     shift = y.mean() if constant_mean else torch.zeros((), dtype=x.dtype, device=x.device)
     unit = _spread((y - shift).unsqueeze(-1), centre=False).reshape(())
