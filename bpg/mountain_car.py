@@ -29,7 +29,7 @@ from torch import Tensor, nn
 
 import bq
 import tasks
-from bq._validation import check_generator
+from bq.validation import check_generator
 from bq.exceptions import InputDataError
 from policies import Policy
 from tasks.mountain_car import GRID, KAPPA, grid_centres, grid_features

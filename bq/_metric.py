@@ -32,7 +32,7 @@ from linear_operator.operators import (
 from torch import Tensor
 
 from bq import _linalg
-from bq._validation import (
+from bq.validation import (
     as_tensor,
     broadcast_shapes,
     check_finite,

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from bq._validation import broadcast_shapes, rcond_tolerance, relative_eigenvalues
+from bq.validation import broadcast_shapes, rcond_tolerance, relative_eigenvalues
 
 
 def _sorted_mean(values: Tensor, dim: int) -> Tensor:

@@ -31,7 +31,7 @@ from bq._spectral import (
     feature_spectrum,
     fit_spectrum,
 )
-from bq._validation import (
+from bq.validation import (
     as_tensor,
     broadcast_batch,
     check_finite,

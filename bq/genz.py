@@ -17,7 +17,7 @@ from fractions import Fraction
 import torch
 from torch import Tensor
 
-from bq._validation import as_tensor, check_finite
+from bq.validation import as_tensor, check_finite
 from bq.exceptions import InputDataError
 
 __all__ = ["GENZ_FAMILIES", "genz"]

@@ -14,7 +14,7 @@ from torch import Tensor
 
 from bq import _linalg
 from bq._spectral import CHUNK_ENTRIES
-from bq._validation import as_tensor, broadcast_batch, check_finite
+from bq.validation import as_tensor, broadcast_batch, check_finite
 from bq.embeddings import feature_mean, initial_variance, kernel_mean
 from bq.embeddings.registry import check_pair
 from bq.exceptions import InputDataError

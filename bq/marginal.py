@@ -49,7 +49,7 @@ from gpytorch.kernels import Kernel, ScaleKernel
 from torch import Tensor
 
 from bq._spectral import CHUNK_ENTRIES
-from bq._validation import as_tensor, check_finite, check_generator, check_int, check_real
+from bq.validation import as_tensor, check_finite, check_generator, check_int, check_real
 from bq.embeddings import initial_variance, kernel_mean
 from bq.embeddings.registry import check_pair
 from bq.exceptions import InputDataError, NumericalError, NumericalWarning, UnsupportedError

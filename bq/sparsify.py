@@ -21,7 +21,7 @@ import torch
 from gpytorch.kernels import Kernel
 from torch import Tensor
 
-from bq._validation import (
+from bq.validation import (
     as_tensor,
     check_finite,
     check_generator,

@@ -49,7 +49,7 @@ from gpytorch.kernels import Kernel, RBFKernel, RBFKernelGrad, ScaleKernel
 from torch import Tensor
 
 from bq import _linalg
-from bq._validation import (
+from bq.validation import (
     as_tensor,
     broadcast_batch,
     check_callable,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from bq._validation import check_int
+from bq.validation import check_int
 from bq.exceptions import InputDataError
 
 

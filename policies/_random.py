@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from bq._validation import check_generator
+from bq.validation import check_generator
 
 
 def standard_normal(shape, like: Tensor, generator: torch.Generator | None = None) -> Tensor:

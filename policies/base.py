@@ -8,7 +8,7 @@ import torch
 from torch import Tensor, nn
 from torch.func import functional_call, grad, vmap
 
-from bq._validation import as_tensor, check_finite
+from bq.validation import as_tensor, check_finite
 from bq.exceptions import InputDataError
 
 

@@ -12,7 +12,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from bq._validation import as_tensor, broadcast_batch, check_finite, check_positive
+from bq.validation import as_tensor, broadcast_batch, check_finite, check_positive
 from bq.exceptions import InputDataError
 from policies._checks import align
 from policies._random import standard_normal

@@ -29,7 +29,7 @@ from torch import Tensor, nn
 from torch.func import functional_call, grad, vmap
 from torch.nn import functional
 
-from bq._validation import as_tensor, check_finite, check_generator, check_int
+from bq.validation import as_tensor, check_finite, check_generator, check_int
 from bq.exceptions import InputDataError, UnsupportedError
 from policies._random import standard_normal
 from policies.base import Policy

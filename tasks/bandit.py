@@ -7,7 +7,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
-from bq._validation import check_callable, check_generator
+from bq.validation import check_callable, check_generator
 from policies._checks import check_shape
 from tasks.base import Task, _check_policy
 

@@ -7,7 +7,7 @@ import abc
 import torch
 from torch import Tensor
 
-from bq._validation import broadcast_batch
+from bq.validation import broadcast_batch
 from bq.exceptions import UnsupportedError
 from policies.base import Policy
 

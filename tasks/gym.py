@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from bq._validation import check_int
+from bq.validation import check_int
 from bq.exceptions import InputDataError, UnsupportedError
 
 __all__ = ["GymTask"]

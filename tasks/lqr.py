@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from bq._validation import (
+from bq.validation import (
     as_tensor,
     broadcast_batch,
     check_finite,

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from bq._validation import check_int, check_real
+from bq.validation import check_int, check_real
 from bq.exceptions import InputDataError, UnsupportedError
 from tasks.gym import GymTask
 

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from bq._validation import broadcast_batch, check_generator, check_int
+from bq.validation import broadcast_batch, check_generator, check_int
 from bq.exceptions import InputDataError, UnsupportedError
 from policies._checks import check_shape
 from policies.base import Policy

@@ -14,7 +14,7 @@ import torch
 from gpytorch.kernels import Kernel
 from torch import Tensor
 
-from bq._validation import check_finite
+from bq.validation import check_finite
 from bq.exceptions import InputDataError, UnsupportedError
 from bq.measures.base import Measure, normalize_dims
 

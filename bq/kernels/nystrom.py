@@ -9,7 +9,7 @@ from linear_operator.operators import LowRankRootLinearOperator, MatmulLinearOpe
 from torch import Tensor
 
 from bq import _linalg
-from bq._validation import as_tensor, check_finite
+from bq.validation import as_tensor, check_finite
 from bq.exceptions import InputDataError
 
 #: rows of ``k(x, Z)`` built at a time by :meth:`NystromKernel.features` outside autograd

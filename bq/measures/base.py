@@ -9,7 +9,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from bq._validation import check_generator, check_int
+from bq.validation import check_generator, check_int
 from bq.exceptions import InputDataError, UnsupportedError
 
 

@@ -11,7 +11,7 @@ import numbers
 from torch import Tensor
 
 from bq._metric import Metric, as_metric, check_metric
-from bq._validation import (
+from bq.validation import (
     as_tensor,
     broadcast_batch,
     check_finite,

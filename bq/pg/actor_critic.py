@@ -35,7 +35,7 @@ from torch import Tensor
 
 from bq._linalg import cholesky
 from bq._metric import Metric, MetricLike, as_metric
-from bq._validation import check_int, check_real
+from bq.validation import check_int, check_real
 from bq.exceptions import InputDataError, NumericalError, NumericalWarning, UnsupportedError
 from bq.pg._checks import check_fisher, check_sparsify
 from bq.pg.estimators import _metric_at

@@ -6,7 +6,7 @@ import torch
 from torch import Tensor
 
 from bq._metric import MetricLike
-from bq._validation import check_real
+from bq.validation import check_real
 from bq.exceptions import UnsupportedError
 from bq.pg.estimators import MonteCarlo
 from bq.pg.posterior import GradientPosterior

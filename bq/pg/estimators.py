@@ -32,7 +32,7 @@ from bq._spectral import (
     spectral_posterior,
     stats_spectrum,
 )
-from bq._validation import broadcast_shapes, check_int, check_real, spd_defect
+from bq.validation import broadcast_shapes, check_int, check_real, spd_defect
 from bq.exceptions import InputDataError
 from bq.fitting import fit_feature_scale
 from bq.integrate import _kernel_space_posterior, _weight_space_posterior

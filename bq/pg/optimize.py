@@ -19,7 +19,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from bq._validation import (
+from bq.validation import (
     as_tensor,
     broadcast_batch,
     check_callable,

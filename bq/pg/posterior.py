@@ -15,7 +15,7 @@ from linear_operator.operators import (
 from torch import Tensor
 
 from bq._metric import Metric, MetricLike, as_metric
-from bq._validation import check_real
+from bq.validation import check_real
 from bq.exceptions import InputDataError, NumericalError
 
 #: ``draw(sample_shape, generator) -> sample_shape x batch x n`` centred draws of the posterior

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from bq._validation import check_int, check_real
+from bq.validation import check_int, check_real
 from bq.exceptions import InputDataError, UnsupportedError
 from bq.pg.posterior import GradientPosterior
 

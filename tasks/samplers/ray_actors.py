@@ -10,7 +10,7 @@ from collections import deque
 import torch
 from torch import Tensor
 
-from bq._validation import check_int, check_real
+from bq.validation import check_int, check_real
 from bq.exceptions import InputDataError, UnsupportedError
 from tasks.episodes import run_episode
 from tasks.samplers.base import EpisodeSampler

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from bq._validation import check_int
+from bq.validation import check_int
 from bq.exceptions import InputDataError
 from tasks.episodes import EpisodeRecorder
 from tasks.samplers.base import EpisodeSampler
