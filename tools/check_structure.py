@@ -267,7 +267,7 @@ def _private_module_violation(importer: str, target: str) -> bool:
 
 
 def _module_aliases(tree: ast.Module, module: Module, modules: dict[str, Module]) -> dict[str, str]:
-    """Local names bound to project modules by imports (``import a.b as m``, ``from a import b``)."""
+    """Local names bound to project modules (``import a.b as m``, ``from a import b``)."""
     aliases: dict[str, str] = {}
     for node, _ in _walk_imports(tree):
         if isinstance(node, ast.Import):
