@@ -29,8 +29,8 @@ from torch import Tensor, nn
 
 import bq
 import tasks
-from bq.validation import check_generator
 from bq.exceptions import InputDataError
+from bq.validation import check_generator
 from policies import Policy
 from tasks.mountain_car import GRID, KAPPA, grid_centres, grid_features
 

@@ -32,6 +32,7 @@ from linear_operator.operators import (
 from torch import Tensor
 
 from bq import _linalg
+from bq.exceptions import InputDataError
 from bq.validation import (
     as_tensor,
     broadcast_shapes,
@@ -40,7 +41,6 @@ from bq.validation import (
     check_spd_factor,
     rcond_tolerance,
 )
-from bq.exceptions import InputDataError
 
 __all__ = ["Metric", "as_metric"]
 

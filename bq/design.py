@@ -10,7 +10,6 @@ from gpytorch.kernels import Kernel
 from torch import Tensor
 
 from bq import _linalg
-from bq.validation import as_tensor, check_finite, check_generator, check_int, check_real
 from bq.embeddings import initial_variance, kernel_mean
 from bq.embeddings.registry import check_pair
 from bq.exceptions import InputDataError, UnsupportedError
@@ -18,6 +17,7 @@ from bq.fitting import fit_hyperparameters
 from bq.integrate import _check_kernel, _kernel_like, integrate
 from bq.measures import Measure, UniformMeasure
 from bq.posterior import IntegralPosterior
+from bq.validation import as_tensor, check_finite, check_generator, check_int, check_real
 
 __all__ = ["AdaptiveResult", "adaptive_integrate", "integral_variance", "select_points"]
 

@@ -17,8 +17,8 @@ from fractions import Fraction
 import torch
 from torch import Tensor
 
-from bq.validation import as_tensor, check_finite
 from bq.exceptions import InputDataError
+from bq.validation import as_tensor, check_finite
 
 __all__ = ["GENZ_FAMILIES", "genz"]
 

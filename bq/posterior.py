@@ -5,8 +5,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from bq.validation import check_generator, check_int, check_real
 from bq.exceptions import InputDataError
+from bq.validation import check_generator, check_int, check_real
 
 __all__ = ["IntegralPosterior"]
 

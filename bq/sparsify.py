@@ -21,6 +21,7 @@ import torch
 from gpytorch.kernels import Kernel
 from torch import Tensor
 
+from bq.exceptions import InputDataError, NumericalError
 from bq.validation import (
     as_tensor,
     check_finite,
@@ -28,7 +29,6 @@ from bq.validation import (
     check_int,
     check_real,
 )
-from bq.exceptions import InputDataError, NumericalError
 
 __all__ = ["ald_dictionary", "inducing_points"]
 

@@ -14,11 +14,11 @@ from gpytorch.kernels import Kernel
 from linear_operator import to_dense
 from torch import Tensor
 
-from bq.validation import as_tensor, check_finite, check_generator, check_int, check_real
 from bq.embeddings import initial_variance, kernel_mean
 from bq.embeddings.registry import check_pair
 from bq.exceptions import InputDataError
 from bq.measures import Measure
+from bq.validation import as_tensor, check_finite, check_generator, check_int, check_real
 
 __all__ = ["EmbeddingCheck", "check_embedding", "gaussian_bandit_scores"]
 

@@ -49,6 +49,13 @@ from gpytorch.kernels import Kernel, RBFKernel, RBFKernelGrad, ScaleKernel
 from torch import Tensor
 
 from bq import _linalg
+from bq.design import AdaptiveResult, _evaluate
+from bq.embeddings.rbf import squared_lengthscales
+from bq.exceptions import InputDataError, NumericalWarning
+from bq.fitting import fit_hyperparameters
+from bq.integrate import _clamp_diagonal, _kernel_like, _sample_points
+from bq.measures import GaussianMeasure
+from bq.posterior import IntegralPosterior
 from bq.validation import (
     as_tensor,
     broadcast_batch,
@@ -58,13 +65,6 @@ from bq.validation import (
     check_int,
     check_real,
 )
-from bq.design import AdaptiveResult, _evaluate
-from bq.embeddings.rbf import squared_lengthscales
-from bq.exceptions import InputDataError, NumericalWarning
-from bq.fitting import fit_hyperparameters
-from bq.integrate import _clamp_diagonal, _kernel_like, _sample_points
-from bq.measures import GaussianMeasure
-from bq.posterior import IntegralPosterior
 
 __all__ = ["WarpedIntegralPosterior", "wsabi_adaptive", "wsabi_integrate"]
 

@@ -8,8 +8,8 @@ import torch
 from torch import Tensor, nn
 from torch.func import functional_call, grad, vmap
 
-from bq.validation import as_tensor, check_finite
 from bq.exceptions import InputDataError
+from bq.validation import as_tensor, check_finite
 
 
 class Policy(nn.Module, abc.ABC):

@@ -17,8 +17,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from bq.validation import check_int
 from bq.exceptions import InputDataError
+from bq.validation import check_int
 from tasks.rollout import Paths, unflatten_paths
 
 __all__ = ["EpisodeRecorder", "collate_episodes", "episode_seeds", "run_episode"]

@@ -10,8 +10,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from bq.validation import check_int
 from bq.exceptions import InputDataError, UnsupportedError
+from bq.validation import check_int
 
 __all__ = ["GymTask"]
 

@@ -30,8 +30,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from bq.validation import check_int, check_real
 from bq.exceptions import InputDataError, UnsupportedError
+from bq.validation import check_int, check_real
 from tasks.gym import GymTask
 
 __all__ = [

@@ -14,9 +14,9 @@ import torch
 from gpytorch.kernels import Kernel
 from torch import Tensor
 
-from bq.validation import check_finite
 from bq.exceptions import InputDataError, UnsupportedError
 from bq.measures.base import Measure, normalize_dims
+from bq.validation import check_finite
 
 __all__ = [
     "Embedding",

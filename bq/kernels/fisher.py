@@ -22,8 +22,8 @@ from linear_operator.operators import (
 from torch import Tensor
 
 from bq._metric import Metric, MetricLike, as_metric
-from bq.validation import check_real
 from bq.exceptions import InputDataError
+from bq.validation import check_real
 
 
 class FisherKernel(Kernel):

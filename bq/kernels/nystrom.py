@@ -9,8 +9,8 @@ from linear_operator.operators import LowRankRootLinearOperator, MatmulLinearOpe
 from torch import Tensor
 
 from bq import _linalg
-from bq.validation import as_tensor, check_finite
 from bq.exceptions import InputDataError
+from bq.validation import as_tensor, check_finite
 
 #: rows of ``k(x, Z)`` built at a time by :meth:`NystromKernel.features` outside autograd
 CHUNK_SIZE = 16384

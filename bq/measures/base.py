@@ -9,8 +9,8 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from bq.validation import check_generator, check_int
 from bq.exceptions import InputDataError, UnsupportedError
+from bq.validation import check_generator, check_int
 
 
 class Measure(abc.ABC):

@@ -8,9 +8,9 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from bq.validation import as_tensor, check_finite, check_positive, check_spd
 from bq.exceptions import InputDataError
 from bq.measures.base import Measure, normalize_dims
+from bq.validation import as_tensor, check_finite, check_positive, check_spd
 
 
 class GaussianMeasure(Measure):

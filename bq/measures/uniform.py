@@ -7,9 +7,9 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from bq.validation import as_tensor, broadcast_batch, check_finite
 from bq.exceptions import InputDataError
 from bq.measures.base import Measure, normalize_dims
+from bq.validation import as_tensor, broadcast_batch, check_finite
 
 
 class UniformMeasure(Measure):

@@ -11,6 +11,7 @@ import numbers
 from torch import Tensor
 
 from bq._metric import Metric, as_metric, check_metric
+from bq.exceptions import InputDataError
 from bq.validation import (
     as_tensor,
     broadcast_batch,
@@ -18,7 +19,6 @@ from bq.validation import (
     check_positive,
     check_real,
 )
-from bq.exceptions import InputDataError
 
 
 def check_scores(scores, *, finite: bool = True) -> Tensor:

@@ -35,7 +35,6 @@ from torch import Tensor
 
 from bq._linalg import cholesky
 from bq._metric import Metric, MetricLike, as_metric
-from bq.validation import check_int, check_real
 from bq.exceptions import InputDataError, NumericalError, NumericalWarning, UnsupportedError
 from bq.pg._checks import check_fisher, check_sparsify
 from bq.pg.estimators import _metric_at
@@ -43,6 +42,7 @@ from bq.pg.fisher import damped_step_fisher
 from bq.pg.posterior import GradientPosterior
 from bq.pg.steps import StepBatch, StepEstimator, check_discount
 from bq.sparsify import ald_dictionary
+from bq.validation import check_int, check_real
 
 __all__ = ["BayesianActorCritic"]
 

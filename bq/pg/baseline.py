@@ -6,11 +6,11 @@ import torch
 from torch import Tensor
 
 from bq._metric import MetricLike
-from bq.validation import check_real
 from bq.exceptions import UnsupportedError
 from bq.pg.estimators import MonteCarlo
 from bq.pg.posterior import GradientPosterior
 from bq.pg.steps import StepBatch, StepEstimator, check_discount
+from bq.validation import check_real
 
 __all__ = ["MonteCarloBaseline", "baseline_features"]
 

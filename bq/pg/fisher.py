@@ -12,9 +12,9 @@ from linear_operator.operators import (
 )
 from torch import Tensor
 
-from bq.validation import as_tensor, check_finite, check_real
 from bq.exceptions import InputDataError
 from bq.pg._checks import check_fisher, check_scores, match_fisher
+from bq.validation import as_tensor, check_finite, check_real
 
 
 def empirical_fisher(scores: Tensor, *, checked: bool = False) -> Tensor:

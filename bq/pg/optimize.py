@@ -19,6 +19,12 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from bq.exceptions import InputDataError, UnsupportedError
+from bq.pg._checks import check_paths
+from bq.pg.estimators import GradientEstimator, MonteCarlo
+from bq.pg.posterior import GradientPosterior
+from bq.pg.steps import StepBatch, StepEstimator
+from bq.pg.updates import Conventional, HarmonicSchedule, Natural, Schedule, UpdateRule
 from bq.validation import (
     as_tensor,
     broadcast_batch,
@@ -29,12 +35,6 @@ from bq.validation import (
     check_positive,
     check_real,
 )
-from bq.exceptions import InputDataError, UnsupportedError
-from bq.pg._checks import check_paths
-from bq.pg.estimators import GradientEstimator, MonteCarlo
-from bq.pg.posterior import GradientPosterior
-from bq.pg.steps import StepBatch, StepEstimator
-from bq.pg.updates import Conventional, HarmonicSchedule, Natural, Schedule, UpdateRule
 
 __all__ = ["AdaptiveSampleSize", "History", "PathBatch", "optimize"]
 

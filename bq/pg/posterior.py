@@ -15,8 +15,8 @@ from linear_operator.operators import (
 from torch import Tensor
 
 from bq._metric import Metric, MetricLike, as_metric
-from bq.validation import check_real
 from bq.exceptions import InputDataError, NumericalError
+from bq.validation import check_real
 
 #: ``draw(sample_shape, generator) -> sample_shape x batch x n`` centred draws of the posterior
 Sampler = Callable[[torch.Size, "torch.Generator | None"], Tensor]

@@ -15,10 +15,10 @@ import torch
 from torch import Tensor
 
 from bq._metric import MetricLike
-from bq.validation import as_tensor, broadcast_batch, check_finite, check_real
 from bq.exceptions import InputDataError, UnsupportedError
 from bq.pg.estimators import GradientEstimator
 from bq.pg.posterior import GradientPosterior
+from bq.validation import as_tensor, broadcast_batch, check_finite, check_real
 
 __all__ = ["StepBatch", "StepEstimator", "check_discount"]
 

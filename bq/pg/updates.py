@@ -12,9 +12,9 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from bq.validation import check_int, check_real
 from bq.exceptions import InputDataError, UnsupportedError
 from bq.pg.posterior import GradientPosterior
+from bq.validation import check_int, check_real
 
 __all__ = [
     "ConstantSchedule",

@@ -10,8 +10,8 @@ from collections import deque
 import torch
 from torch import Tensor
 
-from bq.validation import check_int, check_real
 from bq.exceptions import InputDataError, UnsupportedError
+from bq.validation import check_int, check_real
 from tasks.episodes import run_episode
 from tasks.samplers.base import EpisodeSampler
 

@@ -9,8 +9,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from bq.validation import check_int
 from bq.exceptions import InputDataError
+from bq.validation import check_int
 from tasks.episodes import EpisodeRecorder
 from tasks.samplers.base import EpisodeSampler
 
