@@ -12,11 +12,11 @@ import math
 import torch
 from torch import Tensor, nn
 
-from bq.validation import as_tensor, broadcast_batch, check_finite, check_positive
 from bq.exceptions import InputDataError
-from policies._checks import align
-from policies._random import standard_normal
+from bq.validation import as_tensor, broadcast_batch, check_finite, check_positive
 from policies.base import Policy
+from policies.sampling import standard_normal
+from policies.validation import align
 
 _LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 

@@ -29,10 +29,10 @@ from torch import Tensor, nn
 from torch.func import functional_call, grad, vmap
 from torch.nn import functional
 
-from bq.validation import as_tensor, check_finite, check_generator, check_int
 from bq.exceptions import InputDataError, UnsupportedError
-from policies._random import standard_normal
+from bq.validation import as_tensor, check_finite, check_generator, check_int
 from policies.base import Policy
+from policies.sampling import standard_normal
 
 _LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 

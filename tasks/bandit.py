@@ -8,8 +8,8 @@ import torch
 from torch import Tensor
 
 from bq.validation import check_callable, check_generator
-from policies._checks import check_shape
-from tasks.base import Task, _check_policy
+from policies.validation import check_shape
+from tasks.base import Task, check_policy
 
 
 class Bandit(Task):
@@ -91,7 +91,7 @@ class Bandit(Task):
                 policy, with ``mean`` and ``std``).
             InputDataError: the policy's parameters are not finite or out of range.
         """
-        _check_policy(policy, self, "expected_return", self._needs)
+        check_policy(policy, self, "expected_return", self._needs)
         if self._expected_reward is None:
             raise NotImplementedError("This Bandit was built without an exact expected reward.")
         return self._expected_reward(policy)

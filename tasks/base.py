@@ -7,14 +7,29 @@ import abc
 import torch
 from torch import Tensor
 
-from bq.validation import broadcast_batch
 from bq.exceptions import UnsupportedError
+from bq.validation import broadcast_batch
 from policies.base import Policy
 
 
-def _check_policy(policy, task: Task, method: str, needs: tuple[str, ...] = ()) -> Policy:
-    """Raise unless ``policy`` is a :class:`~policies.Policy` with the attributes ``needs``,
-    valid parameters and a batch shape that broadcasts with ``task``'s."""
+def check_policy(policy, task: Task, method: str, needs: tuple[str, ...] = ()) -> Policy:
+    """Check the policy handed to one of a task's exact methods.
+
+    Args:
+        policy: The policy to check.
+        task: The task whose method receives it.
+        method: The method's name, for the error message.
+        needs: Attributes the method reads from the policy (``("gain", "std")``).
+
+    Returns:
+        ``policy`` itself.
+
+    Raises:
+        UnsupportedError: Unless ``policy`` is a :class:`~policies.Policy` with the attributes
+            ``needs``.
+        InputDataError: If its parameters are invalid or its batch shape does not broadcast
+            with ``task``'s.
+    """
     if not isinstance(policy, Policy):
         raise UnsupportedError(
             f"Expected `policy` to be a policies.Policy, got {type(policy).__name__}."
@@ -31,9 +46,17 @@ def _check_policy(policy, task: Task, method: str, needs: tuple[str, ...] = ()) 
     return policy
 
 
-def _jacobian(value: Tensor, policy) -> Tensor:
-    """Derivatives of ``value`` (one entry per policy of a batch) in each policy's own theta:
-    ``batch x n`` (``n`` for one policy)."""
+def jacobian(value: Tensor, policy) -> Tensor:
+    """Derivatives of ``value`` (one entry per policy of a batch) in each policy's own theta.
+
+    Args:
+        value: ``batch`` values, differentiable in the policy's parameters.
+        policy: The policy (or batch of policies) whose parameters ``value`` depends on.
+
+    Returns:
+        ``batch x n`` derivatives (``n`` for one policy); a parameter that ``value`` does not
+        depend on gets zeros.
+    """
     params = list(policy.parameters())
     grads = torch.autograd.grad(value.sum(), params, retain_graph=True, allow_unused=True)
     grads = [torch.zeros_like(p) if g is None else g for g, p in zip(grads, params, strict=True)]
@@ -72,8 +95,8 @@ class Task(abc.ABC):
 
     def gradient(self, policy) -> Tensor:
         """Exact gradient of :meth:`expected_return` with respect to ``policy.theta``."""
-        _check_policy(policy, self, "gradient")
-        return _jacobian(self.expected_return(policy), policy)
+        check_policy(policy, self, "gradient")
+        return jacobian(self.expected_return(policy), policy)
 
     @abc.abstractmethod
     def step(

@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from bq.exceptions import InputDataError, UnsupportedError
 from bq.validation import (
     as_tensor,
     broadcast_batch,
@@ -13,10 +14,9 @@ from bq.validation import (
     check_int,
     check_positive,
 )
-from bq.exceptions import InputDataError, UnsupportedError
-from policies._checks import align, check_shape
-from policies._random import standard_normal  # one source of draws for both packages
-from tasks.base import Task, _check_policy, _jacobian
+from policies.sampling import standard_normal  # one source of draws for both packages
+from policies.validation import align, check_shape
+from tasks.base import Task, check_policy, jacobian
 from tasks.rollout import Paths
 
 #: the coefficients of the system, and whether each must be non-negative
@@ -171,7 +171,7 @@ class LQR(Task):
             InputDataError: its parameters are not finite or out of range, or its batch shape
                 does not broadcast with the task's.
         """
-        _check_policy(policy, self, "expected_return", ("gain", "std"))
+        check_policy(policy, self, "expected_return", ("gain", "std"))
         gain, std = policy.gain, policy.std
         _, second = self.state_moments(gain, std)
         per_step = second + self.action_cost * (
@@ -190,14 +190,14 @@ class LQR(Task):
             UnsupportedError: ``policy`` is not a linear-Gaussian :class:`~policies.Policy`.
             InputDataError: as :meth:`expected_return`.
         """
-        _check_policy(policy, self, "fisher_information", ("gain", "std"))
+        check_policy(policy, self, "fisher_information", ("gain", "std"))
         gain, std = policy.gain, policy.std
         _, second = self.state_moments(gain.detach(), std.detach())
         var = std.detach().square()
         g_natural = torch.diag_embed(
             torch.stack([second.sum(-1) / var, 2 * self.horizon / var + 0 * second.sum(-1)], -1)
         )
-        jac = torch.stack([_jacobian(gain, policy), _jacobian(std, policy)], -2)  # batch x 2 x n
+        jac = torch.stack([jacobian(gain, policy), jacobian(std, policy)], -2)  # batch x 2 x n
         return jac.mT @ g_natural @ jac
 
 

@@ -9,10 +9,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from bq.validation import broadcast_batch, check_generator, check_int
 from bq.exceptions import InputDataError, UnsupportedError
-from policies._checks import check_shape
+from bq.validation import broadcast_batch, check_generator, check_int
 from policies.base import Policy
+from policies.validation import check_shape
 from tasks.base import Task
 
 

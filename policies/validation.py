@@ -1,12 +1,12 @@
-"""Argument checks shared by policies and tasks (on top of :mod:`bq._validation`)."""
+"""Argument checks shared by policies and tasks (on top of :mod:`bq.validation`)."""
 
 from __future__ import annotations
 
 import torch
 from torch import Tensor
 
-from bq.validation import check_int
 from bq.exceptions import InputDataError
+from bq.validation import check_int
 
 
 def check_shape(shape, name: str) -> tuple[int, ...]:
