@@ -22,12 +22,12 @@ from gpytorch.kernels import (
 from linear_operator.utils.errors import NotPSDError
 from torch import Tensor
 
-from bq._spectral import (
-    _near_best,
-    _power_of_two,
-    _rms_of_paths,
-    _sorted_mean,
-    _standard_features,
+from bq.spectral import (
+    near_best,
+    power_of_two,
+    rms_of_paths,
+    sorted_mean,
+    standard_units,
     feature_spectrum,
     fit_spectrum,
 )
@@ -109,8 +109,8 @@ _CONTAINERS = (ScaleKernel, AdditiveKernel, ProductKernel)
 
 def _rms(values: Tensor, dim: int) -> Tensor:
     """Root mean square along ``dim`` (sorted sums), safe from overflow and underflow."""
-    unit = _power_of_two(values, dim)
-    return unit.squeeze(dim) * _sorted_mean((values / unit).square(), dim).sqrt()
+    unit = power_of_two(values, dim)
+    return unit.squeeze(dim) * sorted_mean((values / unit).square(), dim).sqrt()
 
 
 def _spread(values: Tensor, *, centre: bool) -> Tensor:
@@ -121,7 +121,7 @@ def _spread(values: Tensor, *, centre: bool) -> Tensor:
     """
     rms = _rms(values, 0)
     if centre:
-        mean = _sorted_mean(values / 2, 0) * 2  # halved: no overflow near the largest float
+        mean = sorted_mean(values / 2, 0) * 2  # halved: no overflow near the largest float
         std = _rms(values - mean, 0)
         tiny = std <= rcond_tolerance(values.dtype, values.shape[0]) * rms
         scale = torch.where(tiny, rms, std)
@@ -217,7 +217,7 @@ def _standardisation(kernel: Kernel, x: Tensor, y: Tensor, constant_mean: bool) 
         x_scale = per_dim if ard else _rms(per_dim, 0).expand(x.shape[-1])
     else:
         lengthscales, x_scale = [], one.expand(x.shape[-1])
-    y_shift = _sorted_mean(y, 0) if constant_mean else torch.zeros_like(y[0])
+    y_shift = sorted_mean(y, 0) if constant_mean else torch.zeros_like(y[0])
     amplitudes = _amplitude_modules(kernel)
     if amplitudes:
         spread = _spread(y.reshape(-1, 1) if not constant_mean else y, centre=constant_mean)
@@ -297,7 +297,7 @@ def _fit(kernel, x, y, *, noise, min_noise, constant_mean, max_iter, initialize)
         likelihood.noise = max(1e-3 * y_var, 2 * min_noise * y_var)
     if constant_mean:
         mean = gpytorch.means.ConstantMean(batch_shape=torch.Size([train_y.shape[0]])).to(x)
-        mean.constant.data = _sorted_mean(train_y, -1)
+        mean.constant.data = sorted_mean(train_y, -1)
     else:
         mean = gpytorch.means.ZeroMean()
     model = _GP(xs, train_y, likelihood, kernel, mean)
@@ -665,13 +665,13 @@ def fit_feature_scale(
     features = features.expand(*batch, *features.shape[-2:])
     y = y.expand(*batch, *y.shape[-2:])
     noise = noise.expand(*batch, *noise.shape[-2:])
-    unit_phi, unit_y = _standard_features(features, y)
+    unit_phi, unit_y = standard_units(features, y)
     r = features.shape[-1]
     if num_features is not None:
         unit_phi = unit_phi * math.sqrt(r / num_features)
         r = max(r, num_features)
     zero_y = y.eq(0).all(-1).all(-1)
-    noise_unit = _rms_of_paths(noise.sqrt().mT)  # noise is positive: never zero
+    noise_unit = rms_of_paths(noise.sqrt().mT)  # noise is positive: never zero
     unit_y = torch.where(zero_y, noise_unit, unit_y)
     yt = (y / unit_y[..., None, None]).mT.unsqueeze(-1)  # batch x d x M x 1
     inv = (unit_y.square()[..., None, None] / noise).unsqueeze(-1)  # batch x d' x M x 1
@@ -686,5 +686,5 @@ def fit_feature_scale(
     log_det = torch.log1p(s * lam).sum(-1)  # G x batch x d'
     quad = base - (s[..., 0] * (b2 / (1 + s * lam)).sum(-1))  # G x batch x d
     neg_log_lik = 0.5 * (log_det.expand_as(quad) + quad).sum(-1)  # G x batch
-    best = _near_best(neg_log_lik, m * d, last=True)
+    best = near_best(neg_log_lik, m * d, last=True)
     return grid[best] * (unit_y / unit_phi).square()

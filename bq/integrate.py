@@ -13,7 +13,7 @@ from linear_operator.operators import RootLinearOperator
 from torch import Tensor
 
 from bq import _linalg
-from bq._spectral import CHUNK_ENTRIES
+from bq.spectral import CHUNK_ENTRIES
 from bq.validation import as_tensor, broadcast_batch, check_finite
 from bq.embeddings import feature_mean, initial_variance, kernel_mean
 from bq.embeddings.registry import check_pair

@@ -48,7 +48,7 @@ import torch
 from gpytorch.kernels import Kernel, ScaleKernel
 from torch import Tensor
 
-from bq._spectral import CHUNK_ENTRIES
+from bq.spectral import CHUNK_ENTRIES
 from bq.validation import as_tensor, check_finite, check_generator, check_int, check_real
 from bq.embeddings import initial_variance, kernel_mean
 from bq.embeddings.registry import check_pair

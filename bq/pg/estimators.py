@@ -15,7 +15,6 @@ operator (:mod:`bq._metric`); for such a metric Model 2's covariance stays lazy.
 from __future__ import annotations
 
 import abc
-import math
 from dataclasses import dataclass
 
 import torch
@@ -24,15 +23,6 @@ from torch import Tensor
 
 from bq import _linalg
 from bq._metric import Metric, MetricLike
-from bq._spectral import (
-    feature_spectrum,
-    fit_spectrum,
-    gram_scale,
-    gram_spectrum,
-    spectral_posterior,
-    stats_spectrum,
-)
-from bq.validation import broadcast_shapes, check_int, check_real, spd_defect
 from bq.exceptions import InputDataError
 from bq.fitting import fit_feature_scale
 from bq.integrate import _kernel_space_posterior, _weight_space_posterior
@@ -46,14 +36,22 @@ from bq.pg._checks import (
     match_noise,
 )
 from bq.pg.fisher import empirical_fisher
+from bq.pg.interface import FisherModelEstimator, GradientEstimator
+from bq.pg.monte_carlo import MonteCarlo
 from bq.pg.posterior import GradientPosterior
+from bq.spectral import (
+    feature_spectrum,
+    fit_spectrum,
+    gram_scale,
+    gram_spectrum,
+    spectral_posterior,
+    stats_spectrum,
+)
+from bq.validation import broadcast_shapes, check_int, check_real, spd_defect
 
 __all__ = ["GradientEstimator", "Model1", "Model2", "MonteCarlo", "RewardNoise"]
 
 SQRT2 = 2.0**0.5
-
-#: paths whose mean shifts Monte Carlo's one-product sums
-PILOT = 64
 
 #: paths per chunk of the sufficient statistics (the chunk's rows stay in cache)
 STATISTICS_CHUNK = 32768
@@ -97,88 +95,7 @@ class RewardNoise:
         return self.horizon * self.variance
 
 
-class GradientEstimator(abc.ABC):
-    """Estimates :math:`\\nabla_\\theta \\eta` from path scores and returns."""
-
-    @abc.abstractmethod
-    def estimate(self, scores: Tensor, returns: Tensor, **kwargs) -> GradientPosterior:
-        """``batch x M x n`` scores and ``batch x M`` returns -> :class:`GradientPosterior`."""
-
-
-class _WithFisher:
-    """A checked, optional Fisher information: ``fisher`` reads back what was given."""
-
-    _metric: Metric | None = None
-
-    @property
-    def fisher(self) -> MetricLike | None:
-        return None if self._metric is None else self._metric.operator
-
-    @fisher.setter
-    def fisher(self, value) -> None:
-        self._metric = None if value is None else check_fisher(value)
-
-
-class MonteCarlo(_WithFisher, GradientEstimator):
-    r"""The likelihood-ratio estimator :math:`\frac1M \sum_i R_i u_i`.
-
-    Its covariance is the sample covariance of :math:`R_i u_i` divided by :math:`M`, computed
-    as :math:`(U^\top \mathrm{diag}(R^2) U - M \bar g \bar g^\top) / ((M - 1) M)` from one
-    matrix product, and the finiteness of the inputs is read off the (small) results. With more
-    parameters than paths it is kept lazy, as the root ``(R u - g)^T / sqrt(M (M - 1))``.
-
-    Args:
-        fisher: optional ``batch x n x n`` Fisher information (symmetric positive definite; a
-            tensor or an operator), kept on the posterior for natural steps;
-            ``estimate(fisher=...)`` overrides it.
-    """
-
-    def __init__(self, fisher: MetricLike | None = None) -> None:
-        self.fisher = fisher
-
-    def estimate(self, scores, returns, *, fisher=None) -> GradientPosterior:
-        scores, returns = check_paths(scores, returns, finite=False)
-        metric = check_fisher(fisher, like=scores) if fisher is not None else self._metric
-        if metric is not None:
-            metric = match_fisher(metric, scores)
-        m, n = scores.shape[-2:]
-        if n > m and m > 1:  # many parameters: the covariance as a lazy root, no n x n matrix
-            terms = returns.unsqueeze(-1) * scores  # batch x M x n
-            mean = terms.mean(-2)
-            root = (terms - mean.unsqueeze(-2)).mT / math.sqrt((m - 1) * m)  # batch x n x M
-            cov = LowRankRootLinearOperator(root)
-            finite = bool(torch.isfinite(root).all() and torch.isfinite(mean).all())
-        else:
-            # [R u - t; 1] as rows: one product gives the shifted sums and M; the shift t, a
-            # pilot mean of the first paths, keeps the second moment from cancelling
-            batch = broadcast_shapes(scores.shape[:-2], returns.shape[:-1])
-            buf = torch.empty((*batch, n + 1, m), dtype=scores.dtype, device=scores.device)
-            terms = torch.mul(scores.mT, returns.unsqueeze(-2), out=buf[..., :n, :])
-            shift = terms[..., :PILOT].mean(-1, keepdim=True)  # batch x n x 1
-            terms.sub_(shift)
-            buf[..., n, :] = 1.0
-            stats = buf @ buf.mT
-            offset = stats[..., :n, n] / m  # batch x n: the mean minus the shift
-            mean = shift.squeeze(-1) + offset
-            if m > 1:
-                outer = offset.unsqueeze(-1) * offset.unsqueeze(-2)
-                cov = (stats[..., :n, :n] - m * outer) / ((m - 1) * m)
-                cov = 0.5 * (cov + cov.mT)
-            else:
-                cov = torch.full((*mean.shape, n), torch.inf, dtype=mean.dtype, device=mean.device)
-            finite = bool(
-                torch.isfinite(mean).all() and torch.isfinite(cov if m > 1 else mean).all()
-            )
-        if not finite:
-            check_paths(scores, returns)  # names the non-finite input, or:
-            raise InputDataError(
-                "The Monte Carlo estimate overflowed: `returns` times `scores` exceed the "
-                "floating-point range."
-            )
-        return GradientPosterior(mean, cov, metric, m)
-
-
-class _BayesianEstimator(_WithFisher, GradientEstimator):
+class _BayesianEstimator(FisherModelEstimator):
     """Shared plumbing of Models 1 and 2: the Fisher matrix, the noise, the checks, the solves.
 
     Noise: by default (``noise=None``) an output scale and the noise-to-signal ratio are fitted
@@ -315,7 +232,7 @@ class _BayesianEstimator(_WithFisher, GradientEstimator):
             noise = match_noise(noise, scores)
         return scores, returns, metric, noise
 
-    def estimate(self, scores, returns, *, fisher=None, noise=None) -> GradientPosterior:
+    def estimate_paths(self, scores, returns, *, fisher=None, noise=None) -> GradientPosterior:
         if noise is not None and self.noise_model in FITTED_NOISE_MODELS:
             raise InputDataError(
                 f"An estimator with `noise_model={self.noise_model!r}` fits its noise; do not "

@@ -12,7 +12,7 @@ from scipy.stats import t as student_t
 import bq
 import policies
 import tasks
-from bq._spectral import feature_spectrum, fit_spectrum
+from bq.spectral import feature_spectrum, fit_spectrum
 from bq.pg.estimators import PROFILE_EXPONENTS, _mixture
 from bq.pg.posterior import GradientPosterior
 

@@ -8,7 +8,7 @@ import torch
 import bq
 import policies
 import tasks
-from bq._spectral import feature_spectrum, fit_spectrum
+from bq.spectral import feature_spectrum, fit_spectrum
 
 F64 = torch.float64
 

@@ -18,12 +18,12 @@ from torch import Tensor
 from bq.validation import broadcast_shapes, rcond_tolerance, relative_eigenvalues
 
 
-def _sorted_mean(values: Tensor, dim: int) -> Tensor:
+def sorted_mean(values: Tensor, dim: int) -> Tensor:
     """Mean along ``dim`` after sorting: exactly invariant to permuting the entries."""
     return values.sort(dim).values.mean(dim)
 
 
-def _power_of_two(values: Tensor, dim: int) -> Tensor:
+def power_of_two(values: Tensor, dim: int) -> Tensor:
     """A power of two near ``max |values|`` along ``dim`` (kept; 1 where all are 0): dividing
     by it is exact and keeps squares from overflowing."""
     top = values.abs().amax(dim, keepdim=True)
@@ -36,25 +36,25 @@ def _power_of_two(values: Tensor, dim: int) -> Tensor:
 TIE_RTOL = 1e-9
 
 
-def _rms_of_paths(values: Tensor) -> Tensor:
+def rms_of_paths(values: Tensor) -> Tensor:
     """Root mean square of ``batch x M x k`` values per problem (``batch``), the same for any
     order of the ``M`` paths: each path's sum of squares is taken in its fixed column order, and
     only the ``M`` path sums are sorted (``k`` times less sorting than sorting every entry)."""
-    unit = _power_of_two(values.flatten(-2), -1)  # batch x 1
+    unit = power_of_two(values.flatten(-2), -1)  # batch x 1
     per_path = (values / unit.unsqueeze(-1)).square().sum(-1)  # batch x M
-    return unit.squeeze(-1) * (_sorted_mean(per_path, -1) / values.shape[-1]).sqrt()
+    return unit.squeeze(-1) * (sorted_mean(per_path, -1) / values.shape[-1]).sqrt()
 
 
-def _standard_features(features: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
+def standard_units(features: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
     """Root mean squares of the features and of ``y`` per problem (``batch``; 1 where zero),
     the same for any order of the paths."""
-    unit_phi = _rms_of_paths(features)
-    unit_y = _rms_of_paths(y)
+    unit_phi = rms_of_paths(features)
+    unit_y = rms_of_paths(y)
     one = torch.ones((), dtype=features.dtype, device=features.device)
     return torch.where(unit_phi > 0, unit_phi, one), torch.where(unit_y > 0, unit_y, one)
 
 
-def _near_best(neg_log_lik: Tensor, count: int, *, last: bool) -> Tensor:
+def near_best(neg_log_lik: Tensor, count: int, *, last: bool) -> Tensor:
     """Index of the best grid point (axis 0), ties within :data:`TIE_RTOL` of the likelihood's
     scale broken towards the first (``last=False``) or the last grid point."""
     best = neg_log_lik.amin(0, keepdim=True)
@@ -104,7 +104,7 @@ def feature_spectrum(features: Tensor, y: Tensor, num_features: int | None = Non
     features = features.expand(*batch, *features.shape[-2:])
     y = y.expand(*batch, *y.shape[-2:])
     m, r, d = features.shape[-2], features.shape[-1], y.shape[-1]
-    unit_phi, unit_y = _standard_features(features, y)
+    unit_phi, unit_y = standard_units(features, y)
     if num_features is not None and num_features != r:
         unit_phi = unit_phi * math.sqrt(r / num_features)
         r = max(r, int(num_features))  # for the tolerance only
@@ -184,8 +184,8 @@ def gram_spectrum(gram: Tensor, y: Tensor, num_features: int | None = None) -> S
     y = y.expand(*batch, *y.shape[-2:])
     m, d = y.shape[-2], y.shape[-1]
     r = m if num_features is None else int(num_features)
-    unit_phi = _gram_unit(gram, r)
-    unit_y = _standard_features(y, y)[1]
+    unit_phi = gram_unit(gram, r)
+    unit_y = standard_units(y, y)[1]
     ys = y / unit_y[..., None, None]
     lam, vecs = torch.linalg.eigh(gram / unit_phi.square()[..., None, None])  # batch x M
     size = max(m, r)
@@ -230,7 +230,7 @@ def fit_spectrum(
     scale = quad / (m * d)
     safe_scale = torch.where(zero_y, 1.0, scale)
     neg_log_lik = 0.5 * (m * d * safe_scale.log() + d * log_det)
-    best = _near_best(neg_log_lik, m * d, last=False)  # batch
+    best = near_best(neg_log_lik, m * d, last=False)  # batch
     best = torch.where(zero_y, 0, best)
     fitted = torch.where(zero_y, 0.0, scale.gather(0, best.unsqueeze(0))[0])
     ratio = grid[best]
@@ -243,12 +243,12 @@ def fit_spectrum(
     return rho, scale, ratio, best_nll
 
 
-def _gram_unit(gram: Tensor, r: int) -> Tensor:
+def gram_unit(gram: Tensor, r: int) -> Tensor:
     """Root mean square feature of a kernel with ``r`` features, from ``diag K`` (``batch``; 1
-    where zero), as :func:`_standard_features` computes it from the features."""
+    where zero), as :func:`standard_units` computes it from the features."""
     diag = gram.diagonal(dim1=-2, dim2=-1).clamp_min(0.0)
-    unit = _power_of_two(diag, -1).squeeze(-1)
-    mean_sq = unit * _sorted_mean(diag / unit.unsqueeze(-1), -1) / r
+    unit = power_of_two(diag, -1).squeeze(-1)
+    mean_sq = unit * sorted_mean(diag / unit.unsqueeze(-1), -1) / r
     return torch.where(mean_sq > 0, mean_sq.sqrt(), 1.0)
 
 
@@ -313,10 +313,10 @@ def gram_scale(
     y = y.expand(*batch, *y.shape[-2:])
     noise = noise.expand(*batch, *noise.shape[-2:])
     m, d, cols = y.shape[-2], y.shape[-1], noise.shape[-2]
-    unit_phi = _gram_unit(gram, num_features)
-    unit_y = _standard_features(y, y)[1]
+    unit_phi = gram_unit(gram, num_features)
+    unit_y = standard_units(y, y)[1]
     zero_y = y.eq(0).all(-1).all(-1)
-    unit_y = torch.where(zero_y, _rms_of_paths(noise.sqrt().mT), unit_y)
+    unit_y = torch.where(zero_y, rms_of_paths(noise.sqrt().mT), unit_y)
     yt = (y / unit_y[..., None, None]).mT  # batch x d x M
     inv_sqrt = unit_y[..., None, None] / noise.sqrt()  # batch x d' x M
     ks = gram / unit_phi.square()[..., None, None]
@@ -335,5 +335,5 @@ def gram_scale(
         log_det = torch.log1p(s * mu).sum(-1)  # G x batch x c
         quad = base - s[..., 0] * (b2 / (1 + s * mu)).sum(-1)  # G x batch x d_c
         neg_log_lik += 0.5 * (log_det.expand_as(quad) + quad).sum(-1)
-    best = _near_best(neg_log_lik, m * d, last=True)
+    best = near_best(neg_log_lik, m * d, last=True)
     return grid[best] * (unit_y / unit_phi).square()
