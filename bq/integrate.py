@@ -8,18 +8,15 @@ import warnings
 import gpytorch
 import torch
 from gpytorch.kernels import Kernel
-from gpytorch.lazy import LazyEvaluatedKernelTensor
-from linear_operator.operators import RootLinearOperator
 from torch import Tensor
 
-from bq import _linalg
-from bq.spectral import CHUNK_ENTRIES
-from bq.validation import as_tensor, broadcast_batch, check_finite
-from bq.embeddings import feature_mean, initial_variance, kernel_mean
+from bq.embeddings import initial_variance, kernel_mean
 from bq.embeddings.registry import check_pair
 from bq.exceptions import InputDataError
 from bq.measures import Measure
 from bq.posterior import IntegralPosterior
+from bq.solve import kernel_space, low_rank_features, weight_space
+from bq.validation import as_tensor, broadcast_batch, check_finite
 
 __all__ = ["integrate"]
 
@@ -100,9 +97,10 @@ def integrate(
     )
     resid = (Y - f0).mT.unsqueeze(-1)  # batch x d x M x 1
 
-    features = _low_rank_features(kernel, measure, x, noise_diag)
+    features = low_rank_features(kernel, measure, x, noise_diag)
     if features is not None:
-        mean, cov = _weight_space_posterior(*features, noise_diag, resid)
+        solution = weight_space(features.phi, features.a, noise_diag, resid)
+        mean, cov = solution.mean, solution.covariance
     else:
         mean, cov = _dense_posterior(kernel, measure, x, noise_diag, noise_full, resid)
     mean = rho0 + mean
@@ -112,140 +110,14 @@ def integrate(
     return IntegralPosterior(mean, cov, output_shape, measure.event_shape)
 
 
-#: weight-space precisions are accumulated over this many points at a time
-CHUNK_ROWS = 16384
-
-
 def _dense_posterior(kernel, measure, x, noise_diag, noise_full, resid):
     """``Z^T C (y - f0)`` and ``Z0 - Z^T C Z`` through a Cholesky factor of ``K + Sigma``."""
     z = kernel_mean(kernel, measure, x)  # batch x M x m
     z0 = initial_variance(kernel, measure)  # batch x m x m
     with gpytorch.settings.lazily_evaluate_kernels(False):
         gram = kernel(x).to_dense()  # batch x M x M
-    mean, w, _ = _kernel_space_posterior(gram, z, noise_diag, noise_full, resid)
-    return mean, z0.unsqueeze(-3) - w.mT @ w
-
-
-def _kernel_space_posterior(gram, z, noise_diag, noise_full, resid):
-    """The kernel-space solve: ``(mean, W, L)`` with mean ``Z^T C (y - f0)`` (``batch x d x m``),
-    the posterior covariance ``Z0 - W^T W`` (``W = L^-1 Z``, ``batch x d' x M x m``) and the
-    Cholesky factor ``L`` of ``K + Sigma`` when one is shared by every output (else ``None``).
-
-    Outputs with their own noise have their own factor; they are factorised a few at a time
-    (:data:`CHUNK_ENTRIES`), so memory stays :math:`O(M^2)` whatever the number of outputs.
-    ``gram`` may be overwritten.
-    """
-    noise = noise_full if noise_full is not None else noise_diag
-    lead = noise.dim() - (3 if noise_full is not None else 2)
-    outputs = noise.shape[lead]
-    num = gram.shape[-1]
-    step = outputs if outputs == 1 else max(1, CHUNK_ENTRIES // (num * num))
-    means, roots = [], []
-    chol = None
-    for start in range(0, outputs, step):
-        part = noise.narrow(lead, start, min(step, outputs - start))
-        res = resid if outputs == 1 else resid.narrow(-3, start, part.shape[lead])
-        last = start + step >= outputs
-        chol = _factor(gram, part, noise_full is not None, last)  # batch x d' x M x M
-        if chol.shape[-3] == 1:  # one factor: the outputs are right-hand sides of one solve
-            factor = chol.squeeze(-3)
-            w = torch.linalg.solve_triangular(factor, z, upper=False)  # batch x M x m
-            ys = res.squeeze(-1).mT  # batch x M x d
-            if ys.shape[-1] > w.shape[-1]:  # more outputs than components: solve for C Z
-                alpha = torch.linalg.solve_triangular(factor.mT, w, upper=True)  # C Z
-                means.append(ys.mT @ alpha)  # batch x d x m
-            else:
-                r = torch.linalg.solve_triangular(factor, ys, upper=False)
-                means.append((w.mT @ r).mT)
-            roots.append(w.unsqueeze(-3))
-            continue
-        w = torch.linalg.solve_triangular(chol, z.unsqueeze(-3), upper=False)
-        r = torch.linalg.solve_triangular(chol, res, upper=False)  # batch x d x M x 1
-        means.append((w.mT @ r).squeeze(-1))
-        roots.append(w)
-    if len(means) == 1:
-        return means[0], roots[0], chol if chol.shape[-3] == 1 else None
-    return torch.cat(means, -2), torch.cat(roots, -3), None  # per-output noise: d' = d
-
-
-def _factor(gram, noise, full, reuse):
-    """Cholesky factors of ``K + noise`` for the outputs in ``noise`` (``batch x d' x M`` or
-    ``batch x d' x M x M``); ``reuse`` lets the noise be added to ``gram`` in place."""
-    gram = gram.unsqueeze(-3)
-    if full:
-        return _linalg.cholesky(gram + noise)
-    diag = gram.diagonal(dim1=-2, dim2=-1)
-    shape = torch.broadcast_shapes(diag.shape, noise.shape)
-    if reuse and not gram.requires_grad and shape == diag.shape:
-        diag.add_(noise)  # in place: a fresh M x M buffer is costly at large M
-        return _linalg.cholesky(gram)
-    matrix = torch.diagonal_scatter(
-        gram.expand(*shape, gram.shape[-1]), diag + noise, dim1=-2, dim2=-1
-    )
-    return _linalg.cholesky(matrix)
-
-
-def _low_rank_features(kernel, measure, x, noise_diag):
-    """Features ``Phi`` (``batch x M x r``, ``r < M``) and their mean ``a`` (``batch x r x m``)
-    when the kernel has fewer features than points, the embedding knows ``a`` and the noise is a
-    positive diagonal; otherwise ``None``.
-
-    A kernel with explicit features says so by ``num_features`` and ``features(x)`` (the Fisher
-    and Nystrom kernels); any other kernel qualifies when its kernel matrix is a low-rank root.
-    """
-    if noise_diag is None or not bool((noise_diag > 0).all()):
-        return None
-    num_features = getattr(kernel, "num_features", None)
-    if num_features is not None and num_features >= x.shape[-2]:
-        return None
-    mean_features = feature_mean(kernel, measure)  # None for kernels without features: no work
-    if mean_features is None:
-        return None
-    if num_features is not None and callable(getattr(kernel, "features", None)):
-        root = kernel.features(x)
-        return root, mean_features.to(root)
-    op = kernel(x)
-    if isinstance(op, LazyEvaluatedKernelTensor):
-        op = op.evaluate_kernel()
-    if not isinstance(op, RootLinearOperator):
-        return None
-    root = op.root.to_dense()
-    if root.shape[-1] >= root.shape[-2]:
-        return None
-    return root, mean_features.to(root)
-
-
-def _weight_space_posterior(phi, a, noise_diag, resid):
-    """The posterior for ``K = Phi Phi^T``, ``Z = Phi a``, ``Z0 = a^T a``, diagonal noise ``D``.
-
-    With ``S = Phi^T D^-1 Phi``: ``Z^T C y = a^T (I + S)^-1 Phi^T D^-1 y`` and
-    ``Z0 - Z^T C Z = a^T (I + S)^-1 a``, in ``O(M r^2)`` and without cancellation for tiny noise.
-    ``S`` is accumulated :data:`CHUNK_ROWS` points at a time, so no second ``M x r`` array is made;
-    outputs that share their noise share one factor of ``I + S``.
-    """
-    if phi.dtype != torch.float64:  # r is small: work in double precision, return in phi's dtype
-        out = _weight_space_posterior(phi.double(), a.double(), noise_diag.double(), resid.double())
-        return tuple(t.to(phi.dtype) for t in out)
-    num = phi.shape[-2]
-    inv = 1.0 / noise_diag  # batch x d' x M
-    precision = None
-    for start in range(0, num, CHUNK_ROWS):
-        block = phi[..., start : start + CHUNK_ROWS, :].unsqueeze(-3)  # batch x 1 x c x r
-        weights = inv[..., start : start + CHUNK_ROWS].unsqueeze(-1)  # batch x d' x c x 1
-        term = block.mT @ (weights * block)
-        precision = term if precision is None else precision + term
-    precision.diagonal(dim1=-2, dim2=-1).add_(1.0)
-    chol = _linalg.cholesky(precision, name="weight-space precision")  # batch x d' x r x r
-    v = torch.linalg.solve_triangular(chol, a.unsqueeze(-3), upper=False)  # batch x d' x r x m
-    scaled = resid.squeeze(-1) * inv  # batch x d x M: column j is y_j / D_j
-    proj = phi.mT @ scaled.mT  # batch x r x d
-    if chol.shape[-3] == 1:  # shared factor: the outputs are right-hand sides of one solve
-        t = torch.linalg.solve_triangular(chol.squeeze(-3), proj, upper=False)  # batch x r x d
-        mean = (v.squeeze(-3).mT @ t).mT  # batch x d x m
-    else:
-        t = torch.linalg.solve_triangular(chol, proj.mT.unsqueeze(-1), upper=False)
-        mean = (v.mT @ t).squeeze(-1)
-    return mean, v.mT @ v
+    solution = kernel_space(gram, z, noise_diag, noise_full, resid)
+    return solution.mean, z0.unsqueeze(-3) - solution.root.mT @ solution.root
 
 
 def _sample_points(x, measure: Measure) -> Tensor:

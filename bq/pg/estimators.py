@@ -25,7 +25,6 @@ from bq import _linalg
 from bq._metric import Metric, MetricLike
 from bq.exceptions import InputDataError
 from bq.fitting import fit_feature_scale
-from bq.integrate import _kernel_space_posterior, _weight_space_posterior
 from bq.kernels.fisher import FisherKernel, QuadraticFisherKernel, quadratic_features
 from bq.pg._checks import (
     check_fisher,
@@ -39,6 +38,7 @@ from bq.pg.fisher import empirical_fisher
 from bq.pg.interface import FisherModelEstimator, GradientEstimator
 from bq.pg.monte_carlo import MonteCarlo
 from bq.pg.posterior import GradientPosterior
+from bq.solve import kernel_space, weight_space
 from bq.spectral import (
     feature_spectrum,
     fit_spectrum,
@@ -574,11 +574,12 @@ class _BayesianEstimator(FisherModelEstimator):
             diag = noise_cols / scale[..., None, None]
         resid = values.mT.unsqueeze(-1)  # batch x d x M x 1
         if weight:
-            mean, cov = _weight_space_posterior(phi, a, diag, resid)
-            return self._posterior(mean, cov, scale, metric, scores, (True, diag, None, gap))
-        mean, root, chol = _kernel_space_posterior(gram, z, diag, None, resid)
-        solve = _cholesky_solve(chol) if chol is not None else None
-        return self._posterior(mean, root, scale, metric, scores, (False, diag, solve, None))
+            solution = weight_space(phi, a, diag, resid)
+            extra = (True, diag, None, gap)
+            return self._posterior(solution.mean, solution.covariance, scale, metric, scores, extra)
+        solution = kernel_space(gram, z, diag, None, resid)
+        extra = (False, diag, solution.solver(), None)
+        return self._posterior(solution.mean, solution.root, scale, metric, scores, extra)
 
     def _lazy_dictionary(self, metric: Metric) -> bool:
         """Whether a dictionary's posterior keeps its covariance as ``s^2 G - B^T B``."""
@@ -724,16 +725,6 @@ def _spectral_solve(spec, ratio):
     def solve(v: Tensor) -> Tensor:  # v: ... x batch x M
         w = v.to(q.dtype).unsqueeze(-1)
         return (q @ (factor * (q.mT @ w).squeeze(-1)).unsqueeze(-1)).squeeze(-1).to(v.dtype)
-
-    return solve
-
-
-def _cholesky_solve(chol: Tensor):
-    """:math:`v \\mapsto (K + \\Sigma)^{-1} v` from the shared factor (``batch x 1 x M x M``)."""
-    factor = chol.squeeze(-3)
-
-    def solve(v: Tensor) -> Tensor:
-        return torch.cholesky_solve(v.unsqueeze(-1), factor).squeeze(-1)
 
     return solve
 

@@ -21,8 +21,8 @@ def no_work(monkeypatch):
         "gram_spectrum",
         "fit_feature_scale",
         "gram_scale",
-        "_weight_space_posterior",
-        "_kernel_space_posterior",
+        "weight_space",
+        "kernel_space",
     ):
         monkeypatch.setattr(bq.pg.estimators, name, forbidden)
     monkeypatch.setattr(bq.sparsify, "ald_dictionary", forbidden)
