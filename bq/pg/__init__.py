@@ -8,7 +8,8 @@ This package speaks to policies and tasks only through score and return tensors.
 
 from bq.pg.actor_critic import BayesianActorCritic
 from bq.pg.baseline import MonteCarloBaseline
-from bq.pg.estimators import GradientEstimator, Model1, Model2, MonteCarlo, RewardNoise
+from bq.pg.batches import PathBatch, StepBatch
+from bq.pg.estimators import Model1, Model2, RewardNoise
 from bq.pg.fisher import (
     damped_empirical_fisher,
     damped_step_fisher,
@@ -16,9 +17,11 @@ from bq.pg.fisher import (
     sherman_morrison_inverse,
     stepwise_fisher,
 )
-from bq.pg.optimize import AdaptiveSampleSize, History, PathBatch, optimize
+from bq.pg.interface import FisherMixin, FisherModelEstimator, FisherUse, GradientEstimator
+from bq.pg.monte_carlo import MonteCarlo
+from bq.pg.optimize import AdaptiveSampleSize, History, optimize
 from bq.pg.posterior import GradientPosterior
-from bq.pg.steps import StepBatch, StepEstimator
+from bq.pg.steps import StepEstimator
 from bq.pg.updates import (
     ConstantSchedule,
     Conventional,
@@ -35,6 +38,9 @@ __all__ = [
     "BayesianActorCritic",
     "ConstantSchedule",
     "Conventional",
+    "FisherMixin",
+    "FisherModelEstimator",
+    "FisherUse",
     "GradientEstimator",
     "GradientPosterior",
     "HarmonicSchedule",

@@ -39,6 +39,7 @@ from bq.exceptions import InputDataError, NumericalError, NumericalWarning, Unsu
 from bq.pg._checks import check_fisher, check_sparsify
 from bq.pg.estimators import _metric_at
 from bq.pg.fisher import damped_step_fisher
+from bq.pg.interface import FisherUse
 from bq.pg.posterior import GradientPosterior
 from bq.pg.steps import StepBatch, StepEstimator, check_discount
 from bq.sparsify import ald_dictionary
@@ -56,7 +57,7 @@ INDUCING_JITTER = 1e-8
 LOG_RANGE = 10.0
 
 
-class BayesianActorCritic(StepEstimator):
+class BayesianActorCritic(StepEstimator, fisher_use=FisherUse.STEPS):
     r"""The Bayesian actor-critic's gradient posterior from the steps of a batch of episodes.
 
     Every step that happened is one observation :math:`y_t` of :math:`Q(x_t, a_t)`: its return
@@ -155,7 +156,9 @@ class BayesianActorCritic(StepEstimator):
     def fisher(self) -> MetricLike | None:
         return None if self._metric is None else self._metric.operator
 
-    def estimate_steps(self, steps: StepBatch, *, fisher=None) -> GradientPosterior:
+    def estimate_steps(
+        self, steps: StepBatch, *, fisher: MetricLike | None = None
+    ) -> GradientPosterior:
         if not isinstance(steps, StepBatch):
             raise UnsupportedError(
                 f"Expected `steps` to be a bq.pg.StepBatch, got {type(steps).__name__}."

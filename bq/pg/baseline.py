@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import torch
 from torch import Tensor
 
 from bq._metric import MetricLike
 from bq.exceptions import UnsupportedError
-from bq.pg.estimators import MonteCarlo
+from bq.pg.interface import FisherUse
+from bq.pg.monte_carlo import MonteCarlo
 from bq.pg.posterior import GradientPosterior
 from bq.pg.steps import StepBatch, StepEstimator, check_discount
 from bq.validation import check_real
@@ -49,6 +52,9 @@ class MonteCarloBaseline(StepEstimator):
         fisher: optional Fisher information kept on the posterior for natural steps.
     """
 
+    #: the Fisher information is only kept on the posterior, for natural steps
+    fisher_use: ClassVar[FisherUse] = FisherUse.CARRIED
+
     def __init__(
         self, discount: float = 1.0, ridge: float = 1e-6, fisher: MetricLike | None = None
     ) -> None:
@@ -88,4 +94,4 @@ class MonteCarloBaseline(StepEstimator):
         weight = advantage * steps.discounts(self.discount) * steps.weights
         terms = (steps.scores * weight.unsqueeze(-1)).sum(-2)  # batch x M x n
         ones = torch.ones(terms.shape[:-1], dtype=terms.dtype, device=terms.device)
-        return self._mc.estimate(terms, ones, **({} if fisher is None else {"fisher": fisher}))
+        return self._mc.estimate_paths(terms, ones, fisher=fisher)

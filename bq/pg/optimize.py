@@ -20,10 +20,9 @@ import torch
 from torch import Tensor
 
 from bq.exceptions import InputDataError, UnsupportedError
-from bq.pg._checks import check_paths
-from bq.pg.estimators import GradientEstimator, MonteCarlo
+from bq.pg.batches import PathBatch
+from bq.pg.interface import GradientEstimator
 from bq.pg.posterior import GradientPosterior
-from bq.pg.steps import StepBatch, StepEstimator
 from bq.pg.updates import Conventional, HarmonicSchedule, Natural, Schedule, UpdateRule
 from bq.validation import (
     as_tensor,
@@ -37,57 +36,6 @@ from bq.validation import (
 )
 
 __all__ = ["AdaptiveSampleSize", "History", "PathBatch", "optimize"]
-
-
-@dataclass
-class PathBatch:
-    """Paths sampled at a batch of parameters.
-
-    Attributes:
-        scores: ``batch x M x n`` path scores.
-        returns: ``batch x M`` path returns.
-        extras: anything else a Fisher source may need (e.g. the raw paths).
-        steps: the per-step samples of the same paths, a :class:`~bq.pg.StepBatch`, for the
-            estimators that need them (:class:`~bq.pg.StepEstimator`).
-    """
-
-    scores: Tensor
-    returns: Tensor
-    extras: object = None
-    steps: StepBatch | None = None
-
-    def __post_init__(self) -> None:
-        self.scores, self.returns = check_paths(self.scores, self.returns)
-        if self.steps is not None:
-            if not isinstance(self.steps, StepBatch):
-                raise InputDataError(
-                    f"Expected `steps` to be a bq.pg.StepBatch, got {type(self.steps).__name__}."
-                )
-            steps, lead = self.steps.scores.shape, self.scores.shape
-            if steps[:-3] != lead[:-2] or steps[-3] != lead[-2] or steps[-1] != lead[-1]:
-                raise InputDataError(
-                    f"Expected `steps` of the same `batch x M` = {tuple(lead[:-1])} paths and "
-                    f"n = {lead[-1]} parameters as `scores`, got per-step scores of shape "
-                    f"{tuple(steps)}."
-                )
-
-    @classmethod
-    def from_steps(cls, steps: StepBatch, extras: object = None) -> PathBatch:
-        """Path scores and returns summed from ``steps``, which the batch keeps."""
-        return cls(steps.path_scores, steps.returns, extras, steps)
-
-    def cat(self, other: PathBatch) -> PathBatch:
-        """Both batches' paths side by side (``extras`` are dropped)."""
-        if (self.steps is None) != (other.steps is None):
-            raise InputDataError(
-                "Expected both batches to carry per-step `steps`, or neither; got one with them."
-            )
-        steps = None if self.steps is None else self.steps.cat(other.steps)
-        return PathBatch(
-            torch.cat([self.scores, other.scores], -2),
-            torch.cat([self.returns, other.returns], -1),
-            steps=steps,
-        )
 
 
 PathSampler = Callable[[Tensor, int, "torch.Generator | None"], PathBatch]
@@ -375,15 +323,10 @@ def _check_arguments(
             f"Expected `update` to be a bq.pg.UpdateRule, got {type(update).__name__}."
         )
     check_callable(fisher, "fisher", optional=True)
-    if (
-        isinstance(update, Natural)
-        and fisher is None
-        and isinstance(estimator, MonteCarlo)
-        and estimator.fisher is None
-    ):
+    if isinstance(update, Natural) and fisher is None and estimator.needs_fisher_for_natural:
         raise UnsupportedError(
             "The natural `update` needs a Fisher information: give `fisher=` (a Fisher source) or "
-            "a MonteCarlo estimator built with one."
+            f"a {type(estimator).__name__} estimator built with one."
         )
     if not isinstance(maximize, bool):
         raise InputDataError(f"Expected `maximize` to be a bool, got {maximize!r}.")
@@ -595,18 +538,12 @@ def _merged_df(old, new, done: Tensor):
 
 def _posterior(estimator, theta, batch: PathBatch, fisher) -> GradientPosterior:
     _check_batch(batch, theta)
-    if isinstance(estimator, StepEstimator):
-        if batch.steps is None:
-            raise UnsupportedError(
-                f"{type(estimator).__name__} needs per-step samples: the sampler's PathBatch "
-                "has no `steps` (build it with PathBatch.from_steps)."
-            )
-        if fisher is None:
-            return estimator.estimate_steps(batch.steps)
-        return estimator.estimate_steps(batch.steps, fisher=fisher(theta, batch))
-    if fisher is None:
-        return estimator.estimate(batch.scores, batch.returns)
-    return estimator.estimate(batch.scores, batch.returns, fisher=fisher(theta, batch))
+    if estimator.needs_steps and batch.steps is None:
+        raise UnsupportedError(
+            f"{type(estimator).__name__} needs per-step samples: the sampler's PathBatch "
+            "has no `steps` (build it with PathBatch.from_steps)."
+        )
+    return estimator.estimate(batch, fisher=None if fisher is None else fisher(theta, batch))
 
 
 def _check_batch(batch, theta: Tensor) -> None:
