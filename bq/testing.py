@@ -17,7 +17,7 @@ from torch import Tensor
 from bq.embeddings import initial_variance, kernel_mean
 from bq.embeddings.registry import check_pair
 from bq.exceptions import InputDataError
-from bq.measures import Measure
+from bq.measures import Measure, gaussian_bandit_scores
 from bq.validation import as_tensor, check_finite, check_generator, check_int, check_real
 
 __all__ = ["EmbeddingCheck", "check_embedding", "gaussian_bandit_scores"]
@@ -236,13 +236,3 @@ def _checked_points(value, name: str, measure: Measure, min_rows: int) -> Tensor
             f"measure on R^{measure.dim}, got shape {tuple(points.shape)}."
         )
     return points
-
-
-def gaussian_bandit_scores(num_samples: int, generator: torch.Generator | None = None) -> Tensor:
-    """Scores ``[a, a^2 - 1]`` of ``a ~ N(0, 1)`` with parameters (mean, std) at (0, 1).
-
-    A non-Gaussian law with ``E[u] = 0`` and ``E[u u^T] = diag(1, 2)``: a sampler for checking
-    Fisher-kernel embeddings (``ScoreMeasure(fisher, sampler=gaussian_bandit_scores)``).
-    """
-    a = torch.randn(num_samples, 1, dtype=torch.float64, generator=generator)
-    return torch.cat([a, a.square() - 1], dim=-1)

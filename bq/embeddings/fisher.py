@@ -32,7 +32,7 @@ from torch import Tensor
 from bq.embeddings.registry import Embedding, register_embedding, register_unsupported
 from bq.exceptions import InputDataError
 from bq.kernels.fisher import FisherKernel, QuadraticFisherKernel
-from bq.measures.score import ScoreGradientMeasure, ScoreMeasure
+from bq.measures.score import ScoreGradientMeasure, ScoreMeasure, gaussian_bandit_scores
 
 
 def _metrics(kernel: FisherKernel, measure: ScoreMeasure, like: Tensor):
@@ -59,8 +59,6 @@ def _check_dims(kernel: FisherKernel, measure: ScoreMeasure) -> None:
 
 
 def _bandit_examples(kernel_cls, measure_cls):
-    from bq.testing import gaussian_bandit_scores  # examples only: keeps the import lazy
-
     fisher = torch.diag(torch.tensor([1.0, 2.0], dtype=torch.float64))
     other = torch.tensor([[2.0, 0.3], [0.3, 1.0]], dtype=torch.float64)
     return [

@@ -35,7 +35,7 @@ from bq.exceptions import InputDataError, UnsupportedError
 from bq.kernels.fisher import FisherKernel, QuadraticFisherKernel
 from bq.kernels.nystrom import NystromKernel
 from bq.measures import GaussianMeasure, Measure, UniformMeasure
-from bq.measures.score import ScoreGradientMeasure, ScoreMeasure
+from bq.measures.score import ScoreGradientMeasure, ScoreMeasure, gaussian_bandit_scores
 
 F64 = torch.float64
 
@@ -74,8 +74,6 @@ class NystromEmbedding(Embedding):
         return a.mT @ a
 
     def examples(self):
-        from bq.testing import gaussian_bandit_scores  # examples only: keeps the import lazy
-
         scaled = ScaleKernel(RBFKernel(ard_num_dims=2)).double()
         scaled.outputscale = 1.8
         scaled.base_kernel.lengthscale = torch.tensor([0.9, 1.4], dtype=F64)

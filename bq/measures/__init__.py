@@ -2,7 +2,14 @@
 
 from bq.measures.base import Measure
 from bq.measures.gaussian import GaussianMeasure
-from bq.measures.score import ScoreGradientMeasure, ScoreMeasure
+from bq.measures.score import ScoreGradientMeasure, ScoreMeasure, gaussian_bandit_scores
 from bq.measures.uniform import UniformMeasure
 
-__all__ = ["GaussianMeasure", "Measure", "ScoreGradientMeasure", "ScoreMeasure", "UniformMeasure"]
+__all__ = [
+    "GaussianMeasure",
+    "Measure",
+    "ScoreGradientMeasure",
+    "ScoreMeasure",
+    "UniformMeasure",
+    "gaussian_bandit_scores",
+]

@@ -104,3 +104,20 @@ class ScoreGradientMeasure(ScoreMeasure):
     def weights(self, x: Tensor) -> Tensor:
         self._check_points(x)
         return x
+
+
+def gaussian_bandit_scores(num_samples: int, generator: torch.Generator | None = None) -> Tensor:
+    """Scores ``[a, a^2 - 1]`` of ``a ~ N(0, 1)`` with parameters (mean, std) at (0, 1).
+
+    A non-Gaussian law with ``E[u] = 0`` and ``E[u u^T] = diag(1, 2)``: a sampler for checking
+    Fisher-kernel embeddings (``ScoreMeasure(fisher, sampler=gaussian_bandit_scores)``).
+
+    Args:
+        num_samples: Number of scores to draw.
+        generator: Optional generator for the draws.
+
+    Returns:
+        ``num_samples x 2`` float64 scores.
+    """
+    a = torch.randn(num_samples, 1, dtype=torch.float64, generator=generator)
+    return torch.cat([a, a.square() - 1], dim=-1)
