@@ -14,7 +14,8 @@ from bq.embeddings import initial_variance, kernel_mean
 from bq.embeddings.registry import check_pair
 from bq.exceptions import InputDataError, UnsupportedError
 from bq.fitting import fit_hyperparameters
-from bq.integrate import _check_kernel, _kernel_like, integrate
+from bq.inputs import check_kernel, evaluate_integrand, kernel_like
+from bq.integrate import integrate
 from bq.measures import Measure, UniformMeasure
 from bq.posterior import IntegralPosterior
 from bq.validation import as_tensor, check_finite, check_generator, check_int, check_real
@@ -47,7 +48,7 @@ def integral_variance(
     x = _points(x, "x", measure)
     candidates = _points(candidates, "candidates", measure, like=x, allow_empty=False)
     noise = check_real(noise, "noise", minimum=0.0)
-    kernel = _kernel_like(kernel, candidates, warn=False)
+    kernel = kernel_like(kernel, candidates, warn=False)
     measure = measure.to(dtype=candidates.dtype, device=candidates.device)
     z0 = initial_variance(kernel, measure).reshape(())
     zc = kernel_mean(kernel, measure, candidates).squeeze(-1)  # N
@@ -153,7 +154,7 @@ def _points(
 
 def _check_design_pair(kernel, measure, caller: str) -> None:
     """The kernel and a scalar measure without batch dimensions, with an embedding."""
-    _check_kernel(kernel)
+    check_kernel(kernel)
     if not isinstance(measure, Measure):
         raise InputDataError(
             f"Expected `measure` to be a bq Measure, got {type(measure).__name__}."
@@ -256,7 +257,7 @@ def adaptive_integrate(
             f"Expected `callback` to be a callable or None, got {type(callback).__name__}."
         )
     x = measure.sample(min(num_initial, budget), generator=generator)
-    y = _evaluate(f, x)
+    y = evaluate_integrand(f, x)
     history: list[dict] = []
     fitted = False
     while True:
@@ -281,14 +282,4 @@ def adaptive_integrate(
             kernel, measure, x, batch_size=q, noise=current_noise, generator=generator
         )
         x = torch.cat([x, new.detach()], dim=0)
-        y = torch.cat([y, _evaluate(f, new.detach())], dim=0)
-
-
-def _evaluate(f, x: Tensor) -> Tensor:
-    values = torch.as_tensor(f(x), dtype=x.dtype, device=x.device).reshape(-1)
-    if values.shape[0] != x.shape[0]:
-        raise InputDataError(
-            f"Expected `f` to return {x.shape[0]} values for {x.shape[0]} points, got "
-            f"{values.shape[0]}."
-        )
-    return check_finite(values, "f(x)")
+        y = torch.cat([y, evaluate_integrand(f, new.detach())], dim=0)

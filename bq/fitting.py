@@ -22,14 +22,19 @@ from gpytorch.kernels import (
 from linear_operator.utils.errors import NotPSDError
 from torch import Tensor
 
+from bq.exceptions import InputDataError, NumericalError, NumericalWarning
+from bq.inputs import check_outputs, kernel_like
+from bq.integrate import integrate
+from bq.measures import Measure
+from bq.posterior import IntegralPosterior
 from bq.spectral import (
+    feature_spectrum,
+    fit_spectrum,
     near_best,
     power_of_two,
     rms_of_paths,
     sorted_mean,
     standard_units,
-    feature_spectrum,
-    fit_spectrum,
 )
 from bq.validation import (
     as_tensor,
@@ -41,10 +46,6 @@ from bq.validation import (
     rcond_tolerance,
     relative_eigenvalues,
 )
-from bq.exceptions import InputDataError, NumericalError, NumericalWarning
-from bq.integrate import _kernel_like, _outputs, integrate
-from bq.measures import Measure
-from bq.posterior import IntegralPosterior
 
 __all__ = [
     "FitResult",
@@ -86,7 +87,7 @@ class _GP(gpytorch.models.ExactGP):
 def _initialise(kernel: Kernel, x: Tensor, y: Tensor, constant_mean: bool) -> None:
     """Data-driven starting values (in standardised units): lengthscales from the spread of x,
     the output scale from the variance of y (its mean square under a zero prior mean)."""
-    spread = _spread(x, centre=True).clamp_min(1e-3)  # D
+    spread = column_spread(x, centre=True).clamp_min(1e-3)  # D
     level = y.var() if constant_mean and y.numel() > 1 else y.square().mean()
     for module in kernel.modules():
         if isinstance(module, gpytorch.kernels.ScaleKernel):
@@ -113,7 +114,7 @@ def _rms(values: Tensor, dim: int) -> Tensor:
     return unit.squeeze(dim) * sorted_mean((values / unit).square(), dim).sqrt()
 
 
-def _spread(values: Tensor, *, centre: bool) -> Tensor:
+def column_spread(values: Tensor, *, centre: bool) -> Tensor:
     """Per-column scale of ``M x k`` values, permutation invariant (sorted sums).
 
     The standard deviation (``centre``) or the root mean square; a column with no spread
@@ -130,7 +131,7 @@ def _spread(values: Tensor, *, centre: bool) -> Tensor:
     return torch.where(scale > 0, scale, torch.ones_like(scale))
 
 
-def _lengthscale_modules(kernel: Kernel) -> list[Kernel] | None:
+def lengthscale_modules(kernel: Kernel) -> list[Kernel] | None:
     """The modules whose lengthscales carry the units of ``x``, or ``None`` when some part of
     the kernel depends on ``x`` otherwise (a linear or a Fisher kernel, a prior, a bounded
     constraint): then ``x`` is not rescaled."""
@@ -210,9 +211,9 @@ def _standardisation(kernel: Kernel, x: Tensor, y: Tensor, constant_mean: bool) 
     output scale to absorb it.
     """
     one = torch.ones((), dtype=x.dtype, device=x.device)
-    lengthscales = _lengthscale_modules(kernel)
+    lengthscales = lengthscale_modules(kernel)
     if lengthscales:
-        per_dim = _spread(x, centre=True)
+        per_dim = column_spread(x, centre=True)
         ard = all(m.lengthscale.shape[-1] > 1 or x.shape[-1] == 1 for m in lengthscales)
         x_scale = per_dim if ard else _rms(per_dim, 0).expand(x.shape[-1])
     else:
@@ -220,7 +221,7 @@ def _standardisation(kernel: Kernel, x: Tensor, y: Tensor, constant_mean: bool) 
     y_shift = sorted_mean(y, 0) if constant_mean else torch.zeros_like(y[0])
     amplitudes = _amplitude_modules(kernel)
     if amplitudes:
-        spread = _spread(y.reshape(-1, 1) if not constant_mean else y, centre=constant_mean)
+        spread = column_spread(y.reshape(-1, 1) if not constant_mean else y, centre=constant_mean)
         y_scale = _rms(spread, 0)
     else:
         amplitudes, y_scale = [], one
@@ -237,7 +238,7 @@ def _check_fit_arguments(kernel, x, y, noise, min_noise, constant_mean, max_iter
             f"Expected `x` of shape `M x D` (D >= 1; no batch dimensions), got {tuple(x.shape)}."
         )
     y = check_finite(as_tensor(y, "y", dtype=x.dtype, device=x.device), "y")
-    Y, _ = _outputs(y, x)
+    Y, _ = check_outputs(y, x)
     if Y.dim() != 2 or Y.shape[-1] == 0:
         raise InputDataError(
             f"Expected `y` of shape `{x.shape[0]}` or `{x.shape[0]} x d` (no batch dimensions), "
@@ -254,7 +255,7 @@ def _check_fit_arguments(kernel, x, y, noise, min_noise, constant_mean, max_iter
     for flag, name in ((constant_mean, "constant_mean"), (initialize, "initialize")):
         if not isinstance(flag, bool):
             raise InputDataError(f"Expected `{name}` to be a bool, got {type(flag).__name__}.")
-    if _kernel_like(kernel, x, warn=False) is not kernel:
+    if kernel_like(kernel, x, warn=False) is not kernel:
         kernel.to(dtype=x.dtype, device=x.device)
     return x, Y, noise, min_noise, max_iter
 
@@ -496,7 +497,7 @@ def integrate_fitted(
     return IntegralPosterior(mean, cov, post.output_shape, post.component_shape)
 
 
-def _constant_outputs(y: Tensor, constant_mean: bool) -> Tensor:
+def constant_outputs(y: Tensor, constant_mean: bool) -> Tensor:
     """Which outputs of ``M`` or ``M x d`` values carry no information on the output scale:
     every value equal under a constant mean, every value zero under a zero mean."""
     Y = y.reshape(y.shape[0], -1)
@@ -506,7 +507,7 @@ def _constant_outputs(y: Tensor, constant_mean: bool) -> Tensor:
 def _warn_if_constant(y: Tensor, constant_mean: bool) -> None:
     """Say so when an output of ``y`` carries no information on the output scale."""
     Y = y.reshape(y.shape[0], -1)
-    flat = _constant_outputs(Y, constant_mean)
+    flat = constant_outputs(Y, constant_mean)
     if bool(flat.any()):
         which = "every value equal" if constant_mean else "every value zero"
         warnings.warn(

@@ -48,14 +48,22 @@ import torch
 from gpytorch.kernels import Kernel, ScaleKernel
 from torch import Tensor
 
-from bq.spectral import CHUNK_ENTRIES
-from bq.validation import as_tensor, check_finite, check_generator, check_int, check_real
 from bq.embeddings import initial_variance, kernel_mean
 from bq.embeddings.registry import check_pair
 from bq.exceptions import InputDataError, NumericalError, NumericalWarning, UnsupportedError
-from bq.fitting import _constant_outputs, _lengthscale_modules, _spread
+from bq.fitting import column_spread, constant_outputs, lengthscale_modules
 from bq.measures import Measure
-from bq.posterior import IntegralPosterior, _sample_shape
+from bq.posterior import IntegralPosterior
+from bq.posteriors import (
+    as_sample_shape,
+    bisect_quantiles,
+    check_level,
+    student_t_cdf,
+    student_t_draws,
+    student_t_quantile,
+)
+from bq.spectral import CHUNK_ENTRIES
+from bq.validation import as_tensor, check_finite, check_generator, check_int, check_real
 
 __all__ = ["MarginalIntegralPosterior", "integrate_marginal"]
 
@@ -68,9 +76,10 @@ class MarginalIntegralPosterior(IntegralPosterior):
     r"""The posterior of a scalar integral with the hyperparameters integrated out: a weighted
     mixture of Student-t laws with ``df`` degrees of freedom.
 
-    ``mean`` and ``variance`` are the mixture's moments (the variance is finite because
-    ``df >= 3``); ``confidence_interval`` gives the mixture's equal-tailed quantiles, ``cdf``
-    its distribution function and ``sample`` draws from it.
+    It follows the :class:`~bq.posteriors.Posterior` protocol with the mixture's law: ``mean``
+    and ``variance`` are the mixture's moments (the variance is finite because ``df >= 3``);
+    ``interval`` (alias ``confidence_interval``, 95 % by default) gives the mixture's
+    equal-tailed quantiles, ``cdf`` its distribution function and ``sample`` draws from it.
 
     Attributes:
         weights: ``S`` importance weights of the lengthscale samples (they sum to one).
@@ -102,63 +111,45 @@ class MarginalIntegralPosterior(IntegralPosterior):
     def cdf(self, value) -> Tensor:
         """The mixture's distribution function at ``value`` (a number or a tensor of any
         shape)."""
-        from scipy.special import stdtr
-
         value = check_finite(as_tensor(value, "value", like=self.locations), "value")
         live = self.weights > 0
         w, loc, scale = self.weights[live], self.locations[live], self.scales[live]
         diff = value.unsqueeze(-1) - loc
         point = scale == 0  # a component with no spread is a step at its location
         t = torch.where(point, torch.zeros_like(diff), diff / torch.where(point, 1.0, scale))
-        probs = torch.as_tensor(stdtr(self.df, t.cpu().numpy()), dtype=t.dtype, device=t.device)
+        probs = student_t_cdf(self.df, t)
         probs = torch.where(point, (diff >= 0).to(probs), probs)
         return (w * probs).sum(-1)
 
-    def confidence_interval(self, level: float = 0.95) -> tuple[Tensor, Tensor]:
+    def interval(self, level: float | None = None) -> tuple[Tensor, Tensor]:
         """Equal-tailed credible interval of the mixture: its ``(1 - level) / 2`` and
-        ``(1 + level) / 2`` quantiles, found by bisection between the components' quantiles."""
-        from scipy.special import stdtrit
-
-        value = check_real(level, "level")
-        if not 0.0 < value < 1.0:
-            raise InputDataError(f"Expected `level` in the open interval (0, 1), got {level!r}.")
+        ``(1 + level) / 2`` quantiles, found by bisection between the components' quantiles
+        (``level`` 0.95 when ``None``)."""
+        value = check_level(self.default_level if level is None else level)
         probs = torch.tensor([0.5 - value / 2, 0.5 + value / 2], dtype=self.dtype)
         live = self.weights > 0
         loc, scale = self.locations[live], self.scales[live]
-        quantiles = torch.as_tensor(stdtrit(self.df, probs.numpy()), dtype=self.dtype)
+        quantiles = student_t_quantile(self.df, probs).to(self.dtype)
         component = loc + scale * quantiles.to(loc).unsqueeze(-1)  # 2 x S
         low, high = component.min(-1).values, component.max(-1).values
-        target = probs.to(loc)
-        eps = torch.finfo(self.dtype).eps
-        for _ in range(2100):  # the bracket halves each time, down to the resolution of floats
-            if bool(((high - low) <= 4 * eps * torch.maximum(low.abs(), high.abs())).all()):
-                break
-            mid = 0.5 * (low + high)
-            below = self.cdf(mid) < target
-            low, high = torch.where(below, mid, low), torch.where(below, high, mid)
-        ends = 0.5 * (low + high)
+        ends = bisect_quantiles(self.cdf, probs.to(loc), low, high)
         return ends[0], ends[1]
 
     def sample(
         self,
-        sample_shape: torch.Size | tuple[int, ...] = (),
+        sample_shape: torch.Size | tuple[int, ...] | int = (),
         generator: torch.Generator | None = None,
     ) -> Tensor:
         """Draws of the integral, ``sample_shape``: a component by its weight, then a Student-t
         draw from it (by inversion)."""
-        from scipy.special import stdtrit
-
-        sample_shape = _sample_shape(sample_shape)
+        sample_shape = as_sample_shape(sample_shape)
         check_generator(generator)
         count = math.prod(sample_shape)
         if count == 0:
             return self.locations.new_empty(sample_shape)
         index = torch.multinomial(self.weights, count, replacement=True, generator=generator)
-        u = torch.rand(count, dtype=self.dtype, device=self.device, generator=generator)
-        tiny = torch.finfo(self.dtype).tiny
-        u = u.clamp(tiny, 1 - torch.finfo(self.dtype).eps)  # no infinite draw from u = 0
-        t = torch.as_tensor(stdtrit(self.df, u.cpu().numpy()), dtype=self.dtype)
-        draws = self.locations[index] + self.scales[index] * t.to(self.device)
+        t = student_t_draws(self.df, count, generator, like=self.locations)
+        draws = self.locations[index] + self.scales[index] * t
         return draws.reshape(sample_shape)
 
     def __repr__(self) -> str:
@@ -241,10 +232,10 @@ def integrate_marginal(
     spreads = _lengthscale_spreads(kernel, x)
     log_low = math.log(low) + spreads.log()  # L
     width = math.log(high) - math.log(low)
-    constant = bool(_constant_outputs(y, constant_mean).all())
+    constant = bool(constant_outputs(y, constant_mean).all())
     # y in units of order one: the posterior is affine-equivariant, so it is mapped back exactly
     shift = y.mean() if constant_mean else torch.zeros((), dtype=x.dtype, device=x.device)
-    unit = _spread((y - shift).unsqueeze(-1), centre=False).reshape(())
+    unit = column_spread((y - shift).unsqueeze(-1), centre=False).reshape(())
     y_unit = (y - shift) / unit
 
     def evaluate(theta: Tensor) -> tuple[Tensor, Tensor, Tensor, int]:
@@ -369,7 +360,7 @@ def _check_arguments(kernel, measure, x, y, constant_mean, num_samples, lengthsc
 
 def _check_kernel_scope(kernel: Kernel) -> None:
     """Lengthscale kernels in sums and products, with at most one (outermost) ScaleKernel."""
-    modules = _lengthscale_modules(kernel)
+    modules = lengthscale_modules(kernel)
     if not modules:
         raise UnsupportedError(
             f"`integrate_marginal` integrates over lengthscales: expected `kernel` built from "
@@ -389,9 +380,9 @@ def _check_kernel_scope(kernel: Kernel) -> None:
 
 def _lengthscale_spreads(kernel: Kernel, x: Tensor) -> Tensor:
     """The standard deviation of ``x`` along each lengthscale's coordinates (``L``)."""
-    spread = _spread(x, centre=True)  # D
+    spread = column_spread(x, centre=True)  # D
     parts = []
-    for module in _lengthscale_modules(kernel):
+    for module in lengthscale_modules(kernel):
         dims = module.active_dims
         sub = spread if dims is None else spread[dims]
         count = module.lengthscale.shape[-1]
@@ -411,7 +402,7 @@ def _batched(kernel: Kernel, lengthscales: Tensor) -> Kernel:
     base = kernel.base_kernel if isinstance(kernel, ScaleKernel) else kernel
     copied = copy.deepcopy(base).to(lengthscales)
     column = 0
-    for module in _lengthscale_modules(copied):
+    for module in lengthscale_modules(copied):
         count = module.lengthscale.shape[-1]
         values = lengthscales[:, column : column + count].unsqueeze(-2)
         column += count

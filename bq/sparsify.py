@@ -14,7 +14,6 @@ and :func:`inducing_points` chooses the inducing points of a :class:`~bq.kernels
 
 from __future__ import annotations
 
-import copy
 import math
 
 import torch
@@ -22,6 +21,7 @@ from gpytorch.kernels import Kernel
 from torch import Tensor
 
 from bq.exceptions import InputDataError, NumericalError
+from bq.inputs import check_kernel, kernel_like
 from bq.validation import (
     as_tensor,
     check_finite,
@@ -93,7 +93,7 @@ def ald_dictionary(
         >>> bq.ald_dictionary(kernel, u, 1e-6)  # rank 2: the 1st and 3rd points span the rest
         tensor([0, 2])
     """
-    _check_kernel(kernel, "kernel")
+    check_kernel(kernel, "kernel")
     x = _checked_points(x, "x")
     threshold = check_real(threshold, "threshold", minimum=0.0)
     if max_size is not None:
@@ -104,7 +104,7 @@ def ald_dictionary(
             f"shape {tuple(kernel.batch_shape)}."
         )
     with torch.no_grad():
-        return _ald(_kernel_like(kernel, x), x, threshold, max_size)
+        return _ald(kernel_like(kernel, x, warn=False), x, threshold, max_size)
 
 
 def _ald(kernel: Kernel, x: Tensor, threshold: float, max_size: int | None) -> Tensor:
@@ -212,7 +212,7 @@ def inducing_points(
     if not isinstance(method, str) or method not in METHODS:
         raise InputDataError(f"Expected `method` to be one of {METHODS}, got {method!r}.")
     if method == "ald" or kernel is not None:
-        _check_kernel(kernel, "kernel")
+        check_kernel(kernel, "kernel")
     x = _checked_points(x, "x")
     num = check_int(num, "num", minimum=1)
     if num > x.shape[0]:
@@ -289,21 +289,6 @@ def _checked_points(x, name: str) -> Tensor:
     if x.shape[0] == 0:
         raise InputDataError(f"`{name}` is an empty sample (M = 0); give at least one point.")
     return x
-
-
-def _check_kernel(kernel, name: str) -> None:
-    if not isinstance(kernel, Kernel):
-        raise InputDataError(
-            f"Expected `{name}` to be a gpytorch Kernel, got {type(kernel).__name__}."
-        )
-
-
-def _kernel_like(kernel: Kernel, x: Tensor) -> Kernel:
-    """The kernel with hyperparameters in ``x``'s dtype and device (a copy only if they differ)."""
-    tensors = [t for t in [*kernel.parameters(), *kernel.buffers()] if t.is_floating_point()]
-    if all(t.dtype == x.dtype and t.device == x.device for t in tensors):
-        return kernel
-    return copy.deepcopy(kernel).to(dtype=x.dtype, device=x.device)
 
 
 def _dense(value) -> Tensor:

@@ -49,11 +49,11 @@ from gpytorch.kernels import Kernel, RBFKernel, RBFKernelGrad, ScaleKernel
 from torch import Tensor
 
 from bq import _linalg
-from bq.design import AdaptiveResult, _evaluate
+from bq.design import AdaptiveResult
 from bq.embeddings.rbf import squared_lengthscales
 from bq.exceptions import InputDataError, NumericalWarning
 from bq.fitting import fit_hyperparameters
-from bq.integrate import _clamp_diagonal, _kernel_like, _sample_points
+from bq.inputs import check_points, clamp_diagonal, evaluate_integrand, kernel_like
 from bq.measures import GaussianMeasure
 from bq.posterior import IntegralPosterior
 from bq.validation import (
@@ -182,7 +182,7 @@ def wsabi_integrate(
     """
     method = _check_method(method)
     _check_pair(kernel, measure)
-    x = _sample_points(x, measure)
+    x = check_points(x, measure)
     y = check_finite(as_tensor(y, "y", dtype=x.dtype, device=x.device), "y")
     if y.dim() < 1 or y.shape[-1] != x.shape[-2]:
         raise InputDataError(
@@ -233,13 +233,13 @@ def wsabi_integrate(
         result = fit_hyperparameters(kernel, x, g, noise=noise, **fit_kwargs)
         kernel, noise_value = result.kernel, float(result.noise)
     else:
-        kernel = _kernel_like(kernel, x)
+        kernel = kernel_like(kernel, x)
         noise_value = 0.0 if noise is None else noise
     scale = _power_of_two(y.amax(-1))
     state = _State.of(kernel, noise_value, x, g, alpha, scale)
     mean, var = state.moments(measure, method)
     mean = mean.to(x.dtype).expand(batch).reshape(*batch, 1, 1)
-    cov = _clamp_diagonal(var.to(x.dtype).expand(batch).reshape(*batch, 1, 1, 1))
+    cov = clamp_diagonal(var.to(x.dtype).expand(batch).reshape(*batch, 1, 1, 1))
     return WarpedIntegralPosterior(
         mean,
         cov,
@@ -315,7 +315,7 @@ def wsabi_adaptive(
     check_generator(generator)
     check_callable(callback, "callback", optional=True)
     x = measure.sample(num_initial, generator=generator)
-    y = _nonnegative(_evaluate(f, x))
+    y = _nonnegative(evaluate_integrand(f, x))
     history: list[dict] = []
     while True:
         # a fresh data-driven start every round: a warm start keeps a lengthscale that an early
@@ -334,7 +334,7 @@ def wsabi_adaptive(
             post, measure, y, min(batch_size, budget - x.shape[0]), num_candidates, generator
         )
         x = torch.cat([x, new])
-        y = torch.cat([y, _nonnegative(_evaluate(f, new))])
+        y = torch.cat([y, _nonnegative(evaluate_integrand(f, new))])
 
 
 def _nonnegative(values: Tensor) -> Tensor:
