@@ -19,7 +19,7 @@ from bq.pg.fisher import (
 )
 from bq.pg.interface import FisherMixin, FisherModelEstimator, FisherUse, GradientEstimator
 from bq.pg.monte_carlo import MonteCarlo
-from bq.pg.optimize import AdaptiveSampleSize, History, optimize
+from bq.pg.optimize import AdaptiveSampleSize, History, OptimizeConfig, optimize
 from bq.pg.posterior import GradientPosterior
 from bq.pg.steps import StepEstimator
 from bq.pg.updates import (
@@ -50,6 +50,7 @@ __all__ = [
     "MonteCarlo",
     "MonteCarloBaseline",
     "Natural",
+    "OptimizeConfig",
     "PathBatch",
     "RewardNoise",
     "Schedule",

@@ -1,0 +1,213 @@
+"""Checkpoints of :func:`bq.pg.optimize`: the state after a completed update, and its resume.
+
+A checkpoint holds the history so far, every random state the loop uses (its generator's and
+torch's global one) and a fingerprint of the run's configuration: the caller's own description
+and the loop's (parameters, sample size, learning rates, schedule, update rule, estimator and
+Fisher source, by value or by type, never by an address). A resume checks the fingerprint and
+continues to exactly the result of an uninterrupted run. Writes are atomic.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from bq.exceptions import InputDataError
+from bq.pg.history import HISTORY_FIELDS, History
+
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "Checkpoint",
+    "CheckpointNotFoundError",
+    "Snapshot",
+    "describe",
+    "load",
+    "plain_fingerprint",
+    "save",
+]
+
+
+#: the first entry of every checkpoint: what wrote it and in which layout
+CHECKPOINT_FORMAT = "bq.pg.optimize checkpoint, version 2"
+
+
+class CheckpointNotFoundError(InputDataError, FileNotFoundError):
+    """``resume=True`` with no checkpoint file to resume from."""
+
+
+@dataclass
+class Snapshot:
+    """The loop's random state after its last completed update (what a checkpoint resumes)."""
+
+    update: int
+    generator: Tensor | None
+    torch_rng: Tensor
+
+    @classmethod
+    def take(cls, update: int, generator: torch.Generator | None) -> Snapshot:
+        state = None if generator is None else generator.get_state()
+        return cls(update, state, torch.get_rng_state())
+
+    def restore(self, generator: torch.Generator | None) -> None:
+        if generator is not None and self.generator is not None:
+            generator.set_state(self.generator)
+        torch.set_rng_state(self.torch_rng)
+
+
+def _one_line(text: object) -> str:
+    lines = str(text).strip().splitlines()
+    return lines[0].strip() if lines else ""
+
+
+def plain_fingerprint(fingerprint: dict | None) -> dict:
+    """The caller's configuration as plain JSON values (tuples become lists)."""
+    if fingerprint is None:
+        return {}
+    if not isinstance(fingerprint, dict):
+        raise InputDataError(
+            f"Expected `fingerprint` to be a dict, got {type(fingerprint).__name__}."
+        )
+    try:
+        return json.loads(json.dumps(fingerprint, allow_nan=False))
+    except (TypeError, ValueError) as exc:
+        raise InputDataError(
+            f"Expected `fingerprint` to hold plain JSON values, got {fingerprint!r}."
+        ) from exc
+
+
+def describe(obj: object) -> object:
+    """A stable description: a dataclass by its fields, a function by its name, a tensor by its
+    values (or hash), anything else by its type (never by an address that changes per process)."""
+    if obj is None or isinstance(obj, (bool, int, float, str)):
+        return obj
+    if isinstance(obj, Tensor):
+        return _digest(obj)
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        fields = ", ".join(
+            f"{f.name}={describe(getattr(obj, f.name))}" for f in dataclasses.fields(obj)
+        )
+        return f"{type(obj).__qualname__}({fields})"
+    if callable(obj) and hasattr(obj, "__qualname__"):
+        return obj.__qualname__
+    return type(obj).__qualname__
+
+
+def _digest(tensor: Tensor) -> object:
+    """A small tensor's values, or a large one's shape and hash."""
+    tensor = tensor.detach().cpu().contiguous()
+    if tensor.numel() <= 8:
+        return tensor.tolist()
+    digest = hashlib.sha256(tensor.numpy().tobytes()).hexdigest()[:16]
+    return f"{tuple(tensor.shape)} tensor, sha256 {digest}"
+
+
+def _mismatches(stored: dict, current: dict) -> list[str]:
+    return [
+        f"{key}={stored.get(key, '(unset)')}, not {current.get(key, '(unset)')}"
+        for key in dict.fromkeys([*current, *stored])
+        if stored.get(key) != current.get(key)
+    ]
+
+
+def save(path: Path, snapshot: Snapshot, history: History, fingerprint: dict) -> None:
+    """Write the state after update ``snapshot.update`` atomically (temporary file, then
+    ``os.replace``): a kill during the write leaves the previous checkpoint whole."""
+    state = {
+        "format": CHECKPOINT_FORMAT,
+        "update": snapshot.update,
+        "history": {name: list(getattr(history, name)) for name in HISTORY_FIELDS},
+        "generator": snapshot.generator,
+        "torch_rng": snapshot.torch_rng,
+        "fingerprint": fingerprint,
+    }
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with open(tmp, "wb") as file:
+            torch.save(state, file)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def load(path: Path | None, fingerprint: dict, num_updates: int) -> tuple[Snapshot, History]:
+    """The checkpoint at ``path``, checked against this run's configuration."""
+    if path is None:
+        raise CheckpointNotFoundError(
+            "No checkpoint to resume from: `resume=True` needs a `checkpoint` path."
+        )
+    if not path.is_file():
+        raise CheckpointNotFoundError(f"No checkpoint to resume from at {path}.")
+    try:
+        state = torch.load(path, weights_only=True)
+    except Exception as exc:  # truncated, corrupted or not a torch file at all
+        reason = _one_line(exc).split(". ")[0][:120]
+        raise InputDataError(
+            f"Checkpoint {path} cannot be read (truncated or corrupted): {reason}"
+        ) from exc
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise InputDataError(f"{path} is not a checkpoint written by `bq.pg.optimize`.")
+    try:
+        stored, done = state["fingerprint"], state["update"]
+        history = History(**{name: list(state["history"][name]) for name in HISTORY_FIELDS})
+        snapshot = Snapshot(done, state["generator"], state["torch_rng"])
+        consistent = isinstance(stored, dict) and history.completed == done
+        consistent = consistent and len(history.theta) == done + 1
+    except (KeyError, TypeError, AttributeError):
+        consistent = False
+    if not consistent:
+        raise InputDataError(f"Checkpoint {path} is incomplete or inconsistent (corrupted).")
+    for group in ("config", "loop"):  # the caller's names first: they say it best
+        wrong = _mismatches(stored.get(group, {}), fingerprint[group])
+        if wrong:
+            raise InputDataError(f"Checkpoint {path} was written by a run with {'; '.join(wrong)}.")
+    if done > num_updates:
+        raise InputDataError(
+            f"Checkpoint {path} holds {done} completed updates, more than "
+            f"`num_updates` = {num_updates}."
+        )
+    return snapshot, history
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """Where and how often the loop saves its state, and the fingerprint a resume must match.
+
+    Attributes:
+        path: the checkpoint file, or ``None`` for no checkpoints.
+        every: save after every ``every``-th completed update.
+        fingerprint: ``{"config": the caller's description, "loop": the loop's}``.
+    """
+
+    path: Path | None
+    every: int
+    fingerprint: dict
+
+    def load(self, num_updates: int) -> tuple[Snapshot, History]:
+        """The state saved at :attr:`path`, checked against :attr:`fingerprint` (see
+        :func:`load`)."""
+        return load(self.path, self.fingerprint, num_updates)
+
+    def save(self, snapshot: Snapshot, history: History) -> None:
+        """Save the state now (nothing without a :attr:`path`)."""
+        if self.path is not None:
+            save(self.path, snapshot, history, self.fingerprint)
+
+    def after_update(self, snapshot: Snapshot, history: History) -> None:
+        """Save when ``snapshot.update`` completed updates are a multiple of :attr:`every`."""
+        if snapshot.update % self.every == 0:
+            self.save(snapshot, history)
+
+    def at_end(self, snapshot: Snapshot, history: History, num_updates: int) -> None:
+        """Save the end of the run unless :meth:`after_update` just did (for a longer resumed
+        run)."""
+        if num_updates % self.every != 0:
+            self.save(snapshot, history)
