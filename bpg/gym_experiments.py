@@ -217,15 +217,20 @@ def fisher_source(theta: Tensor, batch: bq.pg.PathBatch):
     return step_fisher(batch.steps)
 
 
-def estimate(name: str, estimator, steps: bq.pg.StepBatch, fisher=None) -> bq.pg.GradientPosterior:
-    """The gradient posterior of the estimator ``name`` from per-step samples (Models 1 and 2
-    with ``fisher``, by default :func:`step_fisher` of the steps)."""
-    if isinstance(estimator, bq.pg.StepEstimator):
-        return estimator.estimate_steps(steps)
-    if needs_fisher(name):
-        fisher = step_fisher(steps) if fisher is None else fisher
-        return estimator.estimate(steps.path_scores, steps.returns, fisher=fisher)
-    return estimator.estimate(steps.path_scores, steps.returns)
+def takes_step_fisher(estimator: bq.pg.GradientEstimator) -> bool:
+    """Whether ``estimator`` would estimate its Fisher information from the path scores
+    (Models 1 and 2): here it takes :func:`step_fisher` of the steps instead."""
+    return estimator.fisher_use is bq.pg.FisherUse.PATHS
+
+
+def estimate(
+    estimator: bq.pg.GradientEstimator, steps: bq.pg.StepBatch, fisher=None
+) -> bq.pg.GradientPosterior:
+    """The gradient posterior of ``estimator`` from per-step samples (with ``fisher``, by
+    default :func:`step_fisher` of the steps, where :func:`takes_step_fisher`)."""
+    if takes_step_fisher(estimator):
+        return estimator.estimate(steps, fisher=step_fisher(steps) if fisher is None else fisher)
+    return estimator.estimate(steps)
 
 
 # --- the reference gradient ----------------------------------------------------------------------
@@ -334,15 +339,7 @@ def gym_gradient(config: GymGradientConfig = GymGradientConfig(), progress=None)
     estimator and every size sees the same episodes. ``progress(done, total, label)`` is called
     after the reference and after each run.
     """
-    names = config.estimators or tuple(ESTIMATORS)
-    for name in names:
-        if name not in ESTIMATORS:
-            raise InputDataError(f"Expected `estimators` among {list(ESTIMATORS)}, got {name!r}.")
-    if config.runs < 1:
-        raise InputDataError(f"Expected `runs` >= 1, got {config.runs}.")
-    sizes = tuple(config.sample_sizes)
-    if not sizes or min(sizes) < 2:
-        raise InputDataError(f"Expected `sample_sizes` of integers >= 2, got {sizes}.")
+    names, sizes = _check_gradient_config(config)
     task = make_task(config.env)
     policy = mlp_policy(task, config.hidden_sizes, seed=config.seed)
     estimators = {name: make_estimator(name, task.horizon) for name in names}
@@ -358,43 +355,13 @@ def gym_gradient(config: GymGradientConfig = GymGradientConfig(), progress=None)
     ref_norm2 = ref.square().sum().item()
     if ref_norm2 == 0.0:
         raise NumericalError("The reference gradient is zero; cannot compare.")
-    cosine = {name: {m: [] for m in sizes} for name in names}
-    rel = {name: {m: [] for m in sizes} for name in names}
-    seconds = dict.fromkeys(names, 0.0)
-    fisher_seconds = 0.0
-    for r in range(config.runs):
-        paths = tasks.rollout(task, policy, max(sizes), generator=generator)
-        for m in sizes:
-            steps = step_batch(paths.first(m), task)
-            t0 = time.perf_counter()
-            fisher = step_fisher(steps) if any(map(needs_fisher, names)) else None
-            fisher_seconds += time.perf_counter() - t0
-            for name, est in estimators.items():
-                t0 = time.perf_counter()
-                g = estimate(name, est, steps, fisher).mean.detach()
-                seconds[name] += time.perf_counter() - t0
-                cosine[name][m].append(_cosine(g, ref))
-                rel[name][m].append((g - ref).square().sum().item() / ref_norm2)
-        if progress is not None:
-            progress(r + 2, total, f"run {r + 1}")
+    measured = _gradient_runs(config, task, policy, estimators, ref, generator, progress)
     out = {
         "env": config.env,
         "num_parameters": policy.num_parameters,
         "sample_sizes": list(sizes),
         "reference_episodes": config.reference_episodes,
-        "cosine": {},
-        "stderr": {},
-        "relative_mse": {},
-        "relative_mse_stderr": {},
-    }
-    for name in names:
-        label = ESTIMATORS[name]
-        c = [_mean_se(cosine[name][m]) for m in sizes]
-        e = [_mean_se(rel[name][m]) for m in sizes]
-        out["cosine"][label] = [v for v, _ in c]
-        out["stderr"][label] = [s for _, s in c]
-        out["relative_mse"][label] = [v for v, _ in e]
-        out["relative_mse_stderr"][label] = [s for _, s in e]
+    } | _gradient_summary(measured, names, sizes)
     out["reference"] = {
         "how": (
             f"Monte Carlo over {config.reference_episodes} episodes in chunks of "
@@ -405,13 +372,71 @@ def gym_gradient(config: GymGradientConfig = GymGradientConfig(), progress=None)
         "stderr_relative": ref_se.square().sum().sqrt().item() / math.sqrt(ref_norm2),
         "seconds": reference_seconds,
     }
-    out["estimator_seconds"] = {ESTIMATORS[n]: s for n, s in seconds.items()}
-    out["estimator_seconds"]["Fisher information (Models 1 and 2, shared)"] = fisher_seconds
+    out["estimator_seconds"] = {ESTIMATORS[n]: s for n, s in measured["seconds"].items()}
+    out["estimator_seconds"]["Fisher information (Models 1 and 2, shared)"] = measured[
+        "fisher_seconds"
+    ]
     out["config"] = asdict(config) | {
         "sample_sizes": list(sizes),
         "hidden_sizes": list(config.hidden_sizes),
         "estimators": list(names),
     }
+    return out
+
+
+def _check_gradient_config(config: GymGradientConfig) -> tuple[tuple[str, ...], tuple[int, ...]]:
+    """The estimators' names and the sample sizes of ``config``, checked."""
+    names = config.estimators or tuple(ESTIMATORS)
+    for name in names:
+        if name not in ESTIMATORS:
+            raise InputDataError(f"Expected `estimators` among {list(ESTIMATORS)}, got {name!r}.")
+    if config.runs < 1:
+        raise InputDataError(f"Expected `runs` >= 1, got {config.runs}.")
+    sizes = tuple(config.sample_sizes)
+    if not sizes or min(sizes) < 2:
+        raise InputDataError(f"Expected `sample_sizes` of integers >= 2, got {sizes}.")
+    return names, sizes
+
+
+def _gradient_runs(config, task, policy, estimators: dict, ref: Tensor, generator, progress):
+    """Every run of :func:`gym_gradient`: per estimator and sample size the cosines and the
+    relative squared errors against ``ref``, and the seconds spent."""
+    sizes = tuple(config.sample_sizes)
+    ref_norm2 = ref.square().sum().item()
+    cosine = {name: {m: [] for m in sizes} for name in estimators}
+    rel = {name: {m: [] for m in sizes} for name in estimators}
+    seconds = dict.fromkeys(estimators, 0.0)
+    fisher_seconds = 0.0
+    shared_fisher = any(map(takes_step_fisher, estimators.values()))
+    for r in range(config.runs):
+        paths = tasks.rollout(task, policy, max(sizes), generator=generator)
+        for m in sizes:
+            steps = step_batch(paths.first(m), task)
+            t0 = time.perf_counter()
+            fisher = step_fisher(steps) if shared_fisher else None
+            fisher_seconds += time.perf_counter() - t0
+            for name, est in estimators.items():
+                t0 = time.perf_counter()
+                g = estimate(est, steps, fisher).mean.detach()
+                seconds[name] += time.perf_counter() - t0
+                cosine[name][m].append(_cosine(g, ref))
+                rel[name][m].append((g - ref).square().sum().item() / ref_norm2)
+        if progress is not None:
+            progress(r + 2, config.runs + 1, f"run {r + 1}")
+    return {"cosine": cosine, "rel": rel, "seconds": seconds, "fisher_seconds": fisher_seconds}
+
+
+def _gradient_summary(measured: dict, names, sizes) -> dict:
+    """Mean and standard error over runs of the cosines and relative errors, by label."""
+    out = {"cosine": {}, "stderr": {}, "relative_mse": {}, "relative_mse_stderr": {}}
+    for name in names:
+        label = ESTIMATORS[name]
+        c = [_mean_se(measured["cosine"][name][m]) for m in sizes]
+        e = [_mean_se(measured["rel"][name][m]) for m in sizes]
+        out["cosine"][label] = [v for v, _ in c]
+        out["stderr"][label] = [s for _, s in c]
+        out["relative_mse"][label] = [v for v, _ in e]
+        out["relative_mse_stderr"][label] = [s for _, s in e]
     return out
 
 
@@ -582,7 +607,7 @@ def train_estimator(config: GymTrainConfig, name: str, callback=None) -> tuple[b
             learning_rate=rate,
             schedule=bq.pg.ConstantSchedule(),
             update=NormalisedStep(),
-            fisher=fisher_source if needs_fisher(name) else None,
+            fisher=fisher_source if takes_step_fisher(estimator) else None,
             maximize=True,
             evaluate=evaluate,
             generator=generator,
@@ -651,27 +676,8 @@ def gym_train(config: GymTrainConfig = GymTrainConfig(), progress=None) -> dict:
         out["num_parameters"] = history.theta[0].shape[-1]
         returns = records["returns"].mean(-1).T  # seeds x N
         steps = records["lengths"].sum(-1).T.double().cumsum(-1)  # seeds x N
-        seeds = returns.shape[0]
-        se = returns.std(0) / math.sqrt(seeds) if seeds > 1 else torch.full_like(returns[0], 0)
-        grid, grid_mean, grid_se = _grid_curve(steps, returns)
-        curve = {
-            "env_steps": steps.mean(0).tolist(),
-            "return": returns.mean(0).tolist(),
-            "stderr": se.tolist(),
-            "grid": {"env_steps": grid, "return": grid_mean, "stderr": grid_se},
-            "per_seed": {"return": returns.tolist(), "env_steps": steps.tolist()},
-        }
-        if records["evaluation"] is not None:
-            ev = records["evaluation"].T  # seeds x (N + 1)
-            curve["evaluation"] = ev.mean(0).tolist()
-            curve["evaluation_stderr"] = (
-                (ev.std(0) / math.sqrt(seeds)).tolist() if seeds > 1 else [0.0] * ev.shape[1]
-            )
-        out["curves"][label] = curve
-        hits = []
-        for s in range(seeds):
-            reached = (returns[s] >= threshold).nonzero() if threshold is not None else []
-            hits.append(steps[s, reached[0, 0]].item() if len(reached) else None)
+        out["curves"][label] = _train_curve(returns, steps, records["evaluation"])
+        hits = _steps_to_threshold(returns, steps, threshold)
         out["steps_to_threshold"][label] = hits
         ordered = sorted(h if h is not None else math.inf for h in hits)
         mid = ordered[(len(ordered) - 1) // 2], ordered[len(ordered) // 2]
@@ -687,6 +693,38 @@ def gym_train(config: GymTrainConfig = GymTrainConfig(), progress=None) -> dict:
         "update": "NormalisedStep (step length = learning_rate), constant schedule",
     }
     return out
+
+
+def _train_curve(returns: Tensor, steps: Tensor, evaluation: Tensor | None) -> dict:
+    """One estimator's learning curve from the ``seeds x N`` mean returns of its updates and
+    the cumulative environment steps (and the ``(N + 1) x seeds`` evaluations, if any)."""
+    seeds = returns.shape[0]
+    se = returns.std(0) / math.sqrt(seeds) if seeds > 1 else torch.full_like(returns[0], 0)
+    grid, grid_mean, grid_se = _grid_curve(steps, returns)
+    curve = {
+        "env_steps": steps.mean(0).tolist(),
+        "return": returns.mean(0).tolist(),
+        "stderr": se.tolist(),
+        "grid": {"env_steps": grid, "return": grid_mean, "stderr": grid_se},
+        "per_seed": {"return": returns.tolist(), "env_steps": steps.tolist()},
+    }
+    if evaluation is not None:
+        ev = evaluation.T  # seeds x (N + 1)
+        curve["evaluation"] = ev.mean(0).tolist()
+        curve["evaluation_stderr"] = (
+            (ev.std(0) / math.sqrt(seeds)).tolist() if seeds > 1 else [0.0] * ev.shape[1]
+        )
+    return curve
+
+
+def _steps_to_threshold(returns: Tensor, steps: Tensor, threshold: float | None) -> list:
+    """Per seed, the environment steps when its mean return first reached ``threshold``
+    (``None`` where it never did, or without a threshold)."""
+    hits = []
+    for s in range(returns.shape[0]):
+        reached = (returns[s] >= threshold).nonzero() if threshold is not None else []
+        hits.append(steps[s, reached[0, 0]].item() if len(reached) else None)
+    return hits
 
 
 def format_gym_train(out: dict) -> str:

@@ -148,7 +148,7 @@ for _name in ("BPG", "BPG-var"):
 
 
 def fisher_source(sampler: LQRSampler, algorithm: Algorithm, estimator):
-    if isinstance(estimator, bq.pg.MonteCarlo):
+    if not estimator.fisher_use.in_model:
         return sampler.exact_fisher  # only kept for natural steps
     return {
         "exact": sampler.exact_fisher,
