@@ -170,6 +170,33 @@ def check_embedding(
         An :class:`EmbeddingCheck`.
     """
     check_pair(kernel, measure)  # their types, and a closed form for the pair
+    num_samples, num_points, significance, num_sigmas, atol = _checked_options(
+        num_samples, num_points, significance, num_sigmas, atol, raise_on_failure
+    )
+    check_generator(generator)
+    if x is not None:
+        x = _checked_points(x, "x", measure, min_rows=1)
+    if generator is None:
+        generator = torch.Generator(device=measure.device).manual_seed(0)
+    x, s1, s2 = _draw(measure, x, samples, num_samples, num_points, generator)
+    estimates = _estimates(kernel, measure, x, s1, s2)
+    if num_sigmas is None:
+        num_sigmas = bonferroni_sigmas(
+            significance, estimates["z"].numel() + 2 * estimates["z0"].numel()
+        )
+    result = EmbeddingCheck(x=x, **estimates, num_sigmas=float(num_sigmas), atol=atol)
+    if raise_on_failure and not result.passed:
+        raise AssertionError(
+            f"Embedding of {type(kernel).__name__} under {type(measure).__name__} disagrees with "
+            f"Monte Carlo: {result}"
+        )
+    return result
+
+
+def _checked_options(
+    num_samples, num_points, significance, num_sigmas, atol, raise_on_failure
+) -> tuple[int, int, float, float | None, float]:
+    """The numeric options of :func:`check_embedding`, checked in the order they are listed."""
     num_samples = check_int(num_samples, "num_samples", minimum=2)
     num_points = check_int(num_points, "num_points", minimum=1)
     significance = check_real(significance, "significance", minimum=0.0, strict=True)
@@ -182,12 +209,22 @@ def check_embedding(
     atol = check_real(atol, "atol", minimum=0.0)
     if not isinstance(raise_on_failure, bool):
         raise InputDataError(f"Expected `raise_on_failure` to be a bool, got {raise_on_failure!r}.")
-    check_generator(generator)
-    if x is not None:
-        x = _checked_points(x, "x", measure, min_rows=1)
-    if generator is None:
-        generator = torch.Generator(device=measure.device).manual_seed(0)
+    return num_samples, num_points, significance, num_sigmas, atol
 
+
+def _draw(
+    measure: Measure,
+    x: Tensor | None,
+    samples: Tensor | None,
+    num_samples: int,
+    num_points: int,
+    generator: torch.Generator,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """The check points and the two independent halves ``s1``, ``s2`` of the Monte Carlo sample.
+
+    Draws ``2 N`` samples of ``measure`` and then, without ``x``, ``8 * num_points`` candidates;
+    given ``samples``, the candidates are the last ``8 * num_points`` rows of it.
+    """
     num_candidates = 8 * num_points
     if samples is None:
         samples = measure.sample(2 * num_samples, generator=generator)
@@ -202,6 +239,13 @@ def check_embedding(
     s1, s2 = samples[..., :half, :], samples[..., half : 2 * half, :]
     if x is None:
         x = _bulk_points(candidates, s1, num_points)
+    return x, s1, s2
+
+
+def _estimates(
+    kernel: Kernel, measure: Measure, x: Tensor, s1: Tensor, s2: Tensor
+) -> dict[str, Tensor]:
+    """Closed-form ``Z``, ``Z0`` and their Monte Carlo estimates, keyed by ``EmbeddingCheck`` field."""
     w1, w2 = measure.weights(s1), measure.weights(s2)  # ... x N (x m)
     if w1.dim() == s1.dim() - 1:  # scalar measure: add the component axis
         w1, w2 = w1.unsqueeze(-1), w2.unsqueeze(-1)
@@ -215,17 +259,16 @@ def check_embedding(
         z0_mc, z0_se = _mc_mean(pair_terms, -3)
         z_at_s2 = kernel_mean(kernel, measure, s2)  # ... x N x m
         z0_z, z0_z_se = _mc_mean(w2.unsqueeze(-1) * z_at_s2.unsqueeze(-2), -3)
-    if num_sigmas is None:
-        num_sigmas = bonferroni_sigmas(significance, z.numel() + 2 * z0.numel())
-    result = EmbeddingCheck(
-        x, z, z_mc, z_se, z0, z0_mc, z0_se, z0_z, z0_z_se, float(num_sigmas), atol
-    )
-    if raise_on_failure and not result.passed:
-        raise AssertionError(
-            f"Embedding of {type(kernel).__name__} under {type(measure).__name__} disagrees with "
-            f"Monte Carlo: {result}"
-        )
-    return result
+    return {
+        "z": z,
+        "z_mc": z_mc,
+        "z_stderr": z_se,
+        "z0": z0,
+        "z0_mc": z0_mc,
+        "z0_stderr": z0_se,
+        "z0_of_z": z0_z,
+        "z0_of_z_stderr": z0_z_se,
+    }
 
 
 def _checked_points(value, name: str, measure: Measure, min_rows: int) -> Tensor:
