@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 
 import torch
@@ -16,7 +15,7 @@ from torch import Tensor
 
 from bq._metric import Metric, MetricLike, as_metric
 from bq.exceptions import InputDataError, NumericalError
-from bq.validation import check_real
+from bq.posteriors import Posterior, check_level, gaussian_draws
 
 #: ``draw(sample_shape, generator) -> sample_shape x batch x n`` centred draws of the posterior
 Sampler = Callable[[torch.Size, "torch.Generator | None"], Tensor]
@@ -25,8 +24,11 @@ Sampler = Callable[[torch.Size, "torch.Generator | None"], Tensor]
 DENSE_SAMPLING_LIMIT = 2048
 
 
-class GradientPosterior:
+class GradientPosterior(Posterior):
     r"""Gaussian (or Student-t) belief about the gradient :math:`\nabla_\theta \eta(\theta)`.
+
+    It follows the :class:`~bq.posteriors.Posterior` protocol (``interval`` at 90 % by default,
+    ``confidence_interval`` the same, ``cdf``, ``sample``), with the natural gradient on top.
 
     The covariance may be lazy (a ``linear_operator`` operator): Model 2 with a structured Fisher
     information keeps :math:`s^2 (G - B^\top B)` as an operator, so :attr:`variance`, the natural
@@ -53,6 +55,8 @@ class GradientPosterior:
             takes the t's quantiles.
     """
 
+    default_level = 0.9
+
     def __init__(
         self,
         mean: Tensor,
@@ -67,7 +71,7 @@ class GradientPosterior:
         structure: tuple[Tensor, Tensor] | None = None,
         df: Tensor | float | None = None,
     ) -> None:
-        self.mean = mean
+        self._mean = mean
         self.df = _check_df(df)
         self._covariance = covariance
         self._metric = fisher if isinstance(fisher, Metric) else None
@@ -80,8 +84,29 @@ class GradientPosterior:
         self._structure = structure  # (s^2, B): the covariance is s^2 G - B B^T
 
     @property
+    def mean(self) -> Tensor:
+        """The ``batch x n`` posterior mean."""
+        return self._mean
+
+    @property
     def batch_shape(self) -> torch.Size:
-        return self.mean.shape[:-1]
+        return self._mean.shape[:-1]
+
+    @property
+    def event_shape(self) -> torch.Size:
+        return self._mean.shape[-1:]
+
+    @property
+    def structure(self) -> tuple[Tensor, Tensor] | None:
+        r"""``(s2, B)`` when the covariance is :math:`s^2 G - B B^\top` (``s2`` of size ``batch``,
+        ``B`` of size ``batch x n x k``, ``G`` the Fisher information), else ``None``."""
+        return self._structure
+
+    @property
+    def stored_covariance(self) -> Tensor | LinearOperator:
+        """The covariance in the form it is held: the tensor or operator the estimator gave, or
+        the dense tensor once :attr:`covariance` has formed it."""
+        return self._covariance
 
     @property
     def covariance(self) -> Tensor:
@@ -106,30 +131,10 @@ class GradientPosterior:
     def stddev(self) -> Tensor:
         return self.variance.sqrt()
 
-    def interval(self, level: float = 0.9) -> tuple[Tensor, Tensor]:
-        """Central marginal credible intervals of probability ``level``: ``(lower, upper)``, each
-        ``batch x n``. Gaussian quantiles, or Student-t ones when the posterior has :attr:`df`
-        (the t with the same variance)."""
-        half = self.stddev * self.quantile_factor(level)
-        return self.mean - half, self.mean + half
-
     def quantile_factor(self, level: float = 0.9) -> Tensor:
         """Half-width of the central ``level`` interval in standard deviations (``batch x 1`` for
         a per-problem ``df``, else a 0-d tensor): 1.645 for a Gaussian at 90 %; wider for a t."""
-        level = check_real(level, "level")
-        if not 0.0 < level < 1.0:
-            raise InputDataError(f"Expected `level` in (0, 1), got {level}.")
-        like = self.mean
-        if self.df is None:
-            q = math.sqrt(2.0) * torch.erfinv(torch.tensor(level, dtype=torch.float64)).item()
-            return torch.tensor(q, dtype=like.dtype, device=like.device)
-        df = torch.as_tensor(self.df, dtype=torch.float64).cpu()
-        from scipy.stats import t as student_t  # scipy.stats takes a second to import
-
-        q = torch.as_tensor(student_t.ppf(0.5 + level / 2, df.numpy()), dtype=torch.float64)
-        q = q * ((df - 2) / df).sqrt()  # the t's scale from its standard deviation
-        q = q.to(dtype=like.dtype, device=like.device)
-        return q.unsqueeze(-1) if q.dim() else q
+        return self._unit_half_width(check_level(level))
 
     def fisher_metric(self) -> Metric:
         """The Fisher information as a checked :class:`bq._metric.Metric` (for solves)."""
@@ -209,32 +214,26 @@ class GradientPosterior:
         spread = (m.mT @ (self._covariance @ m))[..., 0, 0].clamp_min(1e-300).sqrt()
         return self.mean.square().sum(-1) / spread
 
-    def sample(self, sample_shape=(), generator: torch.Generator | None = None) -> Tensor:
-        """Draws of the gradient, ``sample_shape x batch x n``."""
-        shape = torch.Size([*torch.Size(sample_shape), *self.mean.shape[:-1]])
+    def centred_draws(
+        self, sample_shape: torch.Size, generator: torch.Generator | None = None
+    ) -> Tensor:
+        """Centred Gaussian draws of the covariance, ``sample_shape x batch x n``: from the
+        estimator's sampler when it gave one, else from the covariance's root (its own for a
+        low-rank root, entrywise for a diagonal, an eigen-decomposition otherwise)."""
         if self._sampler is not None:
-            return self.mean + self._sampler(shape, generator)
+            return self._sampler(sample_shape + self.batch_shape, generator)
         cov = self._covariance
-        eps_shape = (*sample_shape, *self.mean.shape)
-        kw = {"dtype": self.mean.dtype, "device": self.mean.device, "generator": generator}
-        if isinstance(cov, LowRankRootLinearOperator):  # R R^T: draws are R e
-            root = cov.root.to_dense()
-            eps = torch.randn((*sample_shape, *root.shape[:-2], root.shape[-1], 1), **kw)
-            return self.mean + (root @ eps).squeeze(-1)
-        if isinstance(cov, DiagLinearOperator):
-            return self.mean + cov.diagonal(dim1=-2, dim2=-1).clamp_min(0).sqrt() * torch.randn(
-                eps_shape, **kw
-            )
-        n = self.mean.shape[-1]
-        if isinstance(cov, LinearOperator) and n > DENSE_SAMPLING_LIMIT:
-            raise NumericalError(
-                f"Sampling this lazy {n} x {n} covariance needs its factorisation; the estimator "
-                "gave no sampler. Use `posterior.covariance` explicitly if it fits in memory."
-            )
-        evals, evecs = torch.linalg.eigh(self.covariance)
-        root = evecs * evals.clamp_min(0).sqrt().unsqueeze(-2)
-        eps = torch.randn((*eps_shape, 1), **kw)
-        return self.mean + (root @ eps).squeeze(-1)
+        n = self._mean.shape[-1]
+        structured = isinstance(cov, LowRankRootLinearOperator | DiagLinearOperator)
+        if isinstance(cov, LinearOperator) and not structured:
+            if n > DENSE_SAMPLING_LIMIT:
+                raise NumericalError(
+                    f"Sampling this lazy {n} x {n} covariance needs its factorisation; the "
+                    "estimator gave no sampler. Use `posterior.covariance` explicitly if it fits "
+                    "in memory."
+                )
+            cov = self.covariance
+        return gaussian_draws(cov, self._mean, sample_shape, generator)
 
     def __repr__(self) -> str:
         return f"GradientPosterior(batch_shape={tuple(self.batch_shape)}, n={self.mean.shape[-1]})"
