@@ -176,65 +176,67 @@ class RaySampler(EpisodeSampler):
             ray.exceptions.WorkerCrashedError,
             ray.exceptions.ObjectLostError,
         )
-        for slot, actor in enumerate(self.actors):  # workers lost earlier and not replaced
+        self._revive()
+        calls = _Calls(self, ray.put(theta), self._chunks(jobs), scores)
+        results: list = [None] * len(jobs)
+        failures = 0
+        for _ in range(2):  # two calls in flight per actor: the next is queued while one runs
+            for slot in range(self.num_workers):
+                calls.submit(slot)
+        while calls.inflight:
+            (ref,), _ = ray.wait(list(calls.inflight), num_returns=1)
+            slot, actor, c = calls.inflight.pop(ref)
+            try:
+                episodes = ray.get(ref)
+            except lost as exc:
+                calls.waiting.appendleft(c)
+                failures = self._recover(calls, slot, actor, exc, failures)
+                continue
+            for k, episode in zip(calls.chunks[c][1], episodes, strict=True):
+                results[k] = episode
+            calls.submit(slot)
+        return results
+
+    def _revive(self) -> None:
+        """Start new actors in the slots of workers lost earlier and not replaced."""
+        for slot, actor in enumerate(self.actors):
             if actor is None:
                 with contextlib.suppress(UnsupportedError):
                     self.actors[slot] = self._start(1)[0]
         if all(actor is None for actor in self.actors):
             raise UnsupportedError("RaySampler has no live worker and could start no new one.")
-        theta_ref = ray.put(theta)
-        chunks = self._chunks(jobs)
-        waiting = deque(range(len(chunks)))
-        inflight: dict = {}  # object ref -> (worker slot, actor handle, chunk index)
-        results: list = [None] * len(jobs)
-        failures = 0
 
-        def submit(slot: int) -> None:
-            if waiting and self.actors[slot] is not None:
-                c = waiting.popleft()
-                row, _, seeds = chunks[c]
-                actor = self.actors[slot]
-                inflight[actor.run.remote(theta_ref, row, seeds, scores)] = (slot, actor, c)
+    def _recover(self, calls: _Calls, slot: int, actor, exc: Exception, failures: int) -> int:
+        """After a call lost with ``actor``: replace it (once), resubmit, and count the losses.
 
-        for _ in range(2):  # two calls in flight per actor: the next is queued while one runs
-            for slot in range(self.num_workers):
-                submit(slot)
-        while inflight:
-            (ref,), _ = ray.wait(list(inflight), num_returns=1)
-            slot, actor, c = inflight.pop(ref)
+        Returns:
+            The number of workers lost so far in this call.
+        """
+        if self.actors[slot] is actor:  # the first loss seen of this actor: replace it
+            failures += 1
+            self.failures += 1
+            if failures > self.max_failures:
+                raise UnsupportedError(
+                    f"RaySampler lost {failures} workers in one call (more than "
+                    f"`max_failures` = {self.max_failures}); the last error: {exc}"
+                ) from exc
+            _ray().kill(actor, no_restart=True)
             try:
-                episodes = ray.get(ref)
-            except lost as exc:
-                waiting.appendleft(c)
-                if self.actors[slot] is actor:  # the first loss seen of this actor: replace it
-                    failures += 1
-                    self.failures += 1
-                    if failures > self.max_failures:
-                        raise UnsupportedError(
-                            f"RaySampler lost {failures} workers in one call (more than "
-                            f"`max_failures` = {self.max_failures}); the last error: {exc}"
-                        ) from exc
-                    ray.kill(actor, no_restart=True)
-                    try:
-                        self.actors[slot] = self._start(1)[0]
-                    except UnsupportedError:  # no room for a new one: the others go on
-                        self.actors[slot] = None
-                    submit(slot)
-                # another call lost with the same actor: its replacement takes it too
-                submit(slot)
-                if not inflight:
-                    live = [i for i, a in enumerate(self.actors) if a is not None]
-                    if not live:
-                        raise UnsupportedError(
-                            "RaySampler lost every worker and could start no new one."
-                        ) from exc
-                    for i in live:
-                        submit(i)
-                continue
-            for k, episode in zip(chunks[c][1], episodes, strict=True):
-                results[k] = episode
-            submit(slot)
-        return results
+                self.actors[slot] = self._start(1)[0]
+            except UnsupportedError:  # no room for a new one: the others go on
+                self.actors[slot] = None
+            calls.submit(slot)
+        # another call lost with the same actor: its replacement takes it too
+        calls.submit(slot)
+        if not calls.inflight:
+            live = [i for i, a in enumerate(self.actors) if a is not None]
+            if not live:
+                raise UnsupportedError(
+                    "RaySampler lost every worker and could start no new one."
+                ) from exc
+            for i in live:
+                calls.submit(i)
+        return failures
 
     def worker_pids(self) -> list[int]:
         """The process ids of the live actors (one remote call each)."""
@@ -258,3 +260,28 @@ class RaySampler(EpisodeSampler):
 
     def __repr__(self) -> str:
         return f"RaySampler({self.task!r}, num_workers={self.num_workers})"
+
+
+class _Calls:
+    """The chunks of one :meth:`RaySampler._run` waiting for a worker, and the calls in flight.
+
+    Args:
+        sampler: The sampler whose actors run the chunks.
+        theta_ref: The parameters, in Ray's object store.
+        chunks: ``(row, job indices, seeds)`` of each chunk.
+        scores: Whether the workers compute per-step scores.
+    """
+
+    def __init__(self, sampler: RaySampler, theta_ref, chunks: list, scores: bool) -> None:
+        self.sampler, self.theta_ref, self.chunks, self.scores = sampler, theta_ref, chunks, scores
+        self.waiting = deque(range(len(chunks)))
+        self.inflight: dict = {}  # object ref -> (worker slot, actor handle, chunk index)
+
+    def submit(self, slot: int) -> None:
+        """Send the next waiting chunk to the worker in ``slot``, if there is one and it lives."""
+        actor = self.sampler.actors[slot]
+        if self.waiting and actor is not None:
+            c = self.waiting.popleft()
+            row, _, seeds = self.chunks[c]
+            ref = actor.run.remote(self.theta_ref, row, seeds, self.scores)
+            self.inflight[ref] = (slot, actor, c)
