@@ -245,7 +245,7 @@ def _draw(
 def _estimates(
     kernel: Kernel, measure: Measure, x: Tensor, s1: Tensor, s2: Tensor
 ) -> dict[str, Tensor]:
-    """Closed-form ``Z``, ``Z0`` and their Monte Carlo estimates, keyed by ``EmbeddingCheck`` field."""
+    """Closed-form ``Z`` and ``Z0`` with their Monte Carlo estimates, by EmbeddingCheck field."""
     w1, w2 = measure.weights(s1), measure.weights(s2)  # ... x N (x m)
     if w1.dim() == s1.dim() - 1:  # scalar measure: add the component axis
         w1, w2 = w1.unsqueeze(-1), w2.unsqueeze(-1)
