@@ -27,16 +27,12 @@ from torch import Tensor
 import bq
 import policies
 import tasks
+from bpg import choices
 from bq.exceptions import InputDataError, NumericalError
 
-#: the estimators by command-line name, and their labels in tables and JSON
-ESTIMATORS = {
-    "mc": "MC",
-    "mc-baseline": "MC-baseline",
-    "model1": "Model 1",
-    "model2": "Model 2",
-    "bac": "BAC",
-}
+#: the estimators by command-line name (:data:`bpg.choices.ESTIMATORS`), and their labels in
+#: tables and JSON
+ESTIMATORS = {name: estimator.label for name, estimator in choices.ESTIMATORS.items()}
 
 #: the relative damping of the empirical Fisher information of Models 1 and 2
 FISHER_DAMPING = 1e-3
@@ -209,7 +205,8 @@ def make_estimator(
 
 
 def needs_fisher(name: str) -> bool:
-    return name in ("model1", "model2")
+    """Whether the estimator ``name`` takes a Fisher information (:mod:`bpg.choices`)."""
+    return choices.ESTIMATORS[name].needs_fisher
 
 
 def fisher_source(theta: Tensor, batch: bq.pg.PathBatch):
@@ -637,8 +634,9 @@ def _grid_curve(steps: Tensor, values: Tensor, points: int = 100) -> tuple[list,
         rows.append(v[np.clip(index, 0, len(v) - 1)])
     rows = torch.tensor(np.array(rows), dtype=torch.float64)
     k = rows.shape[0]
-    se = rows.std(0) / math.sqrt(k) if k > 1 else torch.full((points,), math.nan)
-    return grid.tolist(), rows.mean(0).tolist(), se.tolist()
+    if k == 1:  # one seed: no standard error (None, null in JSON)
+        return grid.tolist(), rows.mean(0).tolist(), [None] * points
+    return grid.tolist(), rows.mean(0).tolist(), (rows.std(0) / math.sqrt(k)).tolist()
 
 
 def gym_train(config: GymTrainConfig = GymTrainConfig(), progress=None) -> dict:
@@ -760,7 +758,7 @@ def plot_gym_train(out: dict, path: str) -> None:
     for label, c in out["curves"].items():
         g = c["grid"]
         mean = torch.tensor(g["return"])
-        se = torch.tensor(g["stderr"]).nan_to_num(0.0)
+        se = torch.tensor([0.0 if s is None else s for s in g["stderr"]])
         ax.plot(g["env_steps"], mean, label=label)
         ax.fill_between(g["env_steps"], mean - se, mean + se, alpha=0.25)
     if out["threshold"] is not None:

@@ -16,6 +16,7 @@ from torch import Tensor
 import bq
 import policies
 import tasks
+from bpg import choices
 from bq.exceptions import InputDataError, UnsupportedError
 
 #: the journal's optimum of the bounded LQR problem: lambda* ~ -0.92, sigma* = 0.001
@@ -169,9 +170,11 @@ class RunConfig:
     learning_rate: tuple[float, float] | None = None  # default: Table 3
 
 
-ESTIMATORS = {"model1": bq.pg.Model1, "model2": bq.pg.Model2, "mc": bq.pg.MonteCarlo}
-UPDATES = {"conventional": "BPG", "natural": "BPNG", "var": "BPG-var", "snr": "BPG-snr"}
-FISHER_SOURCES = ("exact", "mc", "ml")
+#: the LQR's estimators, update rules (-> the algorithm of their Table 3 row) and Fisher sources,
+#: by the command-line names of :mod:`bpg.choices`
+ESTIMATORS = {n: getattr(bq.pg, choices.ESTIMATORS[n].cls) for n in choices.LQR_ESTIMATORS}
+UPDATES = {name: update.algorithm for name, update in choices.UPDATES.items()}
+FISHER_SOURCES = choices.FISHER_SOURCES
 
 
 def build_algorithm(
@@ -182,13 +185,13 @@ def build_algorithm(
     Monte Carlo (``estimator="mc"``) is the journal's MCPG: conventional steps and no Fisher
     information; any other ``update`` with it raises :class:`~bq.exceptions.UnsupportedError`.
     """
-    for name, value, choices in (
+    for name, value, allowed in (
         ("estimator", estimator, ESTIMATORS),
         ("update", update, UPDATES),
         ("fisher", fisher, FISHER_SOURCES),
     ):
-        if value not in choices:
-            raise InputDataError(f"Expected `{name}` to be one of {list(choices)}, got {value!r}.")
+        if value not in allowed:
+            raise InputDataError(f"Expected `{name}` to be one of {list(allowed)}, got {value!r}.")
     if estimator == "mc":
         if update != "conventional":
             raise UnsupportedError(

@@ -1,0 +1,107 @@
+"""The names of the gradient estimators, update rules and Fisher sources, in one table.
+
+The command line offers these names (``bpg train --estimator``, ``--update``, ``--fisher``;
+``bpg reproduce gym-gradient|gym-train --estimators``) and the experiments build from them
+(:mod:`bpg.training` on the LQR, :mod:`bpg.gym_experiments` on gymnasium environments). Adding an
+estimator or an update rule starts here. The module imports nothing heavy, so that the parser
+and ``--help`` stay fast.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+__all__ = [
+    "ESTIMATORS",
+    "FISHER_SOURCES",
+    "GYM_ESTIMATORS",
+    "LQR_ESTIMATORS",
+    "UPDATES",
+    "Estimator",
+    "Update",
+]
+
+
+@dataclass(frozen=True)
+class Estimator:
+    """A gradient estimator by its command-line name.
+
+    Attributes:
+        name: The name on the command line and in configurations (``model1``).
+        label: Its label in tables, figures and JSON (``Model 1``).
+        cls: The name of its class in :mod:`bq.pg` (``Model1``).
+        description: What it is, in words (for help and error messages).
+        needs_fisher: Whether it takes a Fisher information (Models 1 and 2).
+        needs_steps: Whether it needs per-step samples, which only gymnasium tasks give
+            (the baseline and the actor-critic).
+        updates: The update rules of the LQR it takes; ``None``: every one of :data:`UPDATES`.
+    """
+
+    name: str
+    label: str
+    cls: str
+    description: str
+    needs_fisher: bool = False
+    needs_steps: bool = False
+    updates: tuple[str, ...] | None = None
+
+
+@dataclass(frozen=True)
+class Update:
+    """An update rule of the LQR by its command-line name.
+
+    Attributes:
+        name: The name on the command line (``natural``).
+        algorithm: The journal's algorithm it is the step of (a key of
+            ``bpg.training.ALGORITHMS``, whose Table 3 row gives its learning rates).
+    """
+
+    name: str
+    algorithm: str
+
+
+#: the estimators by command-line name, in the order of tables and of ``gym-gradient``'s default
+ESTIMATORS: dict[str, Estimator] = {
+    e.name: e
+    for e in (
+        Estimator(
+            "mc",
+            "MC",
+            "MonteCarlo",
+            "Monte Carlo policy gradient",  # the journal's MCPG
+            updates=("conventional",),
+        ),
+        Estimator(
+            "mc-baseline",
+            "MC-baseline",
+            "MonteCarloBaseline",
+            "Monte Carlo policy gradient with a learned value baseline",
+            needs_steps=True,
+        ),
+        Estimator("model1", "Model 1", "Model1", "Bayesian quadrature, Model 1", needs_fisher=True),
+        Estimator("model2", "Model 2", "Model2", "Bayesian quadrature, Model 2", needs_fisher=True),
+        Estimator(
+            "bac", "BAC", "BayesianActorCritic", "the Bayesian actor-critic", needs_steps=True
+        ),
+    )
+}
+
+#: the update rules of the LQR by command-line name (gym tasks take normalised steps)
+UPDATES: dict[str, Update] = {
+    u.name: u
+    for u in (
+        Update("conventional", "BPG"),
+        Update("natural", "BPNG"),
+        Update("var", "BPG-var"),
+        Update("snr", "BPG-snr"),
+    )
+}
+
+#: where Models 1 and 2 take the LQR's Fisher information from: exact, Monte Carlo, model-based
+FISHER_SOURCES: tuple[str, ...] = ("exact", "mc", "ml")
+
+#: the estimators of the gymnasium experiments: all of them
+GYM_ESTIMATORS: tuple[str, ...] = tuple(ESTIMATORS)
+
+#: the estimators of the LQR: those that need no per-step samples
+LQR_ESTIMATORS: tuple[str, ...] = tuple(n for n, e in ESTIMATORS.items() if not e.needs_steps)
