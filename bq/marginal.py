@@ -241,8 +241,7 @@ def integrate_marginal(
     def evaluate(theta: Tensor) -> tuple[Tensor, Tensor, Tensor, int]:
         return _components(kernel, measure, x, y_unit, theta.exp(), mean_terms, nugget)
 
-    half = num_samples // 2
-    dims = spreads.numel()
+    half, dims = num_samples // 2, spreads.numel()
     first = log_low + width * _sobol(dims, half, SOBOL_SEED, x)
     ev1, loc1, scale1, failed1 = evaluate(first)
     if not torch.isfinite(ev1).any():
@@ -250,57 +249,76 @@ def integrate_marginal(
             f"No lengthscale sample in `lengthscale_range` {(low, high)} gave a positive definite "
             f"kernel matrix for `x` {tuple(x.shape)}; raise `nugget` ({nugget:g})."
         )
-    w1 = torch.softmax(ev1, 0)
-    centre = (w1.unsqueeze(-1) * first).sum(0)
-    dev = first - centre
-    cov = 2.0 * (w1[:, None, None] * dev.unsqueeze(-1) * dev.unsqueeze(-2)).sum(0)
-    cov = cov + (0.05 * width) ** 2 * torch.eye(dims, dtype=x.dtype, device=x.device)
-    root = torch.linalg.cholesky(cov)
+    centre, root = _second_proposal(first, ev1, width)
     u = _sobol(dims, half, SOBOL_SEED + 1, x).clamp(1e-12, 1 - 1e-12)
     second = centre + math.sqrt(2.0) * torch.erfinv(2 * u - 1) @ root.mT  # Gaussian quantiles
     ev2, loc2, scale2, failed2 = evaluate(second)
-    theta = torch.cat([first, second])
-    log_ev = torch.cat([ev1, ev2])
+    theta, log_ev = torch.cat([first, second]), torch.cat([ev1, ev2])
+    weights = _importance_weights(theta, log_ev, log_low, width, centre, root)
+    locations = torch.cat([loc1, loc2]) * unit + shift * measure.mass.to(x).reshape(())
+    scales = torch.cat([scale1, scale2]) * unit
+    df = x.shape[0] - (1 if constant_mean else 0)
+    post = MarginalIntegralPosterior(
+        weights.detach(), theta.exp(), locations.detach(), scales.detach(), df, log_ev.detach()
+    )
+    _warn(post, failed1 + failed2, num_samples, nugget, constant_mean if constant else None, unit)
+    return post
+
+
+def _second_proposal(first: Tensor, log_ev: Tensor, width: float) -> tuple[Tensor, Tensor]:
+    """The second stage's Gaussian proposal: the centre and the Cholesky root of twice the
+    covariance of the first stage's weighted sample, widened by 5 % of the prior's width."""
+    w1 = torch.softmax(log_ev, 0)
+    centre = (w1.unsqueeze(-1) * first).sum(0)
+    dev = first - centre
+    cov = 2.0 * (w1[:, None, None] * dev.unsqueeze(-1) * dev.unsqueeze(-2)).sum(0)
+    eye = torch.eye(first.shape[-1], dtype=first.dtype, device=first.device)
+    cov = cov + (0.05 * width) ** 2 * eye
+    return centre, torch.linalg.cholesky(cov)
+
+
+def _importance_weights(theta, log_ev, log_low, width, centre, root) -> Tensor:
+    """Normalised weights of the log-lengthscales ``theta`` against the even mixture of the
+    log-uniform prior and the Gaussian proposal; zero outside the prior."""
+    dims = theta.shape[-1]
     inside = ((theta >= log_low) & (theta <= log_low + width)).all(-1)
     log_prior = torch.where(inside, -dims * math.log(width), -math.inf)
     gauss = torch.distributions.MultivariateNormal(centre, scale_tril=root).log_prob(theta)
     log_proposal = torch.logaddexp(log_prior, gauss) - math.log(2.0)
     log_w = torch.where(inside, log_ev + log_prior - log_proposal, -math.inf)
     weights = torch.softmax(log_w, 0)
-    weights = torch.where(torch.isfinite(log_w), weights, torch.zeros_like(weights))
-    locations = torch.cat([loc1, loc2]) * unit + shift * measure.mass.to(x).reshape(())
-    scales = torch.cat([scale1, scale2]) * unit
-    if failed1 + failed2:
+    return torch.where(torch.isfinite(log_w), weights, torch.zeros_like(weights))
+
+
+def _warn(post, failed: int, num_samples: int, nugget: float, constant: bool | None, unit):
+    """The warnings of :func:`integrate_marginal` (``constant`` is ``constant_mean`` when ``y``
+    is constant, else ``None``), attributed to its caller."""
+    if failed:
         warnings.warn(
-            f"{failed1 + failed2} of {num_samples} lengthscale samples gave a kernel matrix that "
+            f"{failed} of {num_samples} lengthscale samples gave a kernel matrix that "
             f"could not be factorised (relative nugget {nugget:.3g}); they get no weight, which "
             "cuts the prior down to the others. Raise `nugget` or narrow `lengthscale_range`.",
             NumericalWarning,
-            stacklevel=2,
+            stacklevel=3,
         )
-    if constant:
+    if constant is not None:
         warnings.warn(
             "`y` is constant"
-            + (" (every value equal)" if constant_mean else " (zero)")
+            + (" (every value equal)" if constant else " (zero)")
             + ": the data carry no information on the output scale, so the posterior of the "
             "integral is a point mass at its mean. It is not a certainty about the integrand "
             "away from `x`.",
             NumericalWarning,
-            stacklevel=2,
+            stacklevel=3,
         )
-    df = x.shape[0] - (1 if constant_mean else 0)
-    post = MarginalIntegralPosterior(
-        weights.detach(), theta.exp(), locations.detach(), scales.detach(), df, log_ev.detach()
-    )
-    if not constant and not (0 < float(post.variance) < math.inf):
+    elif not (0 < float(post.variance) < math.inf):
         warnings.warn(
             f"The posterior variance of the integral is {float(post.variance):g} in float64 "
             f"(`y` has a scale of {float(unit):.3g}): its square falls outside the range of "
-            "floats. The mean, `cdf` and `confidence_interval` are still right.",
+            "floats. The mean, `cdf` and `interval` are still right.",
             NumericalWarning,
-            stacklevel=2,
+            stacklevel=3,
         )
-    return post
 
 
 def _check_arguments(kernel, measure, x, y, constant_mean, num_samples, lengthscale_range, nugget):

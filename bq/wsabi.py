@@ -81,8 +81,10 @@ ALPHA_FRACTION = 0.8
 class WarpedIntegralPosterior(IntegralPosterior):
     """The Gaussian posterior of a WSABI integral, with the warped model it came from.
 
-    It has the whole :class:`~bq.IntegralPosterior` interface (``mean``, ``variance``,
-    ``confidence_interval``, ``sample``) and also:
+    It has the whole :class:`~bq.posteriors.Posterior` protocol of an
+    :class:`~bq.IntegralPosterior` (``mean``, ``variance``, ``covariance_operator``,
+    ``interval`` alias ``confidence_interval``, ``cdf``, ``sample``: those of the Gaussian
+    approximation) and also:
 
     Attributes:
         method: ``"L"`` (linearised) or ``"M"`` (moment-matched).
@@ -183,42 +185,8 @@ def wsabi_integrate(
     method = _check_method(method)
     _check_pair(kernel, measure)
     x = check_points(x, measure)
-    y = check_finite(as_tensor(y, "y", dtype=x.dtype, device=x.device), "y")
-    if y.dim() < 1 or y.shape[-1] != x.shape[-2]:
-        raise InputDataError(
-            f"Expected `y` of shape `batch x {x.shape[-2]}` (one value per point of `x` "
-            f"{tuple(x.shape)}), got {tuple(y.shape)}."
-        )
-    if bool((y < 0).any()):
-        raise InputDataError(
-            "Expected a non-negative integrand: `y` has negative values (smallest "
-            f"{float(y.min()):.3g}); WSABI's warping f = alpha + g^2 / 2 cannot represent them."
-        )
-    if not isinstance(fit, bool):
-        raise InputDataError(f"Expected `fit` to be True or False, got {fit!r}.")
-    if fit and (x.dim() > 2 or y.dim() > 1):
-        raise InputDataError(
-            "Hyperparameters are fitted to one problem at a time: with `fit=True`, expected `x` "
-            f"of shape `M x D` and `y` of shape `M`, got {tuple(x.shape)} and {tuple(y.shape)}. "
-            "Fit first, then pass `fit=False` for a batch."
-        )
-    if fit_kwargs and not fit:
-        raise InputDataError(
-            f"Fitting options {sorted(fit_kwargs)} were given with `fit=False`; drop them or fit."
-        )
-    unknown = set(fit_kwargs) - set(FIT_OPTIONS)
-    if unknown:
-        raise InputDataError(
-            f"Unknown fitting option(s) {sorted(unknown)} of `wsabi_integrate`; expected some of "
-            f"{', '.join(FIT_OPTIONS)} (the GP of g has a zero mean and its noise is `noise`)."
-        )
-    if fit and kernel.batch_shape != torch.Size():
-        raise InputDataError(
-            "Hyperparameters are fitted to one problem at a time: with `fit=True`, expected a "
-            f"kernel without batch dimensions, got batch shape {tuple(kernel.batch_shape)}."
-        )
-    if noise is not None:
-        noise = check_real(noise, "noise", minimum=0.0)
+    y = _check_values(y, x)
+    noise = _check_fit_options(fit, fit_kwargs, noise, kernel, x, y)
     alpha = _alpha(alpha, y)
     batch = broadcast_batch(
         x.shape[:-2],
@@ -557,6 +525,53 @@ def _squared_lengthscales(kernel, dim, like):
 
 
 # --- checks -------------------------------------------------------------------------------------
+def _check_values(y, x: Tensor) -> Tensor:
+    """``y`` as a finite, non-negative tensor of one value per point of ``x``."""
+    y = check_finite(as_tensor(y, "y", dtype=x.dtype, device=x.device), "y")
+    if y.dim() < 1 or y.shape[-1] != x.shape[-2]:
+        raise InputDataError(
+            f"Expected `y` of shape `batch x {x.shape[-2]}` (one value per point of `x` "
+            f"{tuple(x.shape)}), got {tuple(y.shape)}."
+        )
+    if bool((y < 0).any()):
+        raise InputDataError(
+            "Expected a non-negative integrand: `y` has negative values (smallest "
+            f"{float(y.min()):.3g}); WSABI's warping f = alpha + g^2 / 2 cannot represent them."
+        )
+    return y
+
+
+def _check_fit_options(fit, fit_kwargs: dict, noise, kernel: Kernel, x: Tensor, y: Tensor):
+    """Check ``fit`` and its options against the problem's shapes; return the checked
+    ``noise``."""
+    if not isinstance(fit, bool):
+        raise InputDataError(f"Expected `fit` to be True or False, got {fit!r}.")
+    if fit and (x.dim() > 2 or y.dim() > 1):
+        raise InputDataError(
+            "Hyperparameters are fitted to one problem at a time: with `fit=True`, expected `x` "
+            f"of shape `M x D` and `y` of shape `M`, got {tuple(x.shape)} and {tuple(y.shape)}. "
+            "Fit first, then pass `fit=False` for a batch."
+        )
+    if fit_kwargs and not fit:
+        raise InputDataError(
+            f"Fitting options {sorted(fit_kwargs)} were given with `fit=False`; drop them or fit."
+        )
+    unknown = set(fit_kwargs) - set(FIT_OPTIONS)
+    if unknown:
+        raise InputDataError(
+            f"Unknown fitting option(s) {sorted(unknown)} of `wsabi_integrate`; expected some of "
+            f"{', '.join(FIT_OPTIONS)} (the GP of g has a zero mean and its noise is `noise`)."
+        )
+    if fit and kernel.batch_shape != torch.Size():
+        raise InputDataError(
+            "Hyperparameters are fitted to one problem at a time: with `fit=True`, expected a "
+            f"kernel without batch dimensions, got batch shape {tuple(kernel.batch_shape)}."
+        )
+    if noise is not None:
+        noise = check_real(noise, "noise", minimum=0.0)
+    return noise
+
+
 def _check_method(method) -> str:
     if not isinstance(method, str) or method.upper() not in METHODS:
         raise InputDataError(
