@@ -1,4 +1,5 @@
-"""``bpg``: the command line. Arguments are parsed here and nowhere else.
+"""``bpg``: the command line. Arguments are parsed here (and by the subcommands that
+:mod:`bpg.reproduce` adds) and nowhere else.
 
 The commands are ``demo``, ``quadrature``, ``train``, ``tune`` and ``reproduce EXPERIMENT``, one
 subcommand per experiment, built from the registry :data:`bpg.reproduce.EXPERIMENTS`; the names
