@@ -12,7 +12,7 @@ and the closed-form kernel embeddings of ``(kernel, measure)`` (see ``docs/mathe
 (torch.Size([]), torch.Size([]))
 """
 
-from bq import embeddings, exceptions, genz, kernels, measures, pg, testing
+from bq import embeddings, exceptions, genz, kernels, measures, noise, pg, solve, spectral, testing
 from bq.design import AdaptiveResult, adaptive_integrate, integral_variance, select_points
 from bq.fitting import (
     FitResult,
@@ -50,8 +50,11 @@ __all__ = [
     "integrate_marginal",
     "kernels",
     "measures",
+    "noise",
     "pg",
     "select_points",
+    "solve",
+    "spectral",
     "testing",
     "wsabi_adaptive",
     "wsabi_integrate",

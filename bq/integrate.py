@@ -8,7 +8,7 @@ from torch import Tensor
 
 from bq.embeddings import initial_variance, kernel_mean
 from bq.embeddings.registry import check_pair
-from bq.exceptions import InputDataError
+from bq.exceptions import InputDataError, UnsupportedError
 from bq.inputs import (
     check_kernel,
     check_outputs,
@@ -19,6 +19,7 @@ from bq.inputs import (
     prior_mean_terms,
 )
 from bq.measures import Measure
+from bq.noise import Fixed, NoiseModel
 from bq.posterior import IntegralPosterior
 from bq.solve import kernel_space, low_rank_features, weight_space
 from bq.validation import as_tensor, broadcast_batch, check_finite
@@ -56,7 +57,10 @@ def integrate(
             shared by the outputs (write it ``batch x 1 x M x M`` when ``d = M``); or
             ``batch x d x M x M``, one matrix per output. A tensor shaped exactly like ``y``
             (or like ``y`` without its output axis) is always read as variances, even when a
-            batch size happens to equal ``M``.
+            batch size happens to equal ``M``. Or a :class:`bq.noise.NoiseModel`: a fitted one
+            (``bq.noise.Homoscedastic()``, ``bq.noise.Sandwich()``) fits the noise and the
+            prior's output scale to ``y`` (one problem, zero prior mean), ``bq.noise.Fixed(v)``
+            is ``noise=v``.
         prior_mean: ``None`` (zero mean), a constant (a number, or a ``d`` tensor of per-output
             constants) whose integral is the constant times the measure's mass, or a pair
             ``(f0, rho0)`` of the prior mean at ``x`` (shaped like ``y``) and its known integral
@@ -74,6 +78,16 @@ def integrate(
         >>> round(post.mean.item(), 2), post.stddev.item() < 1e-3
         (1.0, True)
     """
+    if isinstance(noise, Fixed):
+        noise = noise.variance
+    elif isinstance(noise, NoiseModel):
+        if prior_mean is not None:
+            raise UnsupportedError(
+                f"A fitted noise model ({type(noise).__name__}) takes a zero prior mean; got "
+                "`prior_mean`. Subtract the prior mean from `y` and add its integral instead."
+            )
+        check_kernel(kernel)
+        return noise.integral_posterior(kernel, measure, x, y)
     if not isinstance(measure, Measure):
         raise InputDataError(
             f"Expected `measure` to be a bq Measure, got {type(measure).__name__}."

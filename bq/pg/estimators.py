@@ -15,7 +15,6 @@ operator (:mod:`bq._metric`); for such a metric Model 2's covariance stays lazy.
 from __future__ import annotations
 
 import abc
-from dataclasses import dataclass
 
 import torch
 from linear_operator.operators import DiagLinearOperator, LowRankRootLinearOperator
@@ -26,6 +25,16 @@ from bq._metric import Metric, MetricLike
 from bq.exceptions import InputDataError
 from bq.fitting import fit_feature_scale
 from bq.kernels.fisher import FisherKernel, QuadraticFisherKernel, quadratic_features
+from bq.noise import (
+    PROFILE_EXPONENTS,
+    Heteroscedastic,
+    NoiseModel,
+    RewardNoise,
+    Sandwich,
+    Sparse,
+    as_noise_model,
+    cap_at_prior,
+)
 from bq.pg._checks import (
     check_fisher,
     check_noise_value,
@@ -47,52 +56,24 @@ from bq.spectral import (
     spectral_posterior,
     stats_spectrum,
 )
-from bq.validation import broadcast_shapes, check_int, check_real, spd_defect
+from bq.validation import broadcast_shapes, check_real, spd_defect
 
-__all__ = ["GradientEstimator", "Model1", "Model2", "MonteCarlo", "RewardNoise"]
+__all__ = [
+    "PROFILE_EXPONENTS",
+    "GradientEstimator",
+    "Model1",
+    "Model2",
+    "MonteCarlo",
+    "RewardNoise",
+]
 
 SQRT2 = 2.0**0.5
 
 #: paths per chunk of the sufficient statistics (the chunk's rows stay in cache)
 STATISTICS_CHUNK = 32768
 
-#: exponents of the heteroscedastic noise profile :math:`k(\xi_i, \xi_i)^\gamma`, averaged with
-#: marginal-likelihood weights (``noise_model="heteroscedastic"``)
-PROFILE_EXPONENTS = (0.0, 0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0)
-
-NOISE_MODELS = ("homoscedastic", "heteroscedastic", "sandwich")
-
-#: the fewest degrees of freedom of a sandwich posterior's Student-t intervals
-SANDWICH_MIN_DF = 3.0
-
-#: the fitted noise models: they take no `noise`, `reward_noise` or `sparsify`
-FITTED_NOISE_MODELS = ("heteroscedastic", "sandwich")
-
 #: the heteroscedastic profile's floor, relative to its mean over the sample
 PROFILE_FLOOR = 1e-2
-
-
-@dataclass(frozen=True)
-class RewardNoise:
-    r"""I.i.d. Gaussian noise of variance ``variance`` on each of ``horizon`` rewards of a path.
-
-    The return then has variance :math:`T \sigma_r^2`: Model 2 adds :math:`T \sigma_r^2 I` to its
-    kernel matrix; Model 1 adds :math:`T \sigma_r^2 \, \mathrm{diag}(u_{ij}^2)_i` for gradient
-    component :math:`j` (the noise of :math:`R_i u_{ij}`; journal 6.2.1 and footnote 15).
-    """
-
-    variance: float
-    horizon: int
-
-    def __post_init__(self):
-        variance = check_real(self.variance, "RewardNoise.variance", minimum=0.0)
-        horizon = check_int(self.horizon, "RewardNoise.horizon", minimum=1)
-        object.__setattr__(self, "variance", variance)
-        object.__setattr__(self, "horizon", horizon)
-
-    @property
-    def return_variance(self) -> float:
-        return self.horizon * self.variance
 
 
 class _BayesianEstimator(FisherModelEstimator):
@@ -151,8 +132,13 @@ class _BayesianEstimator(FisherModelEstimator):
         reward_noise: RewardNoise | None = None,
         *,
         sparsify: float | None = None,
-        noise_model: str = "homoscedastic",
+        noise_model: str | NoiseModel = "homoscedastic",
     ) -> None:
+        noise_model = as_noise_model(noise_model)
+        if isinstance(noise_model, RewardNoise) and reward_noise is None:
+            reward_noise = noise_model
+        if isinstance(noise_model, Sparse) and sparsify is None:
+            sparsify = noise_model.threshold
         if reward_noise is not None and not isinstance(reward_noise, RewardNoise):
             raise InputDataError(
                 f"Expected `reward_noise` to be a RewardNoise or None, got "
@@ -163,6 +149,12 @@ class _BayesianEstimator(FisherModelEstimator):
         self.reward_noise = reward_noise
         self.sparsify = check_sparsify(sparsify)
         self.noise_model = _check_noise_model(noise_model, self.noise, reward_noise, sparsify)
+
+    @property
+    def exclusive_noise(self) -> bool:
+        """Whether the noise model fits the full posterior's noise itself (heteroscedastic,
+        sandwich): then no fixed noise, reward noise or dictionary goes with it."""
+        return self.noise_model.exclusive
 
     # -- the model: kernel pieces ------------------------------------------------------------
     @abc.abstractmethod
@@ -233,16 +225,15 @@ class _BayesianEstimator(FisherModelEstimator):
         return scores, returns, metric, noise
 
     def estimate_paths(self, scores, returns, *, fisher=None, noise=None) -> GradientPosterior:
-        if noise is not None and self.noise_model in FITTED_NOISE_MODELS:
+        if noise is not None and self.exclusive_noise:
             raise InputDataError(
-                f"An estimator with `noise_model={self.noise_model!r}` fits its noise; do not "
-                "give `noise` to `estimate`."
+                f"An estimator with `noise_model={_alias(self.noise_model)!r}` fits its noise; "
+                "do not give `noise` to `estimate`."
             )
         scores, returns, metric, noise = self._check(scores, returns, fisher, noise)
-        if self.noise_model == "heteroscedastic":
-            return self._heteroscedastic(scores, self._values(scores, returns), metric)
-        if self.noise_model == "sandwich":
-            return self._sandwich(scores, self._values(scores, returns), metric)
+        solve = _EXCLUSIVE_SOLVES.get(type(self.noise_model))
+        if solve is not None:
+            return solve(self, scores, self._values(scores, returns), metric)
         if self.sparsify is not None:
             return self._sparse(scores, self._values(scores, returns), metric, noise)
         m, n = scores.shape[-2:]
@@ -357,7 +348,7 @@ class _BayesianEstimator(FisherModelEstimator):
         df = m * d
         inflate = df / (df - 2.0)  # the t's covariance from its scale
         posts, nlls = [], []
-        for gamma in PROFILE_EXPONENTS:
+        for gamma in self.noise_model.exponents:
             h = (gamma * log_profile).exp()  # batch x M
             root = h.rsqrt()
             yw = ys * root.unsqueeze(-1)
@@ -391,7 +382,7 @@ class _BayesianEstimator(FisherModelEstimator):
         z0 = self._prior_variance_unit(n)
         inflate = m / (m - 2.0)
         means, variances, scales, nlls = [], [], [], []
-        for gamma in PROFILE_EXPONENTS:
+        for gamma in self.noise_model.exponents:
             root = (-0.5 * gamma * log_profile).exp().unsqueeze(-2)  # batch x 1 x M
             yw = yb * root.unsqueeze(-1)
             if weight:
@@ -486,7 +477,7 @@ class _BayesianEstimator(FisherModelEstimator):
         # components), whose variance is the sandwich's times df / (df - 2)
         if per:
             residual_df = residual_df.amin(-1)
-        df = residual_df.clamp_min(SANDWICH_MIN_DF)
+        df = residual_df.clamp_min(self.noise_model.min_df)
         inflate = (df / (df - 2.0))[(...,) + (None,) * (3 if per else 2)]
         cov = 0.5 * (cov + cov.mT) * inflate
         df = df.to(dt)
@@ -504,7 +495,7 @@ class _BayesianEstimator(FisherModelEstimator):
                 prior.to(dt),
                 df=df,
             )
-        cov = _capped(cov, scale[..., None, None] * self._sandwich_prior(metric, n, cov))
+        cov = cap_at_prior(cov, scale[..., None, None] * self._sandwich_prior(metric, n, cov))
         prior = scale.unsqueeze(-1) * metric.diagonal()
         return GradientPosterior(mean.to(dt), cov.to(dt), metric, m, prior.to(dt), df=df)
 
@@ -740,34 +731,22 @@ def _weighted_solve(solve, root: Tensor):
     return weighted
 
 
-def _capped(cov: Tensor, prior: Tensor) -> Tensor:
-    """``cov`` with its eigenvalues relative to ``prior`` (SPD) capped at 1: the largest matrix
-    below both in the Loewner order that shares ``cov``'s generalised eigenvectors."""
-    chol = torch.linalg.cholesky(prior)
-    inner = torch.linalg.solve_triangular(chol, cov, upper=False)
-    inner = torch.linalg.solve_triangular(chol, inner.mT, upper=False)  # L^-1 Cov L^-T
-    evals, evecs = torch.linalg.eigh(0.5 * (inner + inner.mT))
-    if not bool((evals > 1.0).any()):
-        return cov
-    root = chol @ evecs
-    return (root * evals.clamp(0.0, 1.0).unsqueeze(-2)) @ root.mT
-
-
-def _check_noise_model(noise_model, noise, reward_noise, sparsify) -> str:
-    if not isinstance(noise_model, str) or noise_model not in NOISE_MODELS:
-        raise InputDataError(
-            f"Expected `noise_model` to be one of {NOISE_MODELS}, got {noise_model!r}."
-        )
-    if noise_model in FITTED_NOISE_MODELS:
+def _check_noise_model(noise_model: NoiseModel, noise, reward_noise, sparsify) -> NoiseModel:
+    """An exclusive noise model takes no fixed noise, reward noise or dictionary."""
+    if noise_model.exclusive:
         clash = {"noise": noise, "reward_noise": reward_noise, "sparsify": sparsify}
         given = [name for name, value in clash.items() if value is not None]
         if given:
             raise InputDataError(
-                f"`noise_model={noise_model!r}` fits the noise of the full posterior; it does "
-                f"not take `{given[0]}` (got {clash[given[0]]!r})."
+                f"`noise_model={_alias(noise_model)!r}` fits the noise of the full posterior; it "
+                f"does not take `{given[0]}` (got {clash[given[0]]!r})."
             )
     return noise_model
 
+
+def _alias(noise_model: NoiseModel):
+    """The string alias of a default noise model (as users wrote it), else the object."""
+    return noise_model.alias if noise_model == noise_model.alias else noise_model
 
 def _mixture(posts, weights: Tensor, metric: Metric, paths: int, df: int) -> GradientPosterior:
     r"""The average of posteriors with ``G x batch`` weights: the mixture's mean and covariance
@@ -1047,3 +1026,10 @@ def _matheron(metric: Metric, scores: Tensor, noise: Tensor, solve, s: Tensor, b
         return s.unsqueeze(-1) * (g0 - update)
 
     return draw
+
+
+#: the solves of the noise models that fit the full posterior's noise, by type
+_EXCLUSIVE_SOLVES = {
+    Heteroscedastic: _BayesianEstimator._heteroscedastic,
+    Sandwich: _BayesianEstimator._sandwich,
+}

@@ -1,0 +1,345 @@
+r"""Noise models: how the observations' noise enters a BQ posterior, one small class each.
+
+A noise model is an object, not a string: ``bq.integrate(kernel, measure, x, y,
+noise=bq.noise.Sandwich())`` gives the sandwich posterior of a noisy integrand, and
+``bq.pg.Model1(fisher=G, noise_model=bq.noise.Sandwich())`` the same model of a policy gradient.
+The names ``"homoscedastic"``, ``"heteroscedastic"`` and ``"sandwich"`` remain aliases that build
+the objects (:func:`as_noise_model`).
+
+=====================  ========================================================================
+class                  the observations' noise
+=====================  ========================================================================
+:class:`Fixed`         a known variance :math:`\sigma^2` (or per sample), unit-scale prior
+:class:`Homoscedastic` one variance, fitted with the prior's output scale by marginal likelihood
+:class:`Heteroscedastic` per sample, growing with the kernel's prior variance there (BPG models)
+:class:`Sandwich`      the fitted model's mean, its variance from leave-one-out residuals
+:class:`RewardNoise`   known i.i.d. noise on each of ``horizon`` rewards of a path (BPG models)
+:class:`Sparse`        an ALD dictionary: the kernel projected on the points it keeps
+=====================  ========================================================================
+
+For a generic integrand (:func:`bq.integrate`) the fitted models work in kernel space through
+one eigen-decomposition of the ``M x M`` kernel matrix (:mod:`bq.spectral`); for the policy
+gradient models they use the models' features and sufficient statistics as well.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import ClassVar
+
+import gpytorch
+import torch
+from gpytorch.kernels import Kernel
+from torch import Tensor
+
+from bq import _linalg
+from bq.embeddings import initial_variance, kernel_mean
+from bq.embeddings.registry import check_pair
+from bq.exceptions import InputDataError, UnsupportedError
+from bq.inputs import check_outputs, check_points, kernel_like
+from bq.measures import Measure
+from bq.posterior import IntegralPosterior
+from bq.spectral import fit_spectrum, gram_spectrum
+from bq.validation import as_tensor, check_finite, check_int, check_real
+
+__all__ = [
+    "PROFILE_EXPONENTS",
+    "Fixed",
+    "Heteroscedastic",
+    "Homoscedastic",
+    "NoiseModel",
+    "RewardNoise",
+    "Sandwich",
+    "Sparse",
+    "as_noise_model",
+    "cap_at_prior",
+]
+
+#: exponents of the heteroscedastic noise profile :math:`k(x_i, x_i)^\gamma`, averaged with
+#: marginal-likelihood weights
+PROFILE_EXPONENTS = (0.0, 0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0)
+
+#: the smallest fitted noise-to-signal ratio
+FLOOR_NOISE = 1e-8
+
+
+class NoiseModel:
+    """How the noise of the observations is modelled.
+
+    A subclass says whether it fits the noise of the full posterior itself (:attr:`exclusive`)
+    and gives the posterior of a generic integrand (:meth:`integral_posterior`); the policy
+    gradient models of :mod:`bq.pg` read its parameters for their own, faster, solves.
+    """
+
+    #: whether the model fits the noise of the full posterior itself: then no fixed noise,
+    #: reward noise or dictionary goes with it in the policy-gradient models
+    exclusive: ClassVar[bool] = False
+
+    #: the string that names the default instance of the class (see :func:`as_noise_model`)
+    alias: ClassVar[str | None] = None
+
+    def __eq__(self, other) -> bool:
+        """Equal to a noise model of the same class and parameters, or to its alias."""
+        if isinstance(other, str):
+            return self.alias == other and self == type(self)()
+        if type(other) is not type(self):
+            return NotImplemented
+        return dataclasses.astuple(self) == dataclasses.astuple(other)
+
+    def __hash__(self) -> int:
+        return hash((type(self), dataclasses.astuple(self)))
+
+    def integral_posterior(
+        self, kernel: Kernel, measure: Measure, x: Tensor, y: Tensor
+    ) -> IntegralPosterior:
+        """The posterior of :math:`\\int f \\, d\\nu` under this noise model (zero prior mean)."""
+        raise UnsupportedError(
+            f"{type(self).__name__} has no posterior for a generic integrand in bq.integrate; "
+            "it applies to the policy-gradient models of bq.pg."
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class Fixed(NoiseModel):
+    """A known noise variance: exactly what is added to the kernel matrix's diagonal.
+
+    Args:
+        variance: a number ``>= 0`` (``bq.integrate`` also takes the per-sample layouts of its
+            ``noise`` argument as a tensor).
+    """
+
+    variance: float | Tensor = 0.0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.variance, Tensor):
+            object.__setattr__(
+                self, "variance", check_real(self.variance, "Fixed.variance", minimum=0.0)
+            )
+
+
+@dataclass(frozen=True, eq=False)
+class Homoscedastic(NoiseModel):
+    """One noise variance and the prior's output scale, fitted by marginal likelihood.
+
+    The kernel is taken as the prior's shape: the posterior is that of :math:`s^2 k` with noise
+    :math:`s^2 \\rho`, both chosen on a grid after one eigen-decomposition (the papers' model
+    for Models 1 and 2, :func:`bq.fit_feature_scale_and_noise`).
+
+    Args:
+        floor: the smallest fitted ratio :math:`\\rho` (relative to the kernel's scale).
+    """
+
+    alias: ClassVar[str] = "homoscedastic"
+    floor: float = FLOOR_NOISE
+
+    def integral_posterior(self, kernel, measure, x, y) -> IntegralPosterior:
+        fit = _KernelFit.of(kernel, measure, x, y, self.floor)
+        solve = fit.factor(fit.rho)
+        w = torch.cholesky_solve(fit.z, solve)  # C Z
+        mean = (w.mT @ fit.y).mT  # d x m
+        cov = fit.scale * (fit.z0 - fit.z.mT @ w)
+        return fit.posterior(mean, cov)
+
+
+@dataclass(frozen=True, eq=False)
+class Heteroscedastic(NoiseModel):
+    """Per-sample noise growing with the kernel's prior variance at the sample,
+    :math:`s^2 \\rho\\, h_i^\\gamma`, averaged over the exponents ``gamma`` with marginal
+    likelihood weights and the output scale integrated out (Student-t laws). For the policy
+    gradient models (Models 1 and 2), whose kernels' prior variances differ from path to path.
+
+    Args:
+        exponents: the grid of :math:`\\gamma` (``0`` is the homoscedastic model).
+        floor: the smallest fitted ratio.
+    """
+
+    exclusive: ClassVar[bool] = True
+    alias: ClassVar[str] = "heteroscedastic"
+    exponents: tuple[float, ...] = PROFILE_EXPONENTS
+    floor: float = FLOOR_NOISE
+
+
+@dataclass(frozen=True, eq=False)
+class Sandwich(NoiseModel):
+    r"""The fitted homoscedastic model's posterior mean with a sandwich variance.
+
+    The mean is :math:`W^\top y` with :math:`W = (K + \rho I)^{-1} Z` (unit-scale kernel, fitted
+    ratio :math:`\rho` and scale :math:`s^2`). Its error is
+    :math:`(W^\top f(X) - \int f) + W^\top \varepsilon`: the first term's variance under the
+    prior is :math:`s^2 (Z_0 - 2 W^\top Z + W^\top K W)`, the second's is estimated sample by
+    sample as :math:`\sum_i W_i W_i^\top \hat e_i^2` from the leave-one-out residuals
+    :math:`\hat e_i`, instead of being read off the model's one noise level. Intervals are
+    Student-t on the residual degrees of freedom :math:`M - \mathrm{tr}\, K (K + \rho I)^{-1}`
+    (at least ``min_df``), and the variance is never above the prior's.
+
+    Args:
+        min_df: the fewest degrees of freedom of the intervals (``> 2``).
+        floor: the smallest fitted ratio; no sample counts as quieter than it.
+    """
+
+    exclusive: ClassVar[bool] = True
+    alias: ClassVar[str] = "sandwich"
+    min_df: float = 3.0
+    floor: float = FLOOR_NOISE
+
+    def __post_init__(self) -> None:
+        object.__setattr__(
+            self, "min_df", check_real(self.min_df, "Sandwich.min_df", minimum=2.0, strict=True)
+        )
+
+    def integral_posterior(self, kernel, measure, x, y) -> IntegralPosterior:
+        fit = _KernelFit.of(kernel, measure, x, y, self.floor)
+        if fit.num_points <= 2:
+            raise InputDataError(
+                f"A sandwich posterior needs at least 3 points (a leave-one-out residual per "
+                f"point of a fitted model); `x` has {fit.num_points}."
+            )
+        chol = fit.factor(fit.rho)
+        w = torch.cholesky_solve(fit.z, chol)  # M x m
+        inv_diag = torch.cholesky_inverse(chol).diagonal(dim1=-2, dim2=-1)
+        loo = torch.cholesky_solve(fit.y, chol) / inv_diag.unsqueeze(-1)  # M x d
+        df = (fit.rho * inv_diag.sum(-1)).clamp_min(self.min_df)  # M - tr(K (K + rho I)^-1)
+        cross = w.mT @ fit.z
+        bias = fit.z0 - cross - cross.mT + w.mT @ fit.gram @ w
+        mean = (w.mT @ fit.y).mT  # d x m
+        noise = loo.square().clamp_min(self.floor * fit.scale)  # M x d
+        cov = fit.scale * bias + w.mT.unsqueeze(-3) @ (noise.mT.unsqueeze(-1) * w)  # d x m x m
+        cov = 0.5 * (cov + cov.mT) * (df / (df - 2.0))
+        cov = cap_at_prior(cov, (fit.scale * fit.z0).expand_as(cov))
+        return fit.posterior(mean, cov, df=float(df))
+
+
+@dataclass(frozen=True, eq=False)
+class RewardNoise(NoiseModel):
+    r"""I.i.d. Gaussian noise of variance ``variance`` on each of ``horizon`` rewards of a path.
+
+    The return then has variance :math:`T \sigma_r^2`: Model 2 adds :math:`T \sigma_r^2 I` to its
+    kernel matrix; Model 1 adds :math:`T \sigma_r^2 \, \mathrm{diag}(u_{ij}^2)_i` for gradient
+    component :math:`j` (the noise of :math:`R_i u_{ij}`; journal 6.2.1 and footnote 15). The
+    prior's output scale is fitted by marginal likelihood under that known noise.
+    """
+
+    variance: float
+    horizon: int
+
+    def __post_init__(self):
+        variance = check_real(self.variance, "RewardNoise.variance", minimum=0.0)
+        horizon = check_int(self.horizon, "RewardNoise.horizon", minimum=1)
+        object.__setattr__(self, "variance", variance)
+        object.__setattr__(self, "horizon", horizon)
+
+    @property
+    def return_variance(self) -> float:
+        """The variance of a path's return, :math:`T \\sigma_r^2`."""
+        return self.horizon * self.variance
+
+
+@dataclass(frozen=True, eq=False)
+class Sparse(NoiseModel):
+    """Algorithm 1 with a dictionary: the kernel projected on the samples kept by online ALD
+    (:func:`bq.ald_dictionary` with ``threshold``), the prior variance kept exact. For the
+    policy-gradient models, under a fixed or fitted homoscedastic noise.
+
+    Args:
+        threshold: the ALD threshold (``> 0``).
+    """
+
+    threshold: float
+
+    def __post_init__(self) -> None:
+        value = check_real(self.threshold, "Sparse.threshold", minimum=0.0, strict=True)
+        object.__setattr__(self, "threshold", value)
+
+
+def cap_at_prior(cov: Tensor, prior: Tensor) -> Tensor:
+    """``cov`` with its eigenvalues relative to ``prior`` (SPD) capped at 1: the largest matrix
+    below both in the Loewner order that shares ``cov``'s generalised eigenvectors. A posterior
+    is never wider than its prior, even where a sandwich estimate of few samples would be."""
+    chol = torch.linalg.cholesky(prior)
+    inner = torch.linalg.solve_triangular(chol, cov, upper=False)
+    inner = torch.linalg.solve_triangular(chol, inner.mT, upper=False)  # L^-1 Cov L^-T
+    evals, evecs = torch.linalg.eigh(0.5 * (inner + inner.mT))
+    if not bool((evals > 1.0).any()):
+        return cov
+    root = chol @ evecs
+    return (root * evals.clamp(0.0, 1.0).unsqueeze(-2)) @ root.mT
+
+
+#: the string aliases of the fitted noise models
+ALIASES: dict[str, type[NoiseModel]] = {
+    "homoscedastic": Homoscedastic,
+    "heteroscedastic": Heteroscedastic,
+    "sandwich": Sandwich,
+}
+
+
+def as_noise_model(value, name: str = "noise_model") -> NoiseModel:
+    """A :class:`NoiseModel` from itself or from an alias in :data:`ALIASES`."""
+    if isinstance(value, NoiseModel):
+        return value
+    if isinstance(value, str) and value in ALIASES:
+        return ALIASES[value]()
+    raise InputDataError(
+        f"Expected `{name}` to be a bq.noise.NoiseModel or one of {tuple(ALIASES)}, got {value!r}."
+    )
+
+
+@dataclass(frozen=True)
+class _KernelFit:
+    """A generic integrand's kernel-space pieces with the homoscedastic noise fitted (float64):
+    the ``M x M`` kernel matrix, ``Z`` (``M x m``), ``Z0``, the values (``M x d``) and the
+    fitted ratio and scale."""
+
+    gram: Tensor
+    z: Tensor
+    z0: Tensor
+    y: Tensor
+    rho: Tensor
+    scale: Tensor
+    output_shape: torch.Size
+    component_shape: torch.Size
+    dtype: torch.dtype
+
+    @classmethod
+    def of(cls, kernel, measure, x, y, floor: float) -> _KernelFit:
+        if not isinstance(measure, Measure):
+            raise InputDataError(
+                f"Expected `measure` to be a bq Measure, got {type(measure).__name__}."
+            )
+        x = check_points(x, measure)
+        y = check_finite(as_tensor(y, "y", dtype=x.dtype, device=x.device), "y")
+        Y, output_shape = check_outputs(y, x)
+        if x.dim() > 2 or Y.dim() > 2 or measure.batch_shape:
+            raise UnsupportedError(
+                "A fitted noise model in bq.integrate takes one problem (x of shape `M x D`, no "
+                f"batch dimensions), got x {tuple(x.shape)} and y {tuple(y.shape)}."
+            )
+        check_pair(kernel, measure)
+        kernel = kernel_like(kernel, x)
+        with torch.no_grad(), gpytorch.settings.lazily_evaluate_kernels(False):
+            gram = kernel(x).to_dense().double()
+            z = kernel_mean(kernel, measure.to(dtype=x.dtype, device=x.device), x).double()
+            z0 = initial_variance(kernel, measure.to(dtype=x.dtype, device=x.device)).double()
+        ys = Y.double()
+        rho, scale, _ = fit_spectrum(gram_spectrum(gram, ys), None)
+        rho = rho.clamp_min(floor)
+        return cls(gram, z, z0, ys, rho, scale, output_shape, measure.event_shape, x.dtype)
+
+    @property
+    def num_points(self) -> int:
+        return self.gram.shape[-1]
+
+    def factor(self, rho: Tensor) -> Tensor:
+        """The Cholesky factor of ``K + rho I``."""
+        matrix = self.gram.clone()
+        matrix.diagonal().add_(rho)
+        return _linalg.cholesky(matrix, name="kernel matrix plus fitted noise")
+
+    def posterior(self, mean: Tensor, cov: Tensor, df: float | None = None) -> IntegralPosterior:
+        """The :class:`IntegralPosterior` of ``d x m`` means and ``d' x m x m`` covariances."""
+        cov = cov if cov.dim() == 3 else cov.unsqueeze(0)
+        mean, cov = mean.to(self.dtype), cov.expand(mean.shape[0], *cov.shape[-2:]).to(self.dtype)
+        post = IntegralPosterior(mean, cov, self.output_shape, self.component_shape)
+        post.df = df  # Student-t intervals where the law is a t
+        return post
