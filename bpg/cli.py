@@ -38,6 +38,7 @@ from bpg.console import (
     writable_file,
     writable_folder,
 )
+from bpg.jsonio import nonfinite_as_null
 
 __all__ = ["DEFAULT_THREADS", "GYM_ESTIMATORS", "UsageError", "build_parser", "main"]
 
@@ -259,6 +260,8 @@ def _tune(args: argparse.Namespace) -> int:
         out["evaluation"] = tuning.evaluate(out["best"], runs=args.runs, progress=progress)
     print(opt.format_summary(out["evaluation"]))
     out["elapsed_seconds"] = time.perf_counter() - start
+    # a grid point whose runs diverged has an infinite cost: null in the JSON
+    out |= {key: nonfinite_as_null(out[key]) for key in ("best", "table")}
     report_json(out, Path(args.json))
     return 0
 

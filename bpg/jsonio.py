@@ -14,7 +14,7 @@ import os
 from collections.abc import Iterator
 from pathlib import Path
 
-__all__ = ["dumps", "nonfinite_paths", "write_json"]
+__all__ = ["dumps", "nonfinite_as_null", "nonfinite_paths", "write_json"]
 
 
 def dumps(obj: object, *, compact: bool = False) -> str:
@@ -43,6 +43,27 @@ def dumps(obj: object, *, compact: bool = False) -> str:
             f"Expected finite numbers (or None where a number is undefined) in the JSON "
             f"record, got {where[1]!r} at {where[0] or 'the top'}."
         ) from None
+
+
+def nonfinite_as_null(obj: object) -> object:
+    """A copy of ``obj`` with every non-finite float made ``None``: for a record whose infinite
+    values mean "undefined" by construction (the cost of a diverged grid point of ``bpg tune``),
+    not for hiding a stray ``NaN``.
+
+    Args:
+        obj: Plain data as for :func:`dumps`.
+
+    Returns:
+        The same structure (tuples become lists), ``None`` where ``obj`` held a ``NaN`` or an
+        infinity.
+    """
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {key: nonfinite_as_null(value) for key, value in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [nonfinite_as_null(value) for value in obj]
+    return obj
 
 
 def nonfinite_paths(obj: object, prefix: str = "") -> Iterator[tuple[str, float]]:

@@ -10,7 +10,7 @@ import re
 import pytest
 
 import bq
-from bpg import choices, cli, gym_experiments, jsonio, reproduce, training
+from bpg import choices, cli, gym_experiments, jsonio, reproduce, training, tuning
 
 #: the options every experiment takes
 COMMON = {"--help", "--seed", "--out", "--json", "--threads"}
@@ -55,6 +55,21 @@ def test_one_run_gym_train_writes_null_for_the_undefined_standard_error(tmp_path
     _strict((tmp_path / "run.json").read_text())
     assert (tmp_path / "learning_curve.png").stat().st_size > 0
     capsys.readouterr()
+
+
+def test_tune_writes_null_for_a_diverged_grid_point(monkeypatch, tmp_path, capsys):
+    best = {"MCPG": {"5": {"rates": [0.01, 0.1], "final_cost": 0.5, "stderr": 0.01}}}
+    table = {"MCPG": {"5": {"0.01,0.1": 0.5, "1,1": math.inf}}}
+    monkeypatch.setattr(tuning, "tune", lambda config, progress: {"best": best, "table": table})
+    curves = {"figure": "tuned", "sample_sizes": [5], "optimum": 0.3067, "runs": 2}
+    curves |= {"curves": {"MCPG": {"5": [0.5] * 101}}, "stderr": {"MCPG": {"5": [0.1] * 101}}}
+    curves |= {"paths_per_update": {"MCPG": {"5": 5.0}}}
+    monkeypatch.setattr(tuning, "evaluate", lambda best, runs, progress: curves)
+    path = tmp_path / "tune.json"
+    assert cli.main(["tune", "--runs", "2", "--json", str(path)]) == 0
+    record = _strict(path.read_text())
+    assert record["table"]["MCPG"]["5"] == {"0.01,0.1": 0.5, "1,1": None}
+    assert "MCPG M=5: rates [0.01, 0.1], cost 0.5000" in capsys.readouterr().out
 
 
 def test_gym_train_help_lists_only_its_own_options(capsys):
@@ -184,6 +199,15 @@ def test_dumps_refuses_a_stray_nan_and_names_where_it_is():
         jsonio.dumps({"curves": {"MC": {"stderr": [0.5, float("nan")]}}})
     with pytest.raises(ValueError, match="got inf at the top"):
         jsonio.dumps(math.inf)
+
+
+def test_nonfinite_as_null_is_for_records_undefined_by_construction():
+    record = {"table": {"0.1,1": math.inf, "0.1,0.1": 0.5}, "rates": (0.1, math.nan), "n": 3}
+    assert jsonio.nonfinite_as_null(record) == {
+        "table": {"0.1,1": None, "0.1,0.1": 0.5},
+        "rates": [0.1, None],
+        "n": 3,
+    }
 
 
 def test_write_json_is_atomic_and_returns_the_size(tmp_path):
