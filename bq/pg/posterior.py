@@ -51,8 +51,8 @@ class GradientPosterior(Posterior):
             ``batch x n x k``, ``G`` the Fisher information), which the natural gradient keeps.
         df: degrees of freedom of a Student-t posterior (the output scale integrated out), a
             number or ``batch``; ``None`` for a Gaussian. The covariance is then the t's
-            covariance, :math:`\nu / (\nu - 2)` times its scale matrix, and :meth:`interval`
-            takes the t's quantiles.
+            covariance, :math:`\nu / (\nu - 2)` times its scale matrix; :meth:`interval`
+            takes the t's quantiles and :meth:`sample` draws the t (a Gaussian scale mixture).
     """
 
     default_level = 0.9
