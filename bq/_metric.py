@@ -15,7 +15,7 @@ tensor or as a ``linear_operator`` operator with structure that makes :math:`G^{
 :class:`Metric` wraps one of them with the operations the estimators need (solve, inverse
 quadratic forms, whitening, draws of :math:`\\mathcal N(0, G)`, the inverse as an operator) and
 never forms :math:`G^{-1}`. The checks are relative to the matrix's scale, as
-:func:`bq._validation.check_spd` is for dense matrices.
+:func:`bq.validation.check_spd` is for dense matrices.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ from bq.validation import (
     rcond_tolerance,
 )
 
-__all__ = ["Metric", "as_metric"]
+__all__ = ["Metric", "as_metric", "metric_at"]
 
 MetricLike = Tensor | LinearOperator
 
@@ -504,3 +504,17 @@ def _check_low_rank(root: Tensor, diag: Tensor, name: str) -> None:
             f"`{name}` is too close to singular: its diagonal (damping) is {bound.min().item():.3g}"
             f" of its scale, at or below {tol:.3g}; increase the damping."
         )
+
+
+#: trailing (non-batch) dimensions of each part of a metric
+PART_DIMS = {"dense": (2,), "diag": (1,), "lowrank": (2, 1), "kron": (2, 2)}
+
+
+def metric_at(metric: Metric, index: tuple) -> Metric:
+    """The metric of one problem (broadcast batch dimensions index as 0)."""
+    parts = []
+    for part, trailing in zip(metric.parts, PART_DIMS[metric.kind], strict=True):
+        batch = part.shape[: part.dim() - trailing]
+        tail = index[len(index) - len(batch) :] if batch else ()
+        parts.append(part[tuple(0 if b == 1 else i for b, i in zip(batch, tail, strict=True))])
+    return Metric(metric.kind, tuple(parts))

@@ -272,6 +272,23 @@ class _StandardFit:
     log_marginal_likelihood: float  # in y's units
 
 
+def _likelihood(noise, min_noise: float, y_var: float, std: _Standardisation, x: Tensor):
+    """The Gaussian likelihood of the standardised fit: a fixed ``noise`` (in ``y``'s units), or
+    a fitted one bounded below by ``min_noise`` times the variance of ``y``."""
+    if noise is not None:
+        likelihood = gpytorch.likelihoods.GaussianLikelihood(noise_constraint=GreaterThan(0.0))
+        likelihood = likelihood.to(x)
+        fixed = torch.as_tensor(noise, dtype=x.dtype, device=x.device) / std.y_scale.square()
+        likelihood.noise = fixed.clamp_min(1e-300)
+        likelihood.raw_noise.requires_grad_(False)
+        return likelihood
+    likelihood = gpytorch.likelihoods.GaussianLikelihood(
+        noise_constraint=GreaterThan(min_noise * y_var)
+    ).to(x)
+    likelihood.noise = max(1e-3 * y_var, 2 * min_noise * y_var)
+    return likelihood
+
+
 def _fit(kernel, x, y, *, noise, min_noise, constant_mean, max_iter, initialize) -> _StandardFit:
     x, Y, noise, min_noise, max_iter = _check_fit_arguments(
         kernel, x, y, noise, min_noise, constant_mean, max_iter, initialize
@@ -285,17 +302,7 @@ def _fit(kernel, x, y, *, noise, min_noise, constant_mean, max_iter, initialize)
         std.kernel_to_standard()
     y_var = float(train_y.var().clamp_min(1e-12)) if train_y.numel() > 1 else 1.0
 
-    if noise is not None:
-        likelihood = gpytorch.likelihoods.GaussianLikelihood(noise_constraint=GreaterThan(0.0))
-        likelihood = likelihood.to(x)
-        fixed = torch.as_tensor(noise, dtype=x.dtype, device=x.device) / std.y_scale.square()
-        likelihood.noise = fixed.clamp_min(1e-300)
-        likelihood.raw_noise.requires_grad_(False)
-    else:
-        likelihood = gpytorch.likelihoods.GaussianLikelihood(
-            noise_constraint=GreaterThan(min_noise * y_var)
-        ).to(x)
-        likelihood.noise = max(1e-3 * y_var, 2 * min_noise * y_var)
+    likelihood = _likelihood(noise, min_noise, y_var, std, x)
     if constant_mean:
         mean = gpytorch.means.ConstantMean(batch_shape=torch.Size([train_y.shape[0]])).to(x)
         mean.constant.data = sorted_mean(train_y, -1)
@@ -576,7 +583,7 @@ def fit_feature_scale_and_noise(
       grid is relative to the features' mean square :math:`\bar\phi^2`: scaling ``y`` by ``c``
       leaves :math:`\rho` unchanged and multiplies :math:`s^2` by ``c**2``; scaling the features
       by ``a`` multiplies :math:`\rho` by ``a**2`` and divides :math:`s^2` by ``a**2``.
-    * Eigenvalues of :math:`\Phi^\top \Phi` below :func:`bq._validation.rcond_tolerance` of the
+    * Eigenvalues of :math:`\Phi^\top \Phi` below :func:`bq.validation.rcond_tolerance` of the
       largest are exactly zero (fewer distinct paths than features, zero features), and so is a
       residual of ``y`` outside the features' span below that fraction of :math:`\|y\|^2`.
     * Grid points whose likelihoods agree to :data:`TIE_RTOL` of its scale are ties, broken

@@ -51,9 +51,12 @@ __all__ = [
     "NoiseModel",
     "RewardNoise",
     "Sandwich",
+    "SandwichTerms",
     "Sparse",
     "as_noise_model",
     "cap_at_prior",
+    "sandwich_kernel_space",
+    "sandwich_weight_space",
 ]
 
 #: exponents of the heteroscedastic noise profile :math:`k(x_i, x_i)^\gamma`, averaged with
@@ -195,16 +198,11 @@ class Sandwich(NoiseModel):
                 f"A sandwich posterior needs at least 3 points (a leave-one-out residual per "
                 f"point of a fitted model); `x` has {fit.num_points}."
             )
-        chol = fit.factor(fit.rho)
-        w = torch.cholesky_solve(fit.z, chol)  # M x m
-        inv_diag = torch.cholesky_inverse(chol).diagonal(dim1=-2, dim2=-1)
-        loo = torch.cholesky_solve(fit.y, chol) / inv_diag.unsqueeze(-1)  # M x d
-        df = (fit.rho * inv_diag.sum(-1)).clamp_min(self.min_df)  # M - tr(K (K + rho I)^-1)
-        cross = w.mT @ fit.z
-        bias = fit.z0 - cross - cross.mT + w.mT @ fit.gram @ w
+        terms = sandwich_kernel_space(fit.gram, fit.z, fit.z0, fit.y, fit.rho.reshape(1, 1))
+        w, df = terms.weights, terms.residual_df.clamp_min(self.min_df)
         mean = (w.mT @ fit.y).mT  # d x m
-        noise = loo.square().clamp_min(self.floor * fit.scale)  # M x d
-        cov = fit.scale * bias + w.mT.unsqueeze(-3) @ (noise.mT.unsqueeze(-1) * w)  # d x m x m
+        noise = terms.loo.square().clamp_min(self.floor * fit.scale)  # M x d
+        cov = fit.scale * terms.bias + w.mT.unsqueeze(-3) @ (noise.mT.unsqueeze(-1) * w)
         cov = 0.5 * (cov + cov.mT) * (df / (df - 2.0))
         cov = cap_at_prior(cov, (fit.scale * fit.z0).expand_as(cov))
         return fit.posterior(mean, cov, df=float(df))
@@ -264,6 +262,54 @@ def cap_at_prior(cov: Tensor, prior: Tensor) -> Tensor:
         return cov
     root = chol @ evecs
     return (root * evals.clamp(0.0, 1.0).unsqueeze(-2)) @ root.mT
+
+
+@dataclass(frozen=True)
+class SandwichTerms:
+    """The pieces of a sandwich posterior (unit-scale prior, noise ratio ``lam``).
+
+    Attributes:
+        weights: ``W`` (``... x M x m``): the posterior mean is :math:`W^\top y`.
+        loo: the leave-one-out residuals (``... x M x d``).
+        bias: :math:`Z_0 - 2 W^\top Z + W^\top K W`, the prior variance of the interpolation
+            error (``... x m x m``).
+        residual_df: :math:`M - \\mathrm{tr}\\, H` with ``H`` the hat matrix (``...``).
+    """
+
+    weights: Tensor
+    loo: Tensor
+    bias: Tensor
+    residual_df: Tensor
+
+
+def sandwich_weight_space(phi: Tensor, a: Tensor, y: Tensor, lam: Tensor) -> SandwichTerms:
+    """:class:`SandwichTerms` of features ``phi`` (``... x M x r``) with mean ``a`` (``... x r x
+    m``): :math:`W = \\Phi (\\Phi^\top \\Phi + \\lambda I)^{-1} a`, leverages from the same
+    factor. ``lam`` is ``... x 1 x 1``."""
+    eye = torch.eye(phi.shape[-1], dtype=phi.dtype, device=phi.device)
+    chol = _linalg.cholesky(phi.mT @ phi + lam * eye, name="sandwich precision")
+    w = phi @ torch.cholesky_solve(a, chol)  # ... x M x m
+    beta = torch.cholesky_solve(phi.mT @ y, chol)
+    leverage = (phi * torch.cholesky_solve(phi.mT, chol).mT).sum(-1)
+    loo = (y - phi @ beta) / (1.0 - leverage).clamp_min(1e-12).unsqueeze(-1)
+    gap = a - phi.mT @ w
+    return SandwichTerms(w, loo, gap.mT @ gap, phi.shape[-2] - leverage.sum(-1))
+
+
+def sandwich_kernel_space(
+    gram: Tensor, z: Tensor, z0: Tensor, y: Tensor, lam: Tensor
+) -> SandwichTerms:
+    r""":class:`SandwichTerms` of a kernel matrix ``gram`` (``... x M x M``), its mean ``z`` and
+    initial variance ``z0``: :math:`W = (K + \lambda I)^{-1} Z`, leave-one-out residuals
+    :math:`[C y]_i / C_{ii}`. ``lam`` is ``... x 1 x 1``."""
+    eye = torch.eye(gram.shape[-1], dtype=gram.dtype, device=gram.device)
+    chol = _linalg.cholesky(gram + lam * eye, name="sandwich kernel matrix")
+    w = torch.cholesky_solve(z, chol)
+    inv_diag = torch.cholesky_inverse(chol).diagonal(dim1=-2, dim2=-1)
+    loo = torch.cholesky_solve(y, chol) / inv_diag.unsqueeze(-1)
+    residual_df = lam[..., 0, 0] * inv_diag.sum(-1)  # M - tr(K (K + lam I)^-1)
+    cross = w.mT @ z
+    return SandwichTerms(w, loo, z0 - cross - cross.mT + w.mT @ gram @ w, residual_df)
 
 
 #: the string aliases of the fitted noise models

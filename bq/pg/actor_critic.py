@@ -34,10 +34,9 @@ from linear_operator.operators import (
 from torch import Tensor
 
 from bq._linalg import cholesky
-from bq._metric import Metric, MetricLike, as_metric
+from bq._metric import Metric, MetricLike, as_metric, metric_at
 from bq.exceptions import InputDataError, NumericalError, NumericalWarning, UnsupportedError
 from bq.pg._checks import check_fisher, check_sparsify
-from bq.pg.estimators import _metric_at
 from bq.pg.fisher import damped_step_fisher
 from bq.pg.interface import FisherUse
 from bq.pg.posterior import GradientPosterior
@@ -204,7 +203,7 @@ class BayesianActorCritic(StepEstimator, fisher_use=FisherUse.STEPS):
                 truncated=self.time_limit is not None
                 and bool((lengths[index] >= self.time_limit).any()),
             )
-            m = _metric_at(metric, index)
+            m = metric_at(metric, index)
             start = None if starts is None else starts[k]
             mean, root, scale, size, state = self._one(entry, m, sparse, start)
             fitted.append(state)

@@ -21,7 +21,7 @@ from linear_operator.operators import DiagLinearOperator, LowRankRootLinearOpera
 from torch import Tensor
 
 from bq import _linalg
-from bq._metric import Metric, MetricLike
+from bq._metric import Metric, MetricLike, metric_at
 from bq.exceptions import InputDataError
 from bq.fitting import fit_feature_scale
 from bq.kernels.fisher import FisherKernel, QuadraticFisherKernel, quadratic_features
@@ -34,6 +34,8 @@ from bq.noise import (
     Sparse,
     as_noise_model,
     cap_at_prior,
+    sandwich_kernel_space,
+    sandwich_weight_space,
 )
 from bq.pg._checks import (
     check_fisher,
@@ -448,26 +450,13 @@ class _BayesianEstimator(FisherModelEstimator):
             basis, emb = basis.unsqueeze(-3), emb.unsqueeze(-3)
         rho, scale, _ = fit_spectrum(spec, None)
         lam = rho.clamp_min(self.floor_noise)[..., None, None]
-        size = basis.shape[-1]
-        eye = torch.eye(size, dtype=basis.dtype, device=basis.device)
-        if weight:  # W = Phi (Phi^T Phi + rho I)^-1 a; leverages from the same factor
-            chol = _linalg.cholesky(basis.mT @ basis + lam * eye, name="sandwich precision")
-            w = basis @ torch.cholesky_solve(emb, chol)  # ... x M x k
-            beta = torch.cholesky_solve(basis.mT @ y, chol)
-            leverage = (basis * torch.cholesky_solve(basis.mT, chol).mT).sum(-1)
-            loo = (y - basis @ beta) / (1.0 - leverage).clamp_min(1e-12).unsqueeze(-1)
-            gap = emb - basis.mT @ w
-            bias = gap.mT @ gap
-            residual_df = m - leverage.sum(-1)  # M - tr(H), H the hat matrix
-        else:  # W = (K + rho I)^-1 Z; leave-one-out residuals [C y]_i / C_ii
-            chol = _linalg.cholesky(basis + lam * eye, name="sandwich kernel matrix")
-            w = torch.cholesky_solve(emb, chol)
-            inv_diag = torch.cholesky_inverse(chol).diagonal(dim1=-2, dim2=-1)
-            loo = torch.cholesky_solve(y, chol) / inv_diag.unsqueeze(-1)
-            residual_df = lam[..., 0, 0] * inv_diag.sum(-1)  # M - tr(K (K + rho I)^-1)
-            z0 = self._sandwich_prior(metric, n, basis)
-            cross = w.mT @ emb
-            bias = z0 - cross - cross.mT + w.mT @ basis @ w
+        if weight:
+            terms = sandwich_weight_space(basis, emb, y, lam)
+        else:
+            terms = sandwich_kernel_space(
+                basis, emb, self._sandwich_prior(metric, n, basis), y, lam
+            )
+        w, loo, bias, residual_df = terms.weights, terms.loo, terms.bias, terms.residual_df
         mean = (w.mT @ y)[..., 0]  # ... x k
         # no path is taken as quieter than the fit's noise floor (an exact fit has no residual,
         # and its error is the floor's shrinkage)
@@ -629,7 +618,7 @@ class _BayesianEstimator(FisherModelEstimator):
         values = values.expand(*batch, *values.shape[-2:])
         means, covs, priors, sizes = [], [], [], []
         for index in _indices(batch):
-            sub_metric = _metric_at(metric, index)
+            sub_metric = metric_at(metric, index)
             u, y = scores[index], values[index]
             kernel = self._kernel(sub_metric)
             kept = ald_dictionary(kernel, u, self.sparsify)
@@ -684,20 +673,6 @@ def _indices(batch: torch.Size):
     return [tuple(ix) for ix in zip(*flat, strict=True)]
 
 
-#: trailing (non-batch) dimensions of each part of a metric
-_PART_DIMS = {"dense": (2,), "diag": (1,), "lowrank": (2, 1), "kron": (2, 2)}
-
-
-def _metric_at(metric: Metric, index: tuple) -> Metric:
-    """The metric of one problem (broadcast batch dimensions index as 0)."""
-    parts = []
-    for part, trailing in zip(metric.parts, _PART_DIMS[metric.kind], strict=True):
-        batch = part.shape[: part.dim() - trailing]
-        tail = index[len(index) - len(batch) :] if batch else ()
-        parts.append(part[tuple(0 if b == 1 else i for b, i in zip(batch, tail, strict=True))])
-    return Metric(metric.kind, tuple(parts))
-
-
 def _noise_at(noise: Tensor | None, index: tuple) -> Tensor | None:
     """One problem's fixed noise (a number, or ``batch x M``)."""
     if noise is None or noise.dim() <= 1:
@@ -747,6 +722,7 @@ def _check_noise_model(noise_model: NoiseModel, noise, reward_noise, sparsify) -
 def _alias(noise_model: NoiseModel):
     """The string alias of a default noise model (as users wrote it), else the object."""
     return noise_model.alias if noise_model == noise_model.alias else noise_model
+
 
 def _mixture(posts, weights: Tensor, metric: Metric, paths: int, df: int) -> GradientPosterior:
     r"""The average of posteriors with ``G x batch`` weights: the mixture's mean and covariance
