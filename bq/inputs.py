@@ -8,6 +8,8 @@ the kernel (in the data's dtype and device), a prior mean and its integral, and 
 from __future__ import annotations
 
 import copy
+import itertools
+import math
 import warnings
 
 import torch
@@ -22,6 +24,7 @@ __all__ = [
     "check_kernel",
     "check_outputs",
     "check_points",
+    "check_values",
     "clamp_diagonal",
     "evaluate_integrand",
     "kernel_like",
@@ -33,7 +36,7 @@ __all__ = [
 def check_points(x, measure: Measure) -> Tensor:
     """``x`` as a finite, non-empty ``batch x M x D`` tensor for a measure on ``R^D`` (``M``
     points of a one-dimensional measure may come without their last axis)."""
-    x = check_finite(as_tensor(x, "x"), "x")
+    x = _finite(as_tensor(x, "x"), "x")
     if x.dim() == 1 and measure.dim == 1:
         x = x.unsqueeze(-1)
     if x.dim() < 2 or x.shape[-1] != measure.dim:
@@ -44,6 +47,21 @@ def check_points(x, measure: Measure) -> Tensor:
     if x.shape[-2] == 0:
         raise InputDataError("`x` is an empty sample (M = 0); give at least one point.")
     return x
+
+
+def _finite(tensor: Tensor, name: str) -> Tensor:
+    """:func:`~bq.validation.check_finite` with one read of the sum back to the host (no
+    temporaries) when every entry is finite; the same error otherwise."""
+    if tensor.numel() == 0 or math.isfinite(tensor.sum().item()):
+        return tensor
+    return check_finite(tensor, name)
+
+
+def check_values(y, x: Tensor) -> tuple[Tensor, torch.Size]:
+    """``y`` as a finite tensor in ``x``'s dtype and device, brought to ``batch x M x d`` by
+    :func:`check_outputs` (with whether it had an output axis)."""
+    y = _finite(as_tensor(y, "y", dtype=x.dtype, device=x.device), "y")
+    return check_outputs(y, x)
 
 
 def check_outputs(y: Tensor, x: Tensor) -> tuple[Tensor, torch.Size]:
@@ -65,10 +83,11 @@ def kernel_like(kernel: Kernel, x: Tensor, *, warn: bool = True) -> Kernel:
     With ``warn``, say so when the copy cuts the kernel's parameters off from autograd.
     """
     check_kernel(kernel)
-    tensors = [*kernel.parameters(), *kernel.buffers()]
-    floating = [t for t in tensors if t.is_floating_point()]
-    if all(t.dtype == x.dtype and t.device == x.device for t in floating):
+    tensors = itertools.chain(kernel.parameters(), kernel.buffers())
+    dtype, device = x.dtype, x.device
+    if all(t.dtype == dtype and t.device == device for t in tensors if t.is_floating_point()):
         return kernel
+    floating = [t for t in (*kernel.parameters(), *kernel.buffers()) if t.is_floating_point()]
     if warn and torch.is_grad_enabled() and any(p.requires_grad for p in kernel.parameters()):
         warnings.warn(
             f"The kernel's hyperparameters are {floating[0].dtype} but the data are {x.dtype}: "
@@ -135,7 +154,9 @@ def noise_terms(noise, Y: Tensor, m: int, output_shape: torch.Size):
     (with outputs), ``d' x M x M`` per-output matrices (with outputs), an ``M x M`` matrix, ``M``
     per-sample variances.
     """
-    noise = check_finite(as_tensor(noise, "noise", dtype=Y.dtype, device=Y.device), "noise")
+    if _valid_number(noise):  # the common case, checked without a tensor
+        return torch.full((1, m), float(noise), dtype=Y.dtype, device=Y.device), None
+    noise = _finite(as_tensor(noise, "noise", dtype=Y.dtype, device=Y.device), "noise")
     d, multi = Y.shape[-1], len(output_shape) == 1
     tail = tuple(noise.shape[-3:])
     if noise.dim() == 0:
@@ -166,6 +187,14 @@ def noise_terms(noise, Y: Tensor, m: int, output_shape: torch.Size):
         return diag, None
     _check_noise_matrix(full)
     return None, full
+
+
+def _valid_number(noise) -> bool:
+    """Whether ``noise`` is a plain Python number that the checks of :func:`noise_terms` accept
+    (finite, non-negative, exactly representable when an integer)."""
+    if type(noise) is int:
+        return 0 <= noise <= 2**53
+    return type(noise) is float and math.isfinite(noise) and noise >= 0
 
 
 def _check_noise_matrix(full: Tensor) -> None:

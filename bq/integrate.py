@@ -4,15 +4,15 @@ from __future__ import annotations
 
 import gpytorch
 from gpytorch.kernels import Kernel
+from linear_operator.operators import LinearOperator
 from torch import Tensor
 
-from bq.embeddings import initial_variance, kernel_mean
-from bq.embeddings.registry import check_pair
+from bq.embeddings.registry import ResolvedPair, resolve_pair
 from bq.exceptions import InputDataError, UnsupportedError
 from bq.inputs import (
     check_kernel,
-    check_outputs,
     check_points,
+    check_values,
     clamp_diagonal,
     kernel_like,
     noise_terms,
@@ -22,7 +22,7 @@ from bq.measures import Measure
 from bq.noise import Fixed, NoiseModel
 from bq.posterior import IntegralPosterior
 from bq.solve import kernel_space, low_rank_features, weight_space
-from bq.validation import as_tensor, broadcast_batch, check_finite
+from bq.validation import broadcast_batch
 
 __all__ = ["integrate"]
 
@@ -94,11 +94,10 @@ def integrate(
         )
     x = check_points(x, measure)
     num_points = x.shape[-2]
-    y = check_finite(as_tensor(y, "y", dtype=x.dtype, device=x.device), "y")
-    Y, output_shape = check_outputs(y, x)
+    Y, output_shape = check_values(y, x)
     check_kernel(kernel)
-    check_pair(kernel, measure)  # a pair without a closed form fails before any work
-    measure = measure.to(dtype=x.dtype, device=x.device)
+    measure = measure.to(dtype=x.dtype, device=x.device)  # itself when nothing changes
+    pair = resolve_pair(kernel, measure)  # a pair without a closed form fails before any work
     kernel = kernel_like(kernel, x)
 
     f0, rho0 = prior_mean_terms(prior_mean, Y, output_shape, measure)
@@ -114,26 +113,61 @@ def integrate(
         rho0.shape[:-2] if rho0.dim() > 2 else (),
         names=("x", "y", "measure", "kernel", "noise", "prior_mean[0]", "prior_mean[1]"),
     )
-    resid = (Y - f0).mT.unsqueeze(-1)  # batch x d x M x 1
+    # With no prior mean, f0 and rho0 are zeros: nothing to subtract or add.
+    resid = (Y if prior_mean is None else Y - f0).mT.unsqueeze(-1)  # batch x d x M x 1
 
-    features = low_rank_features(kernel, measure, x, noise_diag)
+    features = low_rank_features(kernel, measure, x, noise_diag, pair=pair)
     if features is not None:
         solution = weight_space(features.phi, features.a, noise_diag, resid)
         mean, cov = solution.mean, solution.covariance
     else:
-        mean, cov = _dense_posterior(kernel, measure, x, noise_diag, noise_full, resid)
-    mean = rho0 + mean
-    cov = clamp_diagonal(0.5 * (cov + cov.mT))
+        mean, cov = _dense_posterior(kernel, pair, x, noise_diag, noise_full, resid)
+    if prior_mean is not None:
+        mean = rho0 + mean
+    cov = _symmetrised(cov)
     mean = mean.expand(*batch, *mean.shape[-2:])
     cov = cov.expand(*batch, *cov.shape[-3:])
     return IntegralPosterior(mean, cov, output_shape, measure.event_shape)
 
 
-def _dense_posterior(kernel, measure, x, noise_diag, noise_full, resid):
+def _dense_posterior(kernel, pair: ResolvedPair, x, noise_diag, noise_full, resid):
     """``Z^T C (y - f0)`` and ``Z0 - Z^T C Z`` through a Cholesky factor of ``K + Sigma``."""
-    z = kernel_mean(kernel, measure, x)  # batch x M x m
-    z0 = initial_variance(kernel, measure)  # batch x m x m
-    with gpytorch.settings.lazily_evaluate_kernels(False):
-        gram = kernel(x).to_dense()  # batch x M x M
+    z, z0 = pair.kernel_mean_and_initial_variance(kernel, x)  # batch x M x m, batch x m x m
+    gram = _kernel_matrix(kernel, x)  # batch x M x M
     solution = kernel_space(gram, z, noise_diag, noise_full, resid)
     return solution.mean, z0.unsqueeze(-3) - solution.root.mT @ solution.root
+
+
+def _kernel_matrix(kernel: Kernel, x: Tensor) -> Tensor:
+    """``kernel(x)`` evaluated, as a dense ``batch x M x M`` tensor.
+
+    When GPyTorch's ``Kernel.__call__`` would only pass ``x`` through (no ``active_dims``, no
+    dimension to check, no override), the kernel's ``forward`` is called as that method calls it,
+    without building the lazy tensor around it: the same matrix, for less fixed cost.
+    """
+    with gpytorch.settings.lazily_evaluate_kernels(False):
+        if _passes_through(kernel, x):
+            out = kernel.forward(x, x, last_dim_is_batch=False)
+            if isinstance(out, Tensor):
+                return out
+            if isinstance(out, LinearOperator):
+                return out.to_dense()
+        return kernel(x).to_dense()
+
+
+def _passes_through(kernel: Kernel, x: Tensor) -> bool:
+    """Whether ``Kernel.__call__`` on ``x`` (``batch x M x D``) would call ``forward(x, x)``."""
+    if type(kernel).__call__ is not Kernel.__call__ or kernel.active_dims is not None:
+        return False
+    ard = kernel.ard_num_dims
+    return not (gpytorch.settings.debug.on() and ard is not None and ard != x.shape[-1])
+
+
+def _symmetrised(cov: Tensor) -> Tensor:
+    """``(cov + cov^T) / 2`` with round-off negatives on the diagonal set to zero (in place on
+    the fresh tensor unless it is tracked by autograd)."""
+    cov = 0.5 * (cov + cov.mT)
+    if cov.requires_grad:
+        return clamp_diagonal(cov)
+    cov.diagonal(dim1=-2, dim2=-1).clamp_(min=0.0)
+    return cov

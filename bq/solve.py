@@ -37,7 +37,9 @@ from torch import Tensor
 
 from bq import _linalg
 from bq.embeddings import feature_mean
+from bq.embeddings.registry import ResolvedPair
 from bq.spectral import CHUNK_ENTRIES
+from bq.validation import broadcast_shapes
 
 __all__ = [
     "CHUNK_ROWS",
@@ -135,7 +137,7 @@ def kernel_space(
     means, roots = [], []
     chol = None
     for start in range(0, outputs, step):
-        part = noise.narrow(lead, start, min(step, outputs - start))
+        part = noise if step >= outputs else noise.narrow(lead, start, min(step, outputs - start))
         res = resid if outputs == 1 else resid.narrow(-3, start, part.shape[lead])
         last = start + step >= outputs
         chol = cholesky_factors(gram, part, noise_full is not None, last)  # batch x d' x M x M
@@ -176,7 +178,7 @@ def cholesky_factors(gram: Tensor, noise: Tensor, full: bool, reuse: bool) -> Te
     if full:
         return _linalg.cholesky(gram + noise)
     diag = gram.diagonal(dim1=-2, dim2=-1)
-    shape = torch.broadcast_shapes(diag.shape, noise.shape)
+    shape = broadcast_shapes(diag.shape, noise.shape)
     if reuse and not gram.requires_grad and shape == diag.shape:
         diag.add_(noise)  # in place: a fresh M x M buffer is costly at large M
         return _linalg.cholesky(gram)
@@ -186,19 +188,26 @@ def cholesky_factors(gram: Tensor, noise: Tensor, full: bool, reuse: bool) -> Te
     return _linalg.cholesky(matrix)
 
 
-def low_rank_features(kernel, measure, x: Tensor, noise_diag: Tensor | None) -> Features | None:
+def low_rank_features(
+    kernel, measure, x: Tensor, noise_diag: Tensor | None, *, pair: ResolvedPair | None = None
+) -> Features | None:
     """The kernel's :class:`Features` at ``x`` (``r < M``) when the embedding knows their mean and
     the noise is a positive diagonal; otherwise ``None`` (then :func:`kernel_space`).
 
     A kernel with explicit features says so by ``num_features`` and ``features(x)`` (the Fisher
     and Nystrom kernels); any other kernel qualifies when its kernel matrix is a low-rank root.
+    ``pair``, the pair already looked up (:func:`bq.embeddings.registry.resolve_pair`), saves a
+    look-up, and the noise test when its embedding has no feature mean.
     """
-    if noise_diag is None or not bool((noise_diag > 0).all()):
+    if noise_diag is None or (pair is not None and not pair.has_feature_mean):
+        return None
+    if not bool((noise_diag > 0).all()):
         return None
     num_features = getattr(kernel, "num_features", None)
     if num_features is not None and num_features >= x.shape[-2]:
         return None
-    mean_features = feature_mean(kernel, measure)  # None for kernels without features: no work
+    # None for kernels without features: no work
+    mean_features = feature_mean(kernel, measure) if pair is None else pair.feature_mean(kernel)
     if mean_features is None:
         return None
     if num_features is not None and callable(getattr(kernel, "features", None)):

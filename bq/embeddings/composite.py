@@ -48,6 +48,18 @@ class ScaleEmbedding(Embedding):
         z0 = get_embedding(base, measure).initial_variance(base, measure)
         return z0 * _outputscale(kernel, z0, 2)
 
+    def kernel_mean_and_initial_variance(
+        self, kernel: ScaleKernel, measure: Measure, x: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        # The base kernel's pair in one call, and the output scale once.
+        base = kernel.base_kernel
+        embedding = get_embedding(base, measure)
+        z, z0 = embedding.kernel_mean_and_initial_variance(base, measure, x)
+        if z.dtype != z0.dtype or z.device != z0.device:
+            return z * _outputscale(kernel, z, 2), z0 * _outputscale(kernel, z0, 2)
+        scale = _outputscale(kernel, z, 2)
+        return z * scale, z0 * scale
+
     def examples(self):
         kernel = ScaleKernel(RBFKernel(ard_num_dims=2)).double()
         kernel.outputscale = 2.5

@@ -43,29 +43,20 @@ class RBFGaussianEmbedding(Embedding):
     """Bayes-Hermite quadrature: the RBF kernel under a Gaussian measure."""
 
     def kernel_mean(self, kernel: RBFKernel, measure: GaussianMeasure, x: Tensor) -> Tensor:
-        lam = squared_lengthscales(kernel, measure.dim, x)  # kb x D
-        mu = measure.mean.to(x).unsqueeze(-2)  # mb x 1 x D
-        diff = x - mu  # ... x M x D
-        if measure.is_diagonal:
-            s = lam + measure.covariance.to(x)  # b x D
-            quad = (diff.square() / s.unsqueeze(-2)).sum(-1)
-            log_det = (s.log() - lam.log()).sum(-1)
-        else:
-            s = measure.covariance.to(x) + torch.diag_embed(lam)  # b x D x D
-            chol = torch.linalg.cholesky(s)
-            sol = torch.linalg.solve_triangular(chol, diff.mT, upper=False)  # ... x D x M
-            quad = sol.square().sum(-2)
-            log_det = 2 * chol.diagonal(dim1=-2, dim2=-1).log().sum(-1) - lam.log().sum(-1)
-        return torch.exp(-0.5 * quad - 0.5 * log_det.unsqueeze(-1)).unsqueeze(-1)
+        return _gaussian_kernel_mean(squared_lengthscales(kernel, measure.dim, x), measure, x)
 
     def initial_variance(self, kernel: RBFKernel, measure: GaussianMeasure) -> Tensor:
         lam = squared_lengthscales(kernel, measure.dim, measure.mean)
-        if measure.is_diagonal:
-            log_det = torch.log1p(2 * measure.covariance / lam).sum(-1)
-        else:
-            s = 2 * measure.covariance + torch.diag_embed(lam)
-            log_det = torch.linalg.slogdet(s)[1] - lam.log().sum(-1)
-        return torch.exp(-0.5 * log_det)[..., None, None]
+        return _gaussian_initial_variance(lam, measure)
+
+    def kernel_mean_and_initial_variance(
+        self, kernel: RBFKernel, measure: GaussianMeasure, x: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        # The squared lengthscales once, when the points and the measure share dtype and device.
+        if x.dtype != measure.mean.dtype or x.device != measure.mean.device:
+            return super().kernel_mean_and_initial_variance(kernel, measure, x)
+        lam = squared_lengthscales(kernel, measure.dim, x)
+        return _gaussian_kernel_mean(lam, measure, x), _gaussian_initial_variance(lam, measure)
 
     def examples(self):
         full = torch.tensor([[1.0, 0.3], [0.3, 0.5]], dtype=torch.float64)
@@ -80,6 +71,33 @@ class RBFGaussianEmbedding(Embedding):
                 GaussianMeasure(torch.zeros(3, dtype=torch.float64), [0.3, 1.0, 2.0]),
             ),
         ]
+
+
+def _gaussian_kernel_mean(lam: Tensor, measure: GaussianMeasure, x: Tensor) -> Tensor:
+    """Bayes-Hermite :math:`Z(x)` for squared lengthscales ``lam`` (``kernel_batch x D``)."""
+    mu = measure.mean.to(x).unsqueeze(-2)  # mb x 1 x D
+    diff = x - mu  # ... x M x D
+    if measure.is_diagonal:
+        s = lam + measure.covariance.to(x)  # b x D
+        quad = (diff.square() / s.unsqueeze(-2)).sum(-1)
+        log_det = (s.log() - lam.log()).sum(-1)
+    else:
+        s = measure.covariance.to(x) + torch.diag_embed(lam)  # b x D x D
+        chol = torch.linalg.cholesky(s)
+        sol = torch.linalg.solve_triangular(chol, diff.mT, upper=False)  # ... x D x M
+        quad = sol.square().sum(-2)
+        log_det = 2 * chol.diagonal(dim1=-2, dim2=-1).log().sum(-1) - lam.log().sum(-1)
+    return torch.exp(-0.5 * quad - 0.5 * log_det.unsqueeze(-1)).unsqueeze(-1)
+
+
+def _gaussian_initial_variance(lam: Tensor, measure: GaussianMeasure) -> Tensor:
+    """Bayes-Hermite :math:`Z_0` for squared lengthscales ``lam``."""
+    if measure.is_diagonal:
+        log_det = torch.log1p(2 * measure.covariance / lam).sum(-1)
+    else:
+        s = 2 * measure.covariance + torch.diag_embed(lam)
+        log_det = torch.linalg.slogdet(s)[1] - lam.log().sum(-1)
+    return torch.exp(-0.5 * log_det)[..., None, None]
 
 
 def _erf_mass(x: Tensor, lower: Tensor, upper: Tensor, ell: Tensor) -> Tensor:

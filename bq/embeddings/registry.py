@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import abc
 from collections.abc import Iterator
+from dataclasses import dataclass
 
 import torch
 from gpytorch.kernels import Kernel
@@ -20,6 +21,7 @@ from bq.validation import check_finite
 
 __all__ = [
     "Embedding",
+    "ResolvedPair",
     "check_pair",
     "feature_mean",
     "get_embedding",
@@ -28,6 +30,7 @@ __all__ = [
     "register_embedding",
     "register_unsupported",
     "registered_embeddings",
+    "resolve_pair",
     "supported_pairs",
 ]
 
@@ -61,6 +64,14 @@ class Embedding(abc.ABC):
         ``r``-dimensional weight space (``O(M r^2)``, stable for tiny noise). ``None`` by default.
         """
         return None
+
+    def kernel_mean_and_initial_variance(
+        self, kernel: Kernel, measure: Measure, x: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """Optional: :meth:`kernel_mean` and :meth:`initial_variance` in one call, to share work
+        between them (the kernel's hyperparameters, say). It must return exactly what the two
+        calls return; by default it makes them."""
+        return self.kernel_mean(kernel, measure, x), self.initial_variance(kernel, measure)
 
     def check(self, kernel: Kernel, measure: Measure) -> None:
         """Optional: raise :class:`~bq.exceptions.UnsupportedError` before any work when this
@@ -164,30 +175,100 @@ def _check_types(kernel, measure) -> None:
         )
 
 
-def _restrict(kernel: Kernel, measure: Measure, x: Tensor | None):
-    """Apply the kernel's ``active_dims``: restrict x and push the measure forward onto them.
-
-    Returns the restricted measure, the restricted inputs and the push-forward's mass factor.
-    """
-    _check_types(kernel, measure)
+def _active_coordinates(kernel: Kernel, measure: Measure) -> list[int] | None:
+    """The kernel's ``active_dims`` as coordinates of the measure, or ``None`` for all of them."""
     active = getattr(kernel, "active_dims", None)
     if active is None:
-        return measure, x, None
+        return None
     dims = normalize_dims(active, measure.dim, f"{type(kernel).__name__}.active_dims")
-    if dims == list(range(measure.dim)):
-        return measure, x, None
-    sub = measure.marginal(dims)
-    factor = measure.mass / sub.mass
-    if x is not None:
-        x = x.index_select(-1, torch.as_tensor(dims, device=x.device))
-    return sub, x, factor
+    return None if dims == list(range(measure.dim)) else dims
 
 
 def check_pair(kernel: Kernel, measure: Measure) -> Embedding:
     """The embedding that :func:`kernel_mean` and :func:`initial_variance` will use for the pair
     (after the ``active_dims`` restriction); raises before any work if there is none."""
-    sub, _, _ = _restrict(kernel, measure, None)
-    return get_embedding(kernel, sub)
+    return resolve_pair(kernel, measure).embedding
+
+
+@dataclass(frozen=True)
+class ResolvedPair:
+    """A (kernel, measure) pair looked up once, for a caller that needs several of its integrals.
+
+    Its methods compute what :func:`kernel_mean`, :func:`initial_variance` and
+    :func:`feature_mean` compute, without repeating the registry look-up, the ``active_dims``
+    restriction and the checks of ``x`` (the caller has checked it: a finite floating
+    ``... x M x D`` tensor). Build it with :func:`resolve_pair`; pass it the kernel it was
+    resolved for (or a copy of it in another dtype).
+
+    Attributes:
+        embedding: the registered embedding of the restricted pair.
+        measure: the measure as given.
+        restricted: the measure pushed forward onto the kernel's ``active_dims`` (``measure``
+            itself when the kernel sees every coordinate).
+        dims: the active coordinates, or ``None`` for all of them.
+        factor: the push-forward's mass ratio, or ``None``.
+        active_dims: whether the kernel has ``active_dims`` at all (then no feature mean).
+    """
+
+    embedding: Embedding
+    measure: Measure
+    restricted: Measure
+    dims: list[int] | None
+    factor: Tensor | None
+    active_dims: bool
+
+    def kernel_mean(self, kernel: Kernel, x: Tensor) -> Tensor:
+        """:func:`kernel_mean` at ``x`` (``... x M x D``, checked): ``... x M x m``."""
+        z = self.embedding.kernel_mean(kernel, self.restricted, self._restrict(x))
+        return self._scaled(z, 1)
+
+    def initial_variance(self, kernel: Kernel) -> Tensor:
+        """:func:`initial_variance`: ``... x m x m``."""
+        return self._scaled(self.embedding.initial_variance(kernel, self.restricted), 2)
+
+    def kernel_mean_and_initial_variance(self, kernel: Kernel, x: Tensor) -> tuple[Tensor, Tensor]:
+        """Both, through :meth:`Embedding.kernel_mean_and_initial_variance`."""
+        z, z0 = self.embedding.kernel_mean_and_initial_variance(
+            kernel, self.restricted, self._restrict(x)
+        )
+        return self._scaled(z, 1), self._scaled(z0, 2)
+
+    @property
+    def has_feature_mean(self) -> bool:
+        """Whether :meth:`feature_mean` can be other than ``None``: the kernel has no
+        ``active_dims`` and the embedding implements :meth:`Embedding.feature_mean`."""
+        own = type(self.embedding).feature_mean is not Embedding.feature_mean
+        return own and not self.active_dims
+
+    def feature_mean(self, kernel: Kernel) -> Tensor | None:
+        """:func:`feature_mean`: ``... x r x m``, or ``None``."""
+        if self.active_dims:
+            return None
+        return self.embedding.feature_mean(kernel, self.measure)
+
+    def _restrict(self, x: Tensor) -> Tensor:
+        if self.dims is None:
+            return x
+        return x.index_select(-1, torch.as_tensor(self.dims, device=x.device))
+
+    def _scaled(self, value: Tensor, power: int) -> Tensor:
+        if self.factor is None:
+            return value
+        factor = _mass_factor(self.factor, self.measure, 2)
+        return value * (factor if power == 1 else factor.square())
+
+
+def resolve_pair(kernel: Kernel, measure: Measure) -> ResolvedPair:
+    """Look the pair up once (:func:`check_pair`'s checks and errors) for :class:`ResolvedPair`."""
+    _check_types(kernel, measure)
+    dims = _active_coordinates(kernel, measure)
+    sub, factor = measure, None
+    if dims is not None:  # push the measure forward onto the active coordinates
+        sub = measure.marginal(dims)
+        factor = measure.mass / sub.mass
+    embedding = get_embedding(kernel, sub)
+    active = getattr(kernel, "active_dims", None) is not None
+    return ResolvedPair(embedding, measure, sub, dims, factor, active)
 
 
 def _check_inputs(measure: Measure, x: Tensor) -> None:
@@ -217,11 +298,7 @@ def kernel_mean(kernel: Kernel, measure: Measure, x: Tensor) -> Tensor:
     """:math:`Z(x) = \\int k(x, x') d\\nu(x')` at ``x`` (``... x M x D``): ``... x M x m``."""
     _check_types(kernel, measure)
     _check_inputs(measure, x)
-    sub, xs, factor = _restrict(kernel, measure, x)
-    z = get_embedding(kernel, sub).kernel_mean(kernel, sub, xs)
-    if factor is not None:
-        z = z * _mass_factor(factor, measure, 2)
-    return z
+    return resolve_pair(kernel, measure).kernel_mean(kernel, x)
 
 
 def feature_mean(kernel: Kernel, measure: Measure) -> Tensor | None:
@@ -233,8 +310,4 @@ def feature_mean(kernel: Kernel, measure: Measure) -> Tensor | None:
 
 def initial_variance(kernel: Kernel, measure: Measure) -> Tensor:
     """:math:`Z_0 = \\iint k \\, d\\nu \\, d\\nu^T`: ``... x m x m``."""
-    sub, _, factor = _restrict(kernel, measure, None)
-    z0 = get_embedding(kernel, sub).initial_variance(kernel, sub)
-    if factor is not None:
-        z0 = z0 * _mass_factor(factor, measure, 2).square()
-    return z0
+    return resolve_pair(kernel, measure).initial_variance(kernel)

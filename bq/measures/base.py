@@ -103,7 +103,9 @@ class Measure(abc.ABC):
         """A copy of the measure, of the same type, with its tensors in ``dtype`` on ``device``.
 
         The default converts every tensor attribute (floating ones to ``dtype``, all to
-        ``device``) and copies the others, so a subclass's own state comes along.
+        ``device``) and copies the others, so a subclass's own state comes along. Like
+        :meth:`torch.Tensor.to`, it returns the measure itself when every tensor is already in
+        ``dtype`` on ``device`` (measures are never modified in place).
         """
         if dtype is not None and not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
             raise InputDataError(f"Expected `dtype` to be a floating torch.dtype, got {dtype!r}.")
@@ -114,6 +116,8 @@ class Measure(abc.ABC):
                 changes[key] = value.to(dtype=target, device=device or value.device)
             elif isinstance(value, Measure):
                 changes[key] = value.to(dtype=dtype, device=device)
+        if all(changes[key] is vars(self)[key] for key in changes):
+            return self
         return self._replace(**changes)
 
     def _replace(self, **attributes) -> Measure:

@@ -10,7 +10,7 @@ from torch import Tensor
 
 from bq.exceptions import InputDataError
 from bq.measures.base import Measure, normalize_dims
-from bq.validation import as_tensor, check_finite, check_positive, check_spd
+from bq.validation import as_tensor, broadcast_shapes, check_finite, check_positive, check_spd
 
 
 class GaussianMeasure(Measure):
@@ -90,7 +90,7 @@ class GaussianMeasure(Measure):
     @property
     def batch_shape(self) -> torch.Size:
         cov_batch = self.covariance.shape[:-1] if self._diagonal else self.covariance.shape[:-2]
-        return torch.broadcast_shapes(self.mean.shape[:-1], cov_batch)
+        return broadcast_shapes(self.mean.shape[:-1], cov_batch)
 
     @property
     def dtype(self) -> torch.dtype:

@@ -63,7 +63,10 @@ class ScoreMeasure(Measure):
     def to(self, dtype: torch.dtype | None = None, device=None) -> ScoreMeasure:
         out = super().to(dtype=dtype, device=device)
         metric: Metric = out.metric
-        return out._replace(metric=metric.to(dtype=dtype, device=device))
+        converted = metric.to(dtype=dtype, device=device)
+        if out is self and converted is metric:
+            return self
+        return out._replace(metric=converted)
 
     @property
     def mass(self) -> Tensor:
