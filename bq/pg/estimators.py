@@ -22,9 +22,11 @@ from torch import Tensor
 
 from bq import _linalg
 from bq._metric import Metric, MetricLike, metric_at
+from bq.embeddings import feature_mean
 from bq.exceptions import InputDataError
 from bq.fitting import fit_feature_scale
-from bq.kernels.fisher import FisherKernel, QuadraticFisherKernel, quadratic_features
+from bq.kernels.fisher import FisherKernel, QuadraticFisherKernel
+from bq.measures import ScoreGradientMeasure, ScoreMeasure
 from bq.noise import (
     PROFILE_EXPONENTS,
     Heteroscedastic,
@@ -172,17 +174,19 @@ class _BayesianEstimator(FisherModelEstimator):
     def _values(self, scores: Tensor, returns: Tensor) -> Tensor:
         """The observations, ``batch x M x d``."""
 
-    @abc.abstractmethod
     def _features(self, scores: Tensor, metric: Metric) -> tuple[Tensor, Tensor]:
-        """Features ``batch x M x r`` and their mean ``batch x r x m`` (weight space)."""
+        """Features ``batch x M x r`` and their mean ``batch x r x m`` (weight space): the
+        kernel's features and the registered embedding's feature mean."""
+        return self._kernel(metric).features(scores), self._feature_mean_of(metric)
 
     @abc.abstractmethod
     def _rows(self, scores: Tensor, returns: Tensor, metric: Metric) -> Tensor:
         """The features and the values as rows (``batch x (r + d) x M``)."""
 
-    @abc.abstractmethod
-    def _feature_mean_of(self, metric: Metric, n: int, like: Tensor) -> Tensor:
-        """The features' mean (``r x m``) under the model's measure."""
+    def _feature_mean_of(self, metric: Metric) -> Tensor:
+        """The features' mean (``r x m``) under the model's measure, from the embedding
+        registered for the model's kernel and measure (:mod:`bq.embeddings.fisher`)."""
+        return feature_mean(self._kernel(metric), self._measure(metric))
 
     @abc.abstractmethod
     def _unscale(self, stats: Tensor, n: int) -> Tensor:
@@ -260,7 +264,7 @@ class _BayesianEstimator(FisherModelEstimator):
         buffer is written in place."""
         m, n = scores.shape[-2:]
         r = self._num_features(n)
-        a = self._feature_mean_of(metric, n, scores)
+        a = self._feature_mean_of(metric)
         if scores.dtype != torch.float64:
             a = a.double()
         weights = None if noise is None or noise.dim() == 0 else noise.double().rsqrt()
@@ -788,16 +792,10 @@ class Model1(_BayesianEstimator):
         return QuadraticFisherKernel(metric)
 
     def _measure(self, metric):
-        from bq.measures import ScoreMeasure
-
         return ScoreMeasure(metric)
 
     def _values(self, scores, returns):
         return returns.unsqueeze(-1) * scores  # batch x M x n: one output per component
-
-    def _features(self, scores, metric):
-        phi = quadratic_features(metric.whiten(scores))
-        return phi, self._feature_mean_of(metric, scores.shape[-1], phi)
 
     def _rows(self, scores, returns, metric):
         """Rows ``(1, w, w_i^2, w_i w_j (i < j), R u)``: the quadratic features without their
@@ -826,12 +824,6 @@ class Model1(_BayesianEstimator):
         factor[1 : 1 + n] = SQRT2
         factor[1 + 2 * n : r] = SQRT2
         return stats * (factor.unsqueeze(-1) * factor)
-
-    def _feature_mean_of(self, metric, n, like):
-        a = torch.zeros((n + 1) * (n + 2) // 2, 1, dtype=like.dtype, device=like.device)
-        a[0] = 1.0
-        a[1 + n : 1 + 2 * n] = 1.0  # E[phi(w)] for E[w w^T] = I (journal Proposition 3)
-        return a
 
     def _gram(self, scores, metric):
         inner = metric.gram(scores)  # U G^-1 U^T
@@ -912,19 +904,10 @@ class Model2(_BayesianEstimator):
         return FisherKernel(metric, bias=self.constant(metric.n))
 
     def _measure(self, metric):
-        from bq.measures import ScoreGradientMeasure
-
         return ScoreGradientMeasure(metric)
 
     def _values(self, scores, returns):
         return returns.unsqueeze(-1)
-
-    def _features(self, scores, metric):
-        w = metric.whiten(scores)
-        bias = self.constant(scores.shape[-1])
-        if bias > 0:
-            w = torch.cat([torch.full_like(w[..., :1], bias**0.5), w], dim=-1)
-        return w, self._feature_mean_of(metric, scores.shape[-1], w)
 
     def _rows(self, scores, returns, metric):
         m, n = scores.shape[-2:]
@@ -937,12 +920,6 @@ class Model2(_BayesianEstimator):
         metric.whiten_rows(scores.mT.expand(*batch, n, m), out=buf[..., c : c + n, :])
         buf[..., c + n, :] = returns
         return buf
-
-    def _feature_mean_of(self, metric, n, like):
-        a = metric.whiten(metric.to_dense()).mT  # L^-1 G (= L^T): the mean of the features
-        if self.constant(n) > 0:
-            a = torch.cat([torch.zeros_like(a[..., :1, :]), a], dim=-2)
-        return a
 
     def _unscale(self, stats: Tensor, n: int) -> Tensor:
         return stats
