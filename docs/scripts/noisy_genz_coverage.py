@@ -4,8 +4,8 @@ bq.noise.Sandwich, through ``bq.integrate(kernel, measure, x, y, noise=...)``.
 Each problem draws Genz parameters, ``M`` uniform points on the unit square and observations
 ``f(x) + eps`` with heteroscedastic noise (standard deviation ``noise * (0.2 + 2 |x_1|)`` times
 the integrand's spread), then asks whether the interval holds the exact integral. The kernel is
-``ScaleKernel(RBFKernel)`` with the lengthscale fitted once per problem by bq.fit_hyperparameters
-(the output scale and the noise are then the noise model's business).
+``RBFKernel`` with the lengthscales of a ``ScaleKernel(RBFKernel)`` fitted once per problem by
+bq.fit_hyperparameters (the output scale and the noise are then the noise model's business).
 
     python docs/scripts/noisy_genz_coverage.py --problems 100
 """
@@ -34,9 +34,9 @@ def coverage(family: str, problems: int, num_points: int, noise: float, seed: in
         spread = float(clean.std()) + 1e-12
         sd = noise * spread * (0.2 + 2.0 * x[:, 0].abs())
         y = clean + sd * torch.randn(num_points, generator=g, dtype=torch.float64)
-        kernel = gpytorch.kernels.RBFKernel(ard_num_dims=2).double()
-        bq.fit_hyperparameters(kernel, x, y, constant_mean=False)
-        kernel.requires_grad_(False)
+        fitted = gpytorch.kernels.ScaleKernel(gpytorch.kernels.RBFKernel(ard_num_dims=2)).double()
+        bq.fit_hyperparameters(fitted, x, y, constant_mean=False)
+        kernel = fitted.base_kernel.requires_grad_(False)  # the scale: the noise model's
         for name, model in models.items():
             post = bq.integrate(kernel, measure, x, y, noise=model)
             lower, upper = post.interval(0.9)
