@@ -2,8 +2,13 @@
 
 Run from the repository root::
 
-    python benchmarks/bench_integrate.py
+    python benchmarks/bench_integrate.py --threads 1
     python benchmarks/bench_integrate.py --sizes 100 1000 --dims 2
+
+``--threads N`` sets torch's threads and, through ``threadpoolctl`` when it is installed, those
+of numpy's and scipy's BLAS, so that both sides run on the same number of threads (without it,
+each library keeps its default). On a machine shared with other jobs use ``--threads 1`` and
+repeat the run: the best of several runs is the stable number.
 
 Problem: a ``ScaleKernel(RBFKernel(ard_num_dims=D))`` in float64 (lengthscale ``0.5 * sqrt(D)``
 per dimension, outputscale 1) under the standard Gaussian measure ``N(0, I)`` with a diagonal
@@ -143,7 +148,20 @@ def print_environment() -> None:
         print(f"{pool['internal_api']} ({where}): {pool['num_threads']} threads")
 
 
-def main(sizes: list[int], dims: list[int]) -> None:
+def set_threads(threads: int | None) -> None:
+    """Give torch and numpy/scipy's BLAS ``threads`` threads (``None``: leave the defaults)."""
+    if threads is None:
+        return
+    torch.set_num_threads(threads)
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return
+    threadpool_limits(limits=threads)
+
+
+def main(sizes: list[int], dims: list[int], threads: int | None = None) -> None:
+    set_threads(threads)
     print_environment()
     rows = [bench(n, d) for d in dims for n in sizes]
 
@@ -164,5 +182,8 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[100, 1000, 3000], metavar="N")
     parser.add_argument("--dims", type=int, nargs="+", default=[2, 10], metavar="D")
+    parser.add_argument(
+        "--threads", type=int, default=None, metavar="N", help="threads of torch and of the BLAS"
+    )
     args = parser.parse_args()
-    main(args.sizes, args.dims)
+    main(args.sizes, args.dims, args.threads)
