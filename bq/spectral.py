@@ -337,3 +337,37 @@ def gram_scale(
         neg_log_lik += 0.5 * (log_det.expand_as(quad) + quad).sum(-1)
     best = near_best(neg_log_lik, m * d, last=True)
     return grid[best] * (unit_y / unit_phi).square()
+
+
+@dataclass(frozen=True)
+class SpectralFit:
+    """The homoscedastic noise fitted on a spectrum and the unit-scale posterior at it.
+
+    Attributes:
+        rho: ``batch`` fitted noise in the user's units, at least the floor.
+        scale: ``batch`` fitted output scale :math:`s^2`.
+        ratio: ``batch`` standardised noise :math:`\rho / u_\\phi^2`.
+        mean: ``batch x d x m`` posterior mean (unit-scale prior).
+        part: the weight-space covariance or the kernel-space root (:func:`spectral_posterior`).
+        neg_log_likelihood: ``batch`` negative log marginal likelihood at the fit (with
+            ``evidence=True``), else ``None``.
+    """
+
+    rho: Tensor
+    scale: Tensor
+    ratio: Tensor
+    mean: Tensor
+    part: Tensor
+    neg_log_likelihood: Tensor | None = None
+
+
+def fit_posterior(
+    spec: Spectrum, embedding: Tensor, floor: float, *, evidence: bool = False
+) -> SpectralFit:
+    """:func:`fit_spectrum` on the default grid, the noise raised to ``floor``, then
+    :func:`spectral_posterior` at it: the fitted-noise solve of Models 1 and 2 in one call."""
+    fit = fit_spectrum(spec, None, evidence=evidence)
+    rho = fit[0].clamp_min(floor)
+    ratio = rho / spec.unit_phi.square()
+    mean, part = spectral_posterior(spec, ratio, embedding)
+    return SpectralFit(rho, fit[1], ratio, mean, part, fit[3] if evidence else None)

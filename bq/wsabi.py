@@ -203,7 +203,7 @@ def wsabi_integrate(
     else:
         kernel = kernel_like(kernel, x)
         noise_value = 0.0 if noise is None else noise
-    scale = _power_of_two(y.amax(-1))
+    scale = _nearest_power_of_two(y.amax(-1))
     state = _State.of(kernel, noise_value, x, g, alpha, scale)
     mean, var = state.moments(measure, method)
     mean = mean.to(x.dtype).expand(batch).reshape(*batch, 1, 1)
@@ -507,7 +507,7 @@ class _State:
         return mean, var
 
 
-def _power_of_two(largest: Tensor) -> Tensor:
+def _nearest_power_of_two(largest: Tensor) -> Tensor:
     """``2**round(log2(largest))``, or 1 where ``largest`` is 0."""
     exponent = torch.where(largest > 0, largest.clamp_min(torch.finfo(largest.dtype).tiny), 1.0)
     return torch.exp2(torch.round(torch.log2(exponent.to(torch.float64))))

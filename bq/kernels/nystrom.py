@@ -9,6 +9,7 @@ from linear_operator.operators import LowRankRootLinearOperator, MatmulLinearOpe
 from torch import Tensor
 
 from bq import _linalg
+from bq._linalg import dense
 from bq.exceptions import InputDataError
 from bq.validation import as_tensor, check_finite
 
@@ -105,7 +106,7 @@ class NystromKernel(Kernel):
             if cached is not None:
                 return cached
         with gpytorch.settings.lazily_evaluate_kernels(False):
-            gram = _dense(self.base_kernel(z, z)).to(z.dtype)
+            gram = dense(self.base_kernel(z, z)).to(z.dtype)
         chol = _linalg.cholesky(0.5 * (gram + gram.mT), name="inducing-point Gram K_ZZ")
         if state is not None:
             self._cache = (state, chol)
@@ -141,7 +142,7 @@ class NystromKernel(Kernel):
 
     def _cross(self, x: Tensor, z: Tensor) -> Tensor:
         """``k(x, Z)`` in ``x``'s dtype (a base kernel of another dtype promotes)."""
-        cross = _dense(self.base_kernel(x, z))
+        cross = dense(self.base_kernel(x, z))
         return cross if cross.dtype == x.dtype else cross.to(x.dtype)
 
     def forward(self, x1: Tensor, x2: Tensor, diag: bool = False, **params):
@@ -162,7 +163,3 @@ def _solve_into(chol: Tensor, cross: Tensor, out: Tensor | None) -> Tensor:
     if out is not None and batch == out.shape[:-2] and out.is_contiguous():
         return torch.linalg.solve_triangular(upper, cross, upper=True, left=False, out=out)
     return torch.linalg.solve_triangular(upper, cross, upper=True, left=False)
-
-
-def _dense(value) -> Tensor:
-    return value if isinstance(value, Tensor) else value.to_dense()

@@ -33,7 +33,7 @@ from linear_operator.operators import (
 )
 from torch import Tensor
 
-from bq._linalg import cholesky
+from bq._linalg import cholesky, dense
 from bq._metric import Metric, MetricLike, as_metric, metric_at
 from bq.exceptions import InputDataError, NumericalError, NumericalWarning, UnsupportedError
 from bq.pg._checks import check_fisher, check_sparsify
@@ -307,7 +307,7 @@ class _Hyperparameters(torch.nn.Module):
         )
 
     def state_gram(self, x1: Tensor, x2: Tensor | None = None) -> Tensor:
-        return _dense(self.state(x1, x1 if x2 is None else x2))
+        return dense(self.state(x1, x1 if x2 is None else x2))
 
     def kernel(self, x: Tensor, fisher_gram: Tensor) -> Tensor:
         return self.state_gram(x) + self._fisher() * fisher_gram
@@ -473,7 +473,7 @@ class _JointKernel(Kernel):
         gp, d = self._gp[0], self._d
         s = gp.fisher_scale
         if diag:
-            state = _dense(gp.state(x1[..., :d], x2[..., :d], diag=True))
+            state = dense(gp.state(x1[..., :d], x2[..., :d], diag=True))
             fisher = (x1[..., d:] * gp.metric.solve(x2[..., d:].mT).mT).sum(-1)
             return state + s * fisher
         state = gp.state_gram(x1[..., :d], x2[..., :d])
@@ -491,10 +491,6 @@ def _constrained(module: torch.nn.Module, name: str, raw: Tensor) -> Tensor:
 
 def _same_shapes(a: dict, b: dict) -> bool:
     return a.keys() == b.keys() and all(a[k].shape == b[k].shape for k in a)
-
-
-def _dense(value) -> Tensor:
-    return value.to_dense() if hasattr(value, "to_dense") else value
 
 
 def _standardised(x: Tensor) -> Tensor:

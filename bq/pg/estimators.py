@@ -54,10 +54,10 @@ from bq.pg.posterior import GradientPosterior
 from bq.solve import kernel_space, weight_space
 from bq.spectral import (
     feature_spectrum,
+    fit_posterior,
     fit_spectrum,
     gram_scale,
     gram_spectrum,
-    spectral_posterior,
     stats_spectrum,
 )
 from bq.validation import broadcast_shapes, check_real, spd_defect
@@ -273,11 +273,9 @@ class _BayesianEstimator(FisherModelEstimator):
             spec = stats_spectrum(self._unscale(stats, n), r, m)
             if spec is None:
                 return None
-            rho, scale, _ = fit_spectrum(spec, None)
-            rho = rho.clamp_min(self.floor_noise)
-            mean, cov = spectral_posterior(spec, rho / spec.unit_phi.square(), a)
+            fit = fit_posterior(spec, a, self.floor_noise)
+            rho, scale, mean, cov = fit.rho, fit.scale, fit.mean, fit.part.unsqueeze(-3)
             extra = (True, rho[..., None, None].expand(*rho.shape, 1, m), None, None)
-            cov = cov.unsqueeze(-3)
         else:  # a fixed noise shared by the outputs: I + Phi^T D^-1 Phi
             if noise.dim() == 0:
                 stats = stats / noise.double()
@@ -364,12 +362,10 @@ class _BayesianEstimator(FisherModelEstimator):
             else:
                 spec = gram_spectrum(gram * root.unsqueeze(-1) * root.unsqueeze(-2), yw, r)
                 embedding = z * root.unsqueeze(-1)
-            rho, scale, _, nll = fit_spectrum(spec, None, evidence=True)
-            rho = rho.clamp_min(self.floor_noise)
-            ratio = rho / spec.unit_phi.square()
-            mean, part = spectral_posterior(spec, ratio, embedding)
-            noise_cols = (rho.unsqueeze(-1) * h).unsqueeze(-2).to(dt)  # batch x 1 x M
-            solve = None if weight else _weighted_solve(_spectral_solve(spec, ratio), root)
+            fit = fit_posterior(spec, embedding, self.floor_noise, evidence=True)
+            mean, part, scale, nll = fit.mean, fit.part, fit.scale, fit.neg_log_likelihood
+            noise_cols = (fit.rho.unsqueeze(-1) * h).unsqueeze(-2).to(dt)  # batch x 1 x M
+            solve = None if weight else _weighted_solve(_spectral_solve(spec, fit.ratio), root)
             extra = (weight, noise_cols, solve, None)
             mean, part, scale = mean.to(dt), part.to(dt).unsqueeze(-3), (scale * inflate).to(dt)
             posts.append(self._posterior(mean, part, scale, metric, scores, extra))
@@ -394,14 +390,13 @@ class _BayesianEstimator(FisherModelEstimator):
             if weight:
                 phi = basis.unsqueeze(-3) * root.unsqueeze(-1)  # batch x 1 x M x r
                 spec = feature_spectrum(phi, yw)
-                emb = embedding
+                emb = embedding.unsqueeze(-3)  # batch x 1 x r x 1: the outputs' axis
             else:
                 gram = (basis * root.mT * root).unsqueeze(-3)  # batch x 1 x M x M
                 spec = gram_spectrum(gram, yw, r)
                 emb = embedding.unsqueeze(-3) * root.unsqueeze(-1)
-            rho, scale, _, nll = fit_spectrum(spec, None, evidence=True)  # batch x d
-            ratio = rho.clamp_min(self.floor_noise) / spec.unit_phi.square()
-            mean, part = spectral_posterior(spec, ratio, emb)
+            fit = fit_posterior(spec, emb, self.floor_noise, evidence=True)  # batch x d
+            mean, part, scale, nll = fit.mean, fit.part, fit.scale, fit.neg_log_likelihood
             unit = part[..., 0, 0] if weight else z0 - part.square().sum((-2, -1))
             means.append(mean[..., 0, 0])
             variances.append(unit.clamp_min(0.0) * scale * inflate)
@@ -530,12 +525,10 @@ class _BayesianEstimator(FisherModelEstimator):
                 spec = feature_spectrum(phi.double(), ys, None if dictionary is None else r)
             else:
                 spec = gram_spectrum(gram.double(), ys, r)
-            rho, scale, _ = fit_spectrum(spec, None)
-            rho = rho.clamp_min(self.floor_noise)
-            ratio = rho / spec.unit_phi.square()
-            mean, part = spectral_posterior(spec, ratio, (a if weight else z).double())
-            solve = None if weight else _spectral_solve(spec, ratio)
-            noise_cols = rho[..., None, None].expand(*rho.shape, 1, m).to(dt)
+            fit = fit_posterior(spec, (a if weight else z).double(), self.floor_noise)
+            mean, part, scale = fit.mean, fit.part, fit.scale
+            solve = None if weight else _spectral_solve(spec, fit.ratio)
+            noise_cols = fit.rho[..., None, None].expand(*fit.rho.shape, 1, m).to(dt)
             extra = (weight, noise_cols, solve, gap)
             mean, part, scale = mean.to(dt), part.to(dt).unsqueeze(-3), scale.to(dt)
             return self._posterior(mean, part, scale, metric, scores, extra)

@@ -133,3 +133,21 @@ def test_reward_noise_and_sparse_as_noise_models():
     assert bq.pg.RewardNoise is RewardNoise
     with pytest.raises(InputDataError, match="does not take `noise`"):
         bq.pg.Model1(fisher=g, noise=0.1, noise_model=Sandwich())
+
+
+@pytest.mark.parametrize("model", [bq.pg.Model1, bq.pg.Model2])
+@pytest.mark.parametrize("alias", ["homoscedastic", "heteroscedastic", "sandwich"])
+def test_a_batch_of_fisher_matrices_is_a_batch_of_problems(model, alias):
+    """One Fisher matrix per problem: the batched posterior is the loop's (the features' mean
+    from the embedding carries the metric's batch dimension)."""
+    g = torch.Generator().manual_seed(5)
+    u = torch.stack([gaussian_bandit_scores(30, generator=g) for _ in range(3)])
+    r = u[..., 0] + 0.5 * u[..., 1]
+    fishers = torch.stack(
+        [torch.diag(torch.tensor([1.0 + i, 2.0], dtype=torch.float64)) for i in range(3)]
+    )
+    batched = model(fisher=fishers, noise_model=alias).estimate(u, r)
+    for i in range(3):
+        one = model(fisher=fishers[i], noise_model=alias).estimate(u[i], r[i])
+        torch.testing.assert_close(batched.mean[i], one.mean, rtol=1e-10, atol=1e-12)
+        torch.testing.assert_close(batched.covariance[i], one.covariance, rtol=1e-10, atol=1e-12)
