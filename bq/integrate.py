@@ -100,7 +100,10 @@ def integrate(
     pair = resolve_pair(kernel, measure)  # a pair without a closed form fails before any work
     kernel = kernel_like(kernel, x)
 
-    f0, rho0 = prior_mean_terms(prior_mean, Y, output_shape, measure)
+    # With no prior mean, f0 and rho0 are zeros: nothing to check, subtract or add.
+    f0 = rho0 = None
+    if prior_mean is not None:
+        f0, rho0 = prior_mean_terms(prior_mean, Y, output_shape, measure)
     noise_diag, noise_full = noise_terms(noise, Y, num_points, output_shape)
     noise_batch = noise_diag.shape[:-2] if noise_full is None else noise_full.shape[:-3]
     batch = broadcast_batch(
@@ -109,12 +112,11 @@ def integrate(
         measure.batch_shape,
         kernel.batch_shape,
         noise_batch,
-        f0.shape[:-2] if f0.dim() > 2 else (),
-        rho0.shape[:-2] if rho0.dim() > 2 else (),
+        _batch_of(f0),
+        _batch_of(rho0),
         names=("x", "y", "measure", "kernel", "noise", "prior_mean[0]", "prior_mean[1]"),
     )
-    # With no prior mean, f0 and rho0 are zeros: nothing to subtract or add.
-    resid = (Y if prior_mean is None else Y - f0).mT.unsqueeze(-1)  # batch x d x M x 1
+    resid = (Y if f0 is None else Y - f0).mT.unsqueeze(-1)  # batch x d x M x 1
 
     features = low_rank_features(kernel, measure, x, noise_diag, pair=pair)
     if features is not None:
@@ -122,12 +124,17 @@ def integrate(
         mean, cov = solution.mean, solution.covariance
     else:
         mean, cov = _dense_posterior(kernel, pair, x, noise_diag, noise_full, resid)
-    if prior_mean is not None:
+    if rho0 is not None:
         mean = rho0 + mean
     cov = _symmetrised(cov)
     mean = mean.expand(*batch, *mean.shape[-2:])
     cov = cov.expand(*batch, *cov.shape[-3:])
     return IntegralPosterior(mean, cov, output_shape, measure.event_shape)
+
+
+def _batch_of(term: Tensor | None) -> tuple[int, ...]:
+    """The batch shape of a prior-mean term (``batch x d x m`` or ``batch x M x d``)."""
+    return () if term is None or term.dim() <= 2 else term.shape[:-2]
 
 
 def _dense_posterior(kernel, pair: ResolvedPair, x, noise_diag, noise_full, resid):
