@@ -100,12 +100,8 @@ class QuadraticFisherScoreEmbedding(Embedding):
     def feature_mean(self, kernel, measure):
         _check_dims(kernel, measure)
         gk, gn, same = _metrics(kernel, measure, measure.metric.parts[0])
-        if same:
-            p = torch.eye(gk.n, dtype=gk.dtype, device=gk.device).expand(
-                *gk.batch_shape, gk.n, gk.n
-            )
-        else:
-            p = _whitened_moment(gk, gn)
+        # P = I for the same metric: one constant vector for the whole batch (it broadcasts)
+        p = torch.eye(gk.n, dtype=gk.dtype, device=gk.device) if same else _whitened_moment(gk, gn)
         n = p.shape[-1]
         rows, cols = torch.triu_indices(n, n, offset=1, device=p.device)
         parts = [

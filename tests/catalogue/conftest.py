@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 
 import bq
+import bq.pg.fisher_solves
 import bq.sparsify
 from bq.pg import Model1, Model2
 
@@ -24,8 +25,8 @@ def no_work(monkeypatch):
         "weight_space",
         "kernel_space",
     ):
-        monkeypatch.setattr(bq.pg.estimators, name, forbidden)
+        monkeypatch.setattr(bq.pg.fisher_solves, name, forbidden)
     monkeypatch.setattr(bq.sparsify, "ald_dictionary", forbidden)
     for cls in (Model1, Model2):
-        for name in ("_features", "_gram", "_rows"):
+        for name in ("features", "gram", "rows"):
             monkeypatch.setattr(cls, name, forbidden)

@@ -12,9 +12,10 @@ from scipy.stats import t as student_t
 import bq
 import policies
 import tasks
-from bq.spectral import feature_spectrum, fit_spectrum
-from bq.pg.estimators import PROFILE_EXPONENTS, _mixture
+from bq.pg.estimators import PROFILE_EXPONENTS
+from bq.pg.fisher_solves import mixture_posterior as _mixture
 from bq.pg.posterior import GradientPosterior
+from bq.spectral import feature_spectrum, fit_spectrum
 
 F64 = torch.float64
 HET = {"noise_model": "heteroscedastic"}
@@ -48,7 +49,7 @@ class _OneComponent(bq.pg.Model1):
 
     component = 0
 
-    def _values(self, scores, returns):
+    def values(self, scores, returns):
         return (returns * scores[..., self.component]).unsqueeze(-1)
 
 

@@ -8,6 +8,7 @@ import torch
 import bq
 import policies
 import tasks
+from bq.pg.fisher_solves import sandwich_posterior
 from bq.spectral import feature_spectrum, fit_spectrum
 
 F64 = torch.float64
@@ -45,7 +46,7 @@ def test_model2_matches_explicit_leave_one_out_refits():
     scores, returns, fisher = lqr_sample(12, seed=3)
     est = bq.pg.Model2(fisher, noise_model="sandwich")
     post = est.estimate(scores, returns)
-    phi, a = est._features(scores, est._check(scores, returns, None, None)[2])
+    phi, a = est.features(scores, est._check(scores, returns, None, None)[2])
     mean, cov, df = reference(phi, a, returns, est.floor_noise)
     torch.testing.assert_close(post.mean, mean, rtol=1e-9, atol=1e-9)
     assert post.df == pytest.approx(df, rel=1e-9)
@@ -56,7 +57,7 @@ def test_model1_fits_each_component_like_a_scalar_problem():
     scores, returns, fisher = lqr_sample(15, seed=4)
     est = bq.pg.Model1(fisher, noise_model="sandwich")
     post = est.estimate(scores, returns)
-    phi, a = est._features(scores, est._check(scores, returns, None, None)[2])
+    phi, a = est.features(scores, est._check(scores, returns, None, None)[2])
     dfs, variances = [], []
     for j in range(2):
         mean, cov, df = reference(phi, a, returns * scores[:, j], est.floor_noise)
@@ -75,9 +76,9 @@ def test_kernel_space_equals_weight_space(model):
     scores, returns, fisher = lqr_sample(12, batch=(3,), seed=5)
     est = model(fisher, noise_model="sandwich")
     scores, returns, metric, _ = est._check(scores, returns, None, None)
-    values = est._values(scores, returns)
-    weight = est._sandwich(scores, values, metric, weight=True)
-    kernel = est._sandwich(scores, values, metric, weight=False)
+    values = est.values(scores, returns)
+    weight = sandwich_posterior(est, scores, values, metric, weight=True)
+    kernel = sandwich_posterior(est, scores, values, metric, weight=False)
     torch.testing.assert_close(weight.mean, kernel.mean, rtol=1e-10, atol=1e-10)
     torch.testing.assert_close(weight.covariance, kernel.covariance, rtol=1e-9, atol=1e-9)
     torch.testing.assert_close(torch.as_tensor(weight.df), torch.as_tensor(kernel.df))

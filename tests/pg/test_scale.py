@@ -124,7 +124,7 @@ def spaces(monkeypatch):
     M x M Gram built)."""
     used = set()
     for cls in (Model1, Model2):
-        for name, space in (("_features", "weight"), ("_rows", "weight"), ("_gram", "kernel")):
+        for name, space in (("features", "weight"), ("rows", "weight"), ("gram", "kernel")):
             original = getattr(cls, name, None)
             if original is None:
                 continue
