@@ -211,7 +211,8 @@ def heteroscedastic_components(
         if weight:
             phi = basis.unsqueeze(-3) * root.unsqueeze(-1)  # batch x 1 x M x r
             spec = feature_spectrum(phi, yw)
-            emb = embedding.unsqueeze(-3)  # batch x 1 x r x 1: the outputs' axis
+            # a batched feature mean gets the outputs' axis (batch x 1 x r x 1)
+            emb = embedding if embedding.dim() == 2 else embedding.unsqueeze(-3)
         else:
             gram = (basis * root.mT * root).unsqueeze(-3)  # batch x 1 x M x M
             spec = gram_spectrum(gram, yw, r)
