@@ -165,7 +165,8 @@ class _BayesianEstimator(FisherModelEstimator):
     def features(self, scores: Tensor, metric: Metric) -> tuple[Tensor, Tensor]:
         """Features ``batch x M x r`` and their mean ``batch x r x m`` (weight space): the
         kernel's features and the registered embedding's feature mean."""
-        return self.kernel(metric).features(scores), self.feature_mean(metric)
+        kernel, mean = self._described(metric)
+        return kernel.features(scores), mean
 
     @abc.abstractmethod
     def rows(self, scores: Tensor, returns: Tensor, metric: Metric) -> Tensor:
@@ -174,7 +175,19 @@ class _BayesianEstimator(FisherModelEstimator):
     def feature_mean(self, metric: Metric) -> Tensor:
         """The features' mean (``r x m``) under the model's measure, from the embedding
         registered for the model's kernel and measure (:mod:`bq.embeddings.fisher`)."""
-        return embeddings.feature_mean(self.kernel(metric), self.measure(metric))
+        return self._described(metric)[1]
+
+    def _described(self, metric: Metric) -> tuple[FisherKernel, Tensor]:
+        """The kernel and its features' mean for ``metric``, built once per metric: the
+        repeated calls of an estimator built with its Fisher information, and the several
+        uses within one call, pay for them once."""
+        cached = self.__dict__.get("_description")
+        if cached is None or cached[0] is not metric:
+            kernel = self.kernel(metric)
+            mean = embeddings.feature_mean(kernel, self.measure(metric))
+            cached = (metric, kernel, mean)
+            self._description = cached
+        return cached[1], cached[2]
 
     @abc.abstractmethod
     def unscale(self, stats: Tensor, n: int) -> Tensor:
