@@ -264,19 +264,32 @@ class Metric:
         out.copy_(self.whiten_rows(ut))
         return out
 
+    def _cached(self, key: str, compute):
+        """``compute()``, kept for later calls, unless autograd tracks the metric's parts: then
+        every call builds its own (a graph is freed by its backward pass, and a factor cached
+        without one would cut the gradient off)."""
+        if torch.is_grad_enabled() and any(p.requires_grad for p in self.parts):
+            return compute()
+        if key not in self._cache:
+            self._cache[key] = compute()
+        return self._cache[key]
+
     def _inverse_cholesky(self) -> Tensor:
         """:math:`L^{-1}` (cached; for small ``n`` only)."""
-        if "inverse_chol" not in self._cache:
+
+        def compute() -> Tensor:
             chol = self.cholesky()
             eye = torch.eye(self.n, dtype=chol.dtype, device=chol.device)
-            self._cache["inverse_chol"] = torch.linalg.solve_triangular(chol, eye, upper=False)
-        return self._cache["inverse_chol"]
+            return torch.linalg.solve_triangular(chol, eye, upper=False)
+
+        return self._cached("inverse_chol", compute)
 
     def cholesky(self) -> Tensor:
-        """Lower Cholesky factor of the dense matrix (cached)."""
-        if "chol" not in self._cache:  # jitter, if any, is reported with a NumericalWarning
-            self._cache["chol"] = _linalg.cholesky(self.to_dense(), name="Fisher information")
-        return self._cache["chol"]
+        """Lower Cholesky factor of the dense matrix (cached; jitter, if any, is reported with a
+        NumericalWarning)."""
+        return self._cached(
+            "chol", lambda: _linalg.cholesky(self.to_dense(), name="Fisher information")
+        )
 
     def inverse_operator(self) -> LinearOperator:
         """:math:`G^{-1}` as a lazy operator: diagonal, diagonal minus low rank (Woodbury),
@@ -349,12 +362,14 @@ class Metric:
     # -- structured pieces -------------------------------------------------------------------
     def _capacitance_cholesky(self) -> Tensor:
         """Cholesky factor of :math:`I + V^\\top D^{-1} V` (``k x k``, cached)."""
-        if "cap" not in self._cache:
+
+        def compute() -> Tensor:
             v, d = self.parts
             cap = v.mT @ (v / d.unsqueeze(-1))
             cap.diagonal(dim1=-2, dim2=-1).add_(1.0)
-            self._cache["cap"] = torch.linalg.cholesky(cap)
-        return self._cache["cap"]
+            return torch.linalg.cholesky(cap)
+
+        return self._cached("cap", compute)
 
     def _woodbury_root(self) -> Tensor:
         """:math:`W = D^{-1} V L_{cap}^{-\\top}` (``n x k``): :math:`G^{-1} = D^{-1} - W W^\\top`
@@ -364,9 +379,7 @@ class Metric:
         return torch.linalg.solve_triangular(cap, (v / d.unsqueeze(-1)).mT, upper=False).mT
 
     def _kron_choleskys(self) -> tuple[Tensor, Tensor]:
-        if "kron" not in self._cache:
-            self._cache["kron"] = tuple(torch.linalg.cholesky(p) for p in self.parts)
-        return self._cache["kron"]
+        return self._cached("kron", lambda: tuple(torch.linalg.cholesky(p) for p in self.parts))
 
     @staticmethod
     def _kron_apply(rhs: Tensor, a: Tensor, b: Tensor, *, inverse: bool) -> Tensor:

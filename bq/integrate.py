@@ -83,8 +83,9 @@ def integrate(
     elif isinstance(noise, NoiseModel):
         if prior_mean is not None:
             raise UnsupportedError(
-                f"A fitted noise model ({type(noise).__name__}) takes a zero prior mean; got "
-                "`prior_mean`. Subtract the prior mean from `y` and add its integral instead."
+                f"A noise model object ({type(noise).__name__}) in bq.integrate takes a zero "
+                "prior mean; got `prior_mean`. Subtract the prior mean from `y` and add its "
+                "integral instead."
             )
         check_kernel(kernel)
         return noise.integral_posterior(kernel, measure, x, y)

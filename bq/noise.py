@@ -25,6 +25,7 @@ gradient models they use the models' features and sufficient statistics as well.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -40,7 +41,7 @@ from bq.exceptions import InputDataError, UnsupportedError
 from bq.inputs import check_outputs, check_points, kernel_like
 from bq.measures import Measure
 from bq.posterior import IntegralPosterior
-from bq.spectral import fit_spectrum, gram_spectrum
+from bq.spectral import Spectrum, fit_spectrum, gram_spectrum, spectral_posterior
 from bq.validation import as_tensor, check_finite, check_int, check_real
 
 __all__ = [
@@ -72,7 +73,11 @@ class NoiseModel:
 
     A subclass says whether it fits the noise of the full posterior itself (:attr:`exclusive`)
     and gives the posterior of a generic integrand (:meth:`integral_posterior`); the policy
-    gradient models of :mod:`bq.pg` read its parameters for their own, faster, solves.
+    gradient models of :mod:`bq.pg` choose their own, faster, solve by its type and read its
+    parameters (a fixed variance, a floor, exponents, degrees of freedom, a threshold).
+
+    Noise models are values: two are equal when their classes and parameters are, and a default
+    instance is equal to (and hashes like) its alias, so ``Sandwich() == "sandwich"``.
     """
 
     #: whether the model fits the noise of the full posterior itself: then no fixed noise,
@@ -85,13 +90,24 @@ class NoiseModel:
     def __eq__(self, other) -> bool:
         """Equal to a noise model of the same class and parameters, or to its alias."""
         if isinstance(other, str):
-            return self.alias == other and self == type(self)()
+            return self.alias == other and self._is_default()
         if type(other) is not type(self):
             return NotImplemented
-        return dataclasses.astuple(self) == dataclasses.astuple(other)
+        return _same_fields(self, other)
 
     def __hash__(self) -> int:
-        return hash((type(self), dataclasses.astuple(self)))
+        if self._is_default():
+            return hash(self.alias)  # equal to its alias: the same hash
+        return hash((type(self), *(_hashable(v) for v in _field_values(self))))
+
+    def __str__(self) -> str:
+        return self.alias if self._is_default() else repr(self)
+
+    def _is_default(self) -> bool:
+        """Whether this is its class's default instance (the one its alias names)."""
+        if self.alias is None or not dataclasses.is_dataclass(self):
+            return False
+        return _same_fields(self, type(self)())
 
     def integral_posterior(
         self, kernel: Kernel, measure: Measure, x: Tensor, y: Tensor
@@ -136,13 +152,15 @@ class Homoscedastic(NoiseModel):
     alias: ClassVar[str] = "homoscedastic"
     floor: float = FLOOR_NOISE
 
+    def __post_init__(self) -> None:
+        _check_floor(self)
+
     def integral_posterior(self, kernel, measure, x, y) -> IntegralPosterior:
-        fit = _KernelFit.of(kernel, measure, x, y, self.floor)
-        solve = fit.factor(fit.rho)
-        w = torch.cholesky_solve(fit.z, solve)  # C Z
-        mean = (w.mT @ fit.y).mT  # d x m
-        cov = fit.scale * (fit.z0 - fit.z.mT @ w)
-        return fit.posterior(mean, cov)
+        fit = _KernelFit.of(kernel, measure, x, y, self.floor)  # the outputs share the fit
+        mean, root = spectral_posterior(
+            fit.spectrum, fit.rho / fit.spectrum.unit_phi.square(), fit.z
+        )
+        return fit.posterior(mean, fit.scale * (fit.z0 - root.mT @ root))
 
 
 @dataclass(frozen=True, eq=False)
@@ -161,6 +179,22 @@ class Heteroscedastic(NoiseModel):
     alias: ClassVar[str] = "heteroscedastic"
     exponents: tuple[float, ...] = PROFILE_EXPONENTS
     floor: float = FLOOR_NOISE
+
+    def __post_init__(self) -> None:
+        _check_floor(self)
+        try:
+            exponents = tuple(float(e) for e in self.exponents)
+        except (TypeError, ValueError) as exc:
+            raise InputDataError(
+                f"Expected `Heteroscedastic.exponents` as a sequence of numbers, got "
+                f"{self.exponents!r}."
+            ) from exc
+        if not exponents or not all(math.isfinite(e) for e in exponents):
+            raise InputDataError(
+                "Expected `Heteroscedastic.exponents` as a non-empty sequence of finite numbers, "
+                f"got {self.exponents!r}."
+            )
+        object.__setattr__(self, "exponents", exponents)
 
 
 @dataclass(frozen=True, eq=False)
@@ -187,6 +221,7 @@ class Sandwich(NoiseModel):
     floor: float = FLOOR_NOISE
 
     def __post_init__(self) -> None:
+        _check_floor(self)
         object.__setattr__(
             self, "min_df", check_real(self.min_df, "Sandwich.min_df", minimum=2.0, strict=True)
         )
@@ -198,14 +233,18 @@ class Sandwich(NoiseModel):
                 f"A sandwich posterior needs at least 3 points (a leave-one-out residual per "
                 f"point of a fitted model); `x` has {fit.num_points}."
             )
-        terms = sandwich_kernel_space(fit.gram, fit.z, fit.z0, fit.y, fit.rho.reshape(1, 1))
-        w, df = terms.weights, terms.residual_df.clamp_min(self.min_df)
-        mean = (w.mT @ fit.y).mT  # d x m
-        noise = terms.loo.square().clamp_min(self.floor * fit.scale)  # M x d
-        cov = fit.scale * terms.bias + w.mT.unsqueeze(-3) @ (noise.mT.unsqueeze(-1) * w)
-        cov = 0.5 * (cov + cov.mT) * (df / (df - 2.0))
-        cov = cap_at_prior(cov, (fit.scale * fit.z0).expand_as(cov))
-        return fit.posterior(mean, cov, df=float(df))
+        # each output on its own (its ratio, scale and residuals), as Model 1's components
+        fits = [fit.column(j) for j in range(fit.y.shape[-1])]
+        terms = [sandwich_kernel_space(f.gram, f.z, f.z0, f.y, f.rho.reshape(1, 1)) for f in fits]
+        df = min(float(t.residual_df.clamp_min(self.min_df)) for t in terms)  # the fewest
+        means, covs = [], []
+        for f, t in zip(fits, terms, strict=True):
+            noise = t.loo.square().clamp_min(self.floor * f.scale)  # M x 1
+            cov = f.scale * t.bias + t.weights.mT @ (noise * t.weights)
+            cov = 0.5 * (cov + cov.mT) * (df / (df - 2.0))
+            means.append((t.weights.mT @ f.y).mT)  # 1 x m
+            covs.append(cap_at_prior(cov, f.scale * f.z0))
+        return fit.posterior(torch.cat(means), torch.stack(covs), df=df)
 
 
 @dataclass(frozen=True, eq=False)
@@ -250,10 +289,46 @@ class Sparse(NoiseModel):
         object.__setattr__(self, "threshold", value)
 
 
+def _check_floor(model: NoiseModel) -> None:
+    """A noise model's ``floor``: a finite number ``>= 0``."""
+    name = f"{type(model).__name__}.floor"
+    object.__setattr__(model, "floor", check_real(model.floor, name, minimum=0.0))
+
+
+def _field_values(model: NoiseModel) -> tuple:
+    return tuple(getattr(model, f.name) for f in dataclasses.fields(model))
+
+
+def _same_fields(a: NoiseModel, b: NoiseModel) -> bool:
+    """Field by field (tensors by value), without copying."""
+    if not dataclasses.is_dataclass(a):
+        return a is b
+    for x, y in zip(_field_values(a), _field_values(b), strict=True):
+        if isinstance(x, Tensor) or isinstance(y, Tensor):
+            if not (isinstance(x, Tensor) and isinstance(y, Tensor) and torch.equal(x, y)):
+                return False
+        elif x != y:
+            return False
+    return True
+
+
+def _hashable(value):
+    if isinstance(value, Tensor):
+        return ("tensor", tuple(value.shape), value.sum().item())
+    return value
+
+
 def cap_at_prior(cov: Tensor, prior: Tensor) -> Tensor:
     """``cov`` with its eigenvalues relative to ``prior`` (SPD) capped at 1: the largest matrix
     below both in the Loewner order that shares ``cov``'s generalised eigenvectors. A posterior
-    is never wider than its prior, even where a sandwich estimate of few samples would be."""
+    is never wider than its prior, even where a sandwich estimate of few samples would be. Where
+    the prior is zero (an output scale fitted to zero values), the posterior is the point mass."""
+    degenerate = ~(prior.diagonal(dim1=-2, dim2=-1) > 0).all(-1)  # batch
+    if bool(degenerate.any()):
+        eye = torch.eye(prior.shape[-1], dtype=prior.dtype, device=prior.device)
+        safe = torch.where(degenerate[..., None, None], eye, prior)
+        capped = cap_at_prior(torch.where(degenerate[..., None, None], 0.0, cov), safe)
+        return torch.where(degenerate[..., None, None], 0.0, capped)
     chol = torch.linalg.cholesky(prior)
     inner = torch.linalg.solve_triangular(chol, cov, upper=False)
     inner = torch.linalg.solve_triangular(chol, inner.mT, upper=False)  # L^-1 Cov L^-T
@@ -266,14 +341,14 @@ def cap_at_prior(cov: Tensor, prior: Tensor) -> Tensor:
 
 @dataclass(frozen=True)
 class SandwichTerms:
-    """The pieces of a sandwich posterior (unit-scale prior, noise ratio ``lam``).
+    r"""The pieces of a sandwich posterior (unit-scale prior, noise ratio ``lam``).
 
     Attributes:
         weights: ``W`` (``... x M x m``): the posterior mean is :math:`W^\top y`.
         loo: the leave-one-out residuals (``... x M x d``).
         bias: :math:`Z_0 - 2 W^\top Z + W^\top K W`, the prior variance of the interpolation
             error (``... x m x m``).
-        residual_df: :math:`M - \\mathrm{tr}\\, H` with ``H`` the hat matrix (``...``).
+        residual_df: :math:`M - \mathrm{tr}\, H` with ``H`` the hat matrix (``...``).
     """
 
     weights: Tensor
@@ -283,8 +358,8 @@ class SandwichTerms:
 
 
 def sandwich_weight_space(phi: Tensor, a: Tensor, y: Tensor, lam: Tensor) -> SandwichTerms:
-    """:class:`SandwichTerms` of features ``phi`` (``... x M x r``) with mean ``a`` (``... x r x
-    m``): :math:`W = \\Phi (\\Phi^\top \\Phi + \\lambda I)^{-1} a`, leverages from the same
+    r""":class:`SandwichTerms` of features ``phi`` (``... x M x r``) with mean ``a`` (``... x r x
+    m``): :math:`W = \Phi (\Phi^\top \Phi + \lambda I)^{-1} a`, leverages from the same
     factor. ``lam`` is ``... x 1 x 1``."""
     eye = torch.eye(phi.shape[-1], dtype=phi.dtype, device=phi.device)
     chol = _linalg.cholesky(phi.mT @ phi + lam * eye, name="sandwich precision")
@@ -343,6 +418,8 @@ class _KernelFit:
     y: Tensor
     rho: Tensor
     scale: Tensor
+    spectrum: Spectrum
+    floor: float
     output_shape: torch.Size
     component_shape: torch.Size
     dtype: torch.dtype
@@ -356,7 +433,7 @@ class _KernelFit:
         x = check_points(x, measure)
         y = check_finite(as_tensor(y, "y", dtype=x.dtype, device=x.device), "y")
         Y, output_shape = check_outputs(y, x)
-        if x.dim() > 2 or Y.dim() > 2 or measure.batch_shape:
+        if x.dim() > 2 or Y.dim() > 2 or measure.batch_shape or kernel.batch_shape:
             raise UnsupportedError(
                 "A fitted noise model in bq.integrate takes one problem (x of shape `M x D`, no "
                 f"batch dimensions), got x {tuple(x.shape)} and y {tuple(y.shape)}."
@@ -368,19 +445,26 @@ class _KernelFit:
             z = kernel_mean(kernel, measure.to(dtype=x.dtype, device=x.device), x).double()
             z0 = initial_variance(kernel, measure.to(dtype=x.dtype, device=x.device)).double()
         ys = Y.double()
-        rho, scale, _ = fit_spectrum(gram_spectrum(gram, ys), None)
+        spec = gram_spectrum(gram, ys)
+        rho, scale, _ = fit_spectrum(spec, None)
         rho = rho.clamp_min(floor)
-        return cls(gram, z, z0, ys, rho, scale, output_shape, measure.event_shape, x.dtype)
+        event = measure.event_shape
+        return cls(gram, z, z0, ys, rho, scale, spec, floor, output_shape, event, x.dtype)
+
+    def column(self, j: int) -> _KernelFit:
+        """The fit of output ``j`` alone (itself when there is one output)."""
+        if self.y.shape[-1] == 1:
+            return self
+        y = self.y[:, j : j + 1]
+        spec = gram_spectrum(self.gram, y)
+        rho, scale, _ = fit_spectrum(spec, None)
+        return dataclasses.replace(
+            self, y=y, rho=rho.clamp_min(self.floor), scale=scale, spectrum=spec
+        )
 
     @property
     def num_points(self) -> int:
         return self.gram.shape[-1]
-
-    def factor(self, rho: Tensor) -> Tensor:
-        """The Cholesky factor of ``K + rho I``."""
-        matrix = self.gram.clone()
-        matrix.diagonal().add_(rho)
-        return _linalg.cholesky(matrix, name="kernel matrix plus fitted noise")
 
     def posterior(self, mean: Tensor, cov: Tensor, df: float | None = None) -> IntegralPosterior:
         """The :class:`IntegralPosterior` of ``d x m`` means and ``d' x m x m`` covariances."""

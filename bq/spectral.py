@@ -281,7 +281,7 @@ def spectral_posterior(spec: Spectrum, ratio: Tensor, embedding: Tensor) -> tupl
 
 
 #: per-output matrices are decomposed this many entries at a time (``d' M^2`` in all)
-CHUNK_ENTRIES = 2**25  # also bq.integrate's
+CHUNK_ENTRIES = 2**25  # also bq.solve's
 
 
 def gram_scale(
@@ -341,12 +341,12 @@ def gram_scale(
 
 @dataclass(frozen=True)
 class SpectralFit:
-    """The homoscedastic noise fitted on a spectrum and the unit-scale posterior at it.
+    r"""The homoscedastic noise fitted on a spectrum and the unit-scale posterior at it.
 
     Attributes:
         rho: ``batch`` fitted noise in the user's units, at least the floor.
         scale: ``batch`` fitted output scale :math:`s^2`.
-        ratio: ``batch`` standardised noise :math:`\rho / u_\\phi^2`.
+        ratio: ``batch`` standardised noise :math:`\rho / u_\phi^2`.
         mean: ``batch x d x m`` posterior mean (unit-scale prior).
         part: the weight-space covariance or the kernel-space root (:func:`spectral_posterior`).
         neg_log_likelihood: ``batch`` negative log marginal likelihood at the fit (with

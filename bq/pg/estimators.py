@@ -26,7 +26,9 @@ from bq.exceptions import InputDataError
 from bq.kernels.fisher import FisherKernel, QuadraticFisherKernel
 from bq.measures import ScoreGradientMeasure, ScoreMeasure
 from bq.noise import (
+    FLOOR_NOISE,
     PROFILE_EXPONENTS,
+    Fixed,
     Heteroscedastic,
     NoiseModel,
     RewardNoise,
@@ -55,6 +57,16 @@ from bq.pg.interface import FisherModelEstimator, GradientEstimator
 from bq.pg.monte_carlo import MonteCarlo
 from bq.pg.posterior import GradientPosterior
 from bq.validation import broadcast_shapes, check_real, spd_defect
+
+#: the aliases of the noise models (kept for code that read them here)
+NOISE_MODELS = ("homoscedastic", "heteroscedastic", "sandwich")
+
+#: the noise models that fit the full posterior's noise: they take no `noise`, `reward_noise`
+#: or `sparsify`
+FITTED_NOISE_MODELS = ("heteroscedastic", "sandwich")
+
+#: the fewest degrees of freedom of a sandwich posterior's Student-t intervals (the default)
+SANDWICH_MIN_DF = Sandwich.min_df
 
 __all__ = [
     "PROFILE_EXPONENTS",
@@ -127,10 +139,7 @@ class _BayesianEstimator(FisherModelEstimator):
         noise_model: str | NoiseModel = "homoscedastic",
     ) -> None:
         noise_model = as_noise_model(noise_model)
-        if isinstance(noise_model, RewardNoise) and reward_noise is None:
-            reward_noise = noise_model
-        if isinstance(noise_model, Sparse) and sparsify is None:
-            sparsify = noise_model.threshold
+        noise, reward_noise, sparsify = _keywords_of(noise_model, noise, reward_noise, sparsify)
         if reward_noise is not None and not isinstance(reward_noise, RewardNoise):
             raise InputDataError(
                 f"Expected `reward_noise` to be a RewardNoise or None, got "
@@ -141,6 +150,9 @@ class _BayesianEstimator(FisherModelEstimator):
         self.reward_noise = reward_noise
         self.sparsify = check_sparsify(sparsify)
         self.noise_model = _check_noise_model(noise_model, self.noise, reward_noise, sparsify)
+        floor = getattr(noise_model, "floor", None)  # a fitted noise model's own floor
+        if floor is not None and floor != FLOOR_NOISE:
+            self.floor_noise = floor
 
     @property
     def exclusive_noise(self) -> bool:
@@ -181,13 +193,21 @@ class _BayesianEstimator(FisherModelEstimator):
         """The kernel and its features' mean for ``metric``, built once per metric: the
         repeated calls of an estimator built with its Fisher information, and the several
         uses within one call, pay for them once."""
+        tracked = torch.is_grad_enabled() and any(p.requires_grad for p in metric.parts)
+        key = (metric, self.kernel_key())
         cached = self.__dict__.get("_description")
-        if cached is None or cached[0] is not metric:
+        if tracked or cached is None or cached[0] is not key[0] or cached[1] != key[1]:
             kernel = self.kernel(metric)
             mean = embeddings.feature_mean(kernel, self.measure(metric))
-            cached = (metric, kernel, mean)
+            if tracked:  # a graph of its own for every call
+                return kernel, mean
+            cached = (*key, kernel, mean)
             self._description = cached
-        return cached[1], cached[2]
+        return cached[2], cached[3]
+
+    def kernel_key(self) -> object:
+        """What the kernel depends on besides the metric (Model 2: its constant)."""
+        return None
 
     @abc.abstractmethod
     def unscale(self, stats: Tensor, n: int) -> Tensor:
@@ -285,6 +305,32 @@ def _check_noise_model(noise_model: NoiseModel, noise, reward_noise, sparsify) -
     return noise_model
 
 
+def _keywords_of(noise_model: NoiseModel, noise, reward_noise, sparsify):
+    """``noise``, ``reward_noise`` and ``sparsify`` with what a :class:`~bq.noise.Fixed`,
+    :class:`~bq.noise.RewardNoise` or :class:`~bq.noise.Sparse` noise model stands for; the same
+    thing given twice, differently, is an error."""
+    given = {Fixed: ("noise", noise), RewardNoise: ("reward_noise", reward_noise)}
+    given[Sparse] = ("sparsify", sparsify)
+    if type(noise_model) not in given:
+        return noise, reward_noise, sparsify
+    name, value = given[type(noise_model)]
+    implied = {Fixed: lambda m: m.variance, RewardNoise: lambda m: m, Sparse: lambda m: m.threshold}
+    own = implied[type(noise_model)](noise_model)
+    if value is not None and not (value is own or _equal(value, own)):
+        raise InputDataError(
+            f"`noise_model={noise_model!r}` and `{name}={value!r}` say different things; give "
+            "one of them."
+        )
+    out = {"noise": noise, "reward_noise": reward_noise, "sparsify": sparsify, name: own}
+    return out["noise"], out["reward_noise"], out["sparsify"]
+
+
+def _equal(a, b) -> bool:
+    if isinstance(a, Tensor) or isinstance(b, Tensor):
+        return isinstance(a, Tensor) and isinstance(b, Tensor) and torch.equal(a, b)
+    return a == b
+
+
 def _alias(noise_model: NoiseModel):
     """The string alias of a default noise model (as users wrote it), else the object."""
     return noise_model.alias if noise_model == noise_model.alias else noise_model
@@ -314,7 +360,11 @@ class Model1(_BayesianEstimator):
             scale integrated out: a Student-t posterior) or ``"sandwich"`` (the homoscedastic
             mean with a leave-one-out sandwich variance and Student-t intervals: the best
             calibrated, see ``docs/calibration.md``). The last two fit each component on its
-            own, so the covariance stays diagonal.
+            own, so the covariance stays diagonal. Or a :class:`bq.noise.NoiseModel`: the
+            strings are aliases of ``Homoscedastic()``, ``Heteroscedastic()`` and
+            ``Sandwich()``, whose parameters (``floor``, ``exponents``, ``min_df``) can be set;
+            ``bq.noise.Fixed(v)``, ``RewardNoise(...)`` and ``Sparse(t)`` stand for ``noise=v``,
+            ``reward_noise=`` and ``sparsify=t``.
     """
 
     per_output = True
@@ -411,7 +461,7 @@ class Model2(_BayesianEstimator):
             With a structured Fisher operator the sparsified covariance is kept lazy too.
         noise_model: ``"homoscedastic"`` (default), ``"heteroscedastic"`` or ``"sandwich"``,
             as in :class:`Model1` (one fit for the whole gradient; the sandwich covariance is a
-            dense ``n x n`` matrix).
+            dense ``n x n`` matrix), or a :class:`bq.noise.NoiseModel`.
     """
 
     def __init__(
@@ -422,10 +472,13 @@ class Model2(_BayesianEstimator):
         *,
         bias: float | None = None,
         sparsify: float | None = None,
-        noise_model: str = "homoscedastic",
+        noise_model: str | NoiseModel = "homoscedastic",
     ) -> None:
         super().__init__(fisher, noise, reward_noise, sparsify=sparsify, noise_model=noise_model)
         self.bias = None if bias is None else check_real(bias, "bias", minimum=0.0)
+
+    def kernel_key(self) -> object:
+        return self.bias
 
     def constant(self, n: int) -> float:
         """The kernel's constant :math:`c` for ``n`` parameters (``n`` when ``bias=None``)."""

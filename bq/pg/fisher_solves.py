@@ -34,7 +34,13 @@ from bq.kernels.nystrom import NystromKernel
 from bq.noise import cap_at_prior, sandwich_kernel_space, sandwich_weight_space
 from bq.pg._checks import match_noise
 from bq.pg.posterior import GradientPosterior
-from bq.solve import accumulate_statistics, kernel_space, statistics_solve, weight_space
+from bq.solve import (
+    STATISTICS_CHUNK,
+    accumulate_statistics,
+    kernel_space,
+    statistics_solve,
+    weight_space,
+)
 from bq.sparsify import ald_dictionary
 from bq.spectral import (
     feature_spectrum,
@@ -80,9 +86,6 @@ class SolvePieces:
     solver: Callable[[Tensor], Tensor] | None
     dictionary_mean: Tensor | None
 
-
-#: paths per chunk of the sufficient statistics (the chunk's rows stay in cache)
-STATISTICS_CHUNK = 32768
 
 #: the heteroscedastic profile's floor, relative to its mean over the sample
 PROFILE_FLOOR = 1e-2

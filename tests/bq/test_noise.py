@@ -151,3 +151,92 @@ def test_a_batch_of_fisher_matrices_is_a_batch_of_problems(model, alias):
         one = model(fisher=fishers[i], noise_model=alias).estimate(u[i], r[i])
         torch.testing.assert_close(batched.mean[i], one.mean, rtol=1e-10, atol=1e-12)
         torch.testing.assert_close(batched.covariance[i], one.covariance, rtol=1e-10, atol=1e-12)
+
+
+def test_noise_models_are_values():
+    assert Sandwich() in {"sandwich"} and str(Sandwich()) == "sandwich"
+    assert str(Sandwich(min_df=4.0)).startswith("Sandwich(")
+    assert Fixed(torch.ones(3)) == Fixed(torch.ones(3)) and Fixed(0.1) != Fixed(0.2)
+    assert Heteroscedastic(exponents=[0, 1]).exponents == (0.0, 1.0)
+    hash(Heteroscedastic(exponents=[0, 1]))
+    with pytest.raises(InputDataError, match=r"Homoscedastic\.floor"):
+        Homoscedastic(floor=-1.0)
+    with pytest.raises(InputDataError, match=r"Sandwich\.floor"):
+        Sandwich(floor=float("nan"))
+    with pytest.raises(InputDataError, match=r"Heteroscedastic\.exponents"):
+        Heteroscedastic(exponents=())
+
+
+def test_sandwich_fits_each_output_on_its_own():
+    """An output's mean does not depend on the other outputs; its variance only through the
+    common degrees of freedom (the fewest of the outputs')."""
+    kernel, measure, x, y = _problem()
+    other = 100.0 * torch.cos(3 * x[:, 0])
+    both = bq.integrate(kernel, measure, x, torch.stack([y, other], -1), noise=Sandwich())
+    alone = bq.integrate(kernel, measure, x, y, noise=Sandwich())
+    torch.testing.assert_close(both.mean[0], alone.mean, rtol=1e-12, atol=1e-14)
+    inflation = (alone.df / (alone.df - 2)) / (both.df / (both.df - 2))
+    torch.testing.assert_close(both.variance[0] * inflation, alone.variance, rtol=1e-10, atol=0)
+    assert both.df <= alone.df
+
+
+def test_fixed_and_floors_reach_the_estimators():
+    u = gaussian_bandit_scores(40, generator=torch.Generator().manual_seed(6))
+    r = u[:, 0] + 0.5 * u[:, 1]
+    g = torch.diag(torch.tensor([1.0, 2.0], dtype=torch.float64))
+    a = bq.pg.Model2(fisher=g, noise_model=Fixed(0.5)).estimate(u, r)
+    b = bq.pg.Model2(fisher=g, noise=0.5).estimate(u, r)
+    assert torch.equal(a.mean, b.mean) and torch.equal(a.covariance, b.covariance)
+
+    class Floored(bq.pg.Model1):
+        floor_noise = 0.3
+
+    a = bq.pg.Model1(fisher=g, noise_model=Homoscedastic(floor=0.3)).estimate(u, r)
+    b = Floored(fisher=g).estimate(u, r)
+    assert torch.equal(a.mean, b.mean) and torch.equal(a.covariance, b.covariance)
+    assert not torch.equal(a.mean, bq.pg.Model1(fisher=g).estimate(u, r).mean)
+    with pytest.raises(InputDataError, match="say different things"):
+        bq.pg.Model2(fisher=g, noise=0.1, noise_model=Fixed(0.5))
+    with pytest.raises(InputDataError, match="say different things"):
+        bq.pg.Model1(fisher=g, sparsify=1e-3, noise_model=Sparse(1e-6))
+
+
+def test_the_cached_kernel_keeps_gradients_and_the_constant():
+    """The models build their kernel once per metric, but not under autograd: a call with
+    gradients after one without still differentiates, a Fisher given per call gets a graph each
+    time, and a changed constant of Model 2 is seen."""
+    u = gaussian_bandit_scores(40, generator=torch.Generator().manual_seed(7))
+    r = u[:, 0] + 0.5 * u[:, 1]
+    d = torch.tensor([1.0, 2.0], dtype=torch.float64, requires_grad=True)
+    for model in (bq.pg.Model1, bq.pg.Model2):
+        est = model(fisher=torch.diag(d), noise=0.1)
+        with torch.no_grad():
+            est.estimate(u, r)
+        (grad,) = torch.autograd.grad(est.estimate(u, r).mean.sum(), d)
+        (fresh,) = torch.autograd.grad(
+            model(fisher=torch.diag(d), noise=0.1).estimate(u, r).mean.sum(), d
+        )
+        torch.testing.assert_close(grad, fresh, rtol=1e-12, atol=0)
+        per_call = model(noise=0.1)
+        for _ in range(2):
+            (grad,) = torch.autograd.grad(
+                per_call.estimate(u, r, fisher=torch.diag(d)).mean.sum(), d
+            )
+            torch.testing.assert_close(grad, fresh, rtol=1e-12, atol=0)
+    est = bq.pg.Model2(fisher=torch.eye(2, dtype=torch.float64), noise=0.1)
+    first = est.estimate(u, r).mean
+    est.bias = 0.0
+    assert not torch.equal(first, est.estimate(u, r).mean)
+    fresh = bq.pg.Model2(fisher=torch.eye(2, dtype=torch.float64), noise=0.1, bias=0.0)
+    assert torch.equal(est.estimate(u, r).mean, fresh.estimate(u, r).mean)
+
+
+def test_zero_values_give_the_point_mass():
+    kernel, measure, x, _ = _problem()
+    post = bq.integrate(kernel, measure, x, torch.zeros(30, dtype=torch.float64), noise=Sandwich())
+    assert float(post.mean) == 0.0 and float(post.variance) == 0.0
+    u = gaussian_bandit_scores(20, generator=torch.Generator().manual_seed(8))
+    g = torch.diag(torch.tensor([1.0, 2.0], dtype=torch.float64))
+    zero = bq.pg.Model2(fisher=g, noise_model="sandwich").estimate(u, torch.zeros(20).double())
+    assert torch.equal(zero.mean, torch.zeros(2).double())
+    assert torch.equal(zero.covariance, torch.zeros(2, 2).double())
