@@ -115,7 +115,7 @@ RTOL = 1e-8
 NYSTROM_RTOL = 1e-6
 FLOOR_NOISE = 1e-8  # the estimators' smallest fitted noise (``floor_noise``)
 EPS = float(np.finfo(np.float64).eps)
-RCOND_FACTOR = 10.0  # bq._validation.RCOND_FACTOR
+RCOND_FACTOR = 10.0  # bq.validation.RCOND_FACTOR
 TIE_RTOL = 1e-9  # bq.fitting.TIE_RTOL
 
 
