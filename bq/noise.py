@@ -239,8 +239,7 @@ class Sandwich(NoiseModel):
         df = min(float(t.residual_df.clamp_min(self.min_df)) for t in terms)  # the fewest
         means, covs = [], []
         for f, t in zip(fits, terms, strict=True):
-            noise = t.loo.square().clamp_min(self.floor * f.scale)  # M x 1
-            cov = f.scale * t.bias + t.weights.mT @ (noise * t.weights)
+            cov = t.covariance(f.scale, self.floor)
             cov = 0.5 * (cov + cov.mT) * (df / (df - 2.0))
             means.append((t.weights.mT @ f.y).mT)  # 1 x m
             covs.append(cap_at_prior(cov, f.scale * f.z0))
@@ -355,6 +354,14 @@ class SandwichTerms:
     loo: Tensor
     bias: Tensor
     residual_df: Tensor
+
+    def covariance(self, scale: Tensor, floor: float) -> Tensor:
+        r"""The sandwich covariance before its Student-t inflation,
+        :math:`s^2\, \mathrm{bias} + \sum_i W_i W_i^	op \hat e_i^2`, no sample quieter than
+        ``floor`` times :math:`s^2` (an exact fit has no residual: its error is the floor's
+        shrinkage); ``scale`` broadcasts against ``... x 1 x 1``."""
+        noise = self.loo.square().clamp_min(floor * scale)
+        return scale * self.bias + self.weights.mT @ (noise * self.weights)
 
 
 def sandwich_weight_space(phi: Tensor, a: Tensor, y: Tensor, lam: Tensor) -> SandwichTerms:

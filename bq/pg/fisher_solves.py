@@ -279,12 +279,9 @@ def sandwich_posterior(model, scores, values, metric, weight=None) -> GradientPo
         terms = sandwich_weight_space(basis, emb, y, lam)
     else:
         terms = sandwich_kernel_space(basis, emb, model.sandwich_prior(metric, n, basis), y, lam)
-    w, loo, bias, residual_df = terms.weights, terms.loo, terms.bias, terms.residual_df
-    mean = (w.mT @ y)[..., 0]  # ... x k
-    # no path is taken as quieter than the fit's noise floor (an exact fit has no residual,
-    # and its error is the floor's shrinkage)
-    noise = loo.square().clamp_min((model.floor_noise * scale)[..., None, None])
-    cov = scale[..., None, None] * bias + w.mT @ (noise * w)
+    residual_df = terms.residual_df
+    mean = (terms.weights.mT @ y)[..., 0]  # ... x k
+    cov = terms.covariance(scale[..., None, None], model.floor_noise)
     # intervals: Student-t with the residual degrees of freedom (the fewest of Model 1's
     # components), whose variance is the sandwich's times df / (df - 2)
     if per:
