@@ -12,13 +12,14 @@
 from __future__ import annotations
 
 import argparse
+import itertools
 import math
 import sys
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
-from bpg.jsonio import write_json
+from bpg.jsonio import nonfinite_as_null, nonfinite_paths, write_json
 
 __all__ = [
     "Parser",
@@ -201,7 +202,20 @@ def writable_file(path: Path, option: str) -> Path:
 
 
 def report_json(out: object, path: Path, compact: bool = False) -> None:
-    """Write ``out`` as standard JSON (:func:`bpg.jsonio.write_json`) and say what was written."""
+    """Write ``out`` as standard JSON (:func:`bpg.jsonio.write_json`) and say what was written.
+
+    A run's record with non-finite numbers (a diverged cost, say) is not lost after the work:
+    they are written as ``null``, and a line on stderr says where.
+    """
+    bad = [where for where, _ in itertools.islice(nonfinite_paths(out), 4)]
+    if bad:
+        more = ", ..." if len(bad) > 3 else ""
+        print(
+            f"bpg: note: non-finite numbers in {path.name} written as null (at "
+            f"{', '.join(bad[:3])}{more})",
+            file=sys.stderr,
+        )
+        out = nonfinite_as_null(out)
     size = write_json(out, path, compact=compact)
     print(f"wrote {path} ({_size(size)})")
 

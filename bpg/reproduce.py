@@ -46,7 +46,8 @@ __all__ = [
 ]
 
 #: the options that experiments take, beside ``--seed``, ``--out`` and ``--json``: keywords of
-#: ``add_argument`` (the help, and any default but ``None``, come from each :class:`Experiment`)
+#: ``add_argument`` (the help and the defaults, where not ``None``, come from each
+#: :class:`Experiment`; ``--no-plot`` is a flag, ``False`` unless given)
 OPTIONS: dict[str, dict] = {
     "--runs": {"type": integer(2)},
     "--env": {"type": env_id, "required": True, "metavar": "ID"},
@@ -312,7 +313,7 @@ class ExperimentParser(Parser):
     """The parser of one experiment: says ``required by `reproduce NAME``` for its ``--env``.
 
     Args:
-        experiment: The experiment's name (empty for ``bpg reproduce`` itself).
+        experiment: The experiment's name.
         *args: Passed to :class:`argparse.ArgumentParser`.
         **kwargs: Passed to :class:`argparse.ArgumentParser`.
     """
@@ -339,6 +340,11 @@ def add_experiments(reproduce: argparse.ArgumentParser, handler, threads) -> Non
         handler: What runs a parsed command line (:func:`run`, or a stand-in in tests).
         threads: ``threads(parser)`` adds ``--threads`` (accepted after the experiment too).
     """
+    for option in _every_option():  # written before the experiment's name: say where they go
+        reproduce.add_argument(
+            option, nargs="*", action=_AfterExperiment, default=argparse.SUPPRESS,
+            help=argparse.SUPPRESS,
+        )  # fmt: skip
     commands = reproduce.add_subparsers(
         dest="experiment", required=True, parser_class=ExperimentParser
     )
@@ -352,6 +358,24 @@ def add_experiments(reproduce: argparse.ArgumentParser, handler, threads) -> Non
         _add_options(sub, experiment)
         threads(sub)
         sub.set_defaults(**experiment.defaults, handler=handler)
+
+
+class _AfterExperiment(argparse.Action):
+    """An experiment's option given before the experiment's name: an error that says where it
+    goes (each experiment has its own options, after its name)."""
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        parser.error(
+            f"argument {option_string}: options come after the experiment's name "
+            f"(`bpg reproduce EXPERIMENT {option_string} ...`; `bpg reproduce EXPERIMENT --help` "
+            "lists them)"
+        )
+
+
+def _every_option() -> list[str]:
+    """The options of every experiment, and the ones they all take."""
+    options = {o for e in EXPERIMENTS.values() for o in e.options}
+    return sorted(options | set(SAMPLER) | {"--seed", "--out", "--json"})
 
 
 def _add_options(parser: argparse.ArgumentParser, experiment: Experiment) -> None:

@@ -10,7 +10,7 @@ import re
 import pytest
 
 import bq
-from bpg import choices, cli, gym_experiments, jsonio, reproduce, training, tuning
+from bpg import choices, cli, console, gym_experiments, jsonio, reproduce, training, tuning
 
 #: the options every experiment takes
 COMMON = {"--help", "--seed", "--out", "--json", "--threads"}
@@ -130,6 +130,16 @@ def test_an_option_of_another_experiment_is_refused_with_status_2(argv, expected
     assert status == 2 and err == [expected]
 
 
+@pytest.mark.parametrize("argv", [["--out", "x"], ["--runs", "50"], ["--no-plot"], ["--seed", "1"]])
+def test_an_option_before_the_experiment_says_where_it_goes(argv, no_work, capsys):
+    assert cli.main(["reproduce", *argv, "table2"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        f"bpg: error: argument {argv[0]}: options come after the experiment's name "
+        f"(`bpg reproduce EXPERIMENT {argv[0]} ...`; `bpg reproduce EXPERIMENT --help` lists them)"
+    ]
+
+
 def test_options_taken_by_several_experiments_name_them_all(no_work, capsys):
     assert cli.main(["reproduce", "calibration", "--estimators", "mc"]) == 2
     err = capsys.readouterr().err.strip()
@@ -217,3 +227,12 @@ def test_write_json_is_atomic_and_returns_the_size(tmp_path):
         jsonio.write_json({"x": math.nan}, path)
     assert json.loads(path.read_text()) == {"x": 1}  # the earlier file stands
     assert [p.name for p in tmp_path.iterdir()] == ["out.json"]
+
+
+def test_a_record_with_non_finite_numbers_is_written_with_null(tmp_path, capsys):
+    """A run's results are not lost after the work: NaN and infinity become null, with a note."""
+    path = tmp_path / "run.json"
+    console.report_json({"cost": [1.0, math.inf], "stderr": math.nan}, path)
+    assert json.loads(path.read_text()) == {"cost": [1.0, None], "stderr": None}
+    err = capsys.readouterr().err
+    assert "non-finite numbers in run.json written as null" in err and "cost[1]" in err
