@@ -236,3 +236,15 @@ def test_a_record_with_non_finite_numbers_is_written_with_null(tmp_path, capsys)
     assert json.loads(path.read_text()) == {"cost": [1.0, None], "stderr": None}
     err = capsys.readouterr().err
     assert "non-finite numbers in run.json written as null" in err and "cost[1]" in err
+
+
+def test_the_table_of_estimators_agrees_with_what_the_classes_declare():
+    """bpg.choices names the estimators without importing torch (a fast --help); what it says of
+    each must be what the class itself declares (bq.pg.interface)."""
+    import bq.pg
+    from bq.pg.interface import FisherUse
+
+    for estimator in choices.ESTIMATORS.values():
+        cls = getattr(bq.pg, estimator.cls)
+        assert estimator.needs_steps == cls.needs_steps, estimator.name
+        assert estimator.needs_fisher == (cls.fisher_use is FisherUse.PATHS), estimator.name
