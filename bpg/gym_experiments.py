@@ -204,11 +204,6 @@ def make_estimator(
     return bq.pg.BayesianActorCritic(discount=1.0, time_limit=time_limit, **options)
 
 
-def needs_fisher(name: str) -> bool:
-    """Whether the estimator ``name`` takes a Fisher information (:mod:`bpg.choices`)."""
-    return choices.ESTIMATORS[name].needs_fisher
-
-
 def fisher_source(theta: Tensor, batch: bq.pg.PathBatch):
     """A ``bq.pg.optimize`` Fisher source: :func:`step_fisher` of the batch's steps."""
     return step_fisher(batch.steps)

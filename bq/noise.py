@@ -35,14 +35,13 @@ from gpytorch.kernels import Kernel
 from torch import Tensor
 
 from bq import _linalg
-from bq.embeddings import initial_variance, kernel_mean
-from bq.embeddings.registry import check_pair
+from bq.embeddings.registry import resolve_pair
 from bq.exceptions import InputDataError, UnsupportedError
-from bq.inputs import check_outputs, check_points, kernel_like
+from bq.inputs import check_points, check_values, kernel_like
 from bq.measures import Measure
 from bq.posterior import IntegralPosterior
 from bq.spectral import Spectrum, fit_spectrum, gram_spectrum, spectral_posterior
-from bq.validation import as_tensor, check_finite, check_int, check_real
+from bq.validation import check_int, check_real
 
 __all__ = [
     "PROFILE_EXPONENTS",
@@ -438,36 +437,28 @@ class _KernelFit:
                 f"Expected `measure` to be a bq Measure, got {type(measure).__name__}."
             )
         x = check_points(x, measure)
-        y = check_finite(as_tensor(y, "y", dtype=x.dtype, device=x.device), "y")
-        Y, output_shape = check_outputs(y, x)
+        Y, output_shape = check_values(y, x)
         if x.dim() > 2 or Y.dim() > 2 or measure.batch_shape or kernel.batch_shape:
             raise UnsupportedError(
                 "A fitted noise model in bq.integrate takes one problem (x of shape `M x D`, no "
-                f"batch dimensions), got x {tuple(x.shape)} and y {tuple(y.shape)}."
+                f"batch dimensions), got x {tuple(x.shape)} and y {tuple(Y.shape)}."
             )
-        check_pair(kernel, measure)
+        pair = resolve_pair(kernel, measure.to(dtype=x.dtype, device=x.device))
         kernel = kernel_like(kernel, x)
         with torch.no_grad(), gpytorch.settings.lazily_evaluate_kernels(False):
             gram = kernel(x).to_dense().double()
-            z = kernel_mean(kernel, measure.to(dtype=x.dtype, device=x.device), x).double()
-            z0 = initial_variance(kernel, measure.to(dtype=x.dtype, device=x.device)).double()
+            z, z0 = (t.double() for t in pair.kernel_mean_and_initial_variance(kernel, x))
         ys = Y.double()
-        spec = gram_spectrum(gram, ys)
-        rho, scale, _ = fit_spectrum(spec, None)
-        rho = rho.clamp_min(floor)
         event = measure.event_shape
-        return cls(gram, z, z0, ys, rho, scale, spec, floor, output_shape, event, x.dtype)
+        return cls(gram, z, z0, ys, *_fitted(gram, ys, floor), floor, output_shape, event, x.dtype)
 
     def column(self, j: int) -> _KernelFit:
         """The fit of output ``j`` alone (itself when there is one output)."""
         if self.y.shape[-1] == 1:
             return self
         y = self.y[:, j : j + 1]
-        spec = gram_spectrum(self.gram, y)
-        rho, scale, _ = fit_spectrum(spec, None)
-        return dataclasses.replace(
-            self, y=y, rho=rho.clamp_min(self.floor), scale=scale, spectrum=spec
-        )
+        rho, scale, spec = _fitted(self.gram, y, self.floor)
+        return dataclasses.replace(self, y=y, rho=rho, scale=scale, spectrum=spec)
 
     @property
     def num_points(self) -> int:
@@ -480,3 +471,11 @@ class _KernelFit:
         post = IntegralPosterior(mean, cov, self.output_shape, self.component_shape)
         post.df = df  # Student-t intervals where the law is a t
         return post
+
+
+def _fitted(gram: Tensor, y: Tensor, floor: float) -> tuple[Tensor, Tensor, Spectrum]:
+    """The homoscedastic fit of ``y`` under the kernel matrix: the ratio (at least ``floor``),
+    the scale and the spectrum they came from."""
+    spec = gram_spectrum(gram, y)
+    rho, scale, _ = fit_spectrum(spec, None)
+    return rho.clamp_min(floor), scale, spec

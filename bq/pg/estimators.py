@@ -26,6 +26,7 @@ from bq.exceptions import InputDataError
 from bq.kernels.fisher import FisherKernel, QuadraticFisherKernel
 from bq.measures import ScoreGradientMeasure, ScoreMeasure
 from bq.noise import (
+    ALIASES,
     FLOOR_NOISE,
     PROFILE_EXPONENTS,
     Fixed,
@@ -59,11 +60,11 @@ from bq.pg.posterior import GradientPosterior
 from bq.validation import broadcast_shapes, check_real, spd_defect
 
 #: the aliases of the noise models (kept for code that read them here)
-NOISE_MODELS = ("homoscedastic", "heteroscedastic", "sandwich")
+NOISE_MODELS = tuple(ALIASES)
 
 #: the noise models that fit the full posterior's noise: they take no `noise`, `reward_noise`
 #: or `sparsify`
-FITTED_NOISE_MODELS = ("heteroscedastic", "sandwich")
+FITTED_NOISE_MODELS = tuple(name for name, cls in ALIASES.items() if cls.exclusive)
 
 #: the fewest degrees of freedom of a sandwich posterior's Student-t intervals (the default)
 SANDWICH_MIN_DF = Sandwich.min_df
@@ -286,7 +287,6 @@ class _BayesianEstimator(FisherModelEstimator):
         """The prior variance of one output's integral under the unit-scale prior."""
         return float(1 + n)
 
-    # -- solves ------------------------------------------------------------------------------
     def lazy_dictionary(self, metric: Metric) -> bool:
         """Whether a dictionary's posterior keeps its covariance as ``s^2 G - B^T B``."""
         return False
@@ -307,22 +307,25 @@ def _check_noise_model(noise_model: NoiseModel, noise, reward_noise, sparsify) -
 
 def _keywords_of(noise_model: NoiseModel, noise, reward_noise, sparsify):
     """``noise``, ``reward_noise`` and ``sparsify`` with what a :class:`~bq.noise.Fixed`,
-    :class:`~bq.noise.RewardNoise` or :class:`~bq.noise.Sparse` noise model stands for; the same
-    thing given twice, differently, is an error."""
-    given = {Fixed: ("noise", noise), RewardNoise: ("reward_noise", reward_noise)}
-    given[Sparse] = ("sparsify", sparsify)
-    if type(noise_model) not in given:
-        return noise, reward_noise, sparsify
-    name, value = given[type(noise_model)]
-    implied = {Fixed: lambda m: m.variance, RewardNoise: lambda m: m, Sparse: lambda m: m.threshold}
-    own = implied[type(noise_model)](noise_model)
-    if value is not None and not (value is own or _equal(value, own)):
+    :class:`~bq.noise.RewardNoise` or :class:`~bq.noise.Sparse` noise model stands for."""
+    if isinstance(noise_model, Fixed):
+        noise = _one_of(noise_model, "noise", noise, noise_model.variance)
+    elif isinstance(noise_model, RewardNoise):
+        reward_noise = _one_of(noise_model, "reward_noise", reward_noise, noise_model)
+    elif isinstance(noise_model, Sparse):
+        sparsify = _one_of(noise_model, "sparsify", sparsify, noise_model.threshold)
+    return noise, reward_noise, sparsify
+
+
+def _one_of(noise_model: NoiseModel, name: str, given, implied):
+    """What ``noise_model`` implies for the keyword ``name``; the keyword given too, and
+    differently, is an error."""
+    if given is not None and not (given is implied or _equal(given, implied)):
         raise InputDataError(
-            f"`noise_model={noise_model!r}` and `{name}={value!r}` say different things; give "
+            f"`noise_model={noise_model!r}` and `{name}={given!r}` say different things; give "
             "one of them."
         )
-    out = {"noise": noise, "reward_noise": reward_noise, "sparsify": sparsify, name: own}
-    return out["noise"], out["reward_noise"], out["sparsify"]
+    return implied
 
 
 def _equal(a, b) -> bool:

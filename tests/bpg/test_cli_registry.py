@@ -182,7 +182,6 @@ def test_the_experiments_and_the_parser_read_one_table_of_names():
     assert labels == gym_experiments.ESTIMATORS
     assert set(gym_experiments.LEARNING_RATES) == set(choices.ESTIMATORS)
     for name, estimator in choices.ESTIMATORS.items():
-        assert gym_experiments.needs_fisher(name) == estimator.needs_fisher
         assert isinstance(gym_experiments.make_estimator(name), getattr(bq.pg, estimator.cls))
     assert set(training.ESTIMATORS) == set(choices.LQR_ESTIMATORS) == {"mc", "model1", "model2"}
     assert training.FISHER_SOURCES == choices.FISHER_SOURCES
