@@ -247,3 +247,11 @@ def test_the_table_of_estimators_agrees_with_what_the_classes_declare():
         cls = getattr(bq.pg, estimator.cls)
         assert estimator.needs_steps == cls.needs_steps, estimator.name
         assert estimator.needs_fisher == (cls.fisher_use is FisherUse.PATHS), estimator.name
+
+
+def test_every_optimisation_figure_is_an_experiment():
+    """bpg reproduce's figures (their help in bpg.reproduce) are bpg's figures, no more."""
+    from bpg import optimization_experiments
+
+    assert set(reproduce._FIGURES) == set(optimization_experiments.FIGURES)
+    assert set(optimization_experiments.FIGURES) <= set(reproduce.EXPERIMENTS)
