@@ -47,8 +47,3 @@ def cholesky(matrix: Tensor, *, name: str = "kernel matrix plus noise", max_trie
         stacklevel=3,
     )
     return chol
-
-
-def dense(value) -> Tensor:
-    """``value`` as a dense tensor: a tensor as it is, a ``linear_operator`` operator evaluated."""
-    return value if isinstance(value, Tensor) else value.to_dense()

@@ -18,9 +18,9 @@ import math
 
 import torch
 from gpytorch.kernels import Kernel
+from linear_operator import to_dense
 from torch import Tensor
 
-from bq._linalg import dense
 from bq.exceptions import InputDataError, NumericalError
 from bq.inputs import check_kernel, kernel_like
 from bq.validation import (
@@ -111,7 +111,7 @@ def ald_dictionary(
 def _ald(kernel: Kernel, x: Tensor, threshold: float, max_size: int | None) -> Tensor:
     num, dtype = x.shape[0], x.dtype
     limit = num if max_size is None else min(max_size, num)
-    prior = dense(kernel(x, diag=True)).reshape(-1)
+    prior = to_dense(kernel(x, diag=True)).reshape(-1)
     if prior.shape != (num,):
         raise InputDataError(
             f"Expected `kernel` to give one prior variance per point ({num}), got shape "
@@ -135,7 +135,7 @@ def _ald(kernel: Kernel, x: Tensor, threshold: float, max_size: int | None) -> T
         rows = x.new_empty(min(limit, size + stop - start), stop - start)
         resid = diag.clone()
         if size:
-            cross = dense(kernel(x[kept], block))  # m x B
+            cross = to_dense(kernel(x[kept], block))  # m x B
             rows[:size] = torch.linalg.solve_triangular(chol[:size, :size], cross, upper=False)
             resid -= rows[:size].square().sum(0)
         pos = 0
@@ -154,7 +154,7 @@ def _ald(kernel: Kernel, x: Tensor, threshold: float, max_size: int | None) -> T
             chol[size, :size] = rows[:size, pos]
             chol[size, size] = root
             # the new dictionary point's row of L^-1 k(D, block), and the residuals it removes
-            column = dense(kernel(x[start + pos : start + pos + 1], block[pos:])).reshape(-1)
+            column = to_dense(kernel(x[start + pos : start + pos + 1], block[pos:])).reshape(-1)
             # a 1 x m by m x B product over whole rows (contiguous; faster than a gemv on a
             # sliced view, which BLAS threads poorly at this size)
             known = (chol[size : size + 1, :size] @ rows[:size])[0, pos:]

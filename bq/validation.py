@@ -77,14 +77,6 @@ def check_finite(tensor: Tensor, name: str) -> Tensor:
     return tensor
 
 
-def check_min_dim(tensor: Tensor, name: str, ndim: int, layout: str) -> Tensor:
-    if tensor.dim() < ndim:
-        raise InputDataError(
-            f"Expected `{name}` of shape `{layout}`, got shape {tuple(tensor.shape)}."
-        )
-    return tensor
-
-
 #: numerically singular: a reciprocal condition number below this many ``size * eps``
 RCOND_FACTOR = 10.0
 

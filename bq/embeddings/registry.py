@@ -190,7 +190,7 @@ def check_pair(kernel: Kernel, measure: Measure) -> Embedding:
     return resolve_pair(kernel, measure).embedding
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class ResolvedPair:
     """A (kernel, measure) pair looked up once, for a caller that needs several of its integrals.
 

@@ -5,11 +5,11 @@ from __future__ import annotations
 import gpytorch
 import torch
 from gpytorch.kernels import Kernel
+from linear_operator import to_dense
 from linear_operator.operators import LowRankRootLinearOperator, MatmulLinearOperator
 from torch import Tensor
 
 from bq import _linalg
-from bq._linalg import dense
 from bq.exceptions import InputDataError
 from bq.validation import as_tensor, check_finite
 
@@ -106,7 +106,7 @@ class NystromKernel(Kernel):
             if cached is not None:
                 return cached
         with gpytorch.settings.lazily_evaluate_kernels(False):
-            gram = dense(self.base_kernel(z, z)).to(z.dtype)
+            gram = to_dense(self.base_kernel(z, z)).to(z.dtype)
         chol = _linalg.cholesky(0.5 * (gram + gram.mT), name="inducing-point Gram K_ZZ")
         if state is not None:
             self._cache = (state, chol)
@@ -142,7 +142,7 @@ class NystromKernel(Kernel):
 
     def _cross(self, x: Tensor, z: Tensor) -> Tensor:
         """``k(x, Z)`` in ``x``'s dtype (a base kernel of another dtype promotes)."""
-        cross = dense(self.base_kernel(x, z))
+        cross = to_dense(self.base_kernel(x, z))
         return cross if cross.dtype == x.dtype else cross.to(x.dtype)
 
     def forward(self, x1: Tensor, x2: Tensor, diag: bool = False, **params):

@@ -100,7 +100,8 @@ class Measure(abc.ABC):
         return False
 
     def to(self, dtype: torch.dtype | None = None, device=None) -> Measure:
-        """A copy of the measure, of the same type, with its tensors in ``dtype`` on ``device``.
+        """The measure with its tensors in ``dtype`` on ``device``: itself when they already are
+        (as ``Tensor.to``), else a copy of the same type.
 
         The default converts every tensor attribute (floating ones to ``dtype``, all to
         ``device``) and copies the others, so a subclass's own state comes along. Like

@@ -28,12 +28,13 @@ import warnings
 import gpytorch
 import torch
 from gpytorch.kernels import Kernel
+from linear_operator import to_dense
 from linear_operator.operators import (
     LowRankRootLinearOperator,
 )
 from torch import Tensor
 
-from bq._linalg import cholesky, dense
+from bq._linalg import cholesky
 from bq._metric import Metric, MetricLike, as_metric, metric_at
 from bq.exceptions import InputDataError, NumericalError, NumericalWarning, UnsupportedError
 from bq.pg._checks import check_fisher, check_sparsify
@@ -307,7 +308,7 @@ class _Hyperparameters(torch.nn.Module):
         )
 
     def state_gram(self, x1: Tensor, x2: Tensor | None = None) -> Tensor:
-        return dense(self.state(x1, x1 if x2 is None else x2))
+        return to_dense(self.state(x1, x1 if x2 is None else x2))
 
     def kernel(self, x: Tensor, fisher_gram: Tensor) -> Tensor:
         return self.state_gram(x) + self._fisher() * fisher_gram
@@ -473,7 +474,7 @@ class _JointKernel(Kernel):
         gp, d = self._gp[0], self._d
         s = gp.fisher_scale
         if diag:
-            state = dense(gp.state(x1[..., :d], x2[..., :d], diag=True))
+            state = to_dense(gp.state(x1[..., :d], x2[..., :d], diag=True))
             fisher = (x1[..., d:] * gp.metric.solve(x2[..., d:].mT).mT).sum(-1)
             return state + s * fisher
         state = gp.state_gram(x1[..., :d], x2[..., :d])

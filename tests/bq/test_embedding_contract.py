@@ -21,6 +21,7 @@ from linear_operator import to_dense
 import bq
 from bq._metric import Metric
 from bq.embeddings import initial_variance, kernel_mean, registered_embeddings
+from bq.embeddings.registry import resolve_pair
 from bq.exceptions import UnsupportedError
 from bq.measures import GaussianMeasure, Measure, UniformMeasure
 
@@ -164,6 +165,16 @@ class EmbeddingContract:
         zb = kernel_mean(kernel, measure, xb)
         assert zb.shape == (3, 1, x.shape[-2], m)
         torch.testing.assert_close(zb[0, 0], z)
+
+    def test_both_at_once_equal_each_alone(self):
+        """``kernel_mean_and_initial_variance`` (the fused path of bq.integrate) returns exactly
+        the two integrals, also with points in another dtype than the measure."""
+        kernel, measure, x = self.setup()
+        pair = resolve_pair(kernel, measure)
+        for points in (x, x.float()):
+            z, z0 = pair.kernel_mean_and_initial_variance(kernel, points)
+            assert torch.equal(z, kernel_mean(kernel, measure, points))
+            assert torch.equal(z0, initial_variance(kernel, measure))
 
     def test_monte_carlo(self):
         kernel, measure, _ = self.setup()
