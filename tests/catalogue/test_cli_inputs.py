@@ -20,6 +20,7 @@ from bpg import (
     gradient_experiments,
     gym_experiments,
     optimization_experiments,
+    train_command,
     training,
     tuning,
 )
@@ -364,7 +365,7 @@ def test_error_while_writing_is_status_1(out, capsys, monkeypatch):
     def full_disk(*args, **kwargs):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(cli, "_plot_history", full_disk)
+    monkeypatch.setattr(train_command, "plot_history", full_disk)
     argv = ["train", "--runs", "2", "--updates", "2", "--out", str(out)]
     line = _one_error_line(capsys, cli.main(argv), argv, 1, after_work=True)
     assert line == "bpg: error: OSError: [Errno 28] No space left on device"
@@ -374,7 +375,7 @@ def test_internal_error_is_one_line_or_a_traceback_with_bpg_debug(out, capsys, m
     def broken(*args, **kwargs):
         raise KeyError("a bug")
 
-    monkeypatch.setattr(cli, "_plot_history", broken)
+    monkeypatch.setattr(train_command, "plot_history", broken)
     argv = ["train", "--runs", "2", "--updates", "2", "--out", str(out)]
     line = _one_error_line(capsys, cli.main(argv), argv, 1, after_work=True)
     assert line == "bpg: error: KeyError: 'a bug' (set BPG_DEBUG=1 for the traceback)"

@@ -1,0 +1,375 @@
+"""``bpg train``: its options, the checks before any work, and the runs on the LQR and on gym tasks.
+
+:func:`add_arguments` adds the options to the command's parser, :func:`check` checks a parsed
+command line before any work (:class:`~bpg.console.UsageError` naming the option), and
+:func:`run` trains: :mod:`bpg.training` on the LQR (batched runs, checkpoints, resume),
+:mod:`bpg.gym_experiments` on a gymnasium id.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from pathlib import Path
+
+from bpg import choices
+from bpg.console import (
+    Progress,
+    UsageError,
+    add_sampler_options,
+    check_sampler,
+    gym_task,
+    integer,
+    real,
+    report_json,
+    task_id,
+    writable_file,
+    writable_folder,
+)
+
+__all__ = ["add_arguments", "check", "plot_history", "run"]
+
+_positive = integer(1)
+_seed = integer(0, 2**63 - 1)
+
+
+def _train_fingerprint(args: argparse.Namespace, rates) -> dict:
+    """The options that decide what a training run computes (stored in its checkpoint)."""
+    return {
+        "task": args.task,
+        "estimator": args.estimator,
+        "update": args.update,
+        "fisher": None if args.estimator == "mc" else (args.fisher or "exact"),
+        "sample_size": args.sample_size,
+        "runs": args.runs,
+        "seed": args.seed,
+        "learning_rate": list(rates),
+    }
+
+
+class _UpdateBar:
+    """The progress bar of ``bpg train --task lqr``, a ``training.run`` callback.
+
+    It is drawn on the first update, so that a refused resume draws none.
+    """
+
+    def __init__(self, name: str, total: int) -> None:
+        self.name, self.total, self.bar = name, total, None
+
+    def __call__(self, j: int, history) -> None:
+        if self.bar is None:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=self.total, initial=j, desc=self.name, unit="update")
+        self.bar.n = j + 1
+        self.bar.set_postfix(cost=f"{history.expected_return[-1].mean().item():.4f}", refresh=False)
+        self.bar.refresh()
+
+    def __enter__(self) -> _UpdateBar:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``bpg train`` (a checked command line); its exit status."""
+    if args.task != "lqr":
+        return _train_gym(args)
+    from bpg import training
+
+    algorithm = training.build_algorithm(args.estimator, args.update, args.fisher or "exact")
+    rates = tuple(args.learning_rate or training.learning_rate(algorithm, args.sample_size))
+    config = training.RunConfig(
+        algorithm=algorithm,
+        sample_size=args.sample_size,
+        runs=args.runs,
+        num_updates=args.updates,
+        seed=args.seed,
+        learning_rate=rates,
+    )
+    checkpoint = _checkpoint_path(args)
+    fingerprint = _train_fingerprint(args, rates)
+    with _UpdateBar(algorithm.name, args.updates) as progress:
+        history = training.run(
+            config,
+            checkpoint=checkpoint,
+            checkpoint_every=args.checkpoint_every,
+            resume=args.resume,
+            callback=progress,
+            fingerprint=fingerprint,
+        )
+    if history.interrupted:
+        command = shlex.join(["bpg", *args.argv, *([] if args.resume else ["--resume"])])
+        print(
+            f"bpg: interrupted after {history.completed} of {args.updates} updates; checkpoint "
+            f"{checkpoint}; resume with: {command}",
+            file=sys.stderr,
+        )
+        return 130
+    _write_history(args, algorithm.name, fingerprint, checkpoint, history)
+    costs = history.expected_return
+    print(
+        f"expected cost: {costs[0].mean().item():.4f} -> {costs[-1].mean().item():.4f} "
+        f"after {history.completed} updates (optimum {training.OPTIMUM})"
+    )
+    return 0
+
+
+def _write_history(
+    args: argparse.Namespace, name: str, fingerprint: dict, checkpoint: Path, history
+) -> None:
+    """``history.json`` (compact) and ``learning_curve.png`` of an LQR training run."""
+    from bpg import training
+
+    config = fingerprint | {
+        "updates": args.updates,
+        "checkpoint": str(checkpoint),
+        "checkpoint_every": args.checkpoint_every,
+        "resumed": args.resume,
+        "per_run": args.per_run,
+    }
+    record = {"algorithm": name, "config": config}
+    record |= training.summarize(history, per_run=args.per_run)
+    out_dir = Path(args.out)
+    report_json(record, out_dir / "history.json", compact=True)
+    plot_history(history, name, out_dir / "learning_curve.png")
+
+
+def _train_gym(args: argparse.Namespace) -> int:
+    from bpg import gym_experiments as gym
+
+    config = gym.GymTrainConfig(
+        env=args.task,
+        estimators=(args.estimator,),
+        seeds=args.runs,
+        sample_size=args.sample_size,
+        num_updates=args.updates,
+        hidden_sizes=tuple(args.hidden or (32, 32)),
+        learning_rate=args.learning_rate[0] if args.learning_rate else None,
+        seed=args.seed,
+        workers=args.workers,
+        async_envs=args.async_envs,
+        address=args.address,
+    )
+    with Progress("update") as progress:
+        out = gym.gym_train(config, progress=progress)
+    out_dir = Path(args.out)
+    # history.json holds what the run computed, the same for any sampler; run.json how it ran
+    run = {"argv": args.argv, "sampler": out.pop("sampler"), "seconds": out.pop("seconds")}
+    out["config"] |= {"task": args.task, "policy": "mlp"}
+    report_json(out, out_dir / "history.json", compact=True)
+    report_json(run, out_dir / "run.json")
+    gym.plot_gym_train(out, str(out_dir / "learning_curve.png"))
+    print(f"wrote {out_dir / 'learning_curve.png'}")
+    print(gym.format_gym_train(out))
+    return 0
+
+
+def _checkpoint_path(args: argparse.Namespace) -> Path:
+    return Path(args.checkpoint) if args.checkpoint else Path(args.out) / "checkpoint.pt"
+
+
+def plot_history(history, name: str, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import torch
+
+    from bpg.training import OPTIMUM
+
+    costs = torch.stack(history.expected_return)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(costs.mean(-1), label=name)
+    ax.axhline(OPTIMUM, color="black", linestyle=":", label="optimum")
+    ax.set_yscale("log")
+    ax.set_xlabel("number of updates")
+    ax.set_ylabel("expected cost (mean over runs)")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    print(f"wrote {path}")
+
+
+_LQR_PATHS = "the LQR's paths are sampled in process, batched"
+_CHECKPOINTS = "checkpoints and resuming are for --task lqr only"
+
+#: the options of ``bpg train`` that the LQR does not take, and why
+_NOT_ON_LQR = {
+    "--hidden": "the LQR's policy is linear, with no hidden layers",
+    "--workers": _LQR_PATHS,
+    "--async-envs": "the LQR is not a gymnasium env",
+    "--address": _LQR_PATHS,
+}
+
+#: the options of ``bpg train`` that gym tasks do not take, and why
+_NOT_ON_GYM = {
+    "--update": "gym tasks take steps of fixed length along the estimate",
+    "--fisher": "gym tasks use the damped empirical Fisher information of the steps",
+    "--checkpoint": _CHECKPOINTS,
+    "--checkpoint-every": _CHECKPOINTS,
+    "--resume": _CHECKPOINTS,
+    "--per-run": _CHECKPOINTS,
+}
+
+
+def _refuse_given(args: argparse.Namespace, refused: dict[str, str]) -> None:
+    """:class:`UsageError` for the first option of ``refused`` that was given."""
+    for option, why in refused.items():
+        if getattr(args, option[2:].replace("-", "_")) not in (None, False):
+            raise UsageError(f"argument {option}: does not apply to --task {args.task} ({why})")
+
+
+def check(args: argparse.Namespace) -> None:
+    """The checks of ``bpg train`` that need more than one option, before any work."""
+    if args.task != "lqr":
+        _check_train_gym(args)
+        return
+    if args.policy == "mlp":
+        _refuse_given(args, {"--policy": "the LQR's policy is linear"})
+    _refuse_given(args, _NOT_ON_LQR)
+    estimator = choices.ESTIMATORS[args.estimator]
+    if estimator.needs_steps:
+        lqr = ", ".join(choices.LQR_ESTIMATORS[:-1]) + f" or {choices.LQR_ESTIMATORS[-1]}"
+        raise UsageError(
+            f"argument --estimator: {args.estimator} needs per-step samples of a gym task, "
+            f"not --task lqr (choose {lqr})"
+        )
+    if args.learning_rate is not None and len(args.learning_rate) != 2:
+        raise UsageError(
+            f"argument --learning-rate: expected 2 arguments (K1 K2) for --task lqr, got "
+            f"{len(args.learning_rate)}"
+        )
+    args.update = args.update or "conventional"
+    args.checkpoint_every = args.checkpoint_every or 10
+    _check_estimator_options(args, estimator)
+    checkpoint = _checkpoint_path(args)
+    if args.resume and not checkpoint.is_file():
+        raise UsageError(
+            f"argument --resume: no checkpoint at {checkpoint} (run without --resume first"
+            + ("" if args.checkpoint else ", or name one with --checkpoint")
+            + ")"
+        )
+    writable_folder(Path(args.out), "--out")
+    writable_file(checkpoint, "--checkpoint" if args.checkpoint else "--out")
+
+
+def _check_estimator_options(args: argparse.Namespace, estimator: choices.Estimator) -> None:
+    """``--update`` and ``--fisher`` against what the LQR estimator takes."""
+    if estimator.updates is not None and args.update not in estimator.updates:
+        raise UsageError(
+            f"argument --update: {args.update} does not apply to --estimator {estimator.name} "
+            f"({estimator.description} takes {' or '.join(estimator.updates)} steps)"
+        )
+    if not estimator.needs_fisher and args.fisher is not None:
+        raise UsageError(
+            f"argument --fisher: does not apply to --estimator {estimator.name} "
+            f"({estimator.description} uses no Fisher information)"
+        )
+
+
+def _check_train_gym(args: argparse.Namespace) -> None:
+    if args.policy == "linear":
+        _refuse_given(args, {"--policy": "gym tasks take an mlp policy"})
+    _refuse_given(args, _NOT_ON_GYM)
+    if args.learning_rate is not None and len(args.learning_rate) != 1:
+        raise UsageError(
+            f"argument --learning-rate: expected 1 argument (the step length) for a gym task, "
+            f"got {len(args.learning_rate)}"
+        )
+    check_sampler(args)
+    gym_task(args.task, "--task")
+    writable_folder(Path(args.out), "--out")
+
+
+def _add_train_method(train: argparse.ArgumentParser) -> None:
+    """What ``bpg train`` optimises, and with what: task, policy, estimator, update, Fisher."""
+    gym_only = [n for n, e in choices.ESTIMATORS.items() if e.needs_steps]
+    train.add_argument(
+        "--task",
+        type=task_id,
+        default="lqr",
+        metavar="TASK",
+        help="lqr, or a registered gymnasium id such as CartPole-v1 (lqr)",
+    )
+    train.add_argument(
+        "--policy",
+        choices=["linear", "mlp"],
+        default=None,
+        help="policy family: linear (lqr, the default there) or mlp (gym tasks, the default)",
+    )
+    train.add_argument(
+        "--hidden",
+        type=_positive,
+        nargs="+",
+        default=None,
+        metavar="H",
+        help="hidden layer widths of the mlp policy, each >= 1 (default: 32 32)",
+    )
+    train.add_argument(
+        "--estimator",
+        choices=list(choices.ESTIMATORS),
+        default="model1",
+        help=f"gradient estimator (model1); {' and '.join(gym_only)} for gym tasks only",
+    )
+    train.add_argument(
+        "--update",
+        choices=list(choices.UPDATES),
+        default=None,
+        help="update rule of the LQR (conventional; Monte Carlo takes conventional steps only); "
+        "gym tasks take normalised steps",
+    )
+    train.add_argument(
+        "--fisher",
+        choices=list(choices.FISHER_SOURCES),
+        default=None,
+        help="Fisher information of Models 1 and 2 on the LQR: exact, Monte Carlo or "
+        "model-based (exact); gym tasks use the damped empirical one of the steps",
+    )
+
+
+def _add_train_run(train: argparse.ArgumentParser) -> None:
+    """How long ``bpg train`` runs, where, and what it writes."""
+    train.add_argument("--sample-size", type=integer(2), default=10, help="paths per update (10)")
+    train.add_argument("--updates", type=_positive, default=100, help="policy updates (100)")
+    train.add_argument("--runs", type=_positive, default=1, help="independent runs, batched (1)")
+    train.add_argument("--seed", type=_seed, default=0, help="random seed (0)")
+    train.add_argument(
+        "--learning-rate",
+        type=real(),
+        nargs="+",
+        default=None,
+        metavar="RATE",
+        help="positive: K1 K2, the initial rates of the LQR (default: the journal's Table 3); "
+        "one step length for gym tasks (default: bpg.gym_experiments.LEARNING_RATES)",
+    )
+    add_sampler_options(train)
+    train.add_argument("--out", default="results/train", help="output folder (results/train)")
+    train.add_argument("--checkpoint", default=None, help="checkpoint file (OUT/checkpoint.pt)")
+    train.add_argument(
+        "--checkpoint-every",
+        type=_positive,
+        default=None,
+        help="updates between checkpoints (10; lqr only)",
+    )
+    train.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from the checkpoint (written by a run with the same options; lqr only)",
+    )
+    train.add_argument(
+        "--per-run",
+        action="store_true",
+        help="also store every run's parameters and gradients in history.json (large; lqr only)",
+    )
+
+
+def add_arguments(train: argparse.ArgumentParser) -> None:
+    """The options of ``bpg train``."""
+    _add_train_method(train)
+    _add_train_run(train)
