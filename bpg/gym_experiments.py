@@ -557,7 +557,9 @@ def train_estimator(config: GymTrainConfig, name: str, callback=None) -> tuple[b
 
     Returns the history (whose ``gradient_covariance`` keeps only the variances: the ``n x n``
     covariances of an MLP would fill the memory) and the per-update records ``{"returns":
-    updates x seeds x M, "lengths": ..., "evaluation": (updates + 1) x seeds or None}``.
+    updates x seeds x M, "lengths": ..., "evaluation": (updates + 1) x seeds or None}``. After
+    Ctrl-C the history is ``interrupted`` and both hold the updates completed before it (a
+    ``KeyboardInterrupt`` is raised again when none was).
     """
     _check_train_config(config)
     task = make_task(config.env)
@@ -608,9 +610,12 @@ def train_estimator(config: GymTrainConfig, name: str, callback=None) -> tuple[b
         )
     finally:
         episodes.close()
-    records = {
-        "returns": torch.stack([r for r, _ in record]),
-        "lengths": torch.stack([n for _, n in record]),
+    done = history.completed  # fewer than num_updates after Ctrl-C (history.interrupted)
+    if done == 0:  # interrupted before the first update completed: nothing to record
+        raise KeyboardInterrupt
+    records = {  # without what an interrupted update had sampled
+        "returns": torch.stack([r for r, _ in record[:done]]),
+        "lengths": torch.stack([n for _, n in record[:done]]),
         "evaluation": torch.stack(history.expected_return) if evaluate is not None else None,
     }
     return history, records
@@ -639,7 +644,10 @@ def gym_train(config: GymTrainConfig = GymTrainConfig(), progress=None) -> dict:
     environment steps, for every estimator, over ``seeds`` runs; the steps each seed needed to
     first reach ``threshold`` (the mean return of an update's episodes), and their median.
 
-    ``progress(done, total, label)`` is called after every update of every estimator.
+    ``progress(done, total, label)`` is called after every update of every estimator. After
+    Ctrl-C the record holds what was completed: ``"interrupted": True``, the interrupted
+    estimator's curve with its ``"completed"`` updates, and no curves of the estimators after
+    it (a ``KeyboardInterrupt`` is raised again when its first update was not completed).
     """
     _check_train_config(config)
     threshold = _threshold(config)
@@ -654,6 +662,7 @@ def gym_train(config: GymTrainConfig = GymTrainConfig(), progress=None) -> dict:
         "median_steps_to_threshold": {},
         "learning_rate": {},
         "seconds": {},
+        "interrupted": False,
     }
     for i, name in enumerate(config.estimators):
         label = ESTIMATORS[name]
@@ -667,18 +676,13 @@ def gym_train(config: GymTrainConfig = GymTrainConfig(), progress=None) -> dict:
         history, records = train_estimator(config, name, callback)
         out["seconds"][label] = time.perf_counter() - start
         out["num_parameters"] = history.theta[0].shape[-1]
-        returns = records["returns"].mean(-1).T  # seeds x N
-        steps = records["lengths"].sum(-1).T.double().cumsum(-1)  # seeds x N
-        out["curves"][label] = _train_curve(returns, steps, records["evaluation"])
-        hits = _steps_to_threshold(returns, steps, threshold)
-        out["steps_to_threshold"][label] = hits
-        ordered = sorted(h if h is not None else math.inf for h in hits)
-        mid = ordered[(len(ordered) - 1) // 2], ordered[len(ordered) // 2]
-        median = (mid[0] + mid[1]) / 2
-        out["median_steps_to_threshold"][label] = median if math.isfinite(median) else None
+        _add_estimator(out, label, history, records)
         out["learning_rate"][label] = (
             config.learning_rate if config.learning_rate is not None else LEARNING_RATES[name]
         )
+        if history.interrupted:  # Ctrl-C: the estimators after this one are not run
+            out["interrupted"] = True
+            break
     out["sampler"] = {key: getattr(config, key) for key in SAMPLER_FIELDS}
     out["config"] = {k: v for k, v in asdict(config).items() if k not in SAMPLER_FIELDS} | {
         "estimators": list(config.estimators),
@@ -686,6 +690,20 @@ def gym_train(config: GymTrainConfig = GymTrainConfig(), progress=None) -> dict:
         "update": "NormalisedStep (step length = learning_rate), constant schedule",
     }
     return out
+
+
+def _add_estimator(out: dict, label: str, history: bq.pg.History, records: dict) -> None:
+    """The learning curve of one estimator, its steps to the threshold and their median."""
+    returns = records["returns"].mean(-1).T  # seeds x N
+    steps = records["lengths"].sum(-1).T.double().cumsum(-1)  # seeds x N
+    out["curves"][label] = _train_curve(returns, steps, records["evaluation"])
+    out["curves"][label]["completed"] = history.completed
+    hits = _steps_to_threshold(returns, steps, out["threshold"])
+    out["steps_to_threshold"][label] = hits
+    ordered = sorted(h if h is not None else math.inf for h in hits)
+    mid = ordered[(len(ordered) - 1) // 2], ordered[len(ordered) // 2]
+    median = (mid[0] + mid[1]) / 2
+    out["median_steps_to_threshold"][label] = median if math.isfinite(median) else None
 
 
 def _train_curve(returns: Tensor, steps: Tensor, evaluation: Tensor | None) -> dict:
@@ -720,10 +738,22 @@ def _steps_to_threshold(returns: Tensor, steps: Tensor, threshold: float | None)
     return hits
 
 
+def interruption(out: dict) -> str | None:
+    """``"interrupted after k of N updates"`` for a :func:`gym_train` record cut short by
+    Ctrl-C (``k`` those of its last estimator), ``None`` for a finished one."""
+    if not out.get("interrupted"):
+        return None
+    last = list(out["curves"].values())[-1]
+    return f"interrupted after {last['completed']} of {out['config']['num_updates']} updates"
+
+
 def format_gym_train(out: dict) -> str:
-    """Final mean return +- s.e. and the median environment steps to the threshold."""
+    """Final mean return +- s.e. and the median environment steps to the threshold (and, after
+    Ctrl-C, after how many updates the run was interrupted)."""
+    stopped = interruption(out)
     lines = [
-        f"{out['env']}: {out['seeds']} seeds, {out['sample_size']} episodes per update, "
+        (f"{stopped}: " if stopped else "")
+        + f"{out['env']}: {out['seeds']} seeds, {out['sample_size']} episodes per update, "
         f"threshold {out['threshold']}",
         "",
         "| estimator | step | first return | last return | env steps | median steps to "
@@ -760,7 +790,9 @@ def plot_gym_train(out: dict, path: str) -> None:
         ax.axhline(out["threshold"], color="black", linestyle=":", label="threshold")
     ax.set_xlabel("environment steps")
     ax.set_ylabel("mean return of the update's episodes")
-    ax.set_title(f"{out['env']}, {out['seeds']} seed(s), {out['sample_size']} episodes per update")
+    title = f"{out['env']}, {out['seeds']} seed(s), {out['sample_size']} episodes per update"
+    stopped = interruption(out)
+    ax.set_title(title + (f"\n{stopped}" if stopped else ""))
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
