@@ -76,6 +76,7 @@ class _UpdateBar:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``bpg train`` (a checked command line); its exit status."""
+    remove_previous_outputs(args)
     if args.task != "lqr":
         return _train_gym(args)
     from bpg import training
@@ -102,7 +103,8 @@ def run(args: argparse.Namespace) -> int:
             fingerprint=fingerprint,
         )
     if history.interrupted:
-        command = shlex.join(["bpg", *args.argv, *([] if args.resume else ["--resume"])])
+        argv = [a for a in args.argv if a != "--overwrite"]  # --resume continues, keeps
+        command = shlex.join(["bpg", *argv, *([] if args.resume else ["--resume"])])
         print(
             f"bpg: interrupted after {history.completed} of {args.updates} updates; checkpoint "
             f"{checkpoint}; resume with: {command}",
@@ -154,17 +156,36 @@ def _train_gym(args: argparse.Namespace) -> int:
         async_envs=args.async_envs,
         address=args.address,
     )
-    with Progress("update") as progress:
-        out = gym.gym_train(config, progress=progress)
+    try:
+        with Progress("update") as progress:
+            out = gym.gym_train(config, progress=progress)
+    except KeyboardInterrupt:  # before the first update completed
+        print(
+            f"bpg: interrupted before the first of {args.updates} updates completed; nothing "
+            f"written; gym runs cannot be resumed, rerun with: {shlex.join(['bpg', *args.argv])}",
+            file=sys.stderr,
+        )
+        return 130
     out_dir = Path(args.out)
     # history.json holds what the run computed, the same for any sampler; run.json how it ran
     run = {"argv": args.argv, "sampler": out.pop("sampler"), "seconds": out.pop("seconds")}
     out["config"] |= {"task": args.task, "policy": "mlp"}
+    (curve,) = out["curves"].values()
+    out["completed"] = curve["completed"]
     report_json(out, out_dir / "history.json", compact=True)
     report_json(run, out_dir / "run.json")
     gym.plot_gym_train(out, str(out_dir / "learning_curve.png"))
     print(f"wrote {out_dir / 'learning_curve.png'}")
     print(gym.format_gym_train(out))
+    if out["interrupted"]:
+        again = shlex.join(["bpg", *args.argv, *([] if args.overwrite else ["--overwrite"])])
+        print(
+            f"bpg: {gym.interruption(out)}; wrote {out_dir / 'history.json'} with "
+            f'"interrupted": true; gym runs cannot be resumed, rerun from the beginning with: '
+            f"{again}",
+            file=sys.stderr,
+        )
+        return 130
     return 0
 
 
@@ -257,6 +278,7 @@ def check(args: argparse.Namespace) -> None:
         )
     writable_folder(Path(args.out), "--out")
     writable_file(checkpoint, "--checkpoint" if args.checkpoint else "--out")
+    _check_fresh(args)
 
 
 def _check_estimator_options(args: argparse.Namespace, estimator: choices.Estimator) -> None:
@@ -285,6 +307,60 @@ def _check_train_gym(args: argparse.Namespace) -> None:
     check_sampler(args)
     gym_task(args.task, "--task")
     writable_folder(Path(args.out), "--out")
+    _check_fresh(args)
+
+
+# --- the outputs of an earlier run ---------------------------------------------------------------
+#: what ``bpg train`` writes into ``--out``, besides the LQR's checkpoint and the gym policies
+OUTPUTS = ("history.json", "run.json", "learning_curve.png")
+
+#: the folder under ``--out`` of the policies a gym run saves (``seed-S-final.pt``, ``-best.pt``)
+POLICIES = "policies"
+
+
+def previous_outputs(args: argparse.Namespace) -> list[Path]:
+    """The files of an earlier run that this one would replace: the checkpoint, the
+    :data:`OUTPUTS` and the saved policies, those that exist."""
+    out = Path(args.out)
+    found = [_checkpoint_path(args), *(out / name for name in OUTPUTS)]
+    found = [path for path in found if path.exists()]
+    if (out / POLICIES).is_dir():
+        found += sorted((out / POLICIES).glob("seed-*.pt"))
+    return found
+
+
+def _check_fresh(args: argparse.Namespace) -> None:
+    """Refuse to replace an earlier run's files unless ``--resume`` or ``--overwrite``."""
+    if args.resume and args.overwrite:
+        raise UsageError(
+            "argument --overwrite: not allowed with --resume (--resume continues the run, "
+            "--overwrite replaces it)"
+        )
+    found = [] if args.resume or args.overwrite else previous_outputs(args)
+    if not found:
+        return
+    out = Path(args.out)
+    names = [str(p.relative_to(out)) if p.is_relative_to(out) else str(p) for p in found]
+    shown = ", ".join(names[:3]) + (f" and {len(names) - 3} more" if len(names) > 3 else "")
+    how = (
+        "pass --resume to continue its run or --overwrite to replace it"
+        if args.task == "lqr"
+        else "pass --overwrite to replace it (gym runs cannot be resumed)"
+    )
+    if args.checkpoint and found[0] == Path(args.checkpoint):
+        raise UsageError(f"argument --checkpoint: {found[0]} exists; {how}")
+    raise UsageError(f"argument --out: {out} already holds a run ({shown}); {how}")
+
+
+def remove_previous_outputs(args: argparse.Namespace) -> None:
+    """With ``--overwrite``: delete the files of the earlier run (:func:`previous_outputs`)."""
+    if not args.overwrite:
+        return
+    for path in previous_outputs(args):
+        path.unlink()
+    policies = Path(args.out) / POLICIES
+    if policies.is_dir() and not any(policies.iterdir()):
+        policies.rmdir()
 
 
 def _add_train_method(train: argparse.ArgumentParser) -> None:
@@ -356,6 +432,13 @@ def _add_train_run(train: argparse.ArgumentParser) -> None:
         type=_positive,
         default=None,
         help="updates between checkpoints (10; lqr only)",
+    )
+    train.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace the files of an earlier run in --out (its checkpoint, history.json, "
+        "run.json, learning_curve.png, policies/); without it, or --resume, such a folder is "
+        "refused",
     )
     train.add_argument(
         "--resume",

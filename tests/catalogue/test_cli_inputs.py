@@ -25,8 +25,9 @@ from bpg import (
     tuning,
 )
 
-# (command line, the text the one error line must contain); {file}, {dir} and {tmp} are paths
-# to an existing regular file, an existing folder and a fresh folder of the test
+# (command line, the text the one error line must contain); {file}, {dir}, {tmp} and {run} are
+# paths to an existing regular file, an existing folder, a fresh folder of the test and a folder
+# that holds an earlier run's checkpoint.pt and history.json
 BAD = {
     # numbers checked by the parser
     "train-runs-zero": (["train", "--runs", "0"], "argument --runs: expected an integer >= 1"),
@@ -96,6 +97,26 @@ BAD = {
     "resume-missing-checkpoint": (
         ["train", "--resume", "--checkpoint", "{tmp}/missing.pt", "--out", "{tmp}"],
         "argument --resume: no checkpoint at {tmp}/missing.pt",
+    ),
+    # an earlier run's files, replaced only with --resume or --overwrite
+    "train-out-holds-a-run": (
+        ["train", "--out", "{run}"],
+        "argument --out: {run} already holds a run (checkpoint.pt, history.json); pass --resume "
+        "to continue its run or --overwrite to replace it",
+    ),
+    "train-checkpoint-exists": (
+        ["train", "--checkpoint", "{file}", "--out", "{tmp}"],
+        "argument --checkpoint: {file} exists; pass --resume to continue its run or --overwrite",
+    ),
+    "train-gym-out-holds-a-run": (
+        ["train", "--task", "CartPole-v1", "--out", "{run}"],
+        "argument --out: {run} already holds a run (checkpoint.pt, history.json); pass "
+        "--overwrite to replace it (gym runs cannot be resumed)",
+    ),
+    "train-resume-and-overwrite": (
+        ["train", "--resume", "--overwrite", "--out", "{run}"],
+        "argument --overwrite: not allowed with --resume (--resume continues the run, "
+        "--overwrite replaces it)",
     ),
     # output paths that cannot be written
     "out-is-a-file": (["train", "--out", "{file}"], "argument --out: {file} exists and is not"),
@@ -289,7 +310,11 @@ def paths(tmp_path) -> dict[str, str]:
     folder = tmp_path / "a-folder"
     folder.mkdir()
     fresh = tmp_path / "fresh"
-    return {"file": str(file), "dir": str(folder), "tmp": str(fresh)}
+    run = tmp_path / "a-run"
+    run.mkdir()
+    (run / "checkpoint.pt").write_bytes(b"an earlier run's checkpoint")
+    (run / "history.json").write_text("{}")
+    return {"file": str(file), "dir": str(folder), "tmp": str(fresh), "run": str(run)}
 
 
 @pytest.fixture
@@ -381,7 +406,7 @@ def test_internal_error_is_one_line_or_a_traceback_with_bpg_debug(out, capsys, m
     assert line == "bpg: error: KeyError: 'a bug' (set BPG_DEBUG=1 for the traceback)"
     monkeypatch.setenv("BPG_DEBUG", "1")
     with pytest.raises(KeyError, match="a bug"):
-        cli.main(argv)
+        cli.main([*argv, "--overwrite"])  # the first run's checkpoint and history.json stand
 
 
 @pytest.mark.parametrize(

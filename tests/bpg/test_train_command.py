@@ -1,0 +1,139 @@
+"""``bpg train`` as a user meets it: Ctrl-C on a gym run, an existing output folder, the help, the
+line of learning rates, and what the tables, plots and records say."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from bpg import cli
+
+#: updates asked of an interrupted gym run: far more than it reaches before the signal
+GYM_UPDATES = 2000
+
+
+def _gym_args(out: Path, estimator: str, *extra: str) -> list[str]:
+    return [
+        "--threads", "1", "train", "--task", "CartPole-v1", "--estimator", estimator,
+        "--hidden", "8", "--sample-size", "2", "--updates", str(GYM_UPDATES), "--out", str(out),
+        *extra,
+    ]  # fmt: skip
+
+
+def _interrupt_after_one_update(command: list[str]) -> tuple[int, str, str]:
+    """Start ``command``, send SIGINT once its progress bar on stderr shows an update done;
+    return code, stdout and stderr."""
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    os.set_blocking(process.stderr.fileno(), False)
+    seen, deadline = b"", time.monotonic() + 120
+    pattern = rb"\| *(\d+)/" + str(GYM_UPDATES).encode()
+    while time.monotonic() < deadline and process.poll() is None:
+        seen += process.stderr.read() or b""
+        if any(int(n) >= 1 for n in re.findall(pattern, seen)):
+            break
+        time.sleep(0.01)
+    process.send_signal(signal.SIGINT)
+    os.set_blocking(process.stderr.fileno(), True)
+    out, err = process.communicate(timeout=120)
+    return process.returncode, out.decode(), (seen + err).decode(errors="replace")
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="sends SIGINT")
+@pytest.mark.parametrize("estimator", ["mc", "bac"])
+def test_ctrl_c_on_a_gym_run_exits_130_with_an_interrupted_history(tmp_path, estimator):
+    out = tmp_path / "run"
+    argv = _gym_args(out, estimator)
+    code, stdout, stderr = _interrupt_after_one_update([sys.executable, "-m", "bpg", *argv])
+    assert code == 130, stderr[-2000:]
+    assert "Traceback" not in stderr
+    record = json.loads((out / "history.json").read_text())
+    done = record["completed"]
+    assert record["interrupted"] is True and 1 <= done < GYM_UPDATES
+    assert record["config"]["num_updates"] == GYM_UPDATES
+    (curve,) = record["curves"].values()
+    assert len(curve["return"]) == curve["completed"] == done
+    # what was done, and the command that runs it again (gym runs restart from the beginning)
+    last = stderr.strip().splitlines()[-1]
+    assert last.startswith(f"bpg: interrupted after {done} of {GYM_UPDATES} updates; "), last
+    assert "gym runs cannot be resumed" in last and "--resume" not in last
+    again = shlex.split(last.split("rerun from the beginning with: ", 1)[1])
+    assert again == ["bpg", *argv, "--overwrite"]
+    assert f"interrupted after {done} of {GYM_UPDATES} updates" in stdout
+
+
+# --- an output folder that holds a run ------------------------------------------------------------
+def _files(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+
+def test_an_existing_checkpoint_is_never_replaced_without_resume_or_overwrite(tmp_path, capsys):
+    out = tmp_path / "run"
+    argv = ["train", "--runs", "3", "--updates", "4", "--sample-size", "5", "--out", str(out)]
+    assert cli.main(argv) == 0
+    before = _files(out)
+    assert {"checkpoint.pt", "history.json", "learning_curve.png"} <= set(before)
+    capsys.readouterr()
+    for extra in ([], ["--seed", "1"], ["--estimator", "model2", "--updates", "9"]):
+        assert cli.main([*argv, *extra]) == 2
+        (line,) = capsys.readouterr().err.strip().splitlines()
+        assert line.startswith(f"bpg: error: argument --out: {out} already holds a run ("), line
+        assert line.endswith("pass --resume to continue its run or --overwrite to replace it")
+        assert "checkpoint.pt" in line
+        assert _files(out) == before
+    assert cli.main([*argv, "--seed", "1", "--overwrite"]) == 0
+    after = _files(out)
+    assert after["checkpoint.pt"] != before["checkpoint.pt"]
+    assert json.loads(after["history.json"])["config"]["seed"] == 1
+
+
+def test_a_named_checkpoint_that_exists_is_refused_too(tmp_path, capsys):
+    checkpoint = tmp_path / "state.pt"
+    argv = ["train", "--runs", "2", "--updates", "2", "--checkpoint", str(checkpoint)]
+    assert cli.main([*argv, "--out", str(tmp_path / "a")]) == 0
+    before = checkpoint.read_bytes()
+    capsys.readouterr()
+    assert cli.main([*argv, "--out", str(tmp_path / "b"), "--seed", "4"]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line == (
+        f"bpg: error: argument --checkpoint: {checkpoint} exists; pass --resume to continue its "
+        "run or --overwrite to replace it"
+    )
+    assert checkpoint.read_bytes() == before and not (tmp_path / "b" / "history.json").exists()
+
+
+def test_a_gym_run_is_replaced_only_with_overwrite(tmp_path, capsys):
+    out = tmp_path / "gym"
+    argv = ["train", "--task", "CartPole-v1", "--estimator", "mc", "--hidden", "8"]
+    argv += ["--updates", "2", "--sample-size", "2", "--out", str(out)]
+    assert cli.main(argv) == 0
+    before = _files(out)
+    capsys.readouterr()
+    assert cli.main([*argv, "--seed", "1"]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith(f"bpg: error: argument --out: {out} already holds a run (history.json")
+    assert line.endswith("pass --overwrite to replace it (gym runs cannot be resumed)")
+    assert _files(out) == before
+    assert cli.main([*argv, "--seed", "1", "--overwrite"]) == 0
+    assert json.loads((out / "history.json").read_text())["config"]["seed"] == 1
+    capsys.readouterr()
+
+
+def test_overwrite_removes_the_earlier_runs_files(tmp_path, capsys):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "checkpoint.pt").write_bytes(b"an earlier run's")
+    (out / "notes.txt").write_text("the user's own")
+    argv = ["train", "--runs", "2", "--updates", "2", "--checkpoint-every", "5"]
+    assert cli.main([*argv, "--overwrite", "--out", str(out)]) == 0
+    assert (out / "checkpoint.pt").read_bytes() != b"an earlier run's"
+    assert (out / "notes.txt").read_text() == "the user's own"
+    capsys.readouterr()
