@@ -33,6 +33,7 @@ from bq.fitting import fit_feature_scale
 from bq.kernels.nystrom import NystromKernel
 from bq.noise import cap_at_prior, sandwich_kernel_space, sandwich_weight_space
 from bq.pg._checks import match_noise
+from bq.pg.lazy_sandwich import lazy_sandwich_posterior
 from bq.pg.posterior import GradientPosterior
 from bq.solve import (
     STATISTICS_CHUNK,
@@ -275,6 +276,8 @@ def sandwich_posterior(model, scores, values, metric, weight=None) -> GradientPo
         basis, emb = basis.unsqueeze(-3), emb.unsqueeze(-3)
     rho, scale, _ = fit_spectrum(spec, None)
     lam = rho.clamp_min(model.floor_noise)[..., None, None]
+    if not (weight or per):  # Model 2 in kernel space: s^2 G - B B^T, lazy
+        return lazy_sandwich_posterior(model, metric, scores, basis, y, lam, scale)
     if weight:
         terms = sandwich_weight_space(basis, emb, y, lam)
     else:
