@@ -69,15 +69,18 @@ def ald_dictionary(
     :math:`k(x_t, x_t)`, never as the ``M x M`` Gram. Cost :math:`O(M m^2)` time and
     :math:`O(m^2 + m B)` memory for ``m`` kept points and blocks of ``B`` candidates.
 
-    Points with :math:`k(x_t, x_t) = 0` (a zero feature vector, e.g. a zero score under a Fisher
-    kernel) add nothing to any span and are never kept, so the first point is kept unless its
-    prior variance is zero; a sample of such points gives an empty dictionary.
+    The threshold is below 1, so a dictionary is never empty: the first point enters it (its
+    residual is its whole prior variance). Points with :math:`k(x_t, x_t) = 0` (a zero feature
+    vector, e.g. a zero score under a Fisher kernel) are the one exception: they add nothing to
+    any span and are never kept, so the first point of positive prior variance enters instead,
+    and only a sample of such points alone gives an empty dictionary.
 
     Args:
         kernel: a GPyTorch kernel without batch dimensions (evaluated in ``x``'s dtype).
         x: ``M x D`` points (``M`` when ``D = 1``), finite. Batched samples are not supported:
             dictionaries of different problems differ in size, so call once per problem.
-        threshold: :math:`\nu \ge 0`, relative to :math:`k(x_t, x_t)` (see above).
+        threshold: :math:`\nu` in ``[0, 1)``, relative to :math:`k(x_t, x_t)` (see above; at 1
+            or more no residual could exceed it).
         max_size: stop once the dictionary holds this many points (``None``: no limit).
 
     Returns:
@@ -96,7 +99,7 @@ def ald_dictionary(
     """
     check_kernel(kernel, "kernel")
     x = _checked_points(x, "x")
-    threshold = check_real(threshold, "threshold", minimum=0.0)
+    threshold = _check_threshold(threshold)
     if max_size is not None:
         max_size = check_int(max_size, "max_size", minimum=1)
     if kernel.batch_shape != torch.Size():
@@ -106,6 +109,17 @@ def ald_dictionary(
         )
     with torch.no_grad():
         return _ald(kernel_like(kernel, x, warn=False), x, threshold, max_size)
+
+
+def _check_threshold(threshold) -> float:
+    """An ALD threshold in ``[0, 1)``, relative to each point's prior variance."""
+    threshold = check_real(threshold, "threshold", minimum=0.0)
+    if threshold >= 1.0:
+        raise InputDataError(
+            f"Expected `threshold` in [0, 1) (an ALD threshold relative to each point's prior "
+            f"variance: 1 or more keeps nothing), got {threshold!r}."
+        )
+    return threshold
 
 
 def _ald(kernel: Kernel, x: Tensor, threshold: float, max_size: int | None) -> Tensor:
@@ -186,15 +200,17 @@ def inducing_points(
     * ``"ald"``: points of ``x`` kept by :func:`ald_dictionary` (in the order of ``x``). With a
       ``threshold``, the first ``num`` points kept at that threshold (fewer if the sample needs
       fewer). Without one, the threshold is searched (bisection on its logarithm between
-      ``1e-12`` and ``1``) for the largest dictionary of at most ``num`` points. The only method
-      that uses ``kernel``.
+      ``1e-12`` and ``1``) for the largest dictionary of at most ``num`` points; when even the
+      thresholds nearest 1 keep more (points that are all nearly independent under the kernel),
+      the first ``num`` points kept at the largest threshold tried. The only method that uses
+      ``kernel``.
 
     Args:
         kernel: the base kernel (for ``"ald"``; may be ``None`` for the other methods).
         x: ``M x D`` sample (``M`` when ``D = 1``), finite.
         num: how many points, ``1 <= num <= M``.
         method: ``"kmeans"``, ``"random"`` or ``"ald"``.
-        threshold: the ALD threshold (``"ald"`` only), ``>= 0``.
+        threshold: the ALD threshold (``"ald"`` only), in ``[0, 1)``.
         iterations: Lloyd iterations (``"kmeans"`` only), ``>= 0``.
         generator: random generator for ``"kmeans"`` and ``"random"`` (``None``: torch's global
             one).
@@ -226,7 +242,7 @@ def inducing_points(
                 f"`threshold` is only used by method 'ald', got threshold={threshold!r} with "
                 f"method {method!r}."
             )
-        threshold = check_real(threshold, "threshold", minimum=0.0)
+        threshold = _check_threshold(threshold)
     iterations = check_int(iterations, "iterations", minimum=0)
     check_generator(generator)
     if method == "ald":
@@ -241,9 +257,7 @@ def _ald_points(kernel: Kernel, x: Tensor, num: int, threshold: float | None) ->
     if threshold is not None:
         return ald_dictionary(kernel, x, threshold, max_size=num)
     low, high = math.log(1e-12), 0.0  # log thresholds; smaller thresholds keep more points
-    best = ald_dictionary(kernel, x, 1.0, max_size=num)
-    if best.numel() == num:
-        return best
+    best = x.new_empty(0, dtype=torch.long)  # what threshold 1 would keep
     for _ in range(20):
         mid = 0.5 * (low + high)
         kept = ald_dictionary(kernel, x, math.exp(mid), max_size=num + 1)
@@ -255,6 +269,8 @@ def _ald_points(kernel: Kernel, x: Tensor, num: int, threshold: float | None) ->
                 best = kept
             if kept.numel() == num:
                 break
+    if best.numel() == 0:  # every threshold tried kept more than `num`: the first `num` of them
+        best = ald_dictionary(kernel, x, math.exp(low), max_size=num)
     return best
 
 

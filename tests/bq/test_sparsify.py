@@ -230,6 +230,53 @@ def test_every_dropped_point_is_within_the_threshold_of_the_dictionary(
         assert residuals(kernel, x[: t + 1], [i for i in kept if i < t])[t] > threshold - slack
 
 
+@pytest.mark.parametrize("threshold", [1.0, 1.5, 1e6])
+def test_a_threshold_of_one_or_more_is_refused_before_any_kernel_evaluation(threshold):
+    """At 1 or more no residual exceeds the threshold: the dictionary would be empty."""
+    kernel = CountingRBF().double().requires_grad_(False)
+    with pytest.raises(bq.exceptions.InputDataError, match=r"`threshold` in \[0, 1\).*got "):
+        bq.ald_dictionary(kernel, sample(20), threshold)
+    with pytest.raises(bq.exceptions.InputDataError, match=r"`threshold` in \[0, 1\).*got "):
+        bq.inducing_points(kernel, sample(20), 5, method="ald", threshold=threshold)
+    assert kernel.shapes == []
+
+
+@settings(deadline=None, derandomize=True, max_examples=40)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    num=st.integers(1, 30),
+    dim=st.integers(1, 3),
+    log_lengthscale=st.floats(-4.0, 2.0),
+    outputscale=st.sampled_from([None, 1e-6, 3.0, 1e6]),
+    duplicates=st.booleans(),
+    threshold=st.one_of(
+        st.just(0.0), st.floats(0.0, 1.0, exclude_max=True), st.just(1.0 - 2.0**-52)
+    ),
+)
+def test_a_dictionary_is_never_empty_and_its_indices_are_sorted_distinct_and_in_range(
+    seed, num, dim, log_lengthscale, outputscale, duplicates, threshold
+):
+    """For any threshold in [0, 1) and a kernel of positive prior variance, the first point
+    enters the dictionary; the indices are ascending, distinct and within the sample."""
+    x = sample(num, dim=dim, seed=seed)
+    if duplicates:  # repeated points: each copy after the first is dependent
+        x = torch.cat([x, x]).flip(0)
+    kernel = rbf(10.0**log_lengthscale, outputscale=outputscale)
+    kept = bq.ald_dictionary(kernel, x, threshold)
+    assert kept.dtype == torch.long and kept.numel() >= 1 and int(kept[0]) == 0
+    assert kept.tolist() == sorted(set(kept.tolist()))
+    assert int(kept.min()) >= 0 and int(kept.max()) < x.shape[0]
+
+
+def test_ald_inducing_points_of_nearly_independent_points_are_not_empty():
+    """Points far apart under the kernel are all kept at every threshold below 1: the search
+    then takes the first `num` of them rather than nothing."""
+    kernel = rbf(1e-3)
+    x = torch.arange(10, dtype=F64).unsqueeze(-1)
+    z = bq.inducing_points(kernel, x, 4, method="ald")
+    torch.testing.assert_close(z, x[:4], rtol=0, atol=0)
+
+
 # --- inducing points -----------------------------------------------------------------------------
 def test_random_inducing_points_are_a_seeded_subset():
     x = sample(100)
