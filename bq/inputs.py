@@ -11,6 +11,7 @@ import copy
 import itertools
 import math
 import warnings
+import weakref
 
 import torch
 from gpytorch.kernels import Kernel
@@ -77,10 +78,17 @@ def check_outputs(y: Tensor, x: Tensor) -> tuple[Tensor, torch.Size]:
     )
 
 
+#: the kernels :func:`kernel_like` has already warned about (each is told once)
+_WARNED: weakref.WeakSet[Kernel] = weakref.WeakSet()
+
+
 def kernel_like(kernel: Kernel, x: Tensor, *, warn: bool = True) -> Kernel:
     """The kernel with hyperparameters in ``x``'s dtype and device (a copy only if they differ).
 
-    With ``warn``, say so when the copy cuts the kernel's parameters off from autograd.
+    With ``warn``, say so when the copy cuts the kernel's parameters off from autograd: once per
+    kernel object (a stock GPyTorch kernel is float32, so every call with float64 data would
+    otherwise repeat it). ``kernel.double()`` (or ``kernel.to(x)``) avoids the copy and the
+    warning.
     """
     check_kernel(kernel)
     tensors = itertools.chain(kernel.parameters(), kernel.buffers())
@@ -88,11 +96,22 @@ def kernel_like(kernel: Kernel, x: Tensor, *, warn: bool = True) -> Kernel:
     if all(t.dtype == dtype and t.device == device for t in tensors if t.is_floating_point()):
         return kernel
     floating = [t for t in (*kernel.parameters(), *kernel.buffers()) if t.is_floating_point()]
-    if warn and torch.is_grad_enabled() and any(p.requires_grad for p in kernel.parameters()):
+    if (
+        warn
+        and torch.is_grad_enabled()
+        and any(p.requires_grad for p in kernel.parameters())
+        and kernel not in _WARNED
+    ):
+        _WARNED.add(kernel)
+        have, want = str(floating[0].dtype), str(dtype)
+        if floating[0].device != device:
+            have, want = f"{have} on {floating[0].device}", f"{want} on {device}"
         warnings.warn(
-            f"The kernel's hyperparameters are {floating[0].dtype} but the data are {x.dtype}: "
-            "a converted copy is used, so gradients do not reach the kernel. Convert it first "
-            "(e.g. `kernel.double()`) to differentiate through the integral.",
+            f"The kernel's hyperparameters are {have} but the data are {want}: a converted "
+            "copy is used on every call, so gradients do "
+            "not reach the kernel. Convert the kernel once (`kernel.double()`, or "
+            "`kernel.to(x)`) to avoid the copy and to differentiate through the integral; "
+            "this warning is given once per kernel.",
             UserWarning,
             stacklevel=3,
         )
