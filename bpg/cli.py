@@ -1,9 +1,10 @@
 """``bpg``: the command line. Arguments are parsed here (and by the subcommands that
 :mod:`bpg.reproduce` adds) and nowhere else.
 
-The commands are ``demo``, ``quadrature``, ``train``, ``tune`` and ``reproduce EXPERIMENT``, one
-subcommand per experiment, built from the registry :data:`bpg.reproduce.EXPERIMENTS`; the names
-of the estimators and update rules come from :mod:`bpg.choices`.
+The commands are ``demo``, ``quadrature``, ``train``, ``evaluate``, ``tune`` and ``reproduce
+EXPERIMENT``, one subcommand per experiment, built from the registry
+:data:`bpg.reproduce.EXPERIMENTS`; the names of the estimators and update rules come from
+:mod:`bpg.choices`.
 
 Every failure ends with one line on stderr, ``bpg: error: ...``, and exit status 2 for bad input
 (a bad option or value, an option that does not apply, a missing or foreign checkpoint, an
@@ -21,7 +22,7 @@ import sys
 import warnings
 from pathlib import Path
 
-from bpg import choices, reproduce, train_command
+from bpg import choices, evaluate_command, reproduce, train_command
 from bpg.console import (
     Parser,
     Progress,
@@ -103,6 +104,8 @@ def _tune(args: argparse.Namespace) -> int:
 def _check(args: argparse.Namespace) -> None:
     if args.command == "train":
         train_command.check(args)
+    elif args.command == "evaluate":
+        evaluate_command.check(args)
     elif args.command == "demo":
         writable_folder(Path(args.out), "--out")
     elif args.command == "reproduce":
@@ -140,6 +143,9 @@ def build_parser() -> argparse.ArgumentParser:
     train = command("train", "optimise a policy: the LQR (journal Algorithm 2) or a gymnasium env")
     train_command.add_arguments(train)
     train.set_defaults(handler=train_command.run)
+    evaluate = command("evaluate", "the mean return of a policy that bpg train saved (gym tasks)")
+    evaluate_command.add_arguments(evaluate)
+    evaluate.set_defaults(handler=evaluate_command.run)
     _add_tune(command("tune", "best initial learning rates of each algorithm on one common grid"))
     rep = command("reproduce", "reproduce a table or figure of the journal paper")
     reproduce.add_experiments(rep, reproduce.run, threads=_threads_option)

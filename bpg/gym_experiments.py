@@ -639,12 +639,15 @@ def _grid_curve(steps: Tensor, values: Tensor, points: int = 100) -> tuple[list,
     return grid.tolist(), rows.mean(0).tolist(), (rows.std(0) / math.sqrt(k)).tolist()
 
 
-def gym_train(config: GymTrainConfig = GymTrainConfig(), progress=None) -> dict:
+def gym_train(config: GymTrainConfig = GymTrainConfig(), progress=None, on_trained=None) -> dict:
     """Learning curves: the mean return of each update's episodes against the cumulative
     environment steps, for every estimator, over ``seeds`` runs; the steps each seed needed to
     first reach ``threshold`` (the mean return of an update's episodes), and their median.
 
-    ``progress(done, total, label)`` is called after every update of every estimator. After
+    ``progress(done, total, label)`` is called after every update of every estimator, and
+    ``on_trained(name, history, records)`` after each estimator's training (what
+    :func:`train_estimator` returns: the parameters of every update are in ``history.theta``,
+    for :func:`final_and_best`). After
     Ctrl-C the record holds what was completed: ``"interrupted": True``, the interrupted
     estimator's curve with its ``"completed"`` updates, and no curves of the estimators after
     it (a ``KeyboardInterrupt`` is raised again when its first update was not completed).
@@ -675,6 +678,8 @@ def gym_train(config: GymTrainConfig = GymTrainConfig(), progress=None) -> dict:
         start = time.perf_counter()
         history, records = train_estimator(config, name, callback)
         out["seconds"][label] = time.perf_counter() - start
+        if on_trained is not None:
+            on_trained(name, history, records)
         out["num_parameters"] = history.theta[0].shape[-1]
         _add_estimator(out, label, history, records)
         out["learning_rate"][label] = (
@@ -690,6 +695,70 @@ def gym_train(config: GymTrainConfig = GymTrainConfig(), progress=None) -> dict:
         "update": "NormalisedStep (step length = learning_rate), constant schedule",
     }
     return out
+
+
+def final_and_best(history: bq.pg.History, records: dict) -> list[dict]:
+    """Per run, its final parameters and its best: those with the highest mean return
+    (the evaluation's, when :func:`train_estimator` evaluated every update, else that of the
+    training episodes run at them; the later of equals).
+
+    Returns:
+        Per run ``{"final": entry, "best": entry}``, each ``{"theta": n, "update": j,
+        "training_return": float or None}``: the parameters after ``j`` updates and the mean
+        return of the episodes run at them (``None`` for the final parameters of a run without
+        evaluation, at which no episode ran).
+    """
+    done = history.completed
+    theta = torch.stack(history.theta)  # (done + 1) x seeds x n
+    if records["evaluation"] is not None:
+        scores = records["evaluation"]  # (done + 1) x seeds
+    else:
+        scores = records["returns"].mean(-1)  # done x seeds, at theta[:done]
+    out = []
+    for r in range(theta.shape[1]):
+        column = scores[:, r]
+        best = int((column == column.max()).nonzero()[-1, 0])
+
+        def entry(j: int, r=r, column=column) -> dict:
+            value = column[j].item() if j < column.shape[0] else None
+            return {"theta": theta[j, r].clone(), "update": j, "training_return": value}
+
+        out.append({"final": entry(done), "best": entry(best)})
+    return out
+
+
+def evaluate_policy(
+    task: tasks.GymTask, policy: policies.Policy, episodes: int, seed: int, progress=None
+) -> dict:
+    """The mean return of ``policy`` over ``episodes`` evaluation episodes, in process.
+
+    The episodes' seeds are ``tasks.episode_seeds(seed, 0, episodes, stream="evaluation")``:
+    the same ``seed`` gives the same episodes and, for the same parameters, the same returns
+    bit for bit (``bpg train`` evaluates the policies it saves this way, ``bpg evaluate``
+    measures a saved one). ``progress(done, episodes)`` is called after every 10 episodes.
+
+    Returns:
+        ``{"episodes", "seed", "mean", "stderr", "returns"}``; ``stderr`` (of the mean) is
+        ``None`` for one episode.
+    """
+    if not isinstance(episodes, int) or episodes < 1:
+        raise InputDataError(f"Expected `episodes` an integer >= 1, got {episodes!r}.")
+    seeds = tasks.episode_seeds(seed, 0, episodes, stream="evaluation")
+    returns = []
+    with tasks.samplers.InProcessSampler(task, policy) as sampler:
+        for start in range(0, episodes, 10):  # each episode on its own: chunks change nothing
+            chunk = seeds[start : start + 10]
+            returns += sampler.sample(policy.theta.detach(), chunk, scores=False).returns.tolist()
+            if progress is not None:
+                progress(len(returns), episodes)
+    mean, se = _mean_se(returns)
+    return {
+        "episodes": episodes,
+        "seed": seed,
+        "mean": mean,
+        "stderr": None if math.isnan(se) else se,
+        "returns": returns,
+    }
 
 
 def _add_estimator(out: dict, label: str, history: bq.pg.History, records: dict) -> None:

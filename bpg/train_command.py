@@ -156,9 +156,14 @@ def _train_gym(args: argparse.Namespace) -> int:
         async_envs=args.async_envs,
         address=args.address,
     )
+    trained = {}
     try:
         with Progress("update") as progress:
-            out = gym.gym_train(config, progress=progress)
+            out = gym.gym_train(
+                config,
+                progress=progress,
+                on_trained=lambda _, history, records: trained.update(h=history, r=records),
+            )
     except KeyboardInterrupt:  # before the first update completed
         print(
             f"bpg: interrupted before the first of {args.updates} updates completed; nothing "
@@ -166,6 +171,24 @@ def _train_gym(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 130
+    out["policies"] = save_policies(args, trained["h"], trained["r"])
+    _write_gym_outputs(args, out)
+    if out["interrupted"]:
+        again = shlex.join(["bpg", *args.argv, *([] if args.overwrite else ["--overwrite"])])
+        print(
+            f"bpg: {gym.interruption(out)}; wrote {Path(args.out) / 'history.json'} with "
+            f'"interrupted": true; gym runs cannot be resumed, rerun from the beginning with: '
+            f"{again}",
+            file=sys.stderr,
+        )
+        return 130
+    return 0
+
+
+def _write_gym_outputs(args: argparse.Namespace, out: dict) -> None:
+    """``history.json``, ``run.json``, ``learning_curve.png`` and the tables of a gym run."""
+    from bpg import gym_experiments as gym
+
     out_dir = Path(args.out)
     # history.json holds what the run computed, the same for any sampler; run.json how it ran
     run = {"argv": args.argv, "sampler": out.pop("sampler"), "seconds": out.pop("seconds")}
@@ -177,16 +200,75 @@ def _train_gym(args: argparse.Namespace) -> int:
     gym.plot_gym_train(out, str(out_dir / "learning_curve.png"))
     print(f"wrote {out_dir / 'learning_curve.png'}")
     print(gym.format_gym_train(out))
-    if out["interrupted"]:
-        again = shlex.join(["bpg", *args.argv, *([] if args.overwrite else ["--overwrite"])])
-        print(
-            f"bpg: {gym.interruption(out)}; wrote {out_dir / 'history.json'} with "
-            f'"interrupted": true; gym runs cannot be resumed, rerun from the beginning with: '
-            f"{again}",
-            file=sys.stderr,
+    print(format_policies(args, out["policies"]))
+
+
+def save_policies(args: argparse.Namespace, history, records) -> list[dict]:
+    """Save the final and the best parameters of every run of a gym training
+    (``OUT/policies/seed-S-final.pt`` and ``-best.pt``, :mod:`bpg.policy_files`), each evaluated
+    on ``--eval-episodes`` episodes of seed ``--seed`` first; what :data:`history.json` says of
+    them (the files relative to ``--out``)."""
+    from bpg import gym_experiments as gym
+    from bpg import policy_files
+
+    task = gym.make_task(args.task)
+    folder = Path(args.out) / POLICIES
+    folder.mkdir(exist_ok=True)
+    saved = []
+    runs = gym.final_and_best(history, records)
+    with Progress("policy") as progress:
+        for r, kept in enumerate(runs):
+            seed = args.seed + r
+            policy = gym.mlp_policy(task, tuple(args.hidden or (32, 32)), seed=seed)
+            for which, entry in kept.items():
+                policy.theta = entry.pop("theta")
+                info = {"file": f"{POLICIES}/seed-{seed}-{which}.pt", "seed": seed}
+                info |= {"which": which} | entry
+                if args.eval_episodes:
+                    evaluation = gym.evaluate_policy(task, policy, args.eval_episodes, args.seed)
+                    info["evaluation"] = {k: v for k, v in evaluation.items() if k != "returns"}
+                policy_files.save_policy(Path(args.out) / info["file"], policy, args.task, info)
+                saved.append(info)
+                progress(len(saved), 2 * len(runs), "evaluating the saved policies")
+    print(f"wrote {folder} ({len(saved)} policy files)")
+    return saved
+
+
+def format_policies(args: argparse.Namespace, saved: list[dict]) -> str:
+    """A table of the saved policies, and the command that evaluates one again."""
+    lines = [
+        f"saved policies (in {Path(args.out)}; the evaluation: the mean return of "
+        f"{args.eval_episodes} episodes of seed {args.seed})",
+        "",
+        "| file | after updates | return of its training episodes | evaluation |",
+        "|---|---|---|---|",
+    ]
+    for info in saved:
+        trained = info["training_return"]
+        ev = info.get("evaluation")
+        cell = "not evaluated" if ev is None else _mean_cell(ev["mean"], ev["stderr"])
+        lines.append(
+            f"| {info['file']} | {info['update']} | "
+            f"{'none run' if trained is None else f'{trained:.1f}'} | {cell} |"
         )
-        return 130
-    return 0
+    if args.eval_episodes and saved:
+        path = Path(args.out) / saved[-1]["file"]
+        lines += [
+            "",
+            "the same number again: "
+            + shlex.join(
+                [
+                    *("bpg", "evaluate", "--task", args.task, "--policy", str(path)),
+                    *("--episodes", str(args.eval_episodes), "--seed", str(args.seed)),
+                ]
+            ),
+        ]
+    return "\n".join(lines)
+
+
+def _mean_cell(mean: float, stderr: float | None) -> str:
+    """``mean +- stderr``, or the mean alone where no standard error exists."""
+    return f"{mean:.1f}" if stderr is None else f"{mean:.1f} +- {stderr:.1f}"
 
 
 def _checkpoint_path(args: argparse.Namespace) -> Path:
@@ -223,6 +305,7 @@ _CHECKPOINTS = "checkpoints and resuming are for --task lqr only"
 #: the options of ``bpg train`` that the LQR does not take, and why
 _NOT_ON_LQR = {
     "--hidden": "the LQR's policy is linear, with no hidden layers",
+    "--eval-episodes": "the LQR's expected cost is exact, no episodes needed",
     "--workers": _LQR_PATHS,
     "--async-envs": "the LQR is not a gymnasium env",
     "--address": _LQR_PATHS,
@@ -308,6 +391,7 @@ def _check_train_gym(args: argparse.Namespace) -> None:
     gym_task(args.task, "--task")
     writable_folder(Path(args.out), "--out")
     _check_fresh(args)
+    args.eval_episodes = 10 if args.eval_episodes is None else args.eval_episodes
 
 
 # --- the outputs of an earlier run ---------------------------------------------------------------
@@ -425,6 +509,14 @@ def _add_train_run(train: argparse.ArgumentParser) -> None:
         "one step length for gym tasks (default: bpg.gym_experiments.LEARNING_RATES)",
     )
     add_sampler_options(train)
+    train.add_argument(
+        "--eval-episodes",
+        type=integer(0),
+        default=None,
+        metavar="N",
+        help="gym tasks: evaluate the saved final and best policies of every run on N episodes "
+        "of seed --seed, as bpg evaluate does (10; 0: save them unevaluated)",
+    )
     train.add_argument("--out", default="results/train", help="output folder (results/train)")
     train.add_argument("--checkpoint", default=None, help="checkpoint file (OUT/checkpoint.pt)")
     train.add_argument(

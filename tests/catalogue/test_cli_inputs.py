@@ -223,6 +223,44 @@ BAD = {
         ["train", "--task", "CartPole-v1", "--out", "/proc/x"],
         "argument --out: cannot write to /proc/x",
     ),
+    "train-eval-episodes-lqr": (
+        ["train", "--eval-episodes", "3"],
+        "argument --eval-episodes: does not apply to --task lqr (the LQR's expected cost is",
+    ),
+    "train-eval-episodes-negative": (
+        ["train", "--task", "CartPole-v1", "--eval-episodes", "-1"],
+        "argument --eval-episodes: expected an integer >= 0, got '-1'",
+    ),
+    # bpg evaluate
+    "evaluate-without-policy": (["evaluate"], "the following arguments are required: --policy"),
+    "evaluate-missing-policy": (
+        ["evaluate", "--policy", "{tmp}/p.pt"],
+        "argument --policy: {tmp}/p.pt: no such file",
+    ),
+    "evaluate-policy-is-a-folder": (
+        ["evaluate", "--policy", "{dir}"],
+        "argument --policy: {dir}: a folder, not a file",
+    ),
+    "evaluate-policy-not-a-policy-file": (
+        ["evaluate", "--policy", "{file}"],
+        "argument --policy: {file} cannot be read as a policy file",
+    ),
+    "evaluate-episodes-zero": (
+        ["evaluate", "--policy", "{file}", "--episodes", "0"],
+        "argument --episodes: expected an integer >= 1, got '0'",
+    ),
+    "evaluate-seed-negative": (
+        ["evaluate", "--policy", "{file}", "--seed", "-2"],
+        "argument --seed: expected an integer in",
+    ),
+    "evaluate-unknown-task": (
+        ["evaluate", "--policy", "{file}", "--task", "Nope-v0"],
+        "argument --task: expected a registered gymnasium id (e.g. CartPole-v1), got 'Nope-v0'",
+    ),
+    "evaluate-lqr": (
+        ["evaluate", "--policy", "{file}", "--task", "lqr"],
+        "argument --task: expected a registered gymnasium id (e.g. CartPole-v1), got 'lqr'",
+    ),
     "reproduce-gym-without-env": (
         ["reproduce", "gym-gradient"],
         "argument --env: required by `reproduce gym-gradient`",
@@ -336,6 +374,7 @@ def no_work(monkeypatch):
         (gym_experiments, "gym_gradient"),
         (gym_experiments, "gym_train"),
         (gym_experiments, "train_estimator"),
+        (gym_experiments, "evaluate_policy"),
     ]:
         monkeypatch.setattr(module, name, forbidden)
 
@@ -377,6 +416,33 @@ def test_garbage_checkpoint(out, capsys):
     argv = ["train", "--resume", "--checkpoint", str(out / "state.pt"), "--out", str(out)]
     line = _one_error_line(capsys, cli.main(argv), argv, 2)
     assert f"Checkpoint {out / 'state.pt'} cannot be read (truncated or corrupted)" in line
+
+
+def test_evaluate_a_file_that_is_no_policy(out, capsys, no_work):
+    out.mkdir()
+    torch.save({"weights": torch.zeros(2)}, out / "policy.pt")
+    argv = ["evaluate", "--policy", str(out / "policy.pt")]
+    line = _one_error_line(capsys, cli.main(argv), argv, 2)
+    assert line == (
+        f"bpg: error: argument --policy: {out / 'policy.pt'} is not a policy file of bpg train "
+        "(no format 'bpg-policy')."
+    )
+
+
+def test_evaluate_on_a_task_of_other_spaces(out, capsys, no_work):
+    import policies
+    from bpg import policy_files
+
+    out.mkdir()
+    policy = policies.CategoricalMLPPolicy(4, 2, (4,), generator=torch.Generator().manual_seed(0))
+    policy_files.save_policy(out / "p.pt", policy, "CartPole-v1", {})
+    argv = ["evaluate", "--policy", str(out / "p.pt"), "--task", "Pendulum-v1"]
+    line = _one_error_line(capsys, cli.main(argv), argv, 2)
+    assert line == (
+        f"bpg: error: argument --task: the policy of {out / 'p.pt'} (trained on CartPole-v1) "
+        "takes 4 observations and 2 discrete actions; Pendulum-v1 has 3 observations and "
+        "1-dimensional actions"
+    )
 
 
 def test_numerical_failure_is_status_1(out, capsys):
