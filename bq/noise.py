@@ -55,6 +55,7 @@ __all__ = [
     "Sparse",
     "as_noise_model",
     "cap_at_prior",
+    "sandwich_eigen_space",
     "sandwich_kernel_space",
     "sandwich_weight_space",
 ]
@@ -391,6 +392,32 @@ def sandwich_kernel_space(
     residual_df = lam[..., 0, 0] * inv_diag.sum(-1)  # M - tr(K (K + lam I)^-1)
     cross = w.mT @ z
     return SandwichTerms(w, loo, z0 - cross - cross.mT + w.mT @ gram @ w, residual_df)
+
+
+def sandwich_eigen_space(
+    evals: Tensor, vecs: Tensor, z: Tensor, z0: Tensor, y: Tensor, lam: Tensor
+) -> SandwichTerms:
+    r""":func:`sandwich_kernel_space`'s terms for ``d`` outputs that share their kernel matrix but
+    have ratios of their own, from its eigen-decomposition :math:`K = V \operatorname{diag}(e)
+    V^\top`: :math:`(K + \lambda_j I)^{-1} = V \operatorname{diag}(1 / (e + \lambda_j)) V^\top`,
+    so the outputs cost one decomposition and a few matrix products, not ``d`` factorisations.
+
+    Shapes: ``evals`` ``... x 1 x M``, ``vecs`` ``... x 1 x M x M``, ``z`` ``... x 1 x M x m``,
+    ``z0`` ``... x m x m``, ``y`` ``... x d x M x 1`` and ``lam`` ``... x d x 1 x 1``.
+    """
+    evals, vecs, z = evals.clamp_min(0.0)[..., 0, :], vecs[..., 0, :, :], z[..., 0, :, :]
+    inv = 1.0 / (evals.unsqueeze(-1) + lam[..., 0, 0].unsqueeze(-2))  # ... x M x d
+    d, k = inv.shape[-1], z.shape[-1]
+    yh = vecs.mT @ y[..., 0].mT  # ... x M x d: every output in one product
+    inv_diag = vecs.square() @ inv  # the diagonals of (K + lam_j I)^-1, ... x M x d
+    loo = (vecs @ (inv * yh)) / inv_diag
+    zh = vecs.mT @ z  # ... x M x m
+    scaled = (inv.unsqueeze(-1) * zh.unsqueeze(-2)).flatten(-2)  # ... x M x (d m)
+    w = (vecs @ scaled).unflatten(-1, (d, k)).movedim(-2, -3)  # ... x d x M x m
+    cross = torch.einsum("...ia,...ij,...ib->...jab", zh, inv, zh)
+    fit = torch.einsum("...ia,...ij,...ib->...jab", zh, inv.square() * evals.unsqueeze(-1), zh)
+    residual_df = lam[..., 0, 0] * inv.sum(-2)  # M - tr(K (K + lam I)^-1), ... x d
+    return SandwichTerms(w, loo.mT.unsqueeze(-1), z0.unsqueeze(-3) - 2.0 * cross + fit, residual_df)
 
 
 #: the string aliases of the fitted noise models

@@ -76,9 +76,9 @@ class Spectrum:
     :math:`y_s` (:math:`V^\top \Phi_s^\top y_s` or :math:`Q^\top y_s`).
     """
 
-    eigenvalues: Tensor  # batch x k
-    kept: Tensor  # batch x k, the numerically nonzero ones
-    basis: Tensor  # batch x r x k or batch x M x k
+    eigenvalues: Tensor  # batch x k (or broadcastable to it: a shared kernel matrix's)
+    kept: Tensor  # batch x k, the numerically nonzero ones (broadcastable, as eigenvalues)
+    basis: Tensor  # batch x r x k or batch x M x k (broadcastable, as eigenvalues)
     proj: Tensor  # batch x k x d
     proj2: Tensor  # batch x k: squared projections per eigenvalue (over the outputs)
     rest: Tensor  # batch: the squared norm of y_s outside the span (weight space; else 0)
@@ -177,20 +177,24 @@ def gram_spectrum(gram: Tensor, y: Tensor, num_features: int | None = None) -> S
 
     The standardisation matches :func:`feature_spectrum` for a kernel with ``num_features``
     explicit features (the mean squared feature is ``mean(diag K) / r``), so both spaces fit the
-    same ratio; without ``num_features``, ``r = M``.
+    same ratio; without ``num_features``, ``r = M``. A kernel matrix shared by several problems
+    (a batch dimension of size 1 against ``y``'s) is decomposed once: the spectrum's
+    ``eigenvalues``, ``kept`` and ``basis`` then keep ``gram``'s batch shape and broadcast.
     """
     batch = broadcast_shapes(gram.shape[:-2], y.shape[:-2])
-    gram = gram.expand(*batch, *gram.shape[-2:])
     y = y.expand(*batch, *y.shape[-2:])
     m, d = y.shape[-2], y.shape[-1]
     r = m if num_features is None else int(num_features)
+    # A matrix that several problems share (Model 1's components) is decomposed once: its
+    # eigenvalues and eigenvectors keep the matrix's batch shape and broadcast against the rest.
     unit_phi = gram_unit(gram, r)
+    lam, vecs = torch.linalg.eigh(gram / unit_phi.square()[..., None, None])  # ... x M
+    unit_phi = unit_phi.expand(batch)
     unit_y = standard_units(y, y)[1]
     ys = y / unit_y[..., None, None]
-    lam, vecs = torch.linalg.eigh(gram / unit_phi.square()[..., None, None])  # batch x M
     size = max(m, r)
     kept = ~relative_eigenvalues(lam, size)[1]
-    b = vecs.mT @ ys  # batch x M x d
+    b = torch.einsum("...ji,...jd->...id", vecs, ys)  # batch x M x d (one product when shared)
     total = ys.square().sum((-2, -1))
     b2 = b.square().sum(-1)
     proj2 = torch.where(kept, b2, 0.0)

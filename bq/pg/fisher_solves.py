@@ -31,7 +31,7 @@ from bq.embeddings.nystrom import NystromEmbedding
 from bq.exceptions import InputDataError
 from bq.fitting import fit_feature_scale
 from bq.kernels.nystrom import NystromKernel
-from bq.noise import cap_at_prior, sandwich_kernel_space, sandwich_weight_space
+from bq.noise import cap_at_prior, sandwich_eigen_space, sandwich_weight_space
 from bq.pg._checks import match_noise
 from bq.pg.lazy_sandwich import lazy_sandwich_posterior
 from bq.pg.posterior import GradientPosterior
@@ -49,6 +49,7 @@ from bq.spectral import (
     fit_spectrum,
     gram_scale,
     gram_spectrum,
+    gram_unit,
     stats_spectrum,
 )
 from bq.validation import broadcast_shapes
@@ -280,8 +281,10 @@ def sandwich_posterior(model, scores, values, metric, weight=None) -> GradientPo
         return lazy_sandwich_posterior(model, metric, scores, basis, y, lam, scale)
     if weight:
         terms = sandwich_weight_space(basis, emb, y, lam)
-    else:
-        terms = sandwich_kernel_space(basis, emb, model.sandwich_prior(metric, n, basis), y, lam)
+    else:  # Model 1's components share the kernel matrix and the spectrum's decomposition of it
+        evals = spec.eigenvalues * gram_unit(basis, r).square().unsqueeze(-1)
+        prior = model.sandwich_prior(metric, n, basis)
+        terms = sandwich_eigen_space(evals, spec.basis, emb, prior, y, lam)
     residual_df = terms.residual_df
     mean = (terms.weights.mT @ y)[..., 0]  # ... x k
     cov = terms.covariance(scale[..., None, None], model.floor_noise)

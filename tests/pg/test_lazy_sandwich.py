@@ -1,4 +1,4 @@
-"""Model 2's sandwich posterior in kernel space: lazy, and equal to the dense formula."""
+"""The kernel-space sandwich posteriors: Model 2 lazy, Model 1 on one shared decomposition."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import torch
 from linear_operator.operators import DiagLinearOperator, LinearOperator
 
 import bq
-from bq.noise import cap_at_prior, sandwich_kernel_space
+from bq.noise import cap_at_prior, sandwich_eigen_space, sandwich_kernel_space
 from bq.spectral import fit_spectrum, gram_spectrum
 
 F64 = torch.float64
@@ -92,3 +92,21 @@ def test_zero_returns_give_the_point_mass():
     post = bq.pg.Model2(fisher, noise_model="sandwich").estimate(scores, torch.zeros(5, dtype=F64))
     assert torch.equal(post.mean, torch.zeros(8, dtype=F64))
     assert torch.equal(post.covariance, torch.zeros(8, 8, dtype=F64))
+
+
+def test_the_eigen_space_terms_equal_one_factorisation_per_output():
+    """Model 1's components: one decomposition of the shared K, a ratio per output."""
+    gen = torch.Generator().manual_seed(5)
+    a = torch.randn(7, 4, generator=gen, dtype=F64)
+    gram, z = a @ a.T, torch.randn(7, 2, generator=gen, dtype=F64)
+    z0 = torch.tensor([[3.0, 0.5], [0.5, 2.0]], dtype=F64)
+    y = torch.randn(3, 7, 1, generator=gen, dtype=F64)
+    lam = torch.tensor([1e-3, 0.1, 2.0], dtype=F64)[:, None, None]
+    evals, vecs = torch.linalg.eigh(gram)
+    terms = sandwich_eigen_space(evals[None], vecs[None], z[None], z0, y, lam)
+    for j in range(3):
+        one = sandwich_kernel_space(gram, z, z0, y[j], lam[j])
+        torch.testing.assert_close(terms.weights[j], one.weights)
+        torch.testing.assert_close(terms.loo[j], one.loo)
+        torch.testing.assert_close(terms.bias[j], one.bias)
+        torch.testing.assert_close(terms.residual_df[j], one.residual_df)
