@@ -12,9 +12,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 __all__ = [
+    "DEFAULT_ESTIMATOR",
     "ESTIMATORS",
     "FISHER_SOURCES",
     "GYM_ESTIMATORS",
+    "GYM_STEP_LENGTHS",
     "LQR_ESTIMATORS",
     "UPDATES",
     "Estimator",
@@ -105,3 +107,16 @@ GYM_ESTIMATORS: tuple[str, ...] = tuple(ESTIMATORS)
 
 #: the estimators of the LQR: those that need no per-step samples
 LQR_ESTIMATORS: tuple[str, ...] = tuple(n for n, e in ESTIMATORS.items() if not e.needs_steps)
+
+#: the estimator of ``bpg train`` without ``--estimator``: on the LQR, and on a gym task
+DEFAULT_ESTIMATOR: dict[str, str] = {"lqr": "model1", "gym": "bac"}
+
+#: the step length of each estimator on gym tasks, the default of ``bpg train --learning-rate``
+#: there (``bpg.gym_experiments.LEARNING_RATES``, where it says how they were chosen)
+GYM_STEP_LENGTHS: dict[str, float] = {
+    "mc": 0.1,
+    "mc-baseline": 0.1,
+    "model1": 0.1,
+    "model2": 0.1,
+    "bac": 0.1,
+}

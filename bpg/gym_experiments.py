@@ -479,13 +479,7 @@ class NormalisedStep(bq.pg.UpdateRule):
 #: (0.1 best: mean return ~350 after 150 updates; 0.2 and 0.5 stalled near 60), MC-baseline at
 #: 0.1 (the threshold 475 within 100 updates, median ~1.4e5 environment steps). Models 1 and 2
 #: and the actor-critic take the same 0.1, untuned.
-LEARNING_RATES = {
-    "mc": 0.1,
-    "mc-baseline": 0.1,
-    "model1": 0.1,
-    "model2": 0.1,
-    "bac": 0.1,
-}
+LEARNING_RATES = choices.GYM_STEP_LENGTHS
 
 
 @dataclass(frozen=True)

@@ -51,15 +51,19 @@ def _train_fingerprint(args: argparse.Namespace, rates) -> dict:
 class _UpdateBar:
     """The progress bar of ``bpg train --task lqr``, a ``training.run`` callback.
 
-    It is drawn on the first update, so that a refused resume draws none.
+    It is drawn on the first update, so that a refused resume draws none; ``note``, a line
+    printed on stderr before it.
     """
 
-    def __init__(self, name: str, total: int) -> None:
-        self.name, self.total, self.bar = name, total, None
+    def __init__(self, name: str, total: int, note: str | None = None) -> None:
+        self.name, self.total, self.note, self.bar = name, total, note, None
 
     def __call__(self, j: int, history) -> None:
         if self.bar is None:
             from tqdm import tqdm
+
+            if self.note is not None:
+                print(self.note, file=sys.stderr)
 
             self.bar = tqdm(total=self.total, initial=j, desc=self.name, unit="update")
         self.bar.n = j + 1
@@ -83,6 +87,9 @@ def run(args: argparse.Namespace) -> int:
 
     algorithm = training.build_algorithm(args.estimator, args.update, args.fisher or "exact")
     rates = tuple(args.learning_rate or training.learning_rate(algorithm, args.sample_size))
+    note = _lqr_rates_line(args, algorithm, rates)
+    if not args.resume:  # else once the checkpoint is accepted, before the bar
+        print(note, file=sys.stderr)
     config = training.RunConfig(
         algorithm=algorithm,
         sample_size=args.sample_size,
@@ -93,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
     )
     checkpoint = _checkpoint_path(args)
     fingerprint = _train_fingerprint(args, rates)
-    with _UpdateBar(algorithm.name, args.updates) as progress:
+    with _UpdateBar(algorithm.name, args.updates, note if args.resume else None) as progress:
         history = training.run(
             config,
             checkpoint=checkpoint,
@@ -118,6 +125,20 @@ def run(args: argparse.Namespace) -> int:
         f"after {history.completed} updates (optimum {training.OPTIMUM})"
     )
     return 0
+
+
+def _lqr_rates_line(args: argparse.Namespace, algorithm, rates) -> str:
+    """The line that says which learning rates an LQR run uses, and where they come from."""
+    from bpg import training
+
+    if args.learning_rate:
+        how = "given by --learning-rate"
+    else:
+        row, size = training.table3_entry(algorithm, args.sample_size)
+        how = f"the journal's Table 3, row {row} at M = {size}"
+        if size != args.sample_size:
+            how += f", the tabulated sample size nearest --sample-size {args.sample_size}"
+    return f"bpg: learning rates K1 K2 = {rates[0]:g} {rates[1]:g} ({how})"
 
 
 def _write_history(
@@ -156,6 +177,10 @@ def _train_gym(args: argparse.Namespace) -> int:
         async_envs=args.async_envs,
         address=args.address,
     )
+    given = args.learning_rate is not None
+    step = args.learning_rate[0] if given else choices.GYM_STEP_LENGTHS[args.estimator]
+    how = "given by --learning-rate" if given else f"the default of {args.estimator}"
+    print(f"bpg: step length {step:g} ({how})", file=sys.stderr)
     trained = {}
     try:
         with Progress("update") as progress:
@@ -331,6 +356,9 @@ def _refuse_given(args: argparse.Namespace, refused: dict[str, str]) -> None:
 
 def check(args: argparse.Namespace) -> None:
     """The checks of ``bpg train`` that need more than one option, before any work."""
+    args.estimator = (
+        args.estimator or choices.DEFAULT_ESTIMATOR["lqr" if args.task == "lqr" else "gym"]
+    )
     if args.task != "lqr":
         _check_train_gym(args)
         return
@@ -474,8 +502,10 @@ def _add_train_method(train: argparse.ArgumentParser) -> None:
     train.add_argument(
         "--estimator",
         choices=list(choices.ESTIMATORS),
-        default="model1",
-        help=f"gradient estimator (model1); {' and '.join(gym_only)} for gym tasks only",
+        default=None,
+        help=f"gradient estimator (default: {choices.DEFAULT_ESTIMATOR['lqr']} on lqr, "
+        f"{choices.DEFAULT_ESTIMATOR['gym']} on gym tasks); {' and '.join(gym_only)} for gym "
+        "tasks only",
     )
     train.add_argument(
         "--update",
@@ -495,7 +525,13 @@ def _add_train_method(train: argparse.ArgumentParser) -> None:
 
 def _add_train_run(train: argparse.ArgumentParser) -> None:
     """How long ``bpg train`` runs, where, and what it writes."""
-    train.add_argument("--sample-size", type=integer(2), default=10, help="paths per update (10)")
+    train.add_argument(
+        "--sample-size",
+        type=integer(2),
+        default=10,
+        help="paths (episodes on gym tasks) per update (10); the default learning rates of lqr "
+        "depend on it",
+    )
     train.add_argument("--updates", type=_positive, default=100, help="policy updates (100)")
     train.add_argument("--runs", type=_positive, default=1, help="independent runs, batched (1)")
     train.add_argument("--seed", type=_seed, default=0, help="random seed (0)")
@@ -505,8 +541,9 @@ def _add_train_run(train: argparse.ArgumentParser) -> None:
         nargs="+",
         default=None,
         metavar="RATE",
-        help="positive: K1 K2, the initial rates of the LQR (default: the journal's Table 3); "
-        "one step length for gym tasks (default: bpg.gym_experiments.LEARNING_RATES)",
+        help="positive: K1 K2, the initial rates of the LQR (default: the journal's Table 3, "
+        "the row of --update and --estimator at the tabulated sample size nearest --sample-size: "
+        f"5, 10, 20 or 40); {_gym_step_help()}. Every run prints the rates it uses on stderr",
     )
     add_sampler_options(train)
     train.add_argument(
@@ -518,12 +555,14 @@ def _add_train_run(train: argparse.ArgumentParser) -> None:
         "of seed --seed, as bpg evaluate does (10; 0: save them unevaluated)",
     )
     train.add_argument("--out", default="results/train", help="output folder (results/train)")
-    train.add_argument("--checkpoint", default=None, help="checkpoint file (OUT/checkpoint.pt)")
+    train.add_argument(
+        "--checkpoint", default=None, help=f"checkpoint file (OUT/checkpoint.pt; {_LQR_ONLY})"
+    )
     train.add_argument(
         "--checkpoint-every",
         type=_positive,
         default=None,
-        help="updates between checkpoints (10; lqr only)",
+        help=f"updates between checkpoints (10; {_LQR_ONLY})",
     )
     train.add_argument(
         "--overwrite",
@@ -535,12 +574,30 @@ def _add_train_run(train: argparse.ArgumentParser) -> None:
     train.add_argument(
         "--resume",
         action="store_true",
-        help="continue from the checkpoint (written by a run with the same options; lqr only)",
+        help=f"continue from the checkpoint (written by a run with the same options; {_LQR_ONLY})",
     )
     train.add_argument(
         "--per-run",
         action="store_true",
-        help="also store every run's parameters and gradients in history.json (large; lqr only)",
+        help=f"also store every run's parameters and gradients in history.json (large; "
+        f"{_LQR_ONLY})",
+    )
+
+
+#: what the help of the options of checkpoints says
+_LQR_ONLY = "lqr only: gym runs cannot be checkpointed or resumed"
+
+
+def _gym_step_help() -> str:
+    """The help of the gym default step length, in values."""
+    lengths = choices.GYM_STEP_LENGTHS
+    if len(set(lengths.values())) == 1:
+        (value,) = set(lengths.values())
+        return f"one step length for gym tasks (default {value:g} for every estimator)"
+    return (
+        "one step length for gym tasks (default "
+        + ", ".join(f"{v:g} for {k}" for k, v in lengths.items())
+        + ")"
     )
 
 

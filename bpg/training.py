@@ -210,9 +210,16 @@ def build_algorithm(
 
 def learning_rate(algorithm: Algorithm, sample_size: int) -> tuple[float, float]:
     """Table 3's rates (the nearest tabulated sample size for other sizes)."""
-    table = TABLE3_RATES[algorithm.rates_from or algorithm.name]
-    nearest = min(table, key=lambda m: abs(m - sample_size))
-    return table[nearest]
+    row, size = table3_entry(algorithm, sample_size)
+    return TABLE3_RATES[row][size]
+
+
+def table3_entry(algorithm: Algorithm, sample_size: int) -> tuple[str, int]:
+    """The row and the column of Table 3 that give ``algorithm``'s rates at ``sample_size``:
+    the algorithm's row, at the tabulated sample size nearest ``sample_size`` (the smaller of
+    two equally near)."""
+    row = algorithm.rates_from or algorithm.name
+    return row, min(TABLE3_RATES[row], key=lambda m: abs(m - sample_size))
 
 
 def run(

@@ -137,3 +137,93 @@ def test_overwrite_removes_the_earlier_runs_files(tmp_path, capsys):
     assert (out / "checkpoint.pt").read_bytes() != b"an earlier run's"
     assert (out / "notes.txt").read_text() == "the user's own"
     capsys.readouterr()
+
+
+# --- the help, the default estimator and the learning rates in use -------------------------------
+def _help(capsys) -> str:
+    with pytest.raises(SystemExit):
+        cli.build_parser().parse_args(["train", "--help"])
+    return " ".join(capsys.readouterr().out.split())
+
+
+def test_train_help_speaks_of_values_not_of_the_source(capsys):
+    text = _help(capsys)
+    assert "bpg.gym_experiments" not in text and "LEARNING_RATES" not in text
+    assert "one step length for gym tasks (default 0.1 for every estimator)" in text
+    assert "default: model1 on lqr, bac on gym tasks" in text
+    assert "the default learning rates of lqr depend on it" in text  # --sample-size
+    assert "at the tabulated sample size nearest --sample-size" in text  # --learning-rate
+    for option in ("--checkpoint CHECKPOINT", "--checkpoint-every", "--resume", "--per-run"):
+        help_of = text.split("options:", 1)[1].split(f" {option} ", 1)[1].split(" --", 1)[0]
+        assert "lqr only: gym runs cannot be checkpointed or resumed" in help_of, option
+
+
+def test_the_default_estimator_follows_the_task(tmp_path, monkeypatch, capsys):
+    from bpg import gym_experiments
+
+    seen = {}
+
+    def stop(config, **kwargs):
+        seen["estimators"] = config.estimators
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(gym_experiments, "gym_train", stop)
+    assert cli.main(["train", "--task", "CartPole-v1", "--out", str(tmp_path / "gym")]) == 130
+    assert seen["estimators"] == ("bac",)
+    assert cli.main(["train", "--runs", "2", "--updates", "1", "--out", str(tmp_path / "lqr")]) == 0
+    record = json.loads((tmp_path / "lqr" / "history.json").read_text())
+    assert record["config"]["estimator"] == "model1"
+    capsys.readouterr()
+
+
+@pytest.mark.parametrize(
+    ("extra", "line"),
+    [
+        ([], "bpg: learning rates K1 K2 = 0.07 0.1 (the journal's Table 3, row BPG at M = 10)"),
+        (
+            ["--sample-size", "30"],
+            "bpg: learning rates K1 K2 = 0.15 0.15 (the journal's Table 3, row BPG at M = 20, "
+            "the tabulated sample size nearest --sample-size 30)",
+        ),
+        (
+            ["--estimator", "mc", "--sample-size", "5"],
+            "bpg: learning rates K1 K2 = 0.01 0.05 (the journal's Table 3, row MCPG at M = 5)",
+        ),
+        (
+            ["--learning-rate", "0.2", "0.3"],
+            "bpg: learning rates K1 K2 = 0.2 0.3 (given by --learning-rate)",
+        ),
+    ],
+    ids=["default", "untabulated-size", "mc", "given"],
+)
+def test_every_lqr_run_says_its_learning_rates_first(tmp_path, capsys, extra, line):
+    argv = ["train", "--runs", "2", "--updates", "1", "--out", str(tmp_path), *extra]
+    assert cli.main(argv) == 0
+    err = capsys.readouterr().err
+    assert err.startswith(line + "\n"), err
+
+
+def test_a_resumed_run_says_its_learning_rates_once_the_checkpoint_is_accepted(tmp_path, capsys):
+    argv = ["train", "--runs", "2", "--updates", "2", "--out", str(tmp_path)]
+    assert cli.main(argv) == 0
+    capsys.readouterr()
+    assert cli.main([*argv[:-2], "--updates", "3", "--out", str(tmp_path), "--resume"]) == 0
+    err = capsys.readouterr().err
+    line = "bpg: learning rates K1 K2 = 0.07 0.1 (the journal's Table 3, row BPG at M = 10)"
+    assert err.startswith(line + "\n") and err.count("bpg: learning rates") == 1, err
+
+
+@pytest.mark.parametrize(
+    ("extra", "line"),
+    [
+        ([], "bpg: step length 0.1 (the default of mc)"),
+        (["--learning-rate", "0.05"], "bpg: step length 0.05 (given by --learning-rate)"),
+    ],
+    ids=["default", "given"],
+)
+def test_every_gym_run_says_its_step_length_first(tmp_path, capsys, extra, line):
+    argv = ["train", "--task", "CartPole-v1", "--estimator", "mc", "--hidden", "4"]
+    argv += ["--updates", "1", "--sample-size", "2", "--eval-episodes", "0"]
+    assert cli.main([*argv, "--out", str(tmp_path), *extra]) == 0
+    err = capsys.readouterr().err
+    assert err.startswith(line + "\n"), err
