@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import inspect
 import math
 import warnings
@@ -22,8 +24,9 @@ from gpytorch.kernels import (
 from linear_operator.utils.errors import NotPSDError
 from torch import Tensor
 
+from bq.embeddings.registry import resolve_pair
 from bq.exceptions import InputDataError, NumericalError, NumericalWarning
-from bq.inputs import check_outputs, kernel_like
+from bq.inputs import check_kernel, check_outputs
 from bq.integrate import integrate
 from bq.measures import Measure
 from bq.posterior import IntegralPosterior
@@ -61,7 +64,8 @@ class FitResult:
     """Fitted hyperparameters.
 
     Attributes:
-        kernel: the fitted kernel (the same object that was passed in, moved to the data's dtype).
+        kernel: the fitted kernel: the same object that was passed in, moved to the data's
+            dtype and device and fitted in place once the fit has succeeded.
         noise: the fitted (or fixed) noise variance, a 0-d tensor.
         prior_mean: the fitted constant prior mean per output (``d``), or ``None`` for a zero mean.
         log_marginal_likelihood: the exact log marginal likelihood at the optimum (summed over
@@ -228,14 +232,38 @@ def _standardisation(kernel: Kernel, x: Tensor, y: Tensor, constant_mean: bool) 
     return _Standardisation(x_scale.clone(), y_scale, y_shift, lengthscales, amplitudes)
 
 
-def _check_fit_arguments(kernel, x, y, noise, min_noise, constant_mean, max_iter, initialize):
-    """Validate every argument of :func:`fit_hyperparameters` before any work."""
+def _check_fit_arguments(
+    kernel, x, y, noise, min_noise, constant_mean, max_iter, initialize, measure=None
+):
+    """Validate every argument of :func:`fit_hyperparameters` (and, given a ``measure``, what
+    :func:`bq.integrate` checks of the pair) before any work; the kernel is left alone."""
+    check_kernel(kernel)
+    x, Y = _check_fit_data(x, y, measure)
+    if noise is not None:
+        noise = check_real(noise, "noise", minimum=0.0)
+    min_noise = check_real(min_noise, "min_noise", minimum=0.0)
+    max_iter = check_int(max_iter, "max_iter", minimum=1)
+    for flag, name in ((constant_mean, "constant_mean"), (initialize, "initialize")):
+        if not isinstance(flag, bool):
+            raise InputDataError(f"Expected `{name}` to be a bool, got {type(flag).__name__}.")
+    _check_fit_kernel(kernel, x, measure)
+    return x, Y, noise, min_noise, max_iter
+
+
+def _check_fit_data(x, y, measure: Measure | None) -> tuple[Tensor, Tensor]:
+    """``x`` as ``M x D`` (``D`` the measure's dimension, if any) and ``y`` as ``M x d``."""
+    given = x
     x = check_finite(as_tensor(x, "x"), "x")
     if x.dim() == 1:
         x = x.unsqueeze(-1)
     if x.dim() != 2 or x.shape[-1] == 0:
         raise InputDataError(
             f"Expected `x` of shape `M x D` (D >= 1; no batch dimensions), got {tuple(x.shape)}."
+        )
+    if measure is not None and x.shape[-1] != measure.dim:
+        raise InputDataError(
+            f"Expected `x` of shape `M x {measure.dim}` for a measure on R^{measure.dim}, got "
+            f"shape {tuple(torch.as_tensor(given).shape)}."
         )
     y = check_finite(as_tensor(y, "y", dtype=x.dtype, device=x.device), "y")
     Y, _ = check_outputs(y, x)
@@ -248,16 +276,77 @@ def _check_fit_arguments(kernel, x, y, noise, min_noise, constant_mean, max_iter
         raise InputDataError(
             f"Fitting hyperparameters needs at least 2 points in `x`, got {x.shape[-2]}."
         )
-    if noise is not None:
-        noise = check_real(noise, "noise", minimum=0.0)
-    min_noise = check_real(min_noise, "min_noise", minimum=0.0)
-    max_iter = check_int(max_iter, "max_iter", minimum=1)
-    for flag, name in ((constant_mean, "constant_mean"), (initialize, "initialize")):
-        if not isinstance(flag, bool):
-            raise InputDataError(f"Expected `{name}` to be a bool, got {type(flag).__name__}.")
-    if kernel_like(kernel, x, warn=False) is not kernel:
-        kernel.to(dtype=x.dtype, device=x.device)
-    return x, Y, noise, min_noise, max_iter
+    return x, Y
+
+
+def _check_fit_kernel(kernel: Kernel, x: Tensor, measure: Measure | None) -> None:
+    """An unbatched kernel whose lengthscales fit ``x``, with an embedding under ``measure``."""
+    batched = [m for m in kernel.modules() if isinstance(m, Kernel) and m.batch_shape]
+    if batched:
+        raise InputDataError(
+            "Hyperparameters are fitted to one problem at a time: expected a `kernel` without "
+            f"batch dimensions, got {type(batched[0]).__name__} of batch shape "
+            f"{tuple(batched[0].batch_shape)}."
+        )
+    dim = x.shape[-1]
+    if measure is None:
+        _check_lengthscales(kernel, dim, f"`x` has {_coordinates(dim)}")
+        return
+    # a pair without a closed form fails here, as in bq.integrate, rather than after the fit
+    resolve_pair(kernel, measure.to(dtype=x.dtype, device=x.device))
+    _check_lengthscales(kernel, dim, f"the measure lives on R^{dim}")
+
+
+def _check_lengthscales(kernel: Kernel, dim: int, where: str, called: bool = True) -> None:
+    """Refuse a lengthscale count other than 1 or the number of coordinates each part of the
+    kernel sees (``dim``, or its ``active_dims``), and an ``ard_num_dims`` other than that
+    number where GPyTorch's ``__call__`` checks it.
+
+    ``ScaleKernel`` calls its base kernel's ``forward`` (the same coordinates, its
+    ``active_dims`` unused); sums and products call their parts. Other kernels built on others
+    are left to their own checks.
+    """
+    active = kernel.active_dims
+    if called and active is not None:
+        dims = active.tolist()
+        if any(not 0 <= d < dim for d in dims):
+            raise InputDataError(
+                f"Expected the `active_dims` of {type(kernel).__name__} to be coordinates in "
+                f"[0, {dim}) ({where}), got {dims}."
+            )
+        dim, where = len(dims), f"its active_dims {dims} give it {_coordinates(len(dims))}"
+    if getattr(kernel, "has_lengthscale", False):
+        count = kernel.lengthscale.shape[-1]
+        ard = kernel.ard_num_dims
+        if count not in (1, dim) or (called and ard is not None and ard != dim):
+            num = count if ard is None else ard
+            raise InputDataError(
+                f"{type(kernel).__name__} has {num} lengthscale{'' if num == 1 else 's'} but "
+                f"{where}; set ard_num_dims={dim} (or active_dims) to match."
+            )
+    if isinstance(kernel, ScaleKernel):
+        _check_lengthscales(kernel.base_kernel, dim, where, called=False)
+    elif isinstance(kernel, AdditiveKernel | ProductKernel):
+        for part in kernel.kernels:
+            _check_lengthscales(part, dim, where)
+
+
+def _coordinates(num: int) -> str:
+    return f"{num} coordinate{'' if num == 1 else 's'}"
+
+
+def _working_copy(kernel: Kernel, x: Tensor) -> Kernel:
+    """A copy of ``kernel`` in ``x``'s dtype and device, to fit: the kernel given is changed
+    only by :func:`_adopt`, once the whole fit has succeeded."""
+    return copy.deepcopy(kernel).to(dtype=x.dtype, device=x.device)
+
+
+def _adopt(kernel: Kernel, fitted: Kernel, x: Tensor) -> None:
+    """Move ``kernel`` to ``x``'s dtype and device and give it the hyperparameters of its
+    fitted copy (in place: the documented effect of a fit)."""
+    kernel.to(dtype=x.dtype, device=x.device)
+    with torch.no_grad():
+        kernel.load_state_dict(fitted.state_dict())
 
 
 @dataclass
@@ -289,10 +378,9 @@ def _likelihood(noise, min_noise: float, y_var: float, std: _Standardisation, x:
     return likelihood
 
 
-def _fit(kernel, x, y, *, noise, min_noise, constant_mean, max_iter, initialize) -> _StandardFit:
-    x, Y, noise, min_noise, max_iter = _check_fit_arguments(
-        kernel, x, y, noise, min_noise, constant_mean, max_iter, initialize
-    )
+def _fit(kernel, x, Y, *, noise, min_noise, constant_mean, max_iter, initialize) -> _StandardFit:
+    """Fit ``kernel`` (a working copy in ``x``'s dtype) to checked ``M x D`` inputs and
+    ``M x d`` outputs, in place."""
     std = _standardisation(kernel, x, Y, constant_mean)
     xs = x / std.x_scale
     train_y = ((Y - std.y_shift) / std.y_scale).mT  # d x M: one batch entry per output
@@ -386,7 +474,9 @@ def fit_hyperparameters(
     """Fit ``kernel``'s hyperparameters (and the noise) by GPyTorch's exact marginal likelihood.
 
     The outputs of a multi-output ``y`` share the kernel and the noise. The kernel is fitted in
-    place (moved to ``x``'s dtype first); L-BFGS with a strong-Wolfe line search does the work.
+    place (moved to ``x``'s dtype and device); L-BFGS with a strong-Wolfe line search does the
+    work, on a copy, so that the kernel is changed only once the fit has succeeded: a refused
+    argument or a failed fit leaves it exactly as it was.
 
     The optimisation runs on standardised data, so that its result does not depend on the units:
     ``x`` is divided by its standard deviation (per dimension when the lengthscales are, by one
@@ -418,20 +508,29 @@ def fit_hyperparameters(
         and a :class:`~bq.exceptions.NumericalWarning` says so.
 
     Raises:
-        InputDataError: a bad argument, before any work.
-        NumericalError: the marginal likelihood cannot be evaluated (or is not finite).
+        InputDataError: a bad argument, before any work: shapes, finite data, the options, a
+            kernel with batch dimensions, or a lengthscale count (``ard_num_dims``) other than
+            the number of coordinates of ``x`` the kernel sees.
+        NumericalError: the marginal likelihood cannot be evaluated (or is not finite); the
+            kernel is left unchanged.
     """
+    x, Y, noise, min_noise, max_iter = _check_fit_arguments(
+        kernel, x, y, noise, min_noise, constant_mean, max_iter, initialize
+    )
+    work = _working_copy(kernel, x)
     fit = _fit(
-        kernel,
+        work,
         x,
-        y,
+        Y,
         noise=noise,
         min_noise=min_noise,
         constant_mean=constant_mean,
         max_iter=max_iter,
         initialize=initialize,
     )
-    return _to_user_units(fit, None if noise is None else float(noise))
+    result = _to_user_units(fit, noise)
+    _adopt(kernel, work, x)
+    return dataclasses.replace(result, kernel=kernel)
 
 
 def integrate_fitted(
@@ -449,6 +548,19 @@ def integrate_fitted(
     mean ``c`` times and standard deviation ``|c|`` times those of ``integrate_fitted(y)``, even
     where ``c * y`` is too large for its square (the variance then overflows to ``inf``, with a
     :class:`~bq.exceptions.NumericalWarning`; the mean stays right).
+
+    As with :func:`fit_hyperparameters`, the kernel is fitted in place (moved to ``x``'s dtype
+    and device, its hyperparameters in the units of ``x`` and ``y``) once the fit and the
+    integral have succeeded. Everything :func:`bq.integrate` checks is checked before the fit:
+    the measure, an embedding for the (kernel, measure) pair, ``x`` against the measure's
+    dimension, ``y``, the lengthscale count against that dimension, and the fit's options; a
+    refused call or a failed fit leaves the kernel exactly as it was.
+
+    Raises:
+        InputDataError: a bad argument (see :func:`fit_hyperparameters`), ``x`` not on the
+            measure's space, or a kernel whose lengthscales do not match it.
+        UnsupportedError: the pair has no registered embedding (as in :func:`bq.integrate`).
+        NumericalError: the fit or the integral failed.
 
     Example:
         >>> import torch, gpytorch, bq
@@ -472,15 +584,14 @@ def integrate_fitted(
             f"Expected `measure` to be a bq Measure, got {type(measure).__name__}."
         )
     options = {**defaults, **fit_kwargs}
-    x_checked, _, _, _, _ = _check_fit_arguments(kernel, x, y, **options)
-    if x_checked.shape[-1] != measure.dim:
-        raise InputDataError(
-            f"Expected `x` of shape `M x {measure.dim}` for a measure on R^{measure.dim}, got "
-            f"shape {tuple(torch.as_tensor(x).shape)}."
-        )
-    fit = _fit(kernel, x, y, **options)
+    x, Y, noise, min_noise, max_iter = _check_fit_arguments(
+        kernel, x, y, **options, measure=measure
+    )
+    checked = {"noise": noise, "min_noise": min_noise, "max_iter": max_iter}
+    work = _working_copy(kernel, x)
+    fit = _fit(work, x, Y, **{**options, **checked})
     std = fit.std
-    y_t = as_tensor(y, "y", dtype=x_checked.dtype, device=x_checked.device)
+    y_t = as_tensor(y, "y", dtype=x.dtype, device=x.device)
     with torch.no_grad():
         prior_mean = None
         if fit.prior_mean is not None:
@@ -488,11 +599,12 @@ def integrate_fitted(
             if y_t.dim() == 1:
                 prior_mean = prior_mean.reshape(())
         post = integrate(
-            fit.kernel, measure, x, y_t / std.y_scale, noise=fit.noise, prior_mean=prior_mean
+            work, measure, x, y_t / std.y_scale, noise=fit.noise, prior_mean=prior_mean
         )
         mean = post._mean * std.y_scale
         cov = post._cov * std.y_scale * std.y_scale
-    _to_user_units(fit, options["noise"])
+    _to_user_units(fit, noise)
+    _adopt(kernel, work, x)
     _warn_if_constant(y_t, options["constant_mean"])
     if not torch.isfinite(cov).all():
         warnings.warn(

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 import bq
-from bq.exceptions import InputDataError
+from bq.exceptions import InputDataError, UnsupportedError
 
 F64 = torch.float64
 
@@ -88,3 +88,158 @@ def test_a_constant_y_is_reported_not_passed_off_as_certainty(constant_mean, val
     with warnings.catch_warnings():
         warnings.simplefilter("error", bq.exceptions.NumericalWarning)
         bq.integrate_fitted(kernel, measure, x, varied, constant_mean=constant_mean)
+
+
+# --- checks before any fit; the kernel is changed only by a fit that succeeds ----------------
+class CountingPeriodic(gpytorch.kernels.PeriodicKernel):
+    """A periodic kernel (no embedding is registered for it) that counts its evaluations."""
+
+    calls = 0
+
+    def forward(self, x1, x2, diag=False, **params):
+        CountingPeriodic.calls += 1
+        return super().forward(x1, x2, diag=diag, **params)
+
+
+class FailingRBF(gpytorch.kernels.RBFKernel):
+    """An RBF kernel whose evaluations fail from the ``fail_at``-th on (a fit that breaks down
+    half way, after the starting values and some L-BFGS steps)."""
+
+    def __init__(self, fail_at, **kwargs):
+        super().__init__(**kwargs)
+        self.fail_at, self.calls = fail_at, 0
+
+    def forward(self, x1, x2, diag=False, **params):
+        self.calls += 1
+        if self.calls >= self.fail_at:
+            raise RuntimeError("this evaluation fails")
+        return super().forward(x1, x2, diag=diag, **params)
+
+
+@pytest.fixture
+def no_fit(monkeypatch):
+    """Fail if an optimiser is built (a fit starts)."""
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("a fit started before the arguments were checked")
+
+    monkeypatch.setattr(torch.optim, "LBFGS", forbidden)
+
+
+def state(kernel):
+    return {name: value.clone() for name, value in kernel.state_dict().items()}
+
+
+def assert_same_bits(kernel, before):
+    after = kernel.state_dict()
+    assert after.keys() == before.keys()
+    for name, value in before.items():
+        assert after[name].dtype == value.dtype and torch.equal(after[name], value), name
+
+
+def gaussian_problem(dim, num=40, seed=0):
+    measure = bq.measures.GaussianMeasure(torch.zeros(dim, dtype=F64), 1.0)
+    x = measure.sample(num, generator=torch.Generator().manual_seed(seed))
+    return measure, x, torch.sin(x).sum(-1)
+
+
+def test_integrate_fitted_refuses_a_pair_without_an_embedding_before_any_fit(no_fit):
+    """A periodic kernel has no embedding: refused at once, as by bq.integrate, not after a fit
+    that has moved its period."""
+    measure, x, y = gaussian_problem(2, num=400)
+    kernel = CountingPeriodic()  # float32, as GPyTorch makes it
+    before = state(kernel)
+    CountingPeriodic.calls = 0
+    with pytest.raises(UnsupportedError, match="kernel CountingPeriodic under measure Gaussian"):
+        bq.integrate(kernel, measure, x, y)
+    with pytest.raises(UnsupportedError, match="kernel CountingPeriodic under measure Gaussian"):
+        bq.integrate_fitted(kernel, measure, x, y)
+    assert CountingPeriodic.calls == 0
+    assert_same_bits(kernel, before)
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: gpytorch.kernels.RBFKernel(ard_num_dims=2),
+        lambda: gpytorch.kernels.ScaleKernel(gpytorch.kernels.RBFKernel(ard_num_dims=2)),
+        lambda: gpytorch.kernels.ScaleKernel(gpytorch.kernels.RBFKernel(ard_num_dims=4)),
+    ],
+    ids=["rbf", "scaled-rbf", "scaled-rbf-too-many"],
+)
+def test_a_lengthscale_count_that_does_not_match_the_data_is_refused_before_any_fit(make, no_fit):
+    measure, x, y = gaussian_problem(3)
+    kernel = make()
+    before = state(kernel)
+    with pytest.raises(InputDataError, match=r"has \d lengthscales but the measure lives on R\^3"):
+        bq.integrate_fitted(kernel, measure, x, y)
+    with pytest.raises(InputDataError, match=r"has \d lengthscales but `x` has 3 coordinates"):
+        bq.fit_hyperparameters(kernel, x, y)
+    assert_same_bits(kernel, before)
+
+
+def test_the_integrate_fitted_message_is_that_of_bq_integrate():
+    measure, x, y = gaussian_problem(3)
+    kernel = gpytorch.kernels.RBFKernel(ard_num_dims=2).double()
+    with pytest.raises(InputDataError) as plain:
+        bq.integrate(kernel, measure, x, y)
+    with pytest.raises(InputDataError) as fitted:
+        bq.integrate_fitted(kernel, measure, x, y)
+    assert str(fitted.value) == str(plain.value)
+
+
+def test_parts_are_checked_on_the_coordinates_they_see(no_fit):
+    x = torch.rand(10, 3, dtype=F64, generator=torch.Generator().manual_seed(0))
+    y = x.sum(-1)
+    part = gpytorch.kernels.RBFKernel(ard_num_dims=3, active_dims=[0, 2])
+    kernel = gpytorch.kernels.AdditiveKernel(part, gpytorch.kernels.MaternKernel(active_dims=[1]))
+    with pytest.raises(InputDataError, match=r"3 lengthscales but its active_dims \[0, 2\] give"):
+        bq.fit_hyperparameters(kernel, x, y)
+    outside = gpytorch.kernels.RBFKernel(active_dims=[0, 3])
+    with pytest.raises(InputDataError, match=r"`active_dims` of RBFKernel.*, got \[0, 3\]"):
+        bq.fit_hyperparameters(outside, x, y)
+    batched = gpytorch.kernels.RBFKernel(batch_shape=torch.Size([2]))
+    with pytest.raises(InputDataError, match=r"`kernel` without batch dimensions.*\(2,\)"):
+        bq.fit_hyperparameters(batched, x, y)
+
+
+def test_kernels_whose_parts_see_their_own_coordinates_are_accepted():
+    """Products and sums over active_dims, one shared lengthscale, ARD: no false refusal."""
+    measure = bq.measures.UniformMeasure(torch.zeros(3, dtype=F64), torch.ones(3, dtype=F64))
+    x = torch.rand(20, 3, dtype=F64, generator=torch.Generator().manual_seed(1))
+    y = torch.sin(3 * x).sum(-1)
+    parts = [gpytorch.kernels.MaternKernel(nu=0.5, active_dims=[d]) for d in range(3)]
+    for kernel in (
+        gpytorch.kernels.ScaleKernel(gpytorch.kernels.ProductKernel(*parts)),
+        gpytorch.kernels.ScaleKernel(gpytorch.kernels.RBFKernel()),
+        gpytorch.kernels.ScaleKernel(gpytorch.kernels.RBFKernel(ard_num_dims=3)),
+    ):
+        post = bq.integrate_fitted(kernel, measure, x, y, max_iter=5)
+        assert torch.isfinite(post.mean).all()
+
+
+@pytest.mark.parametrize("entry", ["fit_hyperparameters", "integrate_fitted"])
+def test_a_fit_that_fails_half_way_leaves_the_kernel_as_it_was(entry):
+    measure, x, y = gaussian_problem(2)
+    kernel = gpytorch.kernels.ScaleKernel(FailingRBF(fail_at=6, ard_num_dims=2))
+    before = state(kernel)
+    with pytest.raises(bq.exceptions.NumericalError, match="this evaluation fails"):
+        if entry == "fit_hyperparameters":
+            bq.fit_hyperparameters(kernel, x, y)
+        else:
+            bq.integrate_fitted(kernel, measure, x, y)
+    assert kernel.base_kernel.calls == 0  # the fit evaluated a copy
+    assert_same_bits(kernel, before)
+
+
+def test_integrate_fitted_fits_the_kernel_in_place_as_documented():
+    """The documented effect of a successful fit: the kernel passed in carries the fitted
+    hyperparameters (in x's dtype), the same bits as fit_hyperparameters gives."""
+    measure, x, y = gaussian_problem(2)
+    fitted = gpytorch.kernels.ScaleKernel(gpytorch.kernels.RBFKernel(ard_num_dims=2))
+    alone = gpytorch.kernels.ScaleKernel(gpytorch.kernels.RBFKernel(ard_num_dims=2))
+    bq.integrate_fitted(fitted, measure, x, y, max_iter=10)
+    fit = bq.fit_hyperparameters(alone, x, y, max_iter=10)
+    assert fit.kernel is alone
+    assert fitted.raw_outputscale.dtype == F64
+    assert_same_bits(fitted, state(alone))

@@ -3,9 +3,11 @@
 Covers ``bq.integrate``, the measures, the posterior's methods, the design functions
 (``select_points``, ``integral_variance``, ``adaptive_integrate``), warped BQ
 (``wsabi_integrate``), ``integrate_marginal``, the embedding functions and
-``bq.testing.check_embedding``. The
-``bq.integrate`` and ``wsabi_integrate`` cases run with a kernel that counts its evaluations:
-none may happen before the error (validation comes before any work).
+``bq.testing.check_embedding``, the kernel and pair checks of ``fit_hyperparameters`` and
+``integrate_fitted``, and the ALD threshold of ``ald_dictionary`` and ``inducing_points``. The
+``bq.integrate``, ``wsabi_integrate`` and fitting cases run with a kernel that counts its
+evaluations: none may happen before the error (validation comes before any work); the fitting
+cases also build no optimiser and leave the kernel's parameters bit for bit as they were.
 """
 
 from __future__ import annotations
@@ -834,4 +836,142 @@ def test_integrate_marginal_rejects_bad_input_before_any_work(changes, match):
     CountingRBF.calls = 0
     with pytest.raises(InputDataError, match=match):
         bq.integrate_marginal(args["kernel"], args["measure"], args["x"], args["y"], **options)
+    assert CountingRBF.calls == 0
+
+
+class CountingPeriodic(gpytorch.kernels.PeriodicKernel):
+    """A periodic kernel (no embedding under any measure) that counts its evaluations."""
+
+    calls = 0
+
+    def forward(self, x1, x2, diag=False, **params):
+        CountingPeriodic.calls += 1
+        return super().forward(x1, x2, diag=diag, **params)
+
+
+@pytest.fixture
+def no_fit(monkeypatch):
+    """Fail if an optimiser is built (a fit starts)."""
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("a fit started before the arguments were checked")
+
+    monkeypatch.setattr(torch.optim, "LBFGS", forbidden)
+
+
+def state(kernel):
+    return {name: value.clone() for name, value in kernel.state_dict().items()}
+
+
+def assert_unchanged(kernel, before):
+    after = kernel.state_dict()
+    assert after.keys() == before.keys()
+    assert all(torch.equal(after[name], value) for name, value in before.items())
+
+
+# (changes to integrate_fitted(kernel=counting_kernel(), measure=GAUSS, x=X, y=Y), error,
+# pattern): what bq.integrate checks of the kernel and the pair, checked before the fit
+FITTED = {
+    "fitted-pair-without-embedding": (
+        {"kernel": CountingPeriodic()},
+        UnsupportedError,
+        "kernel CountingPeriodic under measure GaussianMeasure",
+    ),
+    "fitted-pair-inside-a-scale-kernel": (
+        {"kernel": gpytorch.kernels.ScaleKernel(CountingPeriodic())},
+        UnsupportedError,
+        "kernel CountingPeriodic under measure GaussianMeasure",
+    ),
+    "fitted-lengthscales-do-not-match-measure": (
+        {"kernel": CountingRBF(ard_num_dims=3)},
+        InputDataError,
+        r"CountingRBF has 3 lengthscales but the measure lives on R\^2; set ard_num_dims=2",
+    ),
+    "fitted-inner-lengthscales-do-not-match-measure": (
+        {"kernel": gpytorch.kernels.ScaleKernel(CountingRBF(ard_num_dims=3))},
+        InputDataError,
+        r"CountingRBF has 3 lengthscales but the measure lives on R\^2",
+    ),
+    "fitted-one-ard-lengthscale-on-two-coordinates": (
+        {"kernel": CountingRBF(ard_num_dims=1)},
+        InputDataError,
+        r"CountingRBF has 1 lengthscale but the measure lives on R\^2; set ard_num_dims=2",
+    ),
+    "fitted-kernel-batched": (
+        {"kernel": counting_kernel(batch_shape=torch.Size([3]))},
+        InputDataError,
+        r"`kernel` without batch dimensions.*\(3,\)",
+    ),
+}
+
+
+@pytest.mark.parametrize(("changes", "error", "match"), FITTED.values(), ids=FITTED.keys())
+def test_integrate_fitted_rejects_bad_input_before_any_fit(changes, error, match, no_fit):
+    args = {"kernel": counting_kernel(), "measure": GAUSS, "x": X, "y": Y} | changes
+    before = state(args["kernel"])
+    CountingRBF.calls = CountingPeriodic.calls = 0
+    with pytest.raises(error, match=match):
+        bq.integrate_fitted(args["kernel"], args["measure"], args["x"], args["y"])
+    assert CountingRBF.calls == 0 and CountingPeriodic.calls == 0
+    assert_unchanged(args["kernel"], before)
+
+
+# (changes to fit_hyperparameters(kernel=counting_kernel(), x=X, y=Y), pattern)
+FIT = {
+    "fit-lengthscales-do-not-match-x": (
+        {"kernel": CountingRBF(ard_num_dims=3)},
+        "CountingRBF has 3 lengthscales but `x` has 2 coordinates; set ard_num_dims=2",
+    ),
+    "fit-inner-lengthscales-do-not-match-x": (
+        {"kernel": gpytorch.kernels.ScaleKernel(CountingRBF(ard_num_dims=3))},
+        "CountingRBF has 3 lengthscales but `x` has 2 coordinates",
+    ),
+    "fit-part-lengthscales-do-not-match-its-active-dims": (
+        {"kernel": gpytorch.kernels.AdditiveKernel(CountingRBF(ard_num_dims=2, active_dims=[1]))},
+        r"CountingRBF has 2 lengthscales but its active_dims \[1\] give it 1 coordinate;",
+    ),
+    "fit-active-dims-out-of-range": (
+        {"kernel": CountingRBF(active_dims=[0, 2])},
+        r"`active_dims` of CountingRBF to be coordinates in \[0, 2\).*got \[0, 2\]",
+    ),
+    "fit-kernel-batched": (
+        {"kernel": counting_kernel(batch_shape=torch.Size([3]))},
+        r"`kernel` without batch dimensions.*\(3,\)",
+    ),
+}
+
+
+@pytest.mark.parametrize(("changes", "match"), FIT.values(), ids=FIT.keys())
+def test_fit_hyperparameters_rejects_bad_input_before_any_fit(changes, match, no_fit):
+    args = {"kernel": counting_kernel(), "x": X, "y": Y} | changes
+    before = state(args["kernel"])
+    CountingRBF.calls = 0
+    with pytest.raises(InputDataError, match=match):
+        bq.fit_hyperparameters(args["kernel"], args["x"], args["y"])
+    assert CountingRBF.calls == 0
+    assert_unchanged(args["kernel"], before)
+
+
+# (a call of the ALD sparsification with a threshold outside [0, 1), pattern)
+ALD_THRESHOLD = {
+    "ald-threshold-one": (
+        lambda: bq.ald_dictionary(counting_kernel(), X, 1.0),
+        r"`threshold` in \[0, 1\).*got 1.0",
+    ),
+    "ald-threshold-above-one": (
+        lambda: bq.ald_dictionary(counting_kernel(), X, 1.5),
+        r"`threshold` in \[0, 1\).*got 1.5",
+    ),
+    "inducing-points-threshold-one": (
+        lambda: bq.inducing_points(counting_kernel(), X, 3, method="ald", threshold=1.0),
+        r"`threshold` in \[0, 1\).*got 1.0",
+    ),
+}
+
+
+@pytest.mark.parametrize(("call", "match"), ALD_THRESHOLD.values(), ids=ALD_THRESHOLD.keys())
+def test_ald_rejects_a_threshold_of_one_or_more_before_any_kernel_evaluation(call, match):
+    CountingRBF.calls = 0
+    with pytest.raises(InputDataError, match=match):
+        call()
     assert CountingRBF.calls == 0
