@@ -686,9 +686,21 @@ def gym_train(config: GymTrainConfig = GymTrainConfig(), progress=None, on_train
     out["config"] = {k: v for k, v in asdict(config).items() if k not in SAMPLER_FIELDS} | {
         "estimators": list(config.estimators),
         "hidden_sizes": list(config.hidden_sizes),
+        "learning_rate": _rates_used(config),
+        "threshold": threshold,
         "update": "NormalisedStep (step length = learning_rate), constant schedule",
     }
     return out
+
+
+def _rates_used(config: GymTrainConfig) -> float | dict:
+    """The step length the estimators used: one number when they all used the same, else one
+    per estimator."""
+    rates = {
+        name: config.learning_rate if config.learning_rate is not None else LEARNING_RATES[name]
+        for name in config.estimators
+    }
+    return next(iter(rates.values())) if len(set(rates.values())) == 1 else rates
 
 
 def final_and_best(history: bq.pg.History, records: dict) -> list[dict]:
@@ -772,23 +784,28 @@ def _add_estimator(out: dict, label: str, history: bq.pg.History, records: dict)
 def _train_curve(returns: Tensor, steps: Tensor, evaluation: Tensor | None) -> dict:
     """One estimator's learning curve from the ``seeds x N`` mean returns of its updates and
     the cumulative environment steps (and the ``(N + 1) x seeds`` evaluations, if any)."""
-    seeds = returns.shape[0]
-    se = returns.std(0) / math.sqrt(seeds) if seeds > 1 else torch.full_like(returns[0], 0)
     grid, grid_mean, grid_se = _grid_curve(steps, returns)
     curve = {
         "env_steps": steps.mean(0).tolist(),
         "return": returns.mean(0).tolist(),
-        "stderr": se.tolist(),
+        "stderr": _stderr(returns),
         "grid": {"env_steps": grid, "return": grid_mean, "stderr": grid_se},
         "per_seed": {"return": returns.tolist(), "env_steps": steps.tolist()},
     }
     if evaluation is not None:
         ev = evaluation.T  # seeds x (N + 1)
         curve["evaluation"] = ev.mean(0).tolist()
-        curve["evaluation_stderr"] = (
-            (ev.std(0) / math.sqrt(seeds)).tolist() if seeds > 1 else [0.0] * ev.shape[1]
-        )
+        curve["evaluation_stderr"] = _stderr(ev)
     return curve
+
+
+def _stderr(values: Tensor) -> list:
+    """The standard error over the seeds (rows) of ``seeds x N`` values: ``None`` per column
+    for one seed, where none exists (``null`` in JSON)."""
+    seeds = values.shape[0]
+    if seeds < 2:
+        return [None] * values.shape[1]
+    return (values.std(0) / math.sqrt(seeds)).tolist()
 
 
 def _steps_to_threshold(returns: Tensor, steps: Tensor, threshold: float | None) -> list:
@@ -810,13 +827,22 @@ def interruption(out: dict) -> str | None:
     return f"interrupted after {last['completed']} of {out['config']['num_updates']} updates"
 
 
+def _seeds(n: int) -> str:
+    return "1 seed" if n == 1 else f"{n} seeds"
+
+
+def _mean_cell(mean: float, stderr: float | None) -> str:
+    """``mean +- s.e.``, or the mean alone where there is no standard error (one seed)."""
+    return f"{mean:.1f}" if stderr is None else f"{mean:.1f} +- {stderr:.1f}"
+
+
 def format_gym_train(out: dict) -> str:
-    """Final mean return +- s.e. and the median environment steps to the threshold (and, after
-    Ctrl-C, after how many updates the run was interrupted)."""
+    """Final mean return +- s.e. (the mean alone for one seed) and the median environment steps
+    to the threshold (and, after Ctrl-C, after how many updates the run was interrupted)."""
     stopped = interruption(out)
     lines = [
         (f"{stopped}: " if stopped else "")
-        + f"{out['env']}: {out['seeds']} seeds, {out['sample_size']} episodes per update, "
+        + f"{out['env']}: {_seeds(out['seeds'])}, {out['sample_size']} episodes per update, "
         f"threshold {out['threshold']}",
         "",
         "| estimator | step | first return | last return | env steps | median steps to "
@@ -827,37 +853,55 @@ def format_gym_train(out: dict) -> str:
         hits = out["steps_to_threshold"][label]
         median = out["median_steps_to_threshold"][label]
         lines.append(
-            f"| {label} | {out['learning_rate'][label]:g} | {c['return'][0]:.1f} +- "
-            f"{c['stderr'][0]:.1f} | {c['return'][-1]:.1f} +- {c['stderr'][-1]:.1f} | "
+            f"| {label} | {out['learning_rate'][label]:g} | "
+            f"{_mean_cell(c['return'][0], c['stderr'][0])} | "
+            f"{_mean_cell(c['return'][-1], c['stderr'][-1])} | "
             f"{c['env_steps'][-1]:.0f} | {'not reached' if median is None else f'{median:.0f}'} "
             f"| {sum(h is not None for h in hits)}/{len(hits)} |"
         )
     return "\n".join(lines)
 
 
-def plot_gym_train(out: dict, path: str) -> None:
-    """Mean return (+- s.e. over seeds) against environment steps, one line per estimator."""
+def gym_train_figure(out: dict):
+    """The figure of a :func:`gym_train` record: per estimator the mean return over the seeds on
+    the common grid of environment steps, +- one standard error (a band, with two seeds or
+    more), and a marker per update at its mean environment steps; the title says how many
+    seeds, and whether the run was interrupted."""
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
-    fig, ax = plt.subplots(figsize=(6.5, 4))
+    fig = Figure(figsize=(6.5, 4))
+    ax = fig.subplots()
     for label, c in out["curves"].items():
         g = c["grid"]
         mean = torch.tensor(g["return"])
-        se = torch.tensor([0.0 if s is None else s for s in g["stderr"]])
-        ax.plot(g["env_steps"], mean, label=label)
-        ax.fill_between(g["env_steps"], mean - se, mean + se, alpha=0.25)
+        (line,) = ax.plot(g["env_steps"], mean, label=label)
+        if all(s is not None for s in g["stderr"]):
+            se = torch.tensor(g["stderr"])
+            ax.fill_between(
+                g["env_steps"], mean - se, mean + se, alpha=0.25, color=line.get_color()
+            )
+        ax.plot(
+            c["env_steps"], c["return"], linestyle="none", marker="o", markersize=3,
+            color=line.get_color(),
+        )  # fmt: skip
     if out["threshold"] is not None:
         ax.axhline(out["threshold"], color="black", linestyle=":", label="threshold")
     ax.set_xlabel("environment steps")
     ax.set_ylabel("mean return of the update's episodes")
-    title = f"{out['env']}, {out['seeds']} seed(s), {out['sample_size']} episodes per update"
+    title = f"{out['env']}, {_seeds(out['seeds'])}, {out['sample_size']} episodes per update"
+    if out["seeds"] > 1:
+        title += ", +- 1 standard error"
     stopped = interruption(out)
-    ax.set_title(title + (f"\n{stopped}" if stopped else ""))
+    ax.set_title(title + (f"\n{stopped}" if stopped else ""), fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    return fig
+
+
+def plot_gym_train(out: dict, path: str) -> None:
+    """:func:`gym_train_figure`, saved to ``path``."""
+    gym_train_figure(out).savefig(path, dpi=100)

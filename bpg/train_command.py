@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import shlex
 import sys
+import time
 from pathlib import Path
 
 from bpg import choices
@@ -100,6 +101,7 @@ def run(args: argparse.Namespace) -> int:
     )
     checkpoint = _checkpoint_path(args)
     fingerprint = _train_fingerprint(args, rates)
+    start = time.perf_counter()
     with _UpdateBar(algorithm.name, args.updates, note if args.resume else None) as progress:
         history = training.run(
             config,
@@ -118,7 +120,8 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 130
-    _write_history(args, algorithm.name, fingerprint, checkpoint, history)
+    seconds = time.perf_counter() - start
+    _write_history(args, algorithm.name, fingerprint, checkpoint, history, seconds)
     costs = history.expected_return
     print(
         f"expected cost: {costs[0].mean().item():.4f} -> {costs[-1].mean().item():.4f} "
@@ -142,9 +145,10 @@ def _lqr_rates_line(args: argparse.Namespace, algorithm, rates) -> str:
 
 
 def _write_history(
-    args: argparse.Namespace, name: str, fingerprint: dict, checkpoint: Path, history
+    args: argparse.Namespace, name: str, fingerprint: dict, checkpoint: Path, history, seconds
 ) -> None:
-    """``history.json`` (compact) and ``learning_curve.png`` of an LQR training run."""
+    """``history.json`` (compact), ``run.json`` and ``learning_curve.png`` of an LQR training
+    run (``seconds``: the wall time of this command, of its part of a resumed run)."""
     from bpg import training
 
     config = fingerprint | {
@@ -158,7 +162,12 @@ def _write_history(
     record |= training.summarize(history, per_run=args.per_run)
     out_dir = Path(args.out)
     report_json(record, out_dir / "history.json", compact=True)
-    plot_history(history, name, out_dir / "learning_curve.png")
+    # how it ran, as for gym tasks: the LQR's paths are sampled in process, batched
+    sampler = {"workers": 0, "async_envs": 0, "address": None}
+    report_json(
+        {"argv": args.argv, "sampler": sampler, "seconds": {name: seconds}}, out_dir / "run.json"
+    )
+    plot_history(history, name, out_dir / "learning_curve.png", args.sample_size)
 
 
 def _train_gym(args: argparse.Namespace) -> int:
@@ -300,27 +309,46 @@ def _checkpoint_path(args: argparse.Namespace) -> Path:
     return Path(args.checkpoint) if args.checkpoint else Path(args.out) / "checkpoint.pt"
 
 
-def plot_history(history, name: str, path: Path) -> None:
+def history_figure(history, name: str, sample_size: int):
+    """The learning curve of an LQR run: the mean expected cost over the runs after each update
+    (a marker per update), +- one standard error across the runs as a band (with two runs or
+    more); the legend and the title say how many runs."""
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import torch
+    from matplotlib.figure import Figure
 
     from bpg.training import OPTIMUM
 
-    costs = torch.stack(history.expected_return)
-    fig, ax = plt.subplots(figsize=(6, 4))
-    ax.plot(costs.mean(-1), label=name)
+    costs = torch.stack(history.expected_return)  # (updates + 1) x runs
+    runs = costs.shape[-1]
+    mean = costs.mean(-1)
+    fig = Figure(figsize=(6, 4))
+    ax = fig.subplots()
+    what = "1 run" if runs == 1 else f"mean of {runs} runs"
+    (line,) = ax.plot(mean, marker="o", markersize=3, label=f"{name}, {what}")
+    if runs > 1:
+        se = costs.std(-1) / runs**0.5
+        steps = range(len(mean))
+        ax.fill_between(
+            steps, mean - se, mean + se, alpha=0.25, color=line.get_color(),
+            label="+- 1 standard error",
+        )  # fmt: skip
     ax.axhline(OPTIMUM, color="black", linestyle=":", label="optimum")
     ax.set_yscale("log")
     ax.set_xlabel("number of updates")
-    ax.set_ylabel("expected cost (mean over runs)")
+    ax.set_ylabel("expected cost")
+    ax.set_title(f"LQR, {'1 run' if runs == 1 else f'{runs} runs'}, {sample_size} paths per update")
     ax.grid(alpha=0.3)
-    ax.legend()
+    ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    return fig
+
+
+def plot_history(history, name: str, path: Path, sample_size: int) -> None:
+    """:func:`history_figure`, saved to ``path``, and a line that says so."""
+    history_figure(history, name, sample_size).savefig(path, dpi=100)
     print(f"wrote {path}")
 
 

@@ -227,3 +227,102 @@ def test_every_gym_run_says_its_step_length_first(tmp_path, capsys, extra, line)
     assert cli.main([*argv, "--out", str(tmp_path), *extra]) == 0
     err = capsys.readouterr().err
     assert err.startswith(line + "\n"), err
+
+
+# --- what the tables, the figures and the records say --------------------------------------------
+def _gym_record(tmp_path, *extra) -> dict:
+    argv = ["train", "--task", "CartPole-v1", "--estimator", "mc", "--hidden", "4"]
+    argv += ["--updates", "3", "--sample-size", "2", "--eval-episodes", "0", *extra]
+    assert cli.main([*argv, "--out", str(tmp_path)]) == 0
+    return json.loads((tmp_path / "history.json").read_text())
+
+
+def test_one_seed_has_no_standard_error_and_is_one_seed(tmp_path, capsys):
+    from bpg import gym_experiments as gym
+
+    record = _gym_record(tmp_path)
+    text = capsys.readouterr().out
+    curve = record["curves"]["MC"]
+    assert curve["stderr"] == [None] * 3
+    row = next(line for line in text.splitlines() if line.startswith("| MC |"))
+    assert "+-" not in row and f"| {curve['return'][0]:.1f} | {curve['return'][-1]:.1f} |" in row
+    assert "CartPole-v1: 1 seed, 2 episodes per update" in text and "1 seeds" not in text
+    two = _gym_record(tmp_path / "two", "--runs", "2")
+    assert all(s is not None for s in two["curves"]["MC"]["stderr"])
+    assert "+-" in gym.format_gym_train(two) and "2 seeds," in gym.format_gym_train(two)
+    capsys.readouterr()
+
+
+def test_the_config_records_the_values_used(tmp_path, capsys):
+    record = _gym_record(tmp_path)
+    assert record["config"]["learning_rate"] == record["learning_rate"]["MC"] == 0.1
+    assert record["config"]["threshold"] == record["threshold"] == 475.0
+    given = _gym_record(tmp_path / "given", "--learning-rate", "0.05")
+    assert given["config"]["learning_rate"] == given["learning_rate"]["MC"] == 0.05
+    capsys.readouterr()
+
+
+def test_the_gym_figure_marks_every_update_and_says_when_it_was_interrupted(tmp_path, capsys):
+    from bpg import gym_experiments as gym
+
+    record = _gym_record(tmp_path)
+    curve = record["curves"]["MC"]
+    fig = gym.gym_train_figure(record)
+    (ax,) = fig.axes
+    marked = [line for line in ax.get_lines() if line.get_marker() not in (None, "None", "")]
+    assert len(marked) == 1
+    assert list(marked[0].get_xdata()) == curve["env_steps"]
+    assert list(marked[0].get_ydata()) == curve["return"]
+    assert "1 seed," in ax.get_title() and "interrupted" not in ax.get_title()
+    stopped = record | {"interrupted": True}
+    stopped["curves"] = {"MC": curve | {"completed": 3}}
+    stopped["config"] = record["config"] | {"num_updates": 8}
+    assert ax.get_title().split("\n")[0] in gym.gym_train_figure(stopped).axes[0].get_title()
+    assert (
+        gym.gym_train_figure(stopped)
+        .axes[0]
+        .get_title()
+        .endswith("\ninterrupted after 3 of 8 updates")
+    )
+    capsys.readouterr()
+
+
+def test_the_lqr_figure_shows_the_runs_and_a_band_of_one_standard_error(tmp_path, capsys):
+    import torch
+    from matplotlib.collections import PolyCollection
+
+    from bpg import train_command, training
+
+    history = training.run(training.RunConfig(runs=30, num_updates=4, seed=2))
+    fig = train_command.history_figure(history, "BPG", sample_size=10)
+    (ax,) = fig.axes
+    labels = ax.get_legend_handles_labels()[1]
+    assert "BPG, mean of 30 runs" in labels and "+- 1 standard error" in labels
+    assert "30 runs" in ax.get_title() and "10 paths per update" in ax.get_title()
+    (band,) = [c for c in ax.collections if isinstance(c, PolyCollection)]
+    costs = torch.stack(history.expected_return)
+    mean, se = costs.mean(-1), costs.std(-1) / 30**0.5
+    ys = band.get_paths()[0].vertices[:, 1]
+    assert abs(ys.max() - (mean + se).max().item()) < 1e-12
+    assert abs(ys.min() - (mean - se).min().item()) < 1e-12
+    one = train_command.history_figure(
+        training.run(training.RunConfig(runs=1, num_updates=2)), "BPG", sample_size=10
+    )
+    assert not [c for c in one.axes[0].collections if isinstance(c, PolyCollection)]
+    assert "BPG, 1 run" in one.axes[0].get_legend_handles_labels()[1]
+    assert "1 run," in one.axes[0].get_title()
+
+
+def test_lqr_runs_write_run_json_as_gym_runs_do(tmp_path, capsys):
+    argv = ["train", "--runs", "2", "--updates", "2", "--out", str(tmp_path / "lqr")]
+    assert cli.main(argv) == 0
+    run = json.loads((tmp_path / "lqr" / "run.json").read_text())
+    gym_argv = ["train", "--task", "CartPole-v1", "--estimator", "mc", "--hidden", "4"]
+    gym_argv += ["--updates", "1", "--sample-size", "2", "--out", str(tmp_path / "gym")]
+    assert cli.main(gym_argv) == 0
+    gym_run = json.loads((tmp_path / "gym" / "run.json").read_text())
+    assert set(run) == set(gym_run) == {"argv", "sampler", "seconds"}
+    assert run["argv"] == argv and run["sampler"] == gym_run["sampler"]
+    ((name, seconds),) = run["seconds"].items()
+    assert name.startswith("BPG") and seconds > 0
+    capsys.readouterr()
