@@ -180,6 +180,8 @@ def _gym_train(args: argparse.Namespace, out_dir: Path) -> dict:
     config = dataclasses.replace(config, **{k: v for k, v in given.items() if v is not None})
     with Progress("update") as progress:
         out = gym.gym_train(config, progress=progress)
+    if out["interrupted"]:  # Ctrl-C: as every experiment, status 130 and no record
+        raise KeyboardInterrupt
     print(gym.format_gym_train(out))
     _figure(args, gym.plot_gym_train, out, out_dir / "gym-train.png")
     return out

@@ -75,3 +75,15 @@ def test_figure1_acceptance():
         assert curves["Model 2 (c = n)"][m]["mse"] < curves["MC"][m]["mse"] / 20
         assert curves["Model 2 (c = n)"][m]["mse"] < curves["Model 2"][m]["mse"]
     assert curves["MC"]["100"]["mse"] / curves["Model 1"]["100"]["mse"] >= 30
+
+
+def test_ctrl_c_on_gym_train_exits_130_like_every_experiment(tmp_path, monkeypatch, capsys):
+    """gym_train ends early with a record marked interrupted (bq.pg.optimize keeps the updates
+    done); the experiment then writes nothing, as any other interrupted one."""
+    from bpg import gym_experiments as gym
+
+    monkeypatch.setattr(gym, "gym_train", lambda config, progress=None: {"interrupted": True})
+    argv = ["reproduce", "gym-train", "--env", "CartPole-v1", "--out", str(tmp_path)]
+    assert cli.main(argv) == 130
+    assert capsys.readouterr().err.strip().splitlines()[-1] == "bpg: interrupted"
+    assert not (tmp_path / "gym-train.json").exists()
