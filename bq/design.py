@@ -13,7 +13,7 @@ from bq import _linalg
 from bq.embeddings import initial_variance, kernel_mean
 from bq.embeddings.registry import check_pair
 from bq.exceptions import InputDataError, UnsupportedError
-from bq.fitting import fit_hyperparameters
+from bq.fitting import check_lengthscales, fit_hyperparameters
 from bq.inputs import check_kernel, evaluate_integrand, kernel_like
 from bq.integrate import integrate
 from bq.measures import Measure, UniformMeasure
@@ -170,6 +170,7 @@ def _check_design_pair(kernel, measure, caller: str) -> None:
             f"{tuple(kernel.batch_shape)} and {tuple(measure.batch_shape)}."
         )
     check_pair(kernel, measure)
+    check_lengthscales(kernel, measure.dim, f"the measure lives on R^{measure.dim}")
 
 
 def _refine(kernel, measure, design, start, noise, steps):

@@ -290,17 +290,18 @@ def _check_fit_kernel(kernel: Kernel, x: Tensor, measure: Measure | None) -> Non
         )
     dim = x.shape[-1]
     if measure is None:
-        _check_lengthscales(kernel, dim, f"`x` has {_coordinates(dim)}")
+        check_lengthscales(kernel, dim, f"`x` has {_coordinates(dim)}")
         return
     # a pair without a closed form fails here, as in bq.integrate, rather than after the fit
     resolve_pair(kernel, measure.to(dtype=x.dtype, device=x.device))
-    _check_lengthscales(kernel, dim, f"the measure lives on R^{dim}")
+    check_lengthscales(kernel, dim, f"the measure lives on R^{dim}")
 
 
-def _check_lengthscales(kernel: Kernel, dim: int, where: str, called: bool = True) -> None:
-    """Refuse a lengthscale count other than 1 or the number of coordinates each part of the
-    kernel sees (``dim``, or its ``active_dims``), and an ``ard_num_dims`` other than that
-    number where GPyTorch's ``__call__`` checks it.
+def check_lengthscales(kernel: Kernel, dim: int, where: str, called: bool = True) -> None:
+    """Before any work, refuse a lengthscale count other than 1 or the number of coordinates
+    each part of the kernel sees (``dim``, or its ``active_dims``), and an ``ard_num_dims``
+    other than that number where GPyTorch's ``__call__`` checks it. ``where`` says what ``dim``
+    is, for the message (``"the measure lives on R^3"``).
 
     ``ScaleKernel`` calls its base kernel's ``forward`` (the same coordinates, its
     ``active_dims`` unused); sums and products call their parts. Other kernels built on others
@@ -325,10 +326,10 @@ def _check_lengthscales(kernel: Kernel, dim: int, where: str, called: bool = Tru
                 f"{where}; set ard_num_dims={dim} (or active_dims) to match."
             )
     if isinstance(kernel, ScaleKernel):
-        _check_lengthscales(kernel.base_kernel, dim, where, called=False)
+        check_lengthscales(kernel.base_kernel, dim, where, called=False)
     elif isinstance(kernel, AdditiveKernel | ProductKernel):
         for part in kernel.kernels:
-            _check_lengthscales(part, dim, where)
+            check_lengthscales(part, dim, where)
 
 
 def _coordinates(num: int) -> str:

@@ -116,9 +116,12 @@ def test_adaptive_integration_stops_at_the_budget():
 
 def test_design_errors():
     measure = bq.measures.UniformMeasure([0.0], [1.0])
+    kernel = gpytorch.kernels.ScaleKernel(gpytorch.kernels.RBFKernel()).double()
     with pytest.raises(InputDataError, match="num_points"):
-        bq.select_points(kernel_2d(), measure, torch.zeros(1, 1), 0)
+        bq.select_points(kernel, measure, torch.zeros(1, 1), 0)
     with pytest.raises(InputDataError, match="budget"):
-        bq.adaptive_integrate(lambda x: x[:, 0], kernel_2d(), measure, budget=0)
+        bq.adaptive_integrate(lambda x: x[:, 0], kernel, measure, budget=0)
     with pytest.raises(InputDataError, match="return 3 values"):
-        bq.adaptive_integrate(lambda x: torch.zeros(1), kernel_2d(), measure, num_initial=3)
+        bq.adaptive_integrate(lambda x: torch.zeros(1), kernel, measure, num_initial=3)
+    with pytest.raises(InputDataError, match=r"2 lengthscales but the measure lives on R\^1"):
+        bq.select_points(kernel_2d(), measure, torch.zeros(1, 1), 1)

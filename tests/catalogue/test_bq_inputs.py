@@ -385,6 +385,10 @@ def f(x):
     return x[:, 0]
 
 
+def never_evaluated(x):
+    raise AssertionError("`f` was evaluated before the arguments were checked")
+
+
 VECTOR = (bq.kernels.FisherKernel(FISHER), ScoreGradientMeasure(FISHER))
 DESIGN = {
     "select-num-points-zero": (lambda: bq.select_points(rbf(), BOX, X, 0), "`num_points` >= 1"),
@@ -495,6 +499,16 @@ DESIGN = {
     "adaptive-noise-negative": (
         lambda: bq.adaptive_integrate(f, rbf(), BOX, noise=-1.0),
         "`noise` >= 0",
+    ),
+    "adaptive-lengthscales-do-not-match-measure": (
+        lambda: bq.adaptive_integrate(never_evaluated, rbf(3), BOX),
+        r"RBFKernel has 3 lengthscales but the measure lives on R\^2",
+    ),
+    "adaptive-inner-lengthscales-do-not-match-measure": (
+        lambda: bq.adaptive_integrate(
+            never_evaluated, gpytorch.kernels.ScaleKernel(rbf(3)), BOX, fit=False
+        ),
+        r"RBFKernel has 3 lengthscales but the measure lives on R\^2",
     ),
     "adaptive-f-returns-nan": (
         lambda: bq.adaptive_integrate(lambda x: x[:, 0] * NAN, rbf(), BOX, fit=False),
