@@ -10,8 +10,8 @@ Every failure ends with one line on stderr, ``bpg: error: ...``, and exit status
 (a bad option or value, an option that does not apply, a missing or foreign checkpoint, an
 unwritable output path, the library's ``InputDataError``/``UnsupportedError``) or 1 for anything
 else (a numerical failure, an error while writing). Ctrl-C exits with status 130; ``bpg train``
-then says how to resume. Progress bars go to stderr. Every JSON written is standard JSON
-(:mod:`bpg.jsonio`).
+then says how to resume (the LQR) or to rerun (a gym task, whose completed updates it writes).
+Progress bars go to stderr. Every JSON written is standard JSON (:mod:`bpg.jsonio`).
 """
 
 from __future__ import annotations
