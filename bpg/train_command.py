@@ -234,14 +234,14 @@ def _write_gym_outputs(args: argparse.Namespace, out: dict) -> None:
     gym.plot_gym_train(out, str(out_dir / "learning_curve.png"))
     print(f"wrote {out_dir / 'learning_curve.png'}")
     print(gym.format_gym_train(out))
-    print(format_policies(args, out["policies"]))
+    print(format_policies(args, out["policies"], out["interrupted"]))
 
 
 def save_policies(args: argparse.Namespace, history, records) -> list[dict]:
     """Save the final and the best parameters of every run of a gym training
     (``OUT/policies/seed-S-final.pt`` and ``-best.pt``, :mod:`bpg.policy_files`), each evaluated
-    on ``--eval-episodes`` episodes of seed ``--seed`` first; what :data:`history.json` says of
-    them (the files relative to ``--out``)."""
+    on ``--eval-episodes`` episodes of seed ``--seed`` first (not after Ctrl-C: the command
+    then ends promptly); what ``history.json`` says of them (the files relative to ``--out``)."""
     from bpg import gym_experiments as gym
     from bpg import policy_files
 
@@ -249,6 +249,7 @@ def save_policies(args: argparse.Namespace, history, records) -> list[dict]:
     folder = Path(args.out) / POLICIES
     folder.mkdir(exist_ok=True)
     saved = []
+    episodes = 0 if history.interrupted else args.eval_episodes
     runs = gym.final_and_best(history, records)
     with Progress("policy") as progress:
         for r, kept in enumerate(runs):
@@ -258,8 +259,8 @@ def save_policies(args: argparse.Namespace, history, records) -> list[dict]:
                 policy.theta = entry.pop("theta")
                 info = {"file": f"{POLICIES}/seed-{seed}-{which}.pt", "seed": seed}
                 info |= {"which": which} | entry
-                if args.eval_episodes:
-                    evaluation = gym.evaluate_policy(task, policy, args.eval_episodes, args.seed)
+                if episodes:
+                    evaluation = gym.evaluate_policy(task, policy, episodes, args.seed)
                     info["evaluation"] = {k: v for k, v in evaluation.items() if k != "returns"}
                 policy_files.save_policy(Path(args.out) / info["file"], policy, args.task, info)
                 saved.append(info)
@@ -268,11 +269,19 @@ def save_policies(args: argparse.Namespace, history, records) -> list[dict]:
     return saved
 
 
-def format_policies(args: argparse.Namespace, saved: list[dict]) -> str:
-    """A table of the saved policies, and the command that evaluates one again."""
+def format_policies(args: argparse.Namespace, saved: list[dict], interrupted: bool) -> str:
+    """A table of the saved policies, and the command that evaluates one (again)."""
+    evaluated = bool(saved) and "evaluation" in saved[0]
+    if evaluated:
+        how = (
+            f"the evaluation: the mean return of {args.eval_episodes} episodes of seed {args.seed}"
+        )
+    elif interrupted:
+        how = "not evaluated after Ctrl-C"
+    else:
+        how = "not evaluated: --eval-episodes 0"
     lines = [
-        f"saved policies (in {Path(args.out)}; the evaluation: the mean return of "
-        f"{args.eval_episodes} episodes of seed {args.seed})",
+        f"saved policies (in {Path(args.out)}; {how})",
         "",
         "| file | after updates | return of its training episodes | evaluation |",
         "|---|---|---|---|",
@@ -285,15 +294,16 @@ def format_policies(args: argparse.Namespace, saved: list[dict]) -> str:
             f"| {info['file']} | {info['update']} | "
             f"{'none run' if trained is None else f'{trained:.1f}'} | {cell} |"
         )
-    if args.eval_episodes and saved:
+    if saved:
         path = Path(args.out) / saved[-1]["file"]
+        episodes = args.eval_episodes or 10
         lines += [
             "",
-            "the same number again: "
+            ("the same number again: " if evaluated else "evaluate one: ")
             + shlex.join(
                 [
                     *("bpg", "evaluate", "--task", args.task, "--policy", str(path)),
-                    *("--episodes", str(args.eval_episodes), "--seed", str(args.seed)),
+                    *("--episodes", str(episodes), "--seed", str(args.seed)),
                 ]
             ),
         ]

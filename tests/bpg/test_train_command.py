@@ -68,6 +68,13 @@ def test_ctrl_c_on_a_gym_run_exits_130_with_an_interrupted_history(tmp_path, est
     again = shlex.split(last.split("rerun from the beginning with: ", 1)[1])
     assert again == ["bpg", *argv, "--overwrite"]
     assert f"interrupted after {done} of {GYM_UPDATES} updates" in stdout
+    # the policies reached are saved, unevaluated so that the command ends promptly
+    assert [p["file"] for p in record["policies"]] == [
+        "policies/seed-0-final.pt",
+        "policies/seed-0-best.pt",
+    ]
+    assert all((out / p["file"]).is_file() and "evaluation" not in p for p in record["policies"])
+    assert record["policies"][0]["update"] == done and "not evaluated after Ctrl-C" in stdout
 
 
 # --- an output folder that holds a run ------------------------------------------------------------
