@@ -52,7 +52,7 @@ def bandit(problems: int, paths: int):
 
 def spectral_against_lbfgs(problems: int, paths: int, lbfgs_problems: int) -> None:
     scores, returns, fisher = bandit(problems, paths)
-    model = bq.pg.Model2(fisher=fisher, bias=0.0)
+    model = bq.pg.Model2(fisher=fisher, bias=0.0, noise_model="homoscedastic")
     spectral, _ = best_of(lambda: model.estimate(scores, returns))
     rho, scale = bq.fit_feature_scale_and_noise(
         bq.kernels.FisherKernel(fisher).features(scores), returns.unsqueeze(-1)

@@ -544,7 +544,7 @@ def _make_estimator(name: str, fisher, noise):
     if name == "MonteCarlo":
         return bq.pg.MonteCarlo()
     if name == "Model2":  # the references are the papers' kernel (no constant): bias=0
-        return bq.pg.Model2(fisher=fisher, noise=noise, bias=0.0)
+        return bq.pg.Model2(fisher=fisher, noise=noise, bias=0.0, noise_model="homoscedastic")
     return getattr(bq.pg, name)(fisher=fisher, noise=noise)
 
 
@@ -560,7 +560,7 @@ def run_dense(case: dict, repeats: int, calls: int) -> list[dict]:
     fisher_t, scores_t, returns_t = map(torch.from_numpy, (fisher, scores, returns))
 
     def library():
-        est = bq.pg.Model1(fisher=fisher_t, noise=noise)
+        est = bq.pg.Model1(fisher=fisher_t, noise=noise, noise_model="homoscedastic")
         return _posterior(est.estimate(scores_t, returns_t))
 
     def reference():

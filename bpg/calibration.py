@@ -1,7 +1,8 @@
 """Calibration of the gradient posteriors: coverage of their intervals against the nominal level.
 
-For each set-up (the journal's LQR and bandit), estimator and sample size ``M``, independent
-repetitions are drawn, and for each nominal level the fraction of marginal credible intervals
+For each set-up (the journal's LQR, three held-out LQR policies and the bandit), estimator and
+sample size ``M``, independent repetitions are drawn, and for each nominal level the fraction of
+marginal credible intervals
 (:meth:`bq.pg.GradientPosterior.interval`, per gradient component) that contain the exact
 gradient is counted. A calibrated posterior covers its nominal level; the mean squared
 standardised error (1 when calibrated) and the mean squared error are recorded too. Every
@@ -19,23 +20,36 @@ import bq
 import policies
 import tasks
 
-#: the estimators compared: name -> factory(fisher)
+#: the estimators compared: name -> factory(fisher). "Model 1" and "Model 2" are the library's
+#: defaults (the sandwich posterior); the journal's homoscedastic models are labelled as such.
 ESTIMATORS = {
     "Model 1": lambda fisher: bq.pg.Model1(fisher),
+    "Model 1 (journal's)": lambda fisher: bq.pg.Model1(fisher, noise_model="homoscedastic"),
     "Model 1 (heteroscedastic)": lambda fisher: bq.pg.Model1(fisher, noise_model="heteroscedastic"),
-    "Model 1 (sandwich)": lambda fisher: bq.pg.Model1(fisher, noise_model="sandwich"),
     "Model 2": lambda fisher: bq.pg.Model2(fisher),
+    "Model 2 (journal's)": lambda fisher: bq.pg.Model2(fisher, noise_model="homoscedastic"),
     "Model 2 (heteroscedastic)": lambda fisher: bq.pg.Model2(fisher, noise_model="heteroscedastic"),
-    "Model 2 (sandwich)": lambda fisher: bq.pg.Model2(fisher, noise_model="sandwich"),
-    "Model 2 (papers' kernel)": lambda fisher: bq.pg.Model2(fisher, bias=0.0),
+    "Model 2 (papers' kernel)": lambda fisher: bq.pg.Model2(
+        fisher, bias=0.0, noise_model="homoscedastic"
+    ),
     "Monte Carlo": lambda fisher: bq.pg.MonteCarlo(fisher),
 }
 
-#: the set-ups: the journal's LQR at (gain -0.2, std 1) and Table 2's bandit, r(a) = a^2
-SETUPS = ("lqr", "bandit")
+#: the LQR policies (gain, std) of the set-ups: the journal's, and three held out from every
+#: choice of the models (an easy one, a stiff one, and one close to instability, whose returns
+#: have the heaviest tails)
+LQR_POLICIES = {
+    "lqr": (-0.2, 1.0),
+    "lqr-easy": (-0.5, 0.5),
+    "lqr-stiff": (-1.0, 0.3),
+    "lqr-heavy": (-0.1, 2.0),
+}
+
+#: the set-ups: the LQR policies and Table 2's bandit, r(a) = a^2
+SETUPS = (*LQR_POLICIES, "bandit")
 
 TITLES = {
-    "lqr": "LQR (gain -0.2, std 1)",
+    **{name: f"LQR (gain {g}, std {s})" for name, (g, s) in LQR_POLICIES.items()},
     "bandit": "bandit, r(a) = a^2",
 }
 
@@ -52,8 +66,9 @@ class CalibrationConfig:
 
 def _setup(name: str):
     """``(task, policy, exact Fisher information)`` of a set-up."""
-    if name == "lqr":
-        task, policy = tasks.LQR(), policies.LinearGaussianPolicy(gain=-0.2, std=1.0)
+    if name in LQR_POLICIES:
+        gain, std = LQR_POLICIES[name]
+        task, policy = tasks.LQR(), policies.LinearGaussianPolicy(gain=gain, std=std)
         return task, policy, task.fisher_information(policy).detach()
     policy = policies.GaussianBanditPolicy(0.0, 1.0)
     return tasks.Bandit.quadratic(), policy, policy.fisher_information().detach()

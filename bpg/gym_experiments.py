@@ -196,10 +196,10 @@ def make_estimator(
         return bq.pg.MonteCarlo()
     if name == "mc-baseline":
         return bq.pg.MonteCarloBaseline(discount=1.0)
-    if name == "model1":
-        return bq.pg.Model1()
+    if name == "model1":  # the journal's models (their calibration is measured on the LQR)
+        return bq.pg.Model1(noise_model="homoscedastic")
     if name == "model2":
-        return bq.pg.Model2()
+        return bq.pg.Model2(noise_model="homoscedastic")
     options = TRAINING_BAC if training else {}
     return bq.pg.BayesianActorCritic(discount=1.0, time_limit=time_limit, **options)
 

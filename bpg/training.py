@@ -93,10 +93,12 @@ class Algorithm:
     fisher: str = "exact"  # exact | mc | ml
     rates_from: str | None = None  # the Table 3 row that gives its learning rates
     adaptive: bq.pg.AdaptiveSampleSize | None = None
-    noise_model: str = "homoscedastic"  # of a Bayesian estimator, or "heteroscedastic", "sandwich"
+    #: of a Bayesian estimator: the journal's "homoscedastic" (the algorithms of Table 3), or
+    #: "heteroscedastic", "sandwich" (the library's default); ``None`` for Monte Carlo
+    noise_model: str | None = "homoscedastic"
 
     def make_estimator(self) -> bq.pg.GradientEstimator:
-        if self.noise_model == "homoscedastic":
+        if self.noise_model is None:
             return self.estimator()
         return self.estimator(noise_model=self.noise_model)
 
@@ -110,7 +112,7 @@ _BPNG = Algorithm(
 _BPG = Algorithm("BPG", rates_from="BPG")
 
 ALGORITHMS = {
-    "MCPG": Algorithm("MCPG", estimator=bq.pg.MonteCarlo, rates_from="MCPG"),
+    "MCPG": Algorithm("MCPG", estimator=bq.pg.MonteCarlo, rates_from="MCPG", noise_model=None),
     "BPG": _BPG,
     "BPNG": _BPNG,
     # the same algorithms with the Fisher information estimated from the paths (journal Fig. 4)
@@ -257,7 +259,7 @@ def run(
     if algorithm.adaptive is not None:  # the sample size is the budget cap of each update
         step = max(2, size // 4)
         # a heteroscedastic or sandwich (Student-t) posterior needs 3 paths
-        first = max(step, 3) if algorithm.noise_model != "homoscedastic" else step
+        first = max(step, 3) if algorithm.noise_model in ("heteroscedastic", "sandwich") else step
         size = bq.pg.AdaptiveSampleSize(
             initial=min(first, size), increment=step, max_paths=size, z=algorithm.adaptive.z
         )

@@ -31,6 +31,7 @@ from bq.noise import (
     PROFILE_EXPONENTS,
     Fixed,
     Heteroscedastic,
+    Homoscedastic,
     NoiseModel,
     RewardNoise,
     Sandwich,
@@ -137,9 +138,10 @@ class _BayesianEstimator(FisherModelEstimator):
         reward_noise: RewardNoise | None = None,
         *,
         sparsify: float | None = None,
-        noise_model: str | NoiseModel = "homoscedastic",
+        noise_model: str | NoiseModel | None = None,
     ) -> None:
-        noise_model = as_noise_model(noise_model)
+        self.default_noise_model = noise_model is None
+        noise_model = _default_noise_model(noise, reward_noise, sparsify, noise_model)
         noise, reward_noise, sparsify = _keywords_of(noise_model, noise, reward_noise, sparsify)
         if reward_noise is not None and not isinstance(reward_noise, RewardNoise):
             raise InputDataError(
@@ -254,12 +256,19 @@ class _BayesianEstimator(FisherModelEstimator):
 
     def estimate_paths(self, scores, returns, *, fisher=None, noise=None) -> GradientPosterior:
         if noise is not None and self.exclusive_noise:
+            hint = (
+                " (the default); build it with `noise_model='homoscedastic'` to give a noise"
+                if self.default_noise_model
+                else ""
+            )
             raise InputDataError(
-                f"An estimator with `noise_model={_alias(self.noise_model)!r}` fits its noise; "
-                "do not give `noise` to `estimate`."
+                f"An estimator with `noise_model={_alias(self.noise_model)!r}`{hint} fits its "
+                "noise; do not give `noise` to `estimate`."
             )
         scores, returns, metric, noise = self._check(scores, returns, fisher, noise)
         solve = _EXCLUSIVE_SOLVES.get(type(self.noise_model))
+        if solve is sandwich_posterior and self.default_noise_model and scores.shape[-2] < 3:
+            solve = None  # no leave-one-out residual from one or two paths: the fitted GP's
         if solve is not None:
             return solve(self, scores, self.values(scores, returns), metric)
         if self.sparsify is not None:
@@ -290,6 +299,17 @@ class _BayesianEstimator(FisherModelEstimator):
     def lazy_dictionary(self, metric: Metric) -> bool:
         """Whether a dictionary's posterior keeps its covariance as ``s^2 G - B^T B``."""
         return False
+
+
+def _default_noise_model(noise, reward_noise, sparsify, noise_model) -> NoiseModel:
+    """``noise_model`` as an object; ``None`` is :class:`~bq.noise.Sandwich`, or
+    :class:`~bq.noise.Homoscedastic` when a fixed ``noise``, a ``reward_noise`` or ``sparsify``
+    is given (the papers' model, which those options belong to)."""
+    if noise_model is not None:
+        return as_noise_model(noise_model)
+    if noise is None and reward_noise is None and sparsify is None:
+        return Sandwich()
+    return Homoscedastic()
 
 
 def _check_noise_model(noise_model: NoiseModel, noise, reward_noise, sparsify) -> NoiseModel:
@@ -358,11 +378,15 @@ class Model1(_BayesianEstimator):
             :math:`T \sigma_r^2 u_{ij}^2` is added to the noise of path ``i``.
         sparsify: an ALD threshold (see :func:`bq.ald_dictionary`) for Algorithm 1 with a
             dictionary, or ``None`` (default) for the full posterior.
-        noise_model: ``"homoscedastic"`` (default, the papers' noise), ``"heteroscedastic"``
-            (per-path noise growing with the kernel's prior variance at the path, the output
-            scale integrated out: a Student-t posterior) or ``"sandwich"`` (the homoscedastic
-            mean with a leave-one-out sandwich variance and Student-t intervals: the best
-            calibrated, see ``docs/calibration.md``). The last two fit each component on its
+        noise_model: ``None`` (default) is ``"sandwich"``: the fitted GP's mean with a
+            leave-one-out sandwich variance and Student-t intervals, the calibrated posterior
+            (``docs/calibration.md``); with fewer than 3 paths, which leave no residual to
+            estimate it from, the default gives the homoscedastic posterior, and with a fixed
+            ``noise``, a ``reward_noise`` or ``sparsify`` it is ``"homoscedastic"``, the
+            model those options belong to. ``"homoscedastic"`` is the papers' noise (one fitted
+            level for every path), ``"heteroscedastic"`` per-path noise growing with the
+            kernel's prior variance at the path, the output scale integrated out (a Student-t
+            posterior). The sandwich and the heteroscedastic models fit each component on its
             own, so the covariance stays diagonal. Or a :class:`bq.noise.NoiseModel`: the
             strings are aliases of ``Homoscedastic()``, ``Heteroscedastic()`` and
             ``Sandwich()``, whose parameters (``floor``, ``exponents``, ``min_df``) can be set;
@@ -462,9 +486,12 @@ class Model2(_BayesianEstimator):
             ``docs/scripts/bias_choice.py``). ``0`` is the papers' kernel.
         sparsify: an ALD threshold for Algorithm 1 with a dictionary, as in :class:`Model1`.
             With a structured Fisher operator the sparsified covariance is kept lazy too.
-        noise_model: ``"homoscedastic"`` (default), ``"heteroscedastic"`` or ``"sandwich"``,
-            as in :class:`Model1` (one fit for the whole gradient; the sandwich covariance is a
-            dense ``n x n`` matrix), or a :class:`bq.noise.NoiseModel`.
+        noise_model: ``None`` (default: ``"sandwich"``, or ``"homoscedastic"`` with a fixed
+            ``noise``, a ``reward_noise`` or ``sparsify``; the homoscedastic posterior below 3
+            paths), ``"homoscedastic"``, ``"heteroscedastic"`` or ``"sandwich"``, as in
+            :class:`Model1` (one fit for the whole gradient; in kernel space the sandwich
+            covariance is lazy too, :math:`s^2 G - B B^\top`), or a
+            :class:`bq.noise.NoiseModel`.
     """
 
     def __init__(
@@ -475,7 +502,7 @@ class Model2(_BayesianEstimator):
         *,
         bias: float | None = None,
         sparsify: float | None = None,
-        noise_model: str | NoiseModel = "homoscedastic",
+        noise_model: str | NoiseModel | None = None,
     ) -> None:
         super().__init__(fisher, noise, reward_noise, sparsify=sparsify, noise_model=noise_model)
         self.bias = None if bias is None else check_real(bias, "bias", minimum=0.0)

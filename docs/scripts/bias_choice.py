@@ -64,7 +64,9 @@ def bandit(runs: int, seed: int) -> dict:
         for m in BANDIT_SIZES:
             sub = paths.first(m)
             for c in BIASES:
-                post = bq.pg.Model2(fisher, bias=c).estimate(sub.scores, sub.returns)
+                post = bq.pg.Model2(fisher, bias=c, noise_model="homoscedastic").estimate(
+                    sub.scores, sub.returns
+                )
                 mean = post.mean  # runs x n
                 rows[f"{m}/{_label(c)}"] = {
                     "M": m,
@@ -115,7 +117,9 @@ def lqr(runs: int, seed: int, chunk: int = 2500) -> dict:
             mc = bq.pg.MonteCarlo().estimate(sub.scores, sub.returns).mean
             sq[("MC", m)].append((mc - exact).square().sum(-1))
             for c in BIASES:
-                post = bq.pg.Model2(fisher, bias=c).estimate(sub.scores, sub.returns)
+                post = bq.pg.Model2(fisher, bias=c, noise_model="homoscedastic").estimate(
+                    sub.scores, sub.returns
+                )
                 err = post.mean - exact
                 sq[(c, m)].append(err.square().sum(-1))
                 z2[(c, m)].append((err.square() / post.variance).mean(-1))
@@ -188,7 +192,7 @@ def ndim(runs: int, seed: int) -> dict:
             mc = (bq.pg.MonteCarlo().estimate(u, r).mean - exact).square().sum(-1).mean()
             rows[str(m)] = {"MC": mc.item()}
             for label, c in biases.items():
-                est = bq.pg.Model2(fisher, bias=c).estimate(u, r).mean
+                est = bq.pg.Model2(fisher, bias=c, noise_model="homoscedastic").estimate(u, r).mean
                 rows[str(m)][label] = ((est - exact).square().sum(-1).mean() / mc).item()
         out[str(n)] = {"biases": biases, "rows": rows}
     return out

@@ -134,9 +134,9 @@ def main() -> None:
         scores, returns = paths.scores.detach(), paths.returns.detach()
         rows = {}
         for name, est in {
-            "Model 1": bq.pg.Model1(fisher),
+            "Model 1": bq.pg.Model1(fisher, noise_model="homoscedastic"),
             "Model 1 heteroscedastic": bq.pg.Model1(fisher, noise_model="heteroscedastic"),
-            "Model 2": bq.pg.Model2(fisher),
+            "Model 2": bq.pg.Model2(fisher, noise_model="homoscedastic"),
             "Model 2 heteroscedastic": bq.pg.Model2(fisher, noise_model="heteroscedastic"),
         }.items():
             post = est.estimate(scores, returns)
@@ -187,9 +187,9 @@ def held_out(task, seed, runs=600):
         exact = task.gradient(policy).detach()
         generator = torch.Generator().manual_seed(seed)
         estimators = {
-            "Model 1": bq.pg.Model1(fisher),
+            "Model 1": bq.pg.Model1(fisher, noise_model="homoscedastic"),
             "Model 1 het.": bq.pg.Model1(fisher, noise_model="heteroscedastic"),
-            "Model 2": bq.pg.Model2(fisher),
+            "Model 2": bq.pg.Model2(fisher, noise_model="homoscedastic"),
             "Model 2 het.": bq.pg.Model2(fisher, noise_model="heteroscedastic"),
             "Model 1 sandwich": bq.pg.Model1(fisher, noise_model="sandwich"),
             "Model 2 sandwich": bq.pg.Model2(fisher, noise_model="sandwich"),

@@ -8,7 +8,9 @@ from bpg import calibration, cli
 
 
 def test_coverage_layout_and_monotone_in_the_level():
-    config = calibration.CalibrationConfig(runs=200, sample_sizes=(10, 40), levels=(0.5, 0.9, 0.99))
+    config = calibration.CalibrationConfig(
+        runs=200, sample_sizes=(10, 40), levels=(0.5, 0.9, 0.99), setups=("lqr", "bandit")
+    )
     out = calibration.run(config)
     assert set(out["coverage"]) == {"lqr", "bandit"}
     for setup, rows in out["coverage"].items():
@@ -21,7 +23,8 @@ def test_coverage_layout_and_monotone_in_the_level():
     # the span of the default Model 2's features holds the bandit's integrand: exact, covered
     assert out["coverage"]["bandit"]["Model 2"]["10"] == [1.0, 1.0, 1.0]
     lqr = out["coverage"]["lqr"]
-    assert lqr["Model 2 (heteroscedastic)"]["40"][1] > lqr["Model 2"]["40"][1]
+    assert lqr["Model 2 (heteroscedastic)"]["40"][1] > lqr["Model 2 (journal's)"]["40"][1]
+    assert lqr["Model 2"]["40"][1] > lqr["Model 2 (journal's)"]["40"][1]  # the sandwich default
     table = calibration.format_table(out)
     assert "| Model 2 (heteroscedastic) |" in table and "nominal 90%" in table
 

@@ -192,9 +192,10 @@ def test_fixed_and_floors_reach_the_estimators():
         floor_noise = 0.3
 
     a = bq.pg.Model1(fisher=g, noise_model=Homoscedastic(floor=0.3)).estimate(u, r)
-    b = Floored(fisher=g).estimate(u, r)
+    b = Floored(fisher=g, noise_model="homoscedastic").estimate(u, r)
     assert torch.equal(a.mean, b.mean) and torch.equal(a.covariance, b.covariance)
-    assert not torch.equal(a.mean, bq.pg.Model1(fisher=g).estimate(u, r).mean)
+    plain = bq.pg.Model1(fisher=g, noise_model="homoscedastic").estimate(u, r)
+    assert not torch.equal(a.mean, plain.mean)
     with pytest.raises(InputDataError, match="say different things"):
         bq.pg.Model2(fisher=g, noise=0.1, noise_model=Fixed(0.5))
     with pytest.raises(InputDataError, match="say different things"):

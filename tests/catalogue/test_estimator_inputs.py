@@ -123,6 +123,11 @@ ESTIMATOR_CASES = [
         lambda: bq.pg.Model2(noise_model="sandwich").estimate(scores(), returns(), noise=0.1),
         "noise",
     ),
+    (  # the default is the sandwich: a noise per call needs the journal's model
+        "model1-default-estimate-noise",
+        lambda: bq.pg.Model1(eye()).estimate(scores(), returns(), noise=0.1),
+        "noise",
+    ),
     (
         "model2-sandwich-two-paths",
         lambda: bq.pg.Model2(noise_model="sandwich").estimate(scores()[:2], returns()[:2]),
@@ -212,19 +217,23 @@ ESTIMATOR_CASES = [
     ),
     (
         "noise-wrong-length",
-        lambda: bq.pg.Model2(eye()).estimate(scores(), returns(), noise=torch.ones(5)),
+        lambda: bq.pg.Model2(eye(), noise_model="homoscedastic").estimate(
+            scores(), returns(), noise=torch.ones(5)
+        ),
         "noise",
     ),
     (
         "noise-batch-mismatch",
-        lambda: bq.pg.Model1(eye()).estimate(
+        lambda: bq.pg.Model1(eye(), noise_model="homoscedastic").estimate(
             scores(6, 2, 4), returns(6, 4), noise=torch.ones(3, 6)
         ),
         "noise",
     ),
     (
         "estimate-noise-nan",
-        lambda: bq.pg.Model1(eye()).estimate(scores(), returns(), noise=NAN),
+        lambda: bq.pg.Model1(eye(), noise_model="homoscedastic").estimate(
+            scores(), returns(), noise=NAN
+        ),
         "noise",
     ),
     (

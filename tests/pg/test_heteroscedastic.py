@@ -66,7 +66,7 @@ def _circle_problem():
 def test_a_constant_profile_gives_the_homoscedastic_student_t():
     scores, returns, fisher = _circle_problem()
     het = bq.pg.Model2(fisher, **HET).estimate(scores, returns)
-    homo = bq.pg.Model2(fisher).estimate(scores, returns)
+    homo = bq.pg.Model2(fisher, noise_model="homoscedastic").estimate(scores, returns)
     assert het.df == 40
     torch.testing.assert_close(het.mean, homo.mean, rtol=1e-9, atol=1e-12)
     torch.testing.assert_close(het.covariance, homo.covariance * 40 / 38, rtol=1e-8, atol=0)
@@ -78,7 +78,7 @@ def test_model1_fits_each_component_on_its_own():
     het = bq.pg.Model1(fisher, **HET).estimate(scores, returns)
     assert het.df == 40
     for j in range(2):
-        one = _OneComponent(fisher)
+        one = _OneComponent(fisher, noise_model="homoscedastic")
         one.component = j
         # that component's homoscedastic fit, by the same (direct) route: under autograd the
         # estimator skips its sufficient statistics
@@ -194,9 +194,9 @@ def test_heteroscedastic_intervals_cover_on_the_lqr():
     scores, returns, fisher, exact = _lqr_paths(20, 600)
     rates = {}
     for name, estimator in {
-        "model2": bq.pg.Model2(fisher),
+        "model2": bq.pg.Model2(fisher, noise_model="homoscedastic"),
         "model2-het": bq.pg.Model2(fisher, **HET),
-        "model1": bq.pg.Model1(fisher),
+        "model1": bq.pg.Model1(fisher, noise_model="homoscedastic"),
         "model1-het": bq.pg.Model1(fisher, **HET),
     }.items():
         lower, upper = estimator.estimate(scores, returns).interval(0.9)

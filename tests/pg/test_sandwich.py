@@ -95,7 +95,7 @@ def test_batches_equal_separate_problems_and_the_mean_is_the_homoscedastic_one(m
         torch.testing.assert_close(batched.covariance[b], one.covariance)
         assert torch.linalg.eigvalsh(one.covariance).min() > 0
     if model is bq.pg.Model2:  # one fit shared with the default model: the same mean
-        plain = model(fisher).estimate(scores, returns)
+        plain = model(fisher, noise_model="homoscedastic").estimate(scores, returns)
         torch.testing.assert_close(batched.mean, plain.mean, rtol=1e-8, atol=1e-8)
 
 
@@ -124,7 +124,7 @@ def test_sandwich_intervals_cover_the_lqr_gradient():
         post = model(fisher, noise_model="sandwich").estimate(scores, returns)
         lower, upper = post.interval(0.9)
         inside = ((lower <= exact) & (exact <= upper)).double().mean().item()
-        plain = model(fisher).estimate(scores, returns)
+        plain = model(fisher, noise_model="homoscedastic").estimate(scores, returns)
         lo, hi = plain.interval(0.9)
         assert inside > ((lo <= exact) & (exact <= hi)).double().mean().item() + 0.05
         assert 0.82 < inside < 0.97
@@ -144,3 +144,32 @@ def test_the_sandwich_is_never_wider_than_the_prior(model):
     inner = torch.linalg.solve_triangular(chol, post.covariance, upper=False)
     inner = torch.linalg.solve_triangular(chol, inner.mT, upper=False)
     assert torch.linalg.eigvalsh(0.5 * (inner + inner.mT)).max() <= 1 + 1e-9
+
+
+def test_the_sandwich_is_the_default_and_the_journal_s_model_is_implied_by_its_options():
+    scores, returns, fisher = lqr_sample(12, seed=10)
+    for model in (bq.pg.Model1, bq.pg.Model2):
+        default = model(fisher)
+        assert default.noise_model == bq.noise.Sandwich() and default.default_noise_model
+        explicit = model(fisher, noise_model="sandwich").estimate(scores, returns)
+        post = default.estimate(scores, returns)
+        assert torch.equal(post.mean, explicit.mean)
+        assert torch.equal(post.covariance, explicit.covariance) and post.df == explicit.df
+        for options in ({"noise": 0.1}, {"reward_noise": bq.pg.RewardNoise(0.01, 20)}):
+            assert model(fisher, **options).noise_model == bq.noise.Homoscedastic()
+        assert model(fisher, sparsify=1e-6).noise_model == bq.noise.Homoscedastic()
+        with pytest.raises(bq.exceptions.InputDataError, match="homoscedastic"):
+            default.estimate(scores, returns, noise=0.1)
+
+
+def test_the_default_below_three_paths_is_the_homoscedastic_posterior():
+    """No leave-one-out residual from one or two paths: the default falls back, an explicit
+    sandwich refuses."""
+    scores, returns, fisher = lqr_sample(2, seed=11)
+    for model in (bq.pg.Model1, bq.pg.Model2):
+        post = model(fisher).estimate(scores, returns)
+        journal = model(fisher, noise_model="homoscedastic").estimate(scores, returns)
+        torch.testing.assert_close(post.mean, journal.mean, rtol=0, atol=0)
+        torch.testing.assert_close(post.covariance, journal.covariance, rtol=0, atol=0)
+        with pytest.raises(bq.exceptions.InputDataError, match="at least 3 paths"):
+            model(fisher, noise_model="sandwich").estimate(scores, returns)

@@ -164,6 +164,7 @@ def _estimator(model: int, g, noise=None, reward=None, bias=None, **kwargs):
     if model == 2:
         kwargs["bias"] = bias  # None: the default constant c = n
     cls = Model1 if model == 1 else Model2
+    kwargs.setdefault("noise_model", "homoscedastic")  # the formulas checked here: the papers'
     return cls(fisher=g, noise=noise, reward_noise=reward, **kwargs)
 
 
@@ -360,7 +361,7 @@ def test_matheron_draws_have_the_posterior_covariance(kind, noise, bias):
     u, r = problem(m, n, seed=40)
     d = 0.5 + torch.rand(n, dtype=F64, generator=_gen(41))
     g = DiagLinearOperator(d) if kind == "diag" else spd(n, seed=42)
-    post = Model2(fisher=g, noise=noise, bias=bias).estimate(u, r)
+    post = Model2(fisher=g, noise=noise, bias=bias, noise_model="homoscedastic").estimate(u, r)
     assert post._sampler is not None  # the Matheron sampler, not a factorisation
     draws = post.sample((20000,), generator=_gen(43))
     assert draws.shape == (20000, n)
@@ -406,7 +407,9 @@ def _rank_id(case) -> str:
 @pytest.mark.parametrize(("cls", "kwargs", "rank"), RANKS, ids=map(_rank_id, RANKS))
 def test_sparsified_posterior_equals_the_full_one(lqr, cls, kwargs, rank, noise):
     paths, _, g = lqr
-    full = cls(fisher=g, noise=noise, **kwargs).estimate(paths.scores, paths.returns)
+    full = cls(fisher=g, noise=noise, noise_model="homoscedastic", **kwargs).estimate(
+        paths.scores, paths.returns
+    )
     est = cls(fisher=g, noise=noise, sparsify=1e-6, **kwargs)
     sparse = est.estimate(paths.scores, paths.returns)
     # the kernels have finite rank: the dictionary holds that many paths
@@ -426,7 +429,9 @@ def test_sparsified_batches_and_thresholds(lqr, cls, kwargs, rank):
     sparse = cls(fisher=g, sparsify=1e-6, **kwargs).estimate(batched.scores, batched.returns)
     assert sparse.dictionary_size.shape == (3,)
     assert (sparse.dictionary_size == rank).all()
-    full = cls(fisher=g, **kwargs).estimate(batched.scores, batched.returns)
+    full = cls(fisher=g, noise_model="homoscedastic", **kwargs).estimate(
+        batched.scores, batched.returns
+    )
     assert rel_err(sparse.mean, full.mean) < 1e-10
     for i in range(3):  # one problem alone: the same dictionary and posterior
         one = cls(fisher=g, sparsify=1e-6, **kwargs).estimate(batched.scores[i], batched.returns[i])
