@@ -31,7 +31,7 @@ from bq.validation import (
     check_real,
 )
 
-__all__ = ["ald_dictionary", "inducing_points"]
+__all__ = ["ald_dictionary", "check_threshold", "inducing_points"]
 
 #: candidates whose kernel columns are evaluated together (lazily: ``k(block, D)`` only)
 BLOCK_SIZE = 2048
@@ -99,7 +99,7 @@ def ald_dictionary(
     """
     check_kernel(kernel, "kernel")
     x = _checked_points(x, "x")
-    threshold = _check_threshold(threshold)
+    threshold = check_threshold(threshold)
     if max_size is not None:
         max_size = check_int(max_size, "max_size", minimum=1)
     if kernel.batch_shape != torch.Size():
@@ -111,12 +111,13 @@ def ald_dictionary(
         return _ald(kernel_like(kernel, x, warn=False), x, threshold, max_size)
 
 
-def _check_threshold(threshold) -> float:
-    """An ALD threshold in ``[0, 1)``, relative to each point's prior variance."""
-    threshold = check_real(threshold, "threshold", minimum=0.0)
+def check_threshold(threshold, name: str = "threshold") -> float:
+    """An ALD threshold in ``[0, 1)``, relative to each point's prior variance (``name`` is the
+    argument named in the error)."""
+    threshold = check_real(threshold, name, minimum=0.0)
     if threshold >= 1.0:
         raise InputDataError(
-            f"Expected `threshold` in [0, 1) (an ALD threshold relative to each point's prior "
+            f"Expected `{name}` in [0, 1) (an ALD threshold relative to each point's prior "
             f"variance: 1 or more keeps nothing), got {threshold!r}."
         )
     return threshold
@@ -242,7 +243,7 @@ def inducing_points(
                 f"`threshold` is only used by method 'ald', got threshold={threshold!r} with "
                 f"method {method!r}."
             )
-        threshold = _check_threshold(threshold)
+        threshold = check_threshold(threshold)
     iterations = check_int(iterations, "iterations", minimum=0)
     check_generator(generator)
     if method == "ald":

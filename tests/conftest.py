@@ -50,3 +50,13 @@ def local_ray():
     )
     yield ray
     ray.shutdown()
+
+
+@pytest.fixture
+def no_fit(monkeypatch):
+    """Fail if an optimiser is built: a fit started (for checks that must come before it)."""
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("a fit started before the arguments were checked")
+
+    monkeypatch.setattr(torch.optim, "LBFGS", forbidden)

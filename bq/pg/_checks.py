@@ -12,6 +12,7 @@ from torch import Tensor
 
 from bq._metric import Metric, as_metric, check_metric
 from bq.exceptions import InputDataError
+from bq.sparsify import check_threshold
 from bq.validation import (
     as_tensor,
     broadcast_batch,
@@ -104,12 +105,4 @@ def match_noise(noise, scores: Tensor, name: str = "noise") -> Tensor:
 
 def check_sparsify(sparsify) -> float | None:
     """An ALD threshold in ``[0, 1)`` (relative to each sample's prior variance), or ``None``."""
-    if sparsify is None:
-        return None
-    sparsify = check_real(sparsify, "sparsify", minimum=0.0)
-    if sparsify >= 1.0:
-        raise InputDataError(
-            f"Expected `sparsify` in [0, 1) (an ALD threshold relative to each sample's prior "
-            f"variance: 1 or more keeps nothing), got {sparsify!r}."
-        )
-    return sparsify
+    return None if sparsify is None else check_threshold(sparsify, "sparsify")

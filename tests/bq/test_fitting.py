@@ -11,6 +11,7 @@ import torch
 
 import bq
 from bq.exceptions import InputDataError, UnsupportedError
+from tests._fits import kernel_state
 
 F64 = torch.float64
 
@@ -116,20 +117,6 @@ class FailingRBF(gpytorch.kernels.RBFKernel):
         return super().forward(x1, x2, diag=diag, **params)
 
 
-@pytest.fixture
-def no_fit(monkeypatch):
-    """Fail if an optimiser is built (a fit starts)."""
-
-    def forbidden(*args, **kwargs):
-        raise AssertionError("a fit started before the arguments were checked")
-
-    monkeypatch.setattr(torch.optim, "LBFGS", forbidden)
-
-
-def state(kernel):
-    return {name: value.clone() for name, value in kernel.state_dict().items()}
-
-
 def assert_same_bits(kernel, before):
     after = kernel.state_dict()
     assert after.keys() == before.keys()
@@ -148,7 +135,7 @@ def test_integrate_fitted_refuses_a_pair_without_an_embedding_before_any_fit(no_
     that has moved its period."""
     measure, x, y = gaussian_problem(2, num=400)
     kernel = CountingPeriodic()  # float32, as GPyTorch makes it
-    before = state(kernel)
+    before = kernel_state(kernel)
     CountingPeriodic.calls = 0
     with pytest.raises(UnsupportedError, match="kernel CountingPeriodic under measure Gaussian"):
         bq.integrate(kernel, measure, x, y)
@@ -170,7 +157,7 @@ def test_integrate_fitted_refuses_a_pair_without_an_embedding_before_any_fit(no_
 def test_a_lengthscale_count_that_does_not_match_the_data_is_refused_before_any_fit(make, no_fit):
     measure, x, y = gaussian_problem(3)
     kernel = make()
-    before = state(kernel)
+    before = kernel_state(kernel)
     with pytest.raises(InputDataError, match=r"has \d lengthscales but the measure lives on R\^3"):
         bq.integrate_fitted(kernel, measure, x, y)
     with pytest.raises(InputDataError, match=r"has \d lengthscales but `x` has 3 coordinates"):
@@ -222,7 +209,7 @@ def test_kernels_whose_parts_see_their_own_coordinates_are_accepted():
 def test_a_fit_that_fails_half_way_leaves_the_kernel_as_it_was(entry):
     measure, x, y = gaussian_problem(2)
     kernel = gpytorch.kernels.ScaleKernel(FailingRBF(fail_at=6, ard_num_dims=2))
-    before = state(kernel)
+    before = kernel_state(kernel)
     with pytest.raises(bq.exceptions.NumericalError, match="this evaluation fails"):
         if entry == "fit_hyperparameters":
             bq.fit_hyperparameters(kernel, x, y)
@@ -242,4 +229,4 @@ def test_integrate_fitted_fits_the_kernel_in_place_as_documented():
     fit = bq.fit_hyperparameters(alone, x, y, max_iter=10)
     assert fit.kernel is alone
     assert fitted.raw_outputscale.dtype == F64
-    assert_same_bits(fitted, state(alone))
+    assert_same_bits(fitted, kernel_state(alone))

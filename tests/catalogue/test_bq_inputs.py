@@ -22,6 +22,7 @@ import torch
 import bq
 from bq.exceptions import InputDataError, UnsupportedError
 from bq.measures import GaussianMeasure, ScoreGradientMeasure, ScoreMeasure, UniformMeasure
+from tests._fits import kernel_state
 
 F64 = torch.float64
 NAN, INF = math.nan, math.inf
@@ -863,20 +864,6 @@ class CountingPeriodic(gpytorch.kernels.PeriodicKernel):
         return super().forward(x1, x2, diag=diag, **params)
 
 
-@pytest.fixture
-def no_fit(monkeypatch):
-    """Fail if an optimiser is built (a fit starts)."""
-
-    def forbidden(*args, **kwargs):
-        raise AssertionError("a fit started before the arguments were checked")
-
-    monkeypatch.setattr(torch.optim, "LBFGS", forbidden)
-
-
-def state(kernel):
-    return {name: value.clone() for name, value in kernel.state_dict().items()}
-
-
 def assert_unchanged(kernel, before):
     after = kernel.state_dict()
     assert after.keys() == before.keys()
@@ -922,7 +909,7 @@ FITTED = {
 @pytest.mark.parametrize(("changes", "error", "match"), FITTED.values(), ids=FITTED.keys())
 def test_integrate_fitted_rejects_bad_input_before_any_fit(changes, error, match, no_fit):
     args = {"kernel": counting_kernel(), "measure": GAUSS, "x": X, "y": Y} | changes
-    before = state(args["kernel"])
+    before = kernel_state(args["kernel"])
     CountingRBF.calls = CountingPeriodic.calls = 0
     with pytest.raises(error, match=match):
         bq.integrate_fitted(args["kernel"], args["measure"], args["x"], args["y"])
@@ -958,7 +945,7 @@ FIT = {
 @pytest.mark.parametrize(("changes", "match"), FIT.values(), ids=FIT.keys())
 def test_fit_hyperparameters_rejects_bad_input_before_any_fit(changes, match, no_fit):
     args = {"kernel": counting_kernel(), "x": X, "y": Y} | changes
-    before = state(args["kernel"])
+    before = kernel_state(args["kernel"])
     CountingRBF.calls = 0
     with pytest.raises(InputDataError, match=match):
         bq.fit_hyperparameters(args["kernel"], args["x"], args["y"])
