@@ -16,6 +16,11 @@ observations of :math:`Q`,
 
 The state kernel acts as a learned baseline: it absorbs what the state explains of the return,
 and only the rest moves the gradient.
+
+By default (``posterior="gp"``) the estimator returns this Gaussian-process posterior;
+``posterior="deshrunk"`` returns its mean de-shrunk along its own direction with a covariance
+from the spread of the episodes' terms and Student-t intervals on the episodes' degrees of
+freedom (:mod:`bq.pg.episode_covariance`).
 """
 
 from __future__ import annotations
@@ -38,6 +43,12 @@ from bq._linalg import cholesky
 from bq._metric import Metric, MetricLike, as_metric, metric_at
 from bq.exceptions import InputDataError, NumericalError, NumericalWarning, UnsupportedError
 from bq.pg._checks import check_fisher, check_sparsify
+from bq.pg.episode_covariance import (
+    episode_degrees_of_freedom,
+    episode_root,
+    episode_terms,
+    shrinkage_along_mean,
+)
 from bq.pg.fisher import damped_step_fisher
 from bq.pg.interface import FisherUse
 from bq.pg.posterior import GradientPosterior
@@ -55,6 +66,10 @@ INDUCING_JITTER = 1e-8
 
 #: scales and noises of the fit (in standardised units) stay within exp(+-LOG_RANGE)
 LOG_RANGE = 10.0
+
+#: the posteriors the estimator returns: the Gaussian process's own (the default) and the
+#: de-shrunk one of :mod:`bq.pg.episode_covariance`
+POSTERIORS = ("gp", "deshrunk")
 
 
 class BayesianActorCritic(StepEstimator, fisher_use=FisherUse.STEPS):
@@ -93,6 +108,20 @@ class BayesianActorCritic(StepEstimator, fisher_use=FisherUse.STEPS):
     along a policy optimisation the posterior moves little between updates, and few L-BFGS
     iterations then suffice.
 
+    The posterior returned (``posterior``): ``"gp"`` (the default) is the Gaussian process's
+    above. ``"deshrunk"`` divides its mean :math:`g` by the shrinkage along its own direction
+    :math:`\hat\lambda = \lVert B^\top G^{-1} g \rVert^2 / (s_F\, g^\top G^{-1} g)` (for
+    the covariance :math:`s_F G - B B^\top`) and gives it the covariance of a sum of ``M``
+    exchangeable episode terms :math:`t_c = s_F \sum_{t \in c} u_t \alpha_t`
+    (:math:`\alpha = (K + \sigma^2 I)^{-1}(y - m)`, the steps' dual coefficients), divided by
+    :math:`\hat\lambda^2`, with Student-t intervals on ``M - 1`` degrees of freedom (at least
+    3; :mod:`bq.pg.episode_covariance`). Its direction is the Gaussian process's; on CartPole-v1
+    and Pendulum-v1 its relative mean squared error is about half, but its intervals are not
+    calibrated either (docs/calibration.md, "The actor-critic's intervals"). It needs at least 3
+    episodes per batch entry, holds its covariance as a root of ``M`` columns and keeps no
+    ``(s, B)`` structure; the shrinkage is recorded in :attr:`hyperparameters`
+    (``"shrinkage"``).
+
     Args:
         state_kernel: a GPyTorch kernel on observations; default a ``ScaleKernel(RBFKernel)``
             with one lengthscale per observation dimension. It is copied, never changed.
@@ -111,6 +140,7 @@ class BayesianActorCritic(StepEstimator, fisher_use=FisherUse.STEPS):
             :func:`bq.ald_dictionary`), or ``None``.
         max_iterations: L-BFGS iterations of the fit.
         warm_start: start each fit from the previous call's fitted hyperparameters.
+        posterior: ``"gp"`` or ``"deshrunk"`` (see above).
     """
 
     def __init__(
@@ -127,6 +157,7 @@ class BayesianActorCritic(StepEstimator, fisher_use=FisherUse.STEPS):
         max_iterations: int = 50,
         time_limit: int | None = None,
         warm_start: bool = False,
+        posterior: str = "gp",
     ) -> None:
         if state_kernel is not None and not isinstance(state_kernel, Kernel):
             raise UnsupportedError(
@@ -135,6 +166,11 @@ class BayesianActorCritic(StepEstimator, fisher_use=FisherUse.STEPS):
             )
         if not isinstance(warm_start, bool):
             raise InputDataError(f"Expected `warm_start` a bool, got {warm_start!r}.")
+        if not isinstance(posterior, str) or posterior not in POSTERIORS:
+            raise InputDataError(
+                f"Expected `posterior` to be one of {list(POSTERIORS)}, got {posterior!r}."
+            )
+        self.posterior = posterior
         self.state_kernel = state_kernel
         self.time_limit = (
             None if time_limit is None else check_int(time_limit, "time_limit", minimum=1)
@@ -180,41 +216,49 @@ class BayesianActorCritic(StepEstimator, fisher_use=FisherUse.STEPS):
             )
         if metric is None:
             metric = as_metric(damped_step_fisher(steps, self.damping, self.discount))
-        returns_to_go = steps.returns_to_go(self.discount)
         mask = steps.weights > 0
+        if self.posterior == "deshrunk":  # refuses fewer than MIN_EPISODES episodes
+            episode_degrees_of_freedom(steps.num_paths)
         largest = int(mask.flatten(-2).sum(-1).max())
         sparse = self.sparsify is not None or largest > self.max_exact
         self.hyperparameters = []
-        times = torch.arange(steps.scores.shape[-2], dtype=steps.scores.dtype, device=mask.device)
-        times = times.expand(*steps.observations.shape[:-1])
-        lengths = mask.sum(-1)  # batch x M
         width = steps.observations.shape[-1]
         starts = None
         if self.warm_start and self._warm is not None and self._warm[:2] == (batch, width):
             starts = self._warm[2]
-        fitted = []
-        means, roots, scales, priors, sizes = [], [], [], [], []
-        for k, index in enumerate(itertools.product(*(range(b) for b in batch))):
-            keep = mask[index]
-            entry = _Entry(
-                scores=steps.scores[index][keep],
-                observations=steps.observations[index][keep],
-                targets=returns_to_go[index][keep],
-                times=times[index][keep],
-                truncated=self.time_limit is not None
-                and bool((lengths[index] >= self.time_limit).any()),
-            )
+        fitted, parts = [], []
+        for k, (index, entry) in enumerate(self._entries(steps)):
             m = metric_at(metric, index)
             start = None if starts is None else starts[k]
-            mean, root, scale, size, state = self._one(entry, m, sparse, start)
+            *part, state = self._one(entry, m, sparse, start)
             fitted.append(state)
-            means.append(mean)
-            roots.append(root)
-            scales.append(scale)
-            priors.append(scale * m.diagonal())
-            sizes.append(size)
+            parts.append((*part, part[2] * m.diagonal()))
         self._warm = (batch, width, fitted) if self.warm_start else None
-        return _assemble(batch, means, roots, scales, priors, metric, sizes, steps.num_paths)
+        return _assemble(batch, parts, metric, steps.num_paths)
+
+    def _entries(self, steps: StepBatch):
+        """``(index, _Entry)`` for each batch entry: the steps that happened, flattened."""
+        returns_to_go = steps.returns_to_go(self.discount)
+        mask = steps.weights > 0
+        times = torch.arange(steps.scores.shape[-2], dtype=steps.scores.dtype, device=mask.device)
+        times = times.expand(*steps.observations.shape[:-1])
+        episodes = torch.arange(mask.shape[-2], device=mask.device).unsqueeze(-1)
+        episodes = episodes.expand(mask.shape[-2:])
+        lengths = mask.sum(-1)  # batch x M
+        for index in itertools.product(*(range(b) for b in steps.batch_shape)):
+            keep = mask[index]
+            yield (
+                index,
+                _Entry(
+                    scores=steps.scores[index][keep],
+                    observations=steps.observations[index][keep],
+                    targets=returns_to_go[index][keep],
+                    times=times[index][keep],
+                    truncated=self.time_limit is not None
+                    and bool((lengths[index] >= self.time_limit).any()),
+                    episodes=episodes[keep],
+                ),
+            )
 
     # --- one batch entry ----------------------------------------------------------------------
     def _one(self, entry: _Entry, metric: Metric, sparse: bool, start: dict | None):
@@ -234,15 +278,19 @@ class BayesianActorCritic(StepEstimator, fisher_use=FisherUse.STEPS):
         self.hyperparameters.append(gp.describe())
         with torch.no_grad():
             if not sparse:
-                mean, root = gp.exact_posterior(x, y)
+                mean, root, alpha = gp.exact_posterior(x, y)
                 size = None
             else:
                 index = self._dictionary(gp, x, entry.scores)
-                mean, root = gp.sparse_posterior(x, y, index)
+                mean, root, alpha = gp.sparse_posterior(x, y, index)
                 size = index.numel()
+            df = None
+            if self.posterior == "deshrunk":
+                mean, root, df, shrinkage = _deshrunk(mean, root, alpha, gp, entry)
+                self.hyperparameters[-1]["shrinkage"] = float(shrinkage)
         scale = gp.fisher_scale * y_std**2
         state = {k: v.detach().clone() for k, v in gp.state_dict().items()}
-        return mean * y_std, root * y_std, scale, size, state
+        return mean * y_std, root * y_std, scale, size, df, state
 
     def _dictionary(self, gp: _Hyperparameters, x: Tensor, scores: Tensor) -> Tensor:
         total = x.shape[0]
@@ -257,11 +305,22 @@ class BayesianActorCritic(StepEstimator, fisher_use=FisherUse.STEPS):
 
 
 class _Entry:
-    """The steps of one batch entry that happened, flattened."""
+    """The steps of one batch entry that happened, flattened (``episodes``: each step's)."""
 
-    def __init__(self, scores, observations, targets, times, truncated):
+    def __init__(self, scores, observations, targets, times, truncated, episodes):
         self.scores, self.observations, self.targets = scores, observations, targets
-        self.times, self.truncated = times, truncated
+        self.times, self.truncated, self.episodes = times, truncated, episodes
+
+
+def _deshrunk(mean: Tensor, root: Tensor, alpha: Tensor, gp, entry: _Entry):
+    """The de-shrunk mean, the episodes' covariance root (``n x M``), the degrees of freedom and
+    the shrinkage of one entry, in standardised units (:mod:`bq.pg.episode_covariance`)."""
+    s = gp.fisher_scale
+    count = int(entry.episodes.max()) + 1  # every episode has a step (StepBatch checks)
+    df = episode_degrees_of_freedom(count)
+    shrinkage = shrinkage_along_mean(mean, root, s, gp.metric)
+    terms = episode_terms(entry.scores, s * alpha, entry.episodes, count)
+    return mean / shrinkage, episode_root(terms, shrinkage, df), df, shrinkage
 
 
 class _Hyperparameters(torch.nn.Module):
@@ -376,7 +435,8 @@ class _Hyperparameters(torch.nn.Module):
             out[f"state.{name.replace('raw_', '')}"] = value.detach().flatten().tolist()
         return out
 
-    def exact_posterior(self, x: Tensor, y: Tensor) -> tuple[Tensor, Tensor]:
+    def exact_posterior(self, x: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Mean, root ``B`` (covariance :math:`s G - B B^\\top`) and the dual coefficients."""
         s, scores = self.fisher_scale, self.scores
         everything = torch.arange(x.shape[0])
         cov = self.kernel(x, self.metric.gram(scores)) + self.noise_matrix(everything)
@@ -384,9 +444,9 @@ class _Hyperparameters(torch.nn.Module):
         alpha = torch.cholesky_solve((y - self.constant.detach()).unsqueeze(-1), chol).squeeze(-1)
         mean = s * (scores.mT @ alpha)
         root = s * torch.linalg.solve_triangular(chol, scores, upper=False).mT  # n x T
-        return mean, root
+        return mean, root, alpha
 
-    def sparse_posterior(self, x, y, index) -> tuple[Tensor, Tensor]:
+    def sparse_posterior(self, x, y, index) -> tuple[Tensor, Tensor, Tensor]:
         r"""Subset of regressors on the dictionary ``index`` (journal Proposition 7).
 
         With :math:`A = K_{mm} + K_{mT} K_{Tm} / \sigma^2`: mean
@@ -396,7 +456,11 @@ class _Hyperparameters(torch.nn.Module):
         GP regression: :math:`K_{mm} = L L^\top`, :math:`Q = L^{-1} K_{mT}` and
         :math:`B = I + Q Q^\top / \sigma^2 = V \Lambda V^\top` (eigenvalues at least 1), so
         that :math:`A^{-1} = L^{-\top} B^{-1} L^{-1}` and
-        :math:`K_{mm}^{-1} - A^{-1} = L^{-\top} V (I - \Lambda^{-1}) V^\top L^{-1}`.
+        :math:`K_{mm}^{-1} - A^{-1} = L^{-\top} V (I - \Lambda^{-1}) V^\top L^{-1}`. The dual
+        coefficients of the steps are their residuals after the fit over the noise,
+        :math:`(y - m - K_{Tm} \beta) / \sigma^2` with
+        :math:`\beta = A^{-1} K_{mT} (y - m) / \sigma^2` (the exact ones when every step is in
+        the dictionary).
         """
         s, scores = self.fisher_scale, self.scores
         u_m = scores[index]
@@ -417,11 +481,14 @@ class _Hyperparameters(torch.nn.Module):
         b = q @ q.mT / noise
         vals, vecs = torch.linalg.eigh(0.5 * (b + b.mT))
         vals = 1.0 + vals.clamp_min(0.0)  # the eigenvalues of B = I + Q Q^T / noise
-        r = vecs.mT @ (q @ (y - self.constant.detach())) / noise
+        centred = y - self.constant.detach()
+        r = vecs.mT @ (q @ centred) / noise
         weights = solve_t(vecs)  # L^-T V
-        mean = s * (u_m.mT @ (weights @ (r / vals)))
+        beta = weights @ (r / vals)
+        mean = s * (u_m.mT @ beta)
         root = s * (u_m.mT @ (weights * (1.0 - 1.0 / vals).sqrt()))  # n x m
-        return mean, root
+        alpha = (centred - k_mt.mT @ beta) / noise
+        return mean, root, alpha
 
 
 def _root_solves(k_mm: Tensor):
@@ -507,7 +574,10 @@ def _evenly_spaced(total: int, num: int, device) -> Tensor:
     return torch.linspace(0, total - 1, num, device=device).round().long().unique()
 
 
-def _assemble(batch, means, roots, scales, priors, metric, sizes, num_paths) -> GradientPosterior:
+def _assemble(batch, parts, metric, num_paths) -> GradientPosterior:
+    """The batch's posterior from each entry's ``(mean, root, scale, size, df, prior)``: the
+    Gaussian process's (``df`` None) or the de-shrunk one (a root of the episodes' terms)."""
+    means, roots, scales, sizes, dfs, priors = zip(*parts, strict=True)
     mean = torch.stack(means).reshape(*batch, -1)
     scale = torch.stack(scales).reshape(batch)
     prior = torch.stack(priors).reshape(*batch, -1)
@@ -520,8 +590,13 @@ def _assemble(batch, means, roots, scales, priors, metric, sizes, num_paths) -> 
             "The actor-critic's posterior is not finite (scores or returns beyond the "
             "floating-point range)."
         )
-    cov = metric.scaled(scale).linear_operator() - LowRankRootLinearOperator(root)
     dictionary = None if sizes[0] is None else torch.tensor(sizes).reshape(batch)
+    if dfs[0] is None:  # the Gaussian process's posterior, s G - B B^T
+        cov = metric.scaled(scale).linear_operator() - LowRankRootLinearOperator(root)
+        structure, df = (scale, root), None
+    else:
+        cov, structure = LowRankRootLinearOperator(root), None
+        df = dfs[0]  # every entry has the batch's M episodes
     return GradientPosterior(
         mean,
         cov,
@@ -529,5 +604,6 @@ def _assemble(batch, means, roots, scales, priors, metric, sizes, num_paths) -> 
         num_paths,
         prior,
         dictionary_size=dictionary,
-        structure=(scale, root),
+        structure=structure,
+        df=df,
     )

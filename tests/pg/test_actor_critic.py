@@ -5,7 +5,10 @@ from __future__ import annotations
 import gpytorch
 import pytest
 import torch
-from linear_operator.operators import LowRankRootAddedDiagLinearOperator
+from linear_operator.operators import (
+    LowRankRootAddedDiagLinearOperator,
+    LowRankRootLinearOperator,
+)
 
 import bq
 import policies
@@ -41,8 +44,9 @@ def random_steps(m=4, t=6, n=3, d=2, seed=0, ragged=True) -> bq.pg.StepBatch:
     return bq.pg.StepBatch(scores, rewards, obs, mask)
 
 
-def dense_reference(steps: bq.pg.StepBatch, bac: bq.pg.BayesianActorCritic):
-    """The posterior written out from the formulas, at the initial hyperparameters."""
+def dense_reference(steps: bq.pg.StepBatch, bac: bq.pg.BayesianActorCritic, terms: bool = False):
+    """The Gaussian process's posterior written out from the formulas, at the initial
+    hyperparameters (with ``terms``, also the episodes' terms ``s_F sum_t u_t alpha_t``)."""
     keep = steps.weights[...] > 0
     u, x = steps.scores[keep], steps.observations[keep]
     y = steps.returns_to_go(bac.discount)[keep]
@@ -60,7 +64,12 @@ def dense_reference(steps: bq.pg.StepBatch, bac: bq.pg.BayesianActorCritic):
     c = torch.linalg.inv(k)
     mean = s_f * u.mT @ c @ ys * y.std()
     cov = (s_f * g - s_f**2 * u.mT @ c @ u) * y.var()
-    return mean.detach(), cov.detach(), g
+    if not terms:
+        return mean.detach(), cov.detach(), g
+    alpha = c @ (ys * y.std())
+    episode = torch.arange(m).unsqueeze(-1).expand(keep.shape)[keep]
+    t = torch.stack([s_f * (u[episode == i].mT @ alpha[episode == i]) for i in range(m)])
+    return mean.detach(), cov.detach(), g, s_f * y.var(), t.detach()
 
 
 @pytest.mark.parametrize("discount", [1.0, 0.9])
@@ -74,6 +83,92 @@ def test_posterior_equals_the_written_out_formulas(discount):
     torch.testing.assert_close(post.fisher.to_dense(), g, rtol=1e-10, atol=1e-12)
     assert torch.linalg.eigvalsh(post.covariance).min() > -1e-10
     assert post.natural.mean.shape == (3,)
+
+
+@pytest.mark.parametrize("discount", [1.0, 0.9])
+def test_deshrunk_posterior_equals_its_written_out_formulas(discount):
+    """The de-shrunk posterior from the Gaussian process's, written out with explicit loops: the
+    shrinkage along the mean in the prior's metric, the mean divided by it, and the Student-t
+    covariance of the sum of the episodes' terms."""
+    steps = random_steps(m=6, t=8, n=3, seed=5)
+    bac = bq.pg.BayesianActorCritic(discount=discount, max_iterations=0, posterior="deshrunk")
+    post = bac.estimate_steps(steps)
+    mean, cov, g, prior_scale, terms = dense_reference(steps, bac, terms=True)
+    torch.testing.assert_close(terms.sum(0), mean, rtol=1e-10, atol=1e-12)
+    h = torch.linalg.solve(g, mean)
+    shrinkage = 1 - (h @ cov @ h) / (prior_scale * h @ g @ h)
+    assert 0 < shrinkage < 1
+    assert bac.hyperparameters[0]["shrinkage"] == pytest.approx(float(shrinkage), rel=1e-9)
+    m, df = 6, 5.0
+    centred = terms - terms.mean(0)
+    spread = sum(centred[i].outer(centred[i]) for i in range(m)) * m / (m - 1)
+    torch.testing.assert_close(post.mean, mean / shrinkage, rtol=1e-9, atol=1e-12)
+    expected = spread / shrinkage**2 * df / (df - 2)
+    torch.testing.assert_close(post.covariance, expected, rtol=1e-9, atol=1e-12)
+    assert post.df == df
+    # the interval is the t's: mean +- t_{0.95, 5} sqrt(spread) / shrinkage
+    lower, upper = post.interval(0.9)
+    half = 2.015048372669157 * spread.diagonal().sqrt() / shrinkage
+    torch.testing.assert_close((upper - lower) / 2, half, rtol=1e-9, atol=1e-12)
+    # the direction (so the cosine to anything) is the Gaussian process's
+    torch.testing.assert_close(post.mean / post.mean.norm(), mean / mean.norm())
+
+
+def test_deshrunk_posterior_shapes_and_batches():
+    """A batch of entries: ``n x n`` covariances held as a root of ``M`` columns, ``M - 1``
+    degrees of freedom, the natural gradient through the Fisher information, and each entry the
+    estimate of its own steps."""
+    a, b = random_steps(m=5, t=6, n=4, seed=1), random_steps(m=5, t=6, n=4, seed=2)
+    both = bq.pg.StepBatch.stack([a, b])
+    deshrunk = {
+        "max_iterations": 3,
+        "fisher": 2.0 * torch.eye(4, dtype=F64),
+        "posterior": "deshrunk",
+    }
+    post = bq.pg.BayesianActorCritic(**deshrunk).estimate_steps(both)
+    assert isinstance(post.stored_covariance, LowRankRootLinearOperator)
+    assert post.stored_covariance.root.shape == (2, 4, 5)
+    assert post.mean.shape == (2, 4) and post.covariance.shape == (2, 4, 4)
+    assert post.df == 4.0 and post.structure is None and post.natural.mean.shape == (2, 4)
+    assert torch.linalg.eigvalsh(post.covariance).min() > -1e-12
+    alone = bq.pg.BayesianActorCritic(**deshrunk).estimate_steps(b)
+    torch.testing.assert_close(post.mean[1], alone.mean)
+    torch.testing.assert_close(post.covariance[1], alone.covariance)
+
+
+def test_deshrunk_posterior_needs_three_episodes():
+    steps = random_steps(m=2, t=6, n=3, seed=3)
+    with pytest.raises(InputDataError, match=r"at least 3 episodes.*got 2.*posterior='gp'"):
+        bq.pg.BayesianActorCritic(max_iterations=0, posterior="deshrunk").estimate_steps(steps)
+    post = bq.pg.BayesianActorCritic(max_iterations=0).estimate_steps(steps)
+    assert post.df is None and torch.isfinite(post.mean).all()
+
+
+def test_deshrunk_intervals_cover_the_exact_lqr_gradient_where_the_gp_ones_do_not():
+    """A seeded coverage smoke test: 16 batches of 6 LQR paths, nominal-90 % intervals of the
+    exact gradient's two components. The Gaussian process's mean is shrunk and its intervals
+    miss; the de-shrunk one keeps its direction and covers (measured: 0.94 against 0.56)."""
+    task = tasks.LQR()
+    policy = policies.LinearGaussianPolicy(
+        torch.tensor(-0.9, dtype=F64), torch.tensor(0.5, dtype=F64)
+    )
+    paths = tasks.rollout(
+        task, policy, 6, generator=torch.Generator().manual_seed(0), batch_shape=(16,)
+    )
+    steps = bq.pg.StepBatch(paths.step_scores, paths.rewards, paths.states, paths.mask)
+    exact = task.gradient(policy).detach()
+    coverage, means = {}, {}
+    for posterior in ("gp", "deshrunk"):
+        bac = bq.pg.BayesianActorCritic(max_iterations=20, posterior=posterior)
+        post = bac.estimate_steps(steps)
+        lower, upper = post.interval(0.9)
+        coverage[posterior] = ((lower <= exact) & (exact <= upper)).double().mean().item()
+        means[posterior] = post.mean
+    shrinkage = torch.tensor([h["shrinkage"] for h in bac.hyperparameters])
+    assert ((shrinkage > 0) & (shrinkage <= 1)).all() and shrinkage.numel() == 16
+    assert coverage["deshrunk"] >= 0.9 and coverage["gp"] <= 0.6
+    cosine = torch.nn.functional.cosine_similarity(means["gp"], means["deshrunk"], dim=-1)
+    torch.testing.assert_close(cosine, torch.ones(16, dtype=F64))
 
 
 def test_returns_to_go_and_path_quantities():
@@ -95,15 +190,20 @@ def test_returns_to_go_and_path_quantities():
     assert batch.cat(batch).steps.num_paths == 6
 
 
-def test_sparse_posterior_with_every_step_equals_the_exact_one():
+@pytest.mark.parametrize("posterior", ["gp", "deshrunk"])
+def test_sparse_posterior_with_every_step_equals_the_exact_one(posterior):
     steps = random_steps(m=6, t=10, n=4, d=10, seed=3)  # a well-conditioned K_mm
     total = int(steps.weights.sum())
-    exact = bq.pg.BayesianActorCritic(max_iterations=5).estimate_steps(steps)
-    sparse = bq.pg.BayesianActorCritic(max_iterations=5, max_exact=2, num_inducing=total)
+    options = {"max_iterations": 5, "posterior": posterior}
+    exact = bq.pg.BayesianActorCritic(**options).estimate_steps(steps)
+    sparse = bq.pg.BayesianActorCritic(max_exact=2, num_inducing=total, **options)
     post = sparse.estimate_steps(steps)
     assert int(post.dictionary_size) == total
     torch.testing.assert_close(post.mean, exact.mean, rtol=1e-6, atol=1e-8)
-    torch.testing.assert_close(post.covariance, exact.covariance, rtol=1e-5, atol=1e-8)
+    # the de-shrunk covariance divides the residuals by the noise, and the dictionary's ridge
+    # (1e-8 of its mean diagonal) moves them a little more
+    tol = {"rtol": 1e-5, "atol": 1e-8} if posterior == "gp" else {"rtol": 1e-4, "atol": 1e-7}
+    torch.testing.assert_close(post.covariance, exact.covariance, **tol)
 
 
 def test_sparse_posterior_survives_a_degenerate_dictionary():
@@ -302,6 +402,8 @@ def test_optimize_runs_the_actor_critic_on_per_step_batches():
         (lambda: bq.pg.BayesianActorCritic(state_kernel="rbf"), "state_kernel"),
         (lambda: bq.pg.BayesianActorCritic(time_limit=0), "time_limit"),
         (lambda: bq.pg.BayesianActorCritic(warm_start=1), "warm_start"),
+        (lambda: bq.pg.BayesianActorCritic(posterior="calibrated"), "posterior"),
+        (lambda: bq.pg.BayesianActorCritic(posterior=None), "posterior"),
         (lambda: bq.pg.BayesianActorCritic(discount=0.0), "discount"),
         (lambda: bq.pg.BayesianActorCritic(discount=1.5), "discount"),
         (lambda: bq.pg.BayesianActorCritic(damping=0.0), "damping"),
