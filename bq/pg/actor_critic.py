@@ -116,11 +116,11 @@ class BayesianActorCritic(StepEstimator, fisher_use=FisherUse.STEPS):
     (:math:`\alpha = (K + \sigma^2 I)^{-1}(y - m)`, the steps' dual coefficients), divided by
     :math:`\hat\lambda^2`, with Student-t intervals on ``M - 1`` degrees of freedom (at least
     3; :mod:`bq.pg.episode_covariance`). Its direction is the Gaussian process's; on CartPole-v1
-    and Pendulum-v1 its relative mean squared error is about half, but its intervals are not
-    calibrated either (docs/calibration.md, "The actor-critic's intervals"). It needs at least 3
-    episodes per batch entry, holds its covariance as a root of ``M`` columns and keeps no
-    ``(s, B)`` structure; the shrinkage is recorded in :attr:`hyperparameters`
-    (``"shrinkage"``).
+    and Pendulum-v1 its relative mean squared error is lower at every size measured, but its
+    intervals are not calibrated either (docs/calibration.md, "The actor-critic's intervals").
+    It needs at least 3 episodes per batch entry, holds its covariance as a root of ``M``
+    columns and keeps no ``(s, B)`` structure; the shrinkage is recorded in
+    :attr:`hyperparameters` (``"shrinkage"``).
 
     Args:
         state_kernel: a GPyTorch kernel on observations; default a ``ScaleKernel(RBFKernel)``

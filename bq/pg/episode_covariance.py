@@ -9,7 +9,9 @@ The Gaussian-process posterior of :class:`~bq.pg.BayesianActorCritic` is
 with :math:`\alpha` the dual coefficients of the steps. On few episodes its error is mostly
 *shrinkage*: with one Fisher scale for every direction of a policy of thousands of parameters,
 the mean is pulled towards zero by a common factor along its own direction, and the posterior
-covariance, shaped by the isotropic prior, does not cover that bias. Two pieces undo it:
+covariance, shaped by the isotropic prior, does not cover that bias. Two pieces address it
+(``BayesianActorCritic(posterior="deshrunk")``; its mean is more accurate, its intervals are
+not calibrated either: docs/calibration.md, "The actor-critic's intervals"):
 
 * **The shrinkage along the mean.** In the prior's metric, the share of the prior variance along
   the mean's natural direction :math:`h = G^{-1} g` that the data removed,
