@@ -22,6 +22,7 @@ from bpg.choices import GYM_ESTIMATORS
 from bpg.console import (
     Parser,
     Progress,
+    UsageError,
     add_sampler_options,
     check_sampler,
     env_id,
@@ -195,10 +196,32 @@ def _mountain_car(args: argparse.Namespace, out_dir: Path) -> dict:
 
 
 def _calibration(args: argparse.Namespace, out_dir: Path) -> dict:
+    if args.env is not None:
+        return _gym_calibration(args)
     from bpg import calibration as module
 
     config = module.CalibrationConfig(seed=args.seed)
     return _run_module(args, module, config, "size", out_dir / "calibration.png")
+
+
+def _gym_calibration(args: argparse.Namespace) -> dict:
+    """``calibration --env ID``: the per-step estimators against a cached reference gradient."""
+    from bpg import gym_calibration as module
+
+    config = module.GymCalibrationConfig(env=args.env, seed=args.seed)
+    if args.runs is not None:
+        config = dataclasses.replace(config, runs=args.runs)
+    with Progress("run") as progress:
+        out = module.gym_calibration(config, progress=progress)
+    print(module.format_gym_calibration(out))
+    return out
+
+
+def _check_calibration(args: argparse.Namespace) -> None:
+    if args.env is not None:
+        gym_task(args.env, "--env")
+        if args.no_plot:
+            raise UsageError("argument --no-plot: `calibration --env` draws no figure")
 
 
 def _run_module(args: argparse.Namespace, module, config, unit: str, figure: Path) -> dict:
@@ -302,9 +325,18 @@ EXPERIMENTS: dict[str, Experiment] = {
         ),
         Experiment(
             "calibration",
-            "coverage of the gradient posteriors' intervals on the LQR and the bandit",
+            "coverage of the gradient posteriors' intervals on the LQR and the bandit, or on a "
+            "gymnasium env",
             _calibration,
-            {"--runs": "independent runs (default 1500)", "--no-plot": _PLOT},
+            {
+                "--runs": "independent runs (default 1500; 50 with --env)",
+                "--env": "a gymnasium id (e.g. CartPole-v1): the actor-critic and REINFORCE with "
+                "a baseline against a reference gradient cached on disk ($BPG_CACHE, else "
+                "~/.cache/bpg); default: the LQR and the bandit",
+                "--no-plot": _PLOT,
+            },
+            {"env": None},
+            check=_check_calibration,
         ),
     )
 }
@@ -383,7 +415,10 @@ def _every_option() -> list[str]:
 def _add_options(parser: argparse.ArgumentParser, experiment: Experiment) -> None:
     for option, text in experiment.options.items():
         if option in OPTIONS:
-            parser.add_argument(option, **({"default": None} | OPTIONS[option]), help=text)
+            spec = {"default": None} | OPTIONS[option]
+            if option[2:].replace("-", "_") in experiment.defaults:  # a default: not required
+                spec["required"] = False
+            parser.add_argument(option, **spec, help=text)
         elif option == SAMPLER[0]:  # the three, with their own help
             add_sampler_options(parser)
     parser.add_argument("--seed", type=integer(0, 2**63 - 1), default=0, help="random seed (0)")

@@ -102,10 +102,10 @@ def episode_degrees_of_freedom(num_episodes: int) -> float:
     """:math:`\\nu = M - 1`, at least :data:`MIN_DF`; refuses fewer than :data:`MIN_EPISODES`."""
     if num_episodes < MIN_EPISODES:
         raise InputDataError(
-            f"The actor-critic's de-shrunk posterior (`posterior='deshrunk'`) needs at least "
-            f"{MIN_EPISODES} episodes with steps in each batch entry (the spread of their terms "
-            f"is its covariance), got {num_episodes}; give more episodes or take "
-            f"`posterior='gp'`."
+            f"Expected `steps` with at least {MIN_EPISODES} episodes in each batch entry for "
+            "the actor-critic's de-shrunk posterior (`posterior='deshrunk'`: the spread of the "
+            f"episodes' terms is its covariance), got {num_episodes}; give more episodes or take "
+            "`posterior='gp'`."
         )
     return max(float(num_episodes - 1), MIN_DF)
 

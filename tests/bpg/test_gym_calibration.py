@@ -4,12 +4,14 @@ of one posterior, a tiny end-to-end run and the refusals of bad configurations."
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 
 import pytest
 import torch
 
 import bq
+from bpg import cli
 from bpg import gym_calibration as cal
 from bq.exceptions import InputDataError
 
@@ -120,3 +122,32 @@ def test_bad_configurations_are_refused_before_any_work(tmp_path, change, match)
     assert not any(tmp_path.iterdir())  # no reference was computed
     with pytest.raises(InputDataError, match="GymCalibrationConfig"):
         cal.gym_calibration({"env": "CartPole-v1"})
+
+
+def test_reproduce_calibration_env_writes_the_fractions_and_caches_the_reference(
+    tmp_path, monkeypatch, capsys
+):
+    """``bpg reproduce calibration --env CartPole-v1 --runs R --json F`` on a tiny set-up."""
+
+    @dataclasses.dataclass(frozen=True)
+    class Tiny(cal.GymCalibrationConfig):
+        sample_sizes: tuple[int, ...] = (3, 4)
+        hidden_sizes: tuple[int, ...] = (4,)
+        reference_episodes: int | None = 200
+        cache_dir: str | None = str(tmp_path / "cache")
+
+    monkeypatch.setattr(cal, "GymCalibrationConfig", Tiny)
+    path = tmp_path / "calibration.json"
+    argv = ["reproduce", "calibration", "--env", "CartPole-v1", "--runs", "2", "--json", str(path)]
+    assert cli.main(argv) == 0
+    data = json.loads(path.read_text())
+    assert data["sample_sizes"] == [3, 4] and data["runs"] == 2
+    assert {"BAC", "MC-baseline"} <= set(data["coverage"]) and set(data["cosine"]) == set(
+        data["coverage"]
+    )
+    assert all(0.0 <= c <= 1.0 for values in data["coverage"].values() for c in values)
+    assert data["reference"]["cached"] is False
+    assert cli.main(argv) == 0  # the rerun reads the reference back
+    again = json.loads(path.read_text())
+    assert again["reference"]["cached"] is True and again["coverage"] == data["coverage"]
+    assert "BAC" in capsys.readouterr().out

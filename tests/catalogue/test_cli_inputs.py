@@ -272,7 +272,15 @@ BAD = {
     ),
     "reproduce-env-not-gym": (
         ["reproduce", "fig1", "--env", "CartPole-v1"],
-        "argument --env: applies to gym-gradient and gym-train only, not fig1",
+        "argument --env: applies to gym-gradient, gym-train and calibration only, not fig1",
+    ),
+    "reproduce-calibration-unknown-env": (
+        ["reproduce", "calibration", "--env", "Nope-v0"],
+        "argument --env: expected a registered gymnasium id (e.g. CartPole-v1), got 'Nope-v0'",
+    ),
+    "reproduce-calibration-env-no-plot": (
+        ["reproduce", "calibration", "--env", "CartPole-v1", "--no-plot"],
+        "argument --no-plot: `calibration --env` draws no figure",
     ),
     "reproduce-seeds-not-gym-train": (
         ["reproduce", "gym-gradient", "--env", "CartPole-v1", "--seeds", "3"],
@@ -314,13 +322,9 @@ BAD = {
         ["reproduce", "calibration", "--runs", "1"],
         "argument --runs",
     ),
-    "reproduce-calibration-env": (
-        ["reproduce", "calibration", "--env", "CartPole-v1"],
-        "argument --env: applies to gym-gradient and gym-train only, not calibration",
-    ),
     "reproduce-mountain-car-env": (
         ["reproduce", "mountain-car", "--env", "CartPole-v1"],
-        "argument --env: applies to gym-gradient and gym-train only, not mountain-car",
+        "argument --env: applies to gym-gradient, gym-train and calibration only, not mountain-car",
     ),
     "reproduce-gym-runs-one": (
         ["reproduce", "gym-gradient", "--env", "CartPole-v1", "--runs", "1"],

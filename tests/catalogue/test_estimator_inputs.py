@@ -528,3 +528,33 @@ def test_feature_fit_inputs(case, call, argument):
 def test_every_error_is_a_library_error():
     """The exception classes above are the library's own (one hierarchy under ``BQError``)."""
     assert issubclass(InputDataError, BQError) and issubclass(NumericalError, BQError)
+
+
+def _lqr_steps(num_paths: int) -> bq.pg.StepBatch:
+    import policies
+    import tasks
+
+    task, policy = tasks.LQR(), policies.LinearGaussianPolicy(gain=-0.5, std=0.5)
+    paths = tasks.rollout(task, policy, num_paths, generator=_gen(3))
+    return bq.pg.StepBatch(paths.step_scores, paths.rewards, paths.states, paths.mask)
+
+
+ACTOR_CRITIC_CASES = [
+    ("bac-posterior-unknown", lambda: bq.pg.BayesianActorCritic(posterior="bayes"), "posterior"),
+    ("bac-posterior-not-str", lambda: bq.pg.BayesianActorCritic(posterior=1), "posterior"),
+    (
+        "bac-deshrunk-two-episodes",
+        lambda: bq.pg.BayesianActorCritic(max_iterations=0, posterior="deshrunk").estimate_steps(
+            _lqr_steps(2)
+        ),
+        "steps",
+    ),
+]
+
+
+@pytest.mark.parametrize(
+    ("case", "call", "argument"), ACTOR_CRITIC_CASES, ids=_ids(ACTOR_CRITIC_CASES)
+)
+def test_actor_critic_inputs(case, call, argument):
+    with pytest.raises(InputDataError, match=_named(argument)):
+        call()
