@@ -268,7 +268,7 @@ class _BayesianEstimator(FisherModelEstimator):
         scores, returns, metric, noise = self._check(scores, returns, fisher, noise)
         solve = _EXCLUSIVE_SOLVES.get(type(self.noise_model))
         if solve is sandwich_posterior and self.default_noise_model and scores.shape[-2] < 3:
-            solve = None  # no leave-one-out residual from one or two paths: the fitted GP's
+            solve = None  # no leave-one-out residual from one or two paths: the homoscedastic one
         if solve is not None:
             return solve(self, scores, self.values(scores, returns), metric)
         if self.sparsify is not None:
