@@ -20,8 +20,21 @@ FIGURES = {
     "fig5": ("MCPG", "BPG", "BPG-var", "BPG-snr", "BPG-adaptive"),
     # Figure 5's covariance-aware rules on the calibrated (heteroscedastic) Model 1
     "fig5-het": ("MCPG", "BPG-het", "BPG-var-het", "BPG-snr-het", "BPG-adaptive-het"),
-    # ... and on the sandwich Model 1
+    # ... and on the sandwich Model 1, the library's default; Figures 3 and 4 with it beside
+    # the journal's homoscedastic Model 1
     "fig5-sandwich": ("MCPG", "BPG-sw", "BPG-var-sw", "BPG-snr-sw", "BPG-adaptive-sw"),
+    "fig3-sandwich": ("MCPG", "BPG", "BPG-sw", "BPNG", "BPNG-sw"),
+    "fig4-sandwich": (
+        "MCPG",
+        "BPG-ML",
+        "BPG-ML-sw",
+        "BPG-MC",
+        "BPG-MC-sw",
+        "BPNG-ML",
+        "BPNG-ML-sw",
+        "BPNG-MC",
+        "BPNG-MC-sw",
+    ),
 }
 
 

@@ -257,6 +257,8 @@ _FIGURES = {
     "fig5": "policy optimisation: the covariance-aware rules (journal Figure 5)",
     "fig5-het": "Figure 5's rules on the heteroscedastic Model 1",
     "fig5-sandwich": "Figure 5's rules on the sandwich Model 1",
+    "fig3-sandwich": "Figure 3 with the sandwich Model 1 (the default) beside the journal's",
+    "fig4-sandwich": "Figure 4 with the sandwich Model 1 (the default) beside the journal's",
 }
 
 #: the experiments of ``bpg reproduce``, in the order of its help

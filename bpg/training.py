@@ -129,8 +129,19 @@ for _name in ("BPG", "BPG-var", "BPG-snr", "BPG-adaptive"):
     ALGORITHMS[f"{_name}-het"] = replace(
         ALGORITHMS[_name], name=f"{_name}-het", noise_model="heteroscedastic"
     )
-# ... and with the sandwich Model 1 (calibrated at every M >= 10 on the LQR)
-for _name in ("BPG", "BPG-var", "BPG-snr", "BPG-adaptive"):
+# ... and with the sandwich Model 1 (the library's default posterior, calibrated at every
+# M >= 10 on the LQR), beside the journal's in Figures 3-5
+for _name in (
+    "BPG",
+    "BPNG",
+    "BPG-MC",
+    "BPG-ML",
+    "BPNG-MC",
+    "BPNG-ML",
+    "BPG-var",
+    "BPG-snr",
+    "BPG-adaptive",
+):
     ALGORITHMS[f"{_name}-sw"] = replace(
         ALGORITHMS[_name], name=f"{_name}-sw", noise_model="sandwich"
     )

@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 
 import pytest
 import torch
@@ -39,8 +40,25 @@ def test_heteroscedastic_and_model2_algorithms():
         )
         costs = torch.stack(history.expected_return)
         assert costs[-1].mean() < costs[0].mean() / 3, name
-    assert set(optimization_experiments.FIGURES["fig5-het"]) <= set(training.ALGORITHMS)
-    assert set(optimization_experiments.FIGURES["fig5-sandwich"]) <= set(training.ALGORITHMS)
+    for figure, algorithms in optimization_experiments.FIGURES.items():
+        assert set(algorithms) <= set(training.ALGORITHMS), figure
+
+
+def test_sandwich_figures_pair_each_journal_algorithm_with_the_default():
+    """Figures 3 and 4 with the default (sandwich) Model 1: every Bayesian algorithm of the
+    journal's figure beside its ``-sw`` twin, which differs only in its noise model."""
+    for journal, figure in (("fig3", "fig3-sandwich"), ("fig4", "fig4-sandwich")):
+        shown = optimization_experiments.FIGURES[figure]
+        for name in optimization_experiments.FIGURES[journal]:
+            assert name in shown, (figure, name)
+            if name == "MCPG":
+                continue
+            twin = training.ALGORITHMS[f"{name}-sw"]
+            assert twin.name in shown, (figure, twin.name)
+            assert twin.make_estimator().noise_model == "sandwich"
+            assert (
+                replace(twin, name=name, noise_model="homoscedastic") == training.ALGORITHMS[name]
+            )
 
 
 def test_fisher_sources_agree_roughly():
