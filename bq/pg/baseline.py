@@ -31,6 +31,17 @@ def baseline_features(steps: StepBatch) -> Tensor:
     return torch.cat([obs, obs**2, t, t**2, t**3, torch.ones_like(t)], dim=-1)
 
 
+def _ridge_solve(matrix: Tensor, rhs: Tensor) -> Tensor:
+    """``matrix^-1 rhs`` for symmetric positive semi-definite normal equations: by Cholesky
+    factors where every matrix of the batch has one (the same bits on every call: LAPACK's
+    least squares, ``gelsy``, rounds differently with the memory's alignment), else by least
+    squares (the minimum-norm solution of a singular system, with a zero ridge)."""
+    chol, info = torch.linalg.cholesky_ex(matrix)
+    if bool((info == 0).all()):
+        return torch.cholesky_solve(rhs, chol)
+    return torch.linalg.lstsq(matrix, rhs).solution
+
+
 class MonteCarloBaseline(StepEstimator):
     r"""REINFORCE with a learned value baseline, on every step of the episodes.
 
@@ -80,7 +91,7 @@ class MonteCarloBaseline(StepEstimator):
         scale = others.diagonal(dim1=-2, dim2=-1).mean(-1).clamp_min(1.0)
         eye = torch.eye(p, dtype=x.dtype, device=x.device)
         reg = others + (self.ridge * scale)[..., None, None] * eye
-        coef = torch.linalg.lstsq(reg, others_rhs.unsqueeze(-1)).solution.squeeze(-1)
+        coef = _ridge_solve(reg, others_rhs.unsqueeze(-1)).squeeze(-1)
         if steps.num_paths == 1:
             coef = torch.zeros_like(coef)
         return (x @ coef.unsqueeze(-1)).squeeze(-1) * w

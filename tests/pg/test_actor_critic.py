@@ -282,6 +282,25 @@ def test_monte_carlo_baseline_written_out():
     torch.testing.assert_close(bq.pg.MonteCarloBaseline().estimate_steps(one).mean, plain)
 
 
+def test_monte_carlo_baseline_gives_the_same_bits_on_every_call():
+    """Its least squares rounded with the memory's alignment (LAPACK's gelsy): the same steps
+    gave estimates 1e-13 apart from one call to the next, so that a resumed training run was
+    not the uninterrupted one. Buffers of other sizes are allocated in between."""
+    steps = random_steps(m=8, t=12, n=5, seed=3)
+    estimator = bq.pg.MonteCarloBaseline()
+    first = estimator.estimate_steps(steps).mean
+    kept = []
+    for size in range(1, 60, 7):
+        kept.append(torch.empty(size * 13, dtype=F64))
+        assert torch.equal(estimator.estimate_steps(steps).mean, first)
+    singular = bq.pg.MonteCarloBaseline(
+        ridge=0.0
+    ).estimate_steps(  # the least-squares fallback
+        bq.pg.StepBatch(steps.scores[:2], steps.rewards[:2], steps.observations[:2])
+    )
+    assert torch.isfinite(singular.mean).all()
+
+
 def test_batches_are_independent_estimates():
     a, b = random_steps(seed=1, ragged=False), random_steps(seed=2, ragged=False)
     both = bq.pg.StepBatch(
