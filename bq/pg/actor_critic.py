@@ -192,6 +192,29 @@ class BayesianActorCritic(StepEstimator, fisher_use=FisherUse.STEPS):
     def fisher(self) -> MetricLike | None:
         return None if self._metric is None else self._metric.operator
 
+    def state_dict(self) -> dict:
+        """What one call leaves for the next: with ``warm_start``, the hyperparameters it fitted
+        per batch entry (torch's protocol, so that :func:`bq.pg.optimize` checkpoints it)."""
+        if self._warm is None:
+            return {"warm": None}
+        batch, width, fitted = self._warm
+        return {"warm": {"batch": list(batch), "width": width, "entries": list(fitted)}}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore what :meth:`state_dict` returned."""
+        warm = state.get("warm", ()) if isinstance(state, dict) else ()
+        if warm is not None and not (
+            isinstance(warm, dict) and {"batch", "width", "entries"} <= warm.keys()
+        ):
+            raise InputDataError(
+                "Expected `state` from BayesianActorCritic.state_dict() ({'warm': None or "
+                f"{{'batch', 'width', 'entries'}}}}), got {state!r:.200}."
+            )
+        if warm is None:
+            self._warm = None
+            return
+        self._warm = (torch.Size(warm["batch"]), int(warm["width"]), list(warm["entries"]))
+
     def estimate_steps(
         self, steps: StepBatch, *, fisher: MetricLike | None = None
     ) -> GradientPosterior:

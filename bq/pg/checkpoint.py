@@ -1,10 +1,13 @@
 """Checkpoints of :func:`bq.pg.optimize`: the state after a completed update, and its resume.
 
 A checkpoint holds the history so far, every random state the loop uses (its generator's and
-torch's global one) and a fingerprint of the run's configuration: the caller's own description
-and the loop's (parameters, sample size, learning rates, schedule, update rule, estimator and
-Fisher source, by value or by type, never by an address). A resume checks the fingerprint and
-continues to exactly the result of an uninterrupted run. Writes are atomic.
+torch's global one), the state of the run's parts that keep one between updates (the sampler,
+the estimator and the evaluation, where they follow torch's ``state_dict`` /
+``load_state_dict`` protocol: :func:`stateful`) and a fingerprint of the run's configuration:
+the caller's own description and the loop's (parameters, sample size, learning rates, schedule,
+update rule, estimator and Fisher source, by value or by type, never by an address). A resume
+checks the fingerprint and continues to exactly the result of an uninterrupted run. Writes are
+atomic.
 """
 
 from __future__ import annotations
@@ -13,7 +16,7 @@ import dataclasses
 import hashlib
 import json
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -31,34 +34,59 @@ __all__ = [
     "load",
     "plain_fingerprint",
     "save",
+    "stateful",
 ]
 
 
 #: the first entry of every checkpoint: what wrote it and in which layout
-CHECKPOINT_FORMAT = "bq.pg.optimize checkpoint, version 2"
+CHECKPOINT_FORMAT = "bq.pg.optimize checkpoint, version 3"
+
+#: the layout before the parts' states (read as one with no states)
+PREVIOUS_FORMAT = "bq.pg.optimize checkpoint, version 2"
 
 
 class CheckpointNotFoundError(InputDataError, FileNotFoundError):
     """``resume=True`` with no checkpoint file to resume from."""
 
 
+def stateful(parts: dict[str, object]) -> dict[str, object]:
+    """The entries of ``parts`` that keep a state between updates: those with ``state_dict()``
+    and ``load_state_dict(state)`` (torch's protocol). ``state_dict()`` must return plain
+    containers (dicts, lists, numbers, strings, tensors) that later updates do not change
+    (copies, or tensors never modified in place), so that the snapshot of one update stays
+    that update's."""
+    return {
+        name: part
+        for name, part in parts.items()
+        if callable(getattr(part, "state_dict", None))
+        and callable(getattr(part, "load_state_dict", None))
+    }
+
+
 @dataclass
 class Snapshot:
-    """The loop's random state after its last completed update (what a checkpoint resumes)."""
+    """The loop's state after its last completed update (what a checkpoint resumes): its random
+    states and the ``state_dict()`` of each stateful part (:func:`stateful`)."""
 
     update: int
     generator: Tensor | None
     torch_rng: Tensor
+    states: dict = field(default_factory=dict)
 
     @classmethod
-    def take(cls, update: int, generator: torch.Generator | None) -> Snapshot:
+    def take(
+        cls, update: int, generator: torch.Generator | None, parts: dict | None = None
+    ) -> Snapshot:
         state = None if generator is None else generator.get_state()
-        return cls(update, state, torch.get_rng_state())
+        states = {name: part.state_dict() for name, part in (parts or {}).items()}
+        return cls(update, state, torch.get_rng_state(), states)
 
-    def restore(self, generator: torch.Generator | None) -> None:
+    def restore(self, generator: torch.Generator | None, parts: dict | None = None) -> None:
         if generator is not None and self.generator is not None:
             generator.set_state(self.generator)
         torch.set_rng_state(self.torch_rng)
+        for name, part in (parts or {}).items():
+            part.load_state_dict(self.states[name])
 
 
 def _one_line(text: object) -> str:
@@ -125,6 +153,7 @@ def save(path: Path, snapshot: Snapshot, history: History, fingerprint: dict) ->
         "history": {name: list(getattr(history, name)) for name in HISTORY_FIELDS},
         "generator": snapshot.generator,
         "torch_rng": snapshot.torch_rng,
+        "states": snapshot.states,
         "fingerprint": fingerprint,
     }
     tmp = path.with_name(path.name + ".tmp")
@@ -138,8 +167,11 @@ def save(path: Path, snapshot: Snapshot, history: History, fingerprint: dict) ->
         tmp.unlink(missing_ok=True)
 
 
-def load(path: Path | None, fingerprint: dict, num_updates: int) -> tuple[Snapshot, History]:
-    """The checkpoint at ``path``, checked against this run's configuration."""
+def load(
+    path: Path | None, fingerprint: dict, num_updates: int, parts: tuple[str, ...] = ()
+) -> tuple[Snapshot, History]:
+    """The checkpoint at ``path``, checked against this run's configuration and the names of
+    its stateful ``parts`` (a checkpoint must hold a state for each of them, and no other)."""
     if path is None:
         raise CheckpointNotFoundError(
             "No checkpoint to resume from: `resume=True` needs a `checkpoint` path."
@@ -153,18 +185,28 @@ def load(path: Path | None, fingerprint: dict, num_updates: int) -> tuple[Snapsh
         raise InputDataError(
             f"Checkpoint {path} cannot be read (truncated or corrupted): {reason}"
         ) from exc
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+    if not isinstance(state, dict) or state.get("format") not in (
+        CHECKPOINT_FORMAT,
+        PREVIOUS_FORMAT,
+    ):
         raise InputDataError(f"{path} is not a checkpoint written by `bq.pg.optimize`.")
     try:
         stored, done = state["fingerprint"], state["update"]
         history = History(**{name: list(state["history"][name]) for name in HISTORY_FIELDS})
-        snapshot = Snapshot(done, state["generator"], state["torch_rng"])
+        states = state.get("states", {})
+        snapshot = Snapshot(done, state["generator"], state["torch_rng"], states)
         consistent = isinstance(stored, dict) and history.completed == done
-        consistent = consistent and len(history.theta) == done + 1
+        consistent = consistent and len(history.theta) == done + 1 and isinstance(states, dict)
     except (KeyError, TypeError, AttributeError):
         consistent = False
     if not consistent:
         raise InputDataError(f"Checkpoint {path} is incomplete or inconsistent (corrupted).")
+    if sorted(snapshot.states) != sorted(parts):
+        raise InputDataError(
+            f"Checkpoint {path} holds the states of {sorted(snapshot.states) or 'no parts'}, "
+            f"but this run's stateful parts are {sorted(parts) or 'none'}: it was written by "
+            "another sampler, estimator or evaluation."
+        )
     for group in ("config", "loop"):  # the caller's names first: they say it best
         wrong = _mismatches(stored.get(group, {}), fingerprint[group])
         if wrong:
@@ -191,10 +233,10 @@ class Checkpoint:
     every: int
     fingerprint: dict
 
-    def load(self, num_updates: int) -> tuple[Snapshot, History]:
-        """The state saved at :attr:`path`, checked against :attr:`fingerprint` (see
-        :func:`load`)."""
-        return load(self.path, self.fingerprint, num_updates)
+    def load(self, num_updates: int, parts: tuple[str, ...] = ()) -> tuple[Snapshot, History]:
+        """The state saved at :attr:`path`, checked against :attr:`fingerprint` and the names
+        of the run's stateful ``parts`` (see :func:`load`)."""
+        return load(self.path, self.fingerprint, num_updates, parts)
 
     def save(self, snapshot: Snapshot, history: History) -> None:
         """Save the state now (nothing without a :attr:`path`)."""

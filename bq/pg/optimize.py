@@ -17,7 +17,7 @@ from torch import Tensor
 
 from bq.exceptions import InputDataError, UnsupportedError
 from bq.pg.batches import PathBatch
-from bq.pg.checkpoint import Checkpoint, CheckpointNotFoundError, Snapshot
+from bq.pg.checkpoint import Checkpoint, CheckpointNotFoundError, Snapshot, stateful
 from bq.pg.config import AdaptiveSampleSize, FisherSource, OptimizeConfig, PathSampler
 from bq.pg.history import History
 from bq.pg.interface import GradientEstimator
@@ -83,7 +83,10 @@ def optimize(
         checkpoint: file to save the state to every ``checkpoint_every`` updates, after the
             last update and when the run is interrupted, atomically; with ``resume=True`` the
             run continues from it to exactly the result of an uninterrupted run (also to a
-            larger ``num_updates``).
+            larger ``num_updates``). A sampler, estimator or ``evaluate`` that keeps a state
+            between updates (a call counter, a warm start) and has torch's ``state_dict()`` and
+            ``load_state_dict()`` has it saved and restored with the rest
+            (:func:`bq.pg.checkpoint.stateful`).
         resume: continue from ``checkpoint``; a missing, unreadable or foreign checkpoint (one
             written with another configuration) raises :class:`~bq.exceptions.InputDataError`
             naming the file and what differs.
@@ -137,9 +140,12 @@ def run(config: OptimizeConfig) -> History:
     checkpoint = Checkpoint(
         config.checkpoint, config.checkpoint_every, config.checkpoint_fingerprint()
     )
+    parts = stateful(
+        {"sampler": config.sampler, "estimator": config.estimator, "evaluate": config.evaluate}
+    )
     if config.resume:
-        snapshot, history = checkpoint.load(config.num_updates)
-        snapshot.restore(config.generator)
+        snapshot, history = checkpoint.load(config.num_updates, tuple(parts))
+        snapshot.restore(config.generator, parts)
         theta = history.theta[-1].clone()
     else:
         theta = config.theta
@@ -147,11 +153,11 @@ def run(config: OptimizeConfig) -> History:
         history.theta.append(theta.clone())
         if config.evaluate is not None:
             history.expected_return.append(config.evaluate(theta).detach())
-        snapshot = Snapshot.take(0, config.generator)
+        snapshot = Snapshot.take(0, config.generator, parts)
     try:
         for j in range(snapshot.update, config.num_updates):
             theta = _update(config, j, theta, history)
-            snapshot = Snapshot.take(j + 1, config.generator)  # update j is complete
+            snapshot = Snapshot.take(j + 1, config.generator, parts)  # update j is complete
             checkpoint.after_update(snapshot, history)
             if config.callback is not None:
                 config.callback(j, history)

@@ -148,6 +148,72 @@ def test_checkpoint_resume_continues_to_the_same_result(tmp_path):
     )
 
 
+class CountingSampler(BanditSampler):
+    """A sampler with a state: the ``k``-th call draws from a generator seeded by ``k`` (the
+    loop's generator unused), as the gym sampler seeds its episodes by its calls."""
+
+    def __init__(self):
+        self.calls = 0
+
+    def __call__(self, theta, num_paths, generator):
+        self.calls += 1
+        return super().__call__(theta, num_paths, torch.Generator().manual_seed(self.calls))
+
+    def state_dict(self):
+        return {"calls": self.calls}
+
+    def load_state_dict(self, state):
+        self.calls = state["calls"]
+
+
+def _counting_run(**kwargs):
+    sampler = CountingSampler()
+    theta = torch.tensor([[0.0, 1.0]] * 3, dtype=F64)
+    rates = torch.tensor([0.2, 0.02])
+    return bq.pg.optimize(
+        sampler, bq.pg.Model2(), theta, num_updates=8, sample_size=10, learning_rate=rates, **kwargs
+    )
+
+
+def test_a_stateful_samplers_state_is_checkpointed_and_restored(tmp_path):
+    """A sampler with ``state_dict`` / ``load_state_dict`` resumes where it was: without its
+    state a resumed run would repeat the first draws."""
+    full = _counting_run()
+    checkpoint = tmp_path / "state.pt"
+
+    def interrupt(j, history):
+        if j == 4:
+            raise KeyboardInterrupt
+
+    cut = _counting_run(checkpoint=checkpoint, checkpoint_every=2, callback=interrupt)
+    assert cut.interrupted and cut.completed == 5
+    state = torch.load(checkpoint, weights_only=True)
+    assert state["format"] == bq.pg.checkpoint.CHECKPOINT_FORMAT
+    assert state["states"] == {"sampler": {"calls": 5}}  # Model 2 keeps no state
+    resumed = _counting_run(checkpoint=checkpoint, resume=True)
+    for a, b in zip(resumed.theta, full.theta, strict=True):
+        assert torch.equal(a, b)
+    # a checkpoint without the sampler's state is another run's
+    del state["states"]["sampler"]
+    torch.save(state, checkpoint)
+    with pytest.raises(bq.exceptions.InputDataError, match="holds the states of"):
+        _counting_run(checkpoint=checkpoint, resume=True)
+
+
+def test_a_checkpoint_of_the_previous_layout_still_resumes(tmp_path):
+    """Written before the parts' states were kept (version 2): read as one without states."""
+    full = optimize(num_updates=6)
+    checkpoint = tmp_path / "state.pt"
+    optimize(num_updates=3, checkpoint=checkpoint)
+    state = torch.load(checkpoint, weights_only=True)
+    state["format"] = bq.pg.checkpoint.PREVIOUS_FORMAT
+    del state["states"]
+    torch.save(state, checkpoint)
+    resumed = optimize(num_updates=6, checkpoint=checkpoint, resume=True)
+    for a, b in zip(resumed.theta, full.theta, strict=True):
+        assert torch.equal(a, b)
+
+
 def test_resume_needs_a_checkpoint(tmp_path):
     with pytest.raises(FileNotFoundError, match="No checkpoint"):
         optimize(checkpoint=tmp_path / "missing.pt", resume=True)
