@@ -239,8 +239,14 @@ class Progress:
     def __call__(self, done: int, total: int, label: str = "") -> None:
         from tqdm import tqdm
 
-        if self.bar is None:
-            self.bar = tqdm(total=total, unit=self.unit, file=sys.stderr, dynamic_ncols=True)
+        if self.bar is None:  # a resumed run starts from where it was, not from zero
+            self.bar = tqdm(
+                total=total,
+                initial=max(done - 1, 0),
+                unit=self.unit,
+                file=sys.stderr,
+                dynamic_ncols=True,
+            )
         self.bar.total = total
         if label:
             self.bar.set_description(label, refresh=False)

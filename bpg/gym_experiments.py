@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import torch
 from torch import Tensor
@@ -129,6 +130,46 @@ class GymSampler:
         if self.record is not None:
             self.record.append((steps.returns.detach().clone(), lengths))
         return bq.pg.PathBatch.from_steps(steps, extras={"lengths": lengths})
+
+    def state_dict(self) -> dict:
+        """The calls made (they seed the next episodes) and the record so far: what a
+        checkpoint of :func:`bq.pg.optimize` keeps of the sampler."""
+        record = None if self.record is None else [list(entry) for entry in self.record]
+        return {"calls": self.calls, "record": record}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore what :meth:`state_dict` returned (the record in place)."""
+        self.calls = int(state["calls"])
+        if self.record is not None:
+            self.record[:] = [tuple(entry) for entry in state["record"]]
+
+
+@dataclass
+class GymEvaluation:
+    """``evaluate(theta) -> runs``: the mean return of ``episodes_per_run`` fresh episodes per
+    run (no scores), seeded from ``(seed, call, episode index)`` on the ``"evaluation"`` stream
+    of :func:`tasks.episode_seeds`, so that the ``k``-th call runs the same episodes on any
+    sampler; its calls are its state (checkpointed with the run's)."""
+
+    episodes: tasks.samplers.EpisodeSampler
+    seed: int
+    episodes_per_run: int
+    calls: int = 0
+
+    def __call__(self, theta: Tensor) -> Tensor:
+        m = self.episodes_per_run
+        seeds = [
+            tasks.episode_seeds(self.seed, self.calls, m, start=r * m, stream="evaluation")
+            for r in range(theta.shape[0])
+        ]
+        self.calls += 1
+        return self.episodes.sample(theta, seeds, scores=False).returns.mean(-1)
+
+    def state_dict(self) -> dict:
+        return {"calls": self.calls}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.calls = int(state["calls"])
 
 
 def check_sampler_options(workers: int, async_envs: int, address: str | None) -> None:
@@ -545,7 +586,14 @@ def _check_train_config(config: GymTrainConfig) -> None:
     check_sampler_options(config.workers, config.async_envs, config.address)
 
 
-def train_estimator(config: GymTrainConfig, name: str, callback=None) -> tuple[bq.pg.History, dict]:
+def train_estimator(
+    config: GymTrainConfig,
+    name: str,
+    callback=None,
+    checkpoint: Path | None = None,
+    resume: bool = False,
+    checkpoint_every: int = 1,
+) -> tuple[bq.pg.History, dict]:
     """Optimise ``config.seeds`` MLP policies (seeds ``seed, seed + 1, ...`` of the initial
     weights) with the estimator ``name``; every run is one row of a batched ``bq.pg.optimize``.
 
@@ -554,6 +602,13 @@ def train_estimator(config: GymTrainConfig, name: str, callback=None) -> tuple[b
     updates x seeds x M, "lengths": ..., "evaluation": (updates + 1) x seeds or None}``. After
     Ctrl-C the history is ``interrupted`` and both hold the updates completed before it (a
     ``KeyboardInterrupt`` is raised again when none was).
+
+    With ``checkpoint`` (a file) the state after every ``checkpoint_every``-th update (and at
+    the end, and at Ctrl-C) is saved there atomically (the loop's random states, the sampler's
+    calls and record, the actor-critic's warm start, the evaluation's calls), and
+    ``resume=True`` continues from it to exactly the result of an
+    uninterrupted run; a checkpoint written with another configuration (:func:`train_fingerprint`)
+    is refused with an :class:`~bq.exceptions.InputDataError` naming what differs.
     """
     _check_train_config(config)
     task = make_task(config.env)
@@ -569,22 +624,9 @@ def train_estimator(config: GymTrainConfig, name: str, callback=None) -> tuple[b
     rate = config.learning_rate if config.learning_rate is not None else LEARNING_RATES[name]
     episodes = episode_sampler(task, policy, config.workers, config.async_envs, config.address)
     sampler = GymSampler(task, policy, record, episodes, seed=config.seed)
-    generator = torch.Generator().manual_seed(config.seed)
     evaluate = None
     if config.evaluation_episodes > 0:
-        evaluations = [0]
-
-        def evaluate(theta: Tensor) -> Tensor:
-            m = config.evaluation_episodes
-            seeds = [
-                tasks.episode_seeds(
-                    config.seed, evaluations[0], m, start=r * m, stream="evaluation"
-                )
-                for r in range(theta.shape[0])
-            ]
-            evaluations[0] += 1
-            return episodes.sample(theta, seeds, scores=False).returns.mean(-1)
-
+        evaluate = GymEvaluation(episodes, config.seed, config.evaluation_episodes)
     try:
         history = bq.pg.optimize(
             sampler,
@@ -598,9 +640,13 @@ def train_estimator(config: GymTrainConfig, name: str, callback=None) -> tuple[b
             fisher=fisher_source if takes_step_fisher(estimator) else None,
             maximize=True,
             evaluate=evaluate,
-            generator=generator,
+            generator=torch.Generator().manual_seed(config.seed),
             callback=callback,
             covariance="diagonal",
+            checkpoint=checkpoint,
+            checkpoint_every=checkpoint_every,
+            resume=resume,
+            fingerprint=train_fingerprint(config, name),
         )
     finally:
         episodes.close()
@@ -613,6 +659,16 @@ def train_estimator(config: GymTrainConfig, name: str, callback=None) -> tuple[b
         "evaluation": torch.stack(history.expected_return) if evaluate is not None else None,
     }
     return history, records
+
+
+def train_fingerprint(config: GymTrainConfig, name: str) -> dict:
+    """What decides the result of :func:`train_estimator` with the estimator ``name``, as a
+    checkpoint stores it and a resume compares it: the configuration without the fields that
+    say where the episodes run (:data:`SAMPLER_FIELDS`), how many updates (a resume may go
+    further) and the threshold (which only the summary reads)."""
+    ignored = (*SAMPLER_FIELDS, "num_updates", "threshold")
+    fields = {k: v for k, v in asdict(config).items() if k not in ignored}
+    return fields | {"estimators": [name], "hidden_sizes": list(config.hidden_sizes)}
 
 
 def _grid_curve(steps: Tensor, values: Tensor, points: int = 100) -> tuple[list, list, list]:
@@ -633,7 +689,14 @@ def _grid_curve(steps: Tensor, values: Tensor, points: int = 100) -> tuple[list,
     return grid.tolist(), rows.mean(0).tolist(), (rows.std(0) / math.sqrt(k)).tolist()
 
 
-def gym_train(config: GymTrainConfig = GymTrainConfig(), progress=None, on_trained=None) -> dict:
+def gym_train(
+    config: GymTrainConfig = GymTrainConfig(),
+    progress=None,
+    on_trained=None,
+    checkpoints: dict[str, Path] | None = None,
+    resume: bool = False,
+    checkpoint_every: int = 1,
+) -> dict:
     """Learning curves: the mean return of each update's episodes against the cumulative
     environment steps, for every estimator, over ``seeds`` runs; the steps each seed needed to
     first reach ``threshold`` (the mean return of an update's episodes), and their median.
@@ -645,8 +708,20 @@ def gym_train(config: GymTrainConfig = GymTrainConfig(), progress=None, on_train
     Ctrl-C the record holds what was completed: ``"interrupted": True``, the interrupted
     estimator's curve with its ``"completed"`` updates, and no curves of the estimators after
     it (a ``KeyboardInterrupt`` is raised again when its first update was not completed).
+
+    ``checkpoints`` maps estimator names to checkpoint files, written every
+    ``checkpoint_every`` updates (:func:`train_estimator`); with ``resume`` each of them
+    continues from its file, and an estimator whose file holds every
+    update returns its history at once: the record is then the uninterrupted run's, apart from
+    the seconds.
     """
     _check_train_config(config)
+    checkpoints = checkpoints or {}
+    unknown = sorted(set(checkpoints) - set(config.estimators))
+    if unknown:
+        raise InputDataError(
+            f"Expected `checkpoints` for estimators among {list(config.estimators)}, got {unknown}."
+        )
     threshold = _threshold(config)
     total = len(config.estimators) * config.num_updates
     out = {
@@ -670,7 +745,9 @@ def gym_train(config: GymTrainConfig = GymTrainConfig(), progress=None, on_train
                 progress(done + j + 1, total, label)
 
         start = time.perf_counter()
-        history, records = train_estimator(config, name, callback)
+        history, records = train_estimator(
+            config, name, callback, checkpoints.get(name), resume, checkpoint_every
+        )
         out["seconds"][label] = time.perf_counter() - start
         if on_trained is not None:
             on_trained(name, history, records)

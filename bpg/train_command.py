@@ -112,11 +112,9 @@ def run(args: argparse.Namespace) -> int:
             fingerprint=fingerprint,
         )
     if history.interrupted:
-        argv = [a for a in args.argv if a != "--overwrite"]  # --resume continues, keeps
-        command = shlex.join(["bpg", *argv, *([] if args.resume else ["--resume"])])
         print(
             f"bpg: interrupted after {history.completed} of {args.updates} updates; checkpoint "
-            f"{checkpoint}; resume with: {command}",
+            f"{checkpoint}; resume with: {_resume_command(args)}",
             file=sys.stderr,
         )
         return 130
@@ -189,34 +187,59 @@ def _train_gym(args: argparse.Namespace) -> int:
     given = args.learning_rate is not None
     step = args.learning_rate[0] if given else choices.GYM_STEP_LENGTHS[args.estimator]
     how = "given by --learning-rate" if given else f"the default of {args.estimator}"
-    print(f"bpg: step length {step:g} ({how})", file=sys.stderr)
+    note = _Note(f"bpg: step length {step:g} ({how})")
+    if not args.resume:  # else once the checkpoint is accepted
+        note()
     trained = {}
+    checkpoint = _checkpoint_path(args)
     try:
         with Progress("update") as progress:
             out = gym.gym_train(
                 config,
-                progress=progress,
+                progress=lambda *state: (note(), progress(*state)),
                 on_trained=lambda _, history, records: trained.update(h=history, r=records),
+                checkpoints={args.estimator: checkpoint},
+                resume=args.resume,
+                checkpoint_every=args.checkpoint_every,
             )
     except KeyboardInterrupt:  # before the first update completed
         print(
             f"bpg: interrupted before the first of {args.updates} updates completed; nothing "
-            f"written; gym runs cannot be resumed, rerun with: {shlex.join(['bpg', *args.argv])}",
+            f"written but the checkpoint {checkpoint}; resume with: {_resume_command(args)}",
             file=sys.stderr,
         )
         return 130
+    note()  # a resumed run that had completed every update
     out["policies"] = save_policies(args, trained["h"], trained["r"])
     _write_gym_outputs(args, out)
     if out["interrupted"]:
-        again = shlex.join(["bpg", *args.argv, *([] if args.overwrite else ["--overwrite"])])
         print(
             f"bpg: {gym.interruption(out)}; wrote {Path(args.out) / 'history.json'} with "
-            f'"interrupted": true; gym runs cannot be resumed, rerun from the beginning with: '
-            f"{again}",
+            f'"interrupted": true and the checkpoint {checkpoint}; resume with: '
+            f"{_resume_command(args)}",
             file=sys.stderr,
         )
         return 130
     return 0
+
+
+class _Note:
+    """A line for stderr, printed at the first call only."""
+
+    def __init__(self, line: str) -> None:
+        self.line = line
+
+    def __call__(self) -> None:
+        if self.line is not None:
+            print(self.line, file=sys.stderr)
+            self.line = None
+
+
+def _resume_command(args: argparse.Namespace) -> str:
+    """The command line that resumes this run: its own, with ``--resume`` and without
+    ``--overwrite`` (which a resume refuses)."""
+    argv = [a for a in args.argv if a != "--overwrite"]
+    return shlex.join(["bpg", *argv, *([] if args.resume else ["--resume"])])
 
 
 def _write_gym_outputs(args: argparse.Namespace, out: dict) -> None:
@@ -363,7 +386,7 @@ def plot_history(history, name: str, path: Path, sample_size: int) -> None:
 
 
 _LQR_PATHS = "the LQR's paths are sampled in process, batched"
-_CHECKPOINTS = "checkpoints and resuming are for --task lqr only"
+_PER_RUN = "gym runs keep the parameters of every update in the checkpoint, not in history.json"
 
 #: the options of ``bpg train`` that the LQR does not take, and why
 _NOT_ON_LQR = {
@@ -378,10 +401,7 @@ _NOT_ON_LQR = {
 _NOT_ON_GYM = {
     "--update": "gym tasks take steps of fixed length along the estimate",
     "--fisher": "gym tasks use the damped empirical Fisher information of the steps",
-    "--checkpoint": _CHECKPOINTS,
-    "--checkpoint-every": _CHECKPOINTS,
-    "--resume": _CHECKPOINTS,
-    "--per-run": _CHECKPOINTS,
+    "--per-run": _PER_RUN,
 }
 
 
@@ -416,8 +436,15 @@ def check(args: argparse.Namespace) -> None:
             f"{len(args.learning_rate)}"
         )
     args.update = args.update or "conventional"
-    args.checkpoint_every = args.checkpoint_every or 10
     _check_estimator_options(args, estimator)
+    _check_checkpoint(args, every=10)
+    _check_fresh(args)
+
+
+def _check_checkpoint(args: argparse.Namespace, every: int) -> None:
+    """``--checkpoint-every`` (default ``every``), ``--resume`` with a checkpoint to resume
+    from, and writable ``--out`` and checkpoint paths."""
+    args.checkpoint_every = args.checkpoint_every or every
     checkpoint = _checkpoint_path(args)
     if args.resume and not checkpoint.is_file():
         raise UsageError(
@@ -427,7 +454,6 @@ def check(args: argparse.Namespace) -> None:
         )
     writable_folder(Path(args.out), "--out")
     writable_file(checkpoint, "--checkpoint" if args.checkpoint else "--out")
-    _check_fresh(args)
 
 
 def _check_estimator_options(args: argparse.Namespace, estimator: choices.Estimator) -> None:
@@ -455,7 +481,7 @@ def _check_train_gym(args: argparse.Namespace) -> None:
         )
     check_sampler(args)
     gym_task(args.task, "--task")
-    writable_folder(Path(args.out), "--out")
+    _check_checkpoint(args, every=1)
     _check_fresh(args)
     args.eval_episodes = 10 if args.eval_episodes is None else args.eval_episodes
 
@@ -492,11 +518,7 @@ def _check_fresh(args: argparse.Namespace) -> None:
     out = Path(args.out)
     names = [str(p.relative_to(out)) if p.is_relative_to(out) else str(p) for p in found]
     shown = ", ".join(names[:3]) + (f" and {len(names) - 3} more" if len(names) > 3 else "")
-    how = (
-        "pass --resume to continue its run or --overwrite to replace it"
-        if args.task == "lqr"
-        else "pass --overwrite to replace it (gym runs cannot be resumed)"
-    )
+    how = "pass --resume to continue its run or --overwrite to replace it"
     if args.checkpoint and found[0] == Path(args.checkpoint):
         raise UsageError(f"argument --checkpoint: {found[0]} exists; {how}")
     raise UsageError(f"argument --out: {out} already holds a run ({shown}); {how}")
@@ -593,14 +615,13 @@ def _add_train_run(train: argparse.ArgumentParser) -> None:
         "of seed --seed, as bpg evaluate does (10; 0: save them unevaluated)",
     )
     train.add_argument("--out", default="results/train", help="output folder (results/train)")
-    train.add_argument(
-        "--checkpoint", default=None, help=f"checkpoint file (OUT/checkpoint.pt; {_LQR_ONLY})"
-    )
+    train.add_argument("--checkpoint", default=None, help="checkpoint file (OUT/checkpoint.pt)")
     train.add_argument(
         "--checkpoint-every",
         type=_positive,
         default=None,
-        help=f"updates between checkpoints (10; {_LQR_ONLY})",
+        help="updates between checkpoints (lqr 10, gym tasks 1); one is also written at the end "
+        "and at Ctrl-C",
     )
     train.add_argument(
         "--overwrite",
@@ -612,18 +633,14 @@ def _add_train_run(train: argparse.ArgumentParser) -> None:
     train.add_argument(
         "--resume",
         action="store_true",
-        help=f"continue from the checkpoint (written by a run with the same options; {_LQR_ONLY})",
+        help="continue from the checkpoint (written by a run with the same options) to the "
+        "result of an uninterrupted run",
     )
     train.add_argument(
         "--per-run",
         action="store_true",
-        help=f"also store every run's parameters and gradients in history.json (large; "
-        f"{_LQR_ONLY})",
+        help="lqr only: also store every run's parameters and gradients in history.json (large)",
     )
-
-
-#: what the help of the options of checkpoints says
-_LQR_ONLY = "lqr only: gym runs cannot be checkpointed or resumed"
 
 
 def _gym_step_help() -> str:

@@ -14,8 +14,10 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
 
-from bpg import cli
+from bpg import cli, train_command
+from bpg.console import Progress
 
 #: updates asked of an interrupted gym run: far more than it reaches before the signal
 GYM_UPDATES = 2000
@@ -61,12 +63,13 @@ def test_ctrl_c_on_a_gym_run_exits_130_with_an_interrupted_history(tmp_path, est
     assert record["config"]["num_updates"] == GYM_UPDATES
     (curve,) = record["curves"].values()
     assert len(curve["return"]) == curve["completed"] == done
-    # what was done, and the command that runs it again (gym runs restart from the beginning)
+    # what was done, the checkpoint and the command that resumes the run
     last = stderr.strip().splitlines()[-1]
     assert last.startswith(f"bpg: interrupted after {done} of {GYM_UPDATES} updates; "), last
-    assert "gym runs cannot be resumed" in last and "--resume" not in last
-    again = shlex.split(last.split("rerun from the beginning with: ", 1)[1])
-    assert again == ["bpg", *argv, "--overwrite"]
+    assert f"the checkpoint {out / 'checkpoint.pt'}" in last
+    again = shlex.split(last.split("resume with: ", 1)[1])
+    assert again == ["bpg", *argv, "--resume"]
+    assert (out / "checkpoint.pt").is_file()
     assert f"interrupted after {done} of {GYM_UPDATES} updates" in stdout
     # the policies reached are saved, unevaluated so that the command ends promptly
     assert [p["file"] for p in record["policies"]] == [
@@ -75,6 +78,70 @@ def test_ctrl_c_on_a_gym_run_exits_130_with_an_interrupted_history(tmp_path, est
     ]
     assert all((out / p["file"]).is_file() and "evaluation" not in p for p in record["policies"])
     assert record["policies"][0]["update"] == done and "not evaluated after Ctrl-C" in stdout
+
+
+# --- resuming a gym run ---------------------------------------------------------------------------
+class _StopAfter(Progress):
+    """The progress bar of ``bpg train``, with a Ctrl-C once ``STOP`` updates are done (between
+    updates, as a signal during one ends it: the loop keeps the updates completed)."""
+
+    STOP = 2
+
+    def __call__(self, done: int, total: int, label: str = "") -> None:
+        super().__call__(done, total, label)
+        if self.unit == "update" and done == self.STOP:
+            raise KeyboardInterrupt
+
+
+def _small_gym_run(estimator: str) -> list[str]:
+    return [
+        "train", "--task", "CartPole-v1", "--estimator", estimator, "--hidden", "8",
+        "--sample-size", "3", "--updates", "5", "--runs", "2", "--eval-episodes", "2",
+    ]  # fmt: skip
+
+
+@pytest.mark.parametrize("estimator", ["mc-baseline", "bac"])
+def test_a_resumed_gym_run_writes_the_uninterrupted_history_byte_for_byte(
+    tmp_path, monkeypatch, capsys, estimator
+):
+    argv = _small_gym_run(estimator)
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    assert cli.main([*argv, "--out", str(whole)]) == 0
+    with monkeypatch.context() as patch:
+        patch.setattr(train_command, "Progress", _StopAfter)
+        capsys.readouterr()
+        assert cli.main([*argv, "--out", str(cut)]) == 130
+    record = json.loads((cut / "history.json").read_text())
+    assert record["interrupted"] is True and record["completed"] == _StopAfter.STOP
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    command = shlex.split(last.split("resume with: ", 1)[1])
+    assert command == ["bpg", *argv, "--out", str(cut), "--resume"]
+    assert cli.main(command[1:]) == 0  # the printed command, as it is
+    assert (cut / "history.json").read_bytes() == (whole / "history.json").read_bytes()
+    for name in ("seed-0-final.pt", "seed-1-best.pt"):
+        saved = [torch.load(d / "policies" / name, weights_only=True) for d in (whole, cut)]
+        assert saved[0]["info"] == saved[1]["info"]
+        for key, value in saved[0]["state_dict"].items():
+            assert torch.equal(value, saved[1]["state_dict"][key]), (name, key)
+    capsys.readouterr()
+
+
+def test_a_gym_resume_with_other_options_is_refused_naming_them(tmp_path, monkeypatch, capsys):
+    argv = [*_small_gym_run("mc-baseline"), "--out", str(tmp_path)]
+    with monkeypatch.context() as patch:
+        patch.setattr(train_command, "Progress", _StopAfter)
+        assert cli.main(argv) == 130
+    before = _files(tmp_path)
+    capsys.readouterr()
+    assert cli.main([*argv, "--seed", "3", "--resume"]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith(f"bpg: error: Checkpoint {tmp_path / 'checkpoint.pt'} was written by a ")
+    assert "seed=0, not 3" in line
+    assert _files(tmp_path) == before
+    # a longer run continues it
+    assert cli.main([*argv, "--updates", "6", "--resume"]) == 0
+    assert json.loads((tmp_path / "history.json").read_text())["completed"] == 6
+    capsys.readouterr()
 
 
 # --- an output folder that holds a run ------------------------------------------------------------
@@ -126,8 +193,10 @@ def test_a_gym_run_is_replaced_only_with_overwrite(tmp_path, capsys):
     capsys.readouterr()
     assert cli.main([*argv, "--seed", "1"]) == 2
     (line,) = capsys.readouterr().err.strip().splitlines()
-    assert line.startswith(f"bpg: error: argument --out: {out} already holds a run (history.json")
-    assert line.endswith("pass --overwrite to replace it (gym runs cannot be resumed)")
+    assert line.startswith(
+        f"bpg: error: argument --out: {out} already holds a run (checkpoint.pt, history.json"
+    )
+    assert line.endswith("pass --resume to continue its run or --overwrite to replace it")
     assert _files(out) == before
     assert cli.main([*argv, "--seed", "1", "--overwrite"]) == 0
     assert json.loads((out / "history.json").read_text())["config"]["seed"] == 1
@@ -160,9 +229,14 @@ def test_train_help_speaks_of_values_not_of_the_source(capsys):
     assert "default: model1 on lqr, bac on gym tasks" in text
     assert "the default learning rates of lqr depend on it" in text  # --sample-size
     assert "at the tabulated sample size nearest --sample-size" in text  # --learning-rate
-    for option in ("--checkpoint CHECKPOINT", "--checkpoint-every", "--resume", "--per-run"):
-        help_of = text.split("options:", 1)[1].split(f" {option} ", 1)[1].split(" --", 1)[0]
-        assert "lqr only: gym runs cannot be checkpointed or resumed" in help_of, option
+    options = text.split("options:", 1)[1]
+
+    def help_of(option: str) -> str:
+        return options.split(f" {option} ", 1)[1].split(" --", 1)[0]
+
+    assert "updates between checkpoints (lqr 10, gym tasks 1)" in help_of("--checkpoint-every")
+    assert "to the result of an uninterrupted run" in help_of("--resume")
+    assert help_of("--per-run").startswith("lqr only:")
 
 
 def test_the_default_estimator_follows_the_task(tmp_path, monkeypatch, capsys):

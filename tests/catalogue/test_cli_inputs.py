@@ -111,7 +111,7 @@ BAD = {
     "train-gym-out-holds-a-run": (
         ["train", "--task", "CartPole-v1", "--out", "{run}"],
         "argument --out: {run} already holds a run (checkpoint.pt, history.json); pass "
-        "--overwrite to replace it (gym runs cannot be resumed)",
+        "--resume to continue its run or --overwrite to replace it",
     ),
     "train-resume-and-overwrite": (
         ["train", "--resume", "--overwrite", "--out", "{run}"],
@@ -213,11 +213,13 @@ BAD = {
     ),
     "train-gym-resume": (
         ["train", "--task", "CartPole-v1", "--resume", "--out", "{tmp}"],
-        "argument --resume: does not apply to --task CartPole-v1 (checkpoints and resuming",
+        "argument --resume: no checkpoint at {tmp}/checkpoint.pt (run without --resume first, "
+        "or name one with --checkpoint)",
     ),
-    "train-gym-checkpoint": (
-        ["train", "--task", "CartPole-v1", "--checkpoint", "{tmp}/c.pt"],
-        "argument --checkpoint: does not apply to --task CartPole-v1",
+    "train-gym-per-run": (
+        ["train", "--task", "CartPole-v1", "--per-run", "--out", "{tmp}"],
+        "argument --per-run: does not apply to --task CartPole-v1 (gym runs keep the parameters "
+        "of every update in the checkpoint, not in history.json)",
     ),
     "train-gym-out-in-proc": (
         ["train", "--task", "CartPole-v1", "--out", "/proc/x"],
