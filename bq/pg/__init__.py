@@ -18,6 +18,7 @@ from bq.pg.fisher import (
     stepwise_fisher,
 )
 from bq.pg.interface import FisherMixin, FisherModelEstimator, FisherUse, GradientEstimator
+from bq.pg.line_search import KLBacktracking, LineSearch, PolicyDivergence
 from bq.pg.monte_carlo import MonteCarlo
 from bq.pg.optimize import AdaptiveSampleSize, History, OptimizeConfig, optimize
 from bq.pg.posterior import GradientPosterior
@@ -29,6 +30,7 @@ from bq.pg.updates import (
     Natural,
     Schedule,
     SignalToNoise,
+    TrustRegion,
     UpdateRule,
     VarianceScaled,
 )
@@ -45,6 +47,8 @@ __all__ = [
     "GradientPosterior",
     "HarmonicSchedule",
     "History",
+    "KLBacktracking",
+    "LineSearch",
     "Model1",
     "Model2",
     "MonteCarlo",
@@ -52,11 +56,13 @@ __all__ = [
     "Natural",
     "OptimizeConfig",
     "PathBatch",
+    "PolicyDivergence",
     "RewardNoise",
     "Schedule",
     "SignalToNoise",
     "StepBatch",
     "StepEstimator",
+    "TrustRegion",
     "UpdateRule",
     "VarianceScaled",
     "damped_empirical_fisher",

@@ -20,7 +20,15 @@ from bq.exceptions import InputDataError, UnsupportedError
 from bq.pg.batches import PathBatch
 from bq.pg.checkpoint import describe, plain_fingerprint
 from bq.pg.interface import GradientEstimator
-from bq.pg.updates import Conventional, HarmonicSchedule, Natural, Schedule, UpdateRule
+from bq.pg.line_search import LineSearch
+from bq.pg.updates import (
+    Conventional,
+    HarmonicSchedule,
+    Natural,
+    Schedule,
+    TrustRegion,
+    UpdateRule,
+)
 from bq.validation import (
     as_tensor,
     broadcast_batch,
@@ -107,6 +115,7 @@ class OptimizeConfig:
     fingerprint: dict | None = None
     callback: Callable[[int, object], None] | None = None
     covariance: str = "full"
+    line_search: LineSearch | None = None
 
     def __post_init__(self) -> None:
         check_callable(self.sampler, "sampler")
@@ -131,6 +140,11 @@ class OptimizeConfig:
         if not isinstance(self.resume, bool):
             raise InputDataError(f"Expected `resume` to be a bool, got {self.resume!r}.")
         check_callable(self.callback, "callback", optional=True)
+        if self.line_search is not None and not isinstance(self.line_search, LineSearch):
+            raise UnsupportedError(
+                "Expected `line_search` to be a bq.pg.LineSearch or None, got "
+                f"{type(self.line_search).__name__}."
+            )
         if self.covariance not in COVARIANCES:
             raise InputDataError(
                 f"Expected `covariance` 'full' or 'diagonal', got {self.covariance!r}."
@@ -172,6 +186,8 @@ class OptimizeConfig:
         }
         if self.covariance != "full":  # so that checkpoints written before the option resume
             loop["covariance"] = self.covariance
+        if self.line_search is not None:  # likewise
+            loop["line_search"] = self.line_search
         return {"config": self.fingerprint, "loop": {k: describe(v) for k, v in loop.items()}}
 
 
@@ -216,7 +232,8 @@ def _check_update(update, fisher, estimator: GradientEstimator) -> None:
             f"Expected `update` to be a bq.pg.UpdateRule, got {type(update).__name__}."
         )
     check_callable(fisher, "fisher", optional=True)
-    if isinstance(update, Natural) and fisher is None and estimator.needs_fisher_for_natural:
+    natural = isinstance(update, Natural | TrustRegion)
+    if natural and fisher is None and estimator.needs_fisher_for_natural:
         raise UnsupportedError(
             "The natural `update` needs a Fisher information: give `fisher=` (a Fisher source) or "
             f"a {type(estimator).__name__} estimator built with one."

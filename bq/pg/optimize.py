@@ -21,6 +21,7 @@ from bq.pg.checkpoint import Checkpoint, CheckpointNotFoundError, Snapshot, stat
 from bq.pg.config import AdaptiveSampleSize, FisherSource, OptimizeConfig, PathSampler
 from bq.pg.history import History
 from bq.pg.interface import GradientEstimator
+from bq.pg.line_search import LineSearch
 from bq.pg.posterior import GradientPosterior
 from bq.pg.updates import Conventional, HarmonicSchedule, Schedule, UpdateRule
 
@@ -55,6 +56,7 @@ def optimize(
     fingerprint: dict | None = None,
     callback: Callable[[int, History], None] | None = None,
     covariance: str = "full",
+    line_search: LineSearch | None = None,
 ) -> History:
     r"""Policy-gradient ascent (or descent) with a gradient estimator: Algorithm 2.
 
@@ -98,6 +100,9 @@ def optimize(
         covariance: what the history keeps of each posterior's covariance: ``"full"`` (the
             ``n x n`` matrix) or ``"diagonal"`` (the variances; the matrix is then never
             formed, which spares a large policy ``n^2`` memory and time per update).
+        line_search: shortens each run's step after the estimate (a
+            :class:`~bq.pg.LineSearch`, e.g. :class:`~bq.pg.KLBacktracking` with a trust-region
+            step), seeing the parameters, the step and the batch of the estimate.
 
     The keywords are checked, all before any work, by the :class:`~bq.pg.config.OptimizeConfig`
     they build; :func:`run` is the loop.
@@ -127,6 +132,7 @@ def optimize(
         fingerprint=fingerprint,
         callback=callback,
         covariance=covariance,
+        line_search=line_search,
     )
     return run(config)
 
@@ -171,11 +177,14 @@ def run(config: OptimizeConfig) -> History:
 
 def _update(config: OptimizeConfig, j: int, theta: Tensor, history: History) -> Tensor:
     """Update ``j``: estimate, step, record; the new parameters."""
-    posterior, used = _estimate(
+    posterior, used, batch = _estimate(
         config.sampler, config.estimator, theta, config.sample_size, config.fisher, config.generator
     )
-    step = config.update.direction(posterior)
-    theta = theta + config.sign * config.learning_rate * config.schedule(j) * step
+    direction = config.update.direction(posterior)
+    step = config.sign * config.learning_rate * config.schedule(j) * direction
+    if config.line_search is not None:
+        step = config.line_search.factor(theta, step, batch).unsqueeze(-1) * step
+    theta = theta + step
     if not torch.isfinite(theta).all():
         raise FloatingPointError(
             f"Update {j} produced non-finite parameters; lower the learning rate."
@@ -195,7 +204,7 @@ def _estimate(sampler, estimator, theta, sample_size, fisher, generator):
     if not isinstance(sample_size, AdaptiveSampleSize):
         batch = sampler(theta, sample_size, generator)
         post = _posterior(estimator, theta, batch, fisher)
-        return post, torch.full(theta.shape[:-1], sample_size)
+        return post, torch.full(theta.shape[:-1], sample_size), batch
     rule = sample_size
     batch = sampler(theta, rule.initial, generator)
     post = _posterior(estimator, theta, batch, fisher)
@@ -218,7 +227,7 @@ def _estimate(sampler, estimator, theta, sample_size, fisher, generator):
         )
         used = torch.where(done, used, torch.full_like(used, batch.scores.shape[-2]))
         done = done | (new.direction_confidence() >= rule.z)
-    return post, used
+    return post, used, batch
 
 
 def _merged_df(old, new, done: Tensor):

@@ -7,9 +7,12 @@ multiplies it by the per-component learning rate of the schedule. Every rule is 
 from __future__ import annotations
 
 import abc
+import warnings
 from dataclasses import dataclass
 
 import torch
+from linear_operator.utils import linear_cg
+from linear_operator.utils.warnings import NumericalWarning as LinearOperatorNumericalWarning
 from torch import Tensor
 
 from bq.exceptions import InputDataError, UnsupportedError
@@ -23,6 +26,7 @@ __all__ = [
     "Natural",
     "Schedule",
     "SignalToNoise",
+    "TrustRegion",
     "UpdateRule",
     "VarianceScaled",
 ]
@@ -153,3 +157,80 @@ class SignalToNoise(UpdateRule):
     def direction(self, posterior: GradientPosterior) -> Tensor:
         m2 = _check_posterior(posterior).mean.square()
         return posterior.mean * m2 / (m2 + posterior.variance).clamp_min(1e-300)
+
+
+@dataclass(frozen=True)
+class TrustRegion(UpdateRule):
+    r"""The natural gradient scaled to a KL radius: natural policy gradient, TRPO's step.
+
+    .. math::
+        d = \sqrt{\frac{2 \delta}{x^\top F x}}\; x, \qquad F x = g, \qquad
+        F = G + \lambda\, \frac{\operatorname{tr} G}{n} I,
+
+    so that the quadratic model of the KL divergence between the policy and the stepped one,
+    :math:`\tfrac12 d^\top F d`, is :math:`\delta` (``max_kl``) whatever the scale of the
+    gradient estimate. :math:`g` is the posterior mean, :math:`G` its Fisher information and
+    :math:`\lambda` the relative ``damping``. With ``cg_iterations`` the solve is that many
+    conjugate-gradient steps on Fisher-vector products (``linear_operator``'s ``linear_cg``, as
+    TRPO does for large policies: few iterations keep to the well-determined directions of an
+    empirical Fisher information), else the exact solve of the posterior (Woodbury for a
+    low-rank Fisher information). With :func:`~bq.pg.optimize`'s learning rate :math:`\beta`
+    and schedule :math:`s(j)` the step's KL model is :math:`(\beta s(j))^2 \delta`: take
+    ``learning_rate=1`` and a constant schedule for the radius itself; a
+    :class:`~bq.pg.KLBacktracking` line search then holds the radius on the sampled KL. A zero
+    mean gives no step.
+
+    Args:
+        max_kl: the radius :math:`\delta`, a finite number > 0.
+        damping: :math:`\lambda \ge 0`, relative to the mean diagonal of :math:`G`.
+        cg_iterations: conjugate-gradient iterations (an integer >= 1), or ``None`` for the
+            exact solve (which takes no damping).
+
+    Raises:
+        InputDataError: a bad argument, or ``damping`` without ``cg_iterations``; at a call,
+            the posterior has no Fisher information.
+    """
+
+    max_kl: float = 0.01
+    damping: float = 0.0
+    cg_iterations: int | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(
+            self, "max_kl", check_real(self.max_kl, "max_kl", minimum=0.0, strict=True)
+        )
+        object.__setattr__(self, "damping", check_real(self.damping, "damping", minimum=0.0))
+        if self.cg_iterations is not None:
+            iterations = check_int(self.cg_iterations, "cg_iterations", minimum=1)
+            object.__setattr__(self, "cg_iterations", iterations)
+        elif self.damping > 0:
+            raise InputDataError(
+                f"Expected `damping` 0 for the exact solve (`cg_iterations=None`), got "
+                f"{self.damping!r}; give `cg_iterations` to damp the Fisher information."
+            )
+
+    def direction(self, posterior: GradientPosterior) -> Tensor:
+        mean = _check_posterior(posterior).mean
+        if self.cg_iterations is None:
+            natural = posterior.natural.mean
+            quadratic = (mean * natural).sum(-1, keepdim=True)  # g^T G^-1 g >= 0
+        else:
+            metric = posterior.fisher_metric()
+            ridge = self.damping * metric.diagonal().mean(-1, keepdim=True)
+
+            def fisher_product(v: Tensor) -> Tensor:  # batch x n x k
+                return metric.matmul(v) + ridge.unsqueeze(-1) * v
+
+            k = self.cg_iterations
+            with warnings.catch_warnings():  # a truncated solve is the point of few iterations
+                warnings.simplefilter("ignore", LinearOperatorNumericalWarning)
+                natural = linear_cg(
+                    fisher_product, mean.unsqueeze(-1), tolerance=1e-10, max_iter=k,
+                    max_tridiag_iter=k,
+                ).squeeze(-1)  # fmt: skip
+            quadratic = (natural * fisher_product(natural.unsqueeze(-1)).squeeze(-1)).sum(
+                -1, keepdim=True
+            )
+        positive = quadratic > 0
+        scale = torch.where(positive, (2.0 * self.max_kl / quadratic.clamp_min(1e-300)).sqrt(), 0.0)
+        return natural * scale

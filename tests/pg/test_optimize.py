@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import hypothesis.strategies as st
+import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis.extra.numpy import arrays
 
 import bq
 import policies
@@ -38,6 +42,40 @@ def test_update_rules():
     torch.testing.assert_close(bq.pg.VarianceScaled().direction(scaled), expected)
     snr = bq.pg.SignalToNoise().direction(post)
     torch.testing.assert_close(snr, torch.tensor([1.0 / 1.5, -2.0 * 4.0 / 6.0], dtype=F64))
+
+
+@given(
+    mean=arrays(np.float64, (3, 4), elements=st.floats(-1e3, 1e3, allow_subnormal=False)),
+    root=arrays(np.float64, (3, 4, 4), elements=st.floats(-3, 3)),
+    radius=st.floats(1e-6, 1.0),
+)
+@settings(max_examples=40, deadline=None, derandomize=True)
+def test_a_trust_region_step_meets_its_kl_radius(mean, root, radius):
+    """Its KL model, half the step's squared Fisher norm, is the radius for every nonzero mean;
+    the step is the natural gradient's direction; a zero mean gives no step."""
+    mean, root = torch.from_numpy(mean), torch.from_numpy(root)
+    mean[0] = 0.0  # no step
+    fisher = root @ root.mT + 0.1 * torch.eye(4, dtype=F64)
+    post = bq.pg.GradientPosterior(mean, fisher, fisher, 10)
+    step = bq.pg.TrustRegion(radius).direction(post)
+    kl = 0.5 * (step.unsqueeze(-2) @ fisher @ step.unsqueeze(-1)).squeeze((-2, -1))
+    assert (step[0] == 0).all()
+    nonzero = mean.abs().amax(-1) > 1e-150  # g^T G^-1 g far above the underflow
+    torch.testing.assert_close(kl[nonzero], torch.full_like(kl[nonzero], radius), rtol=1e-8, atol=0)
+    natural = torch.linalg.solve(fisher, mean.unsqueeze(-1)).squeeze(-1)
+    cosine = (step * natural).sum(-1) / (step.norm(dim=-1) * natural.norm(dim=-1))
+    torch.testing.assert_close(cosine[nonzero], torch.ones_like(cosine[nonzero]))
+
+
+def test_a_trust_region_step_refuses_a_bad_radius_and_a_posterior_without_fisher():
+    for bad in (0.0, -1.0, float("nan"), float("inf"), "0.1"):
+        with pytest.raises(bq.exceptions.InputDataError, match="`max_kl`"):
+            bq.pg.TrustRegion(bad)
+    no_fisher = bq.pg.GradientPosterior(
+        torch.ones(1, 2, dtype=F64), torch.eye(2, dtype=F64), None, 5
+    )
+    with pytest.raises(bq.exceptions.InputDataError, match="no Fisher information"):
+        bq.pg.TrustRegion().direction(no_fisher)
 
 
 def test_schedules():
