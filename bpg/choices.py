@@ -16,7 +16,9 @@ __all__ = [
     "ESTIMATORS",
     "FISHER_SOURCES",
     "GYM_ESTIMATORS",
+    "GYM_KL_RADIUS",
     "GYM_STEP_LENGTHS",
+    "GYM_UPDATES",
     "LQR_ESTIMATORS",
     "UPDATES",
     "Estimator",
@@ -120,3 +122,15 @@ GYM_STEP_LENGTHS: dict[str, float] = {
     "model2": 0.1,
     "bac": 0.1,
 }
+
+#: the update rules of gym tasks by command-line name: a step of fixed length along the
+#: estimate (``bpg.gym_experiments.NormalisedStep``), or the natural gradient scaled to a KL
+#: radius (``bq.pg.TrustRegion``); ``--learning-rate`` is the step length of the first and the
+#: radius of the second
+GYM_UPDATES: dict[str, str] = {
+    "normalised": "a step of fixed length along the estimate",
+    "trust-region": "the natural gradient scaled to a KL radius",
+}
+
+#: the KL radius of ``--update trust-region`` on gym tasks, the default of its ``--learning-rate``
+GYM_KL_RADIUS = 0.01

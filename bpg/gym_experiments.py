@@ -17,6 +17,7 @@ This module wires ``tasks.GymTask``, the MLP policies of ``policies`` and ``bq.p
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from dataclasses import asdict, dataclass
@@ -98,7 +99,8 @@ class GymSampler:
     runs' episodes: the ``k``-th call draws the same episodes whichever sampler runs them, and
     ``generator`` is not used. The runs' episodes are padded to a common length. The batch
     carries the per-step samples (``steps``) and, in ``extras``, the ``runs x M`` episode
-    lengths. With ``record`` a list, every call appends ``(returns, lengths)`` (both ``runs x
+    lengths and the actions taken (``runs x M x T x A``, for :class:`SampledKL`). With
+    ``record`` a list, every call appends ``(returns, lengths)`` (both ``runs x
     M``) to it: the learning curves of :func:`gym_train` read them.
     """
 
@@ -129,7 +131,8 @@ class GymSampler:
         lengths = paths.lengths
         if self.record is not None:
             self.record.append((steps.returns.detach().clone(), lengths))
-        return bq.pg.PathBatch.from_steps(steps, extras={"lengths": lengths})
+        extras = {"lengths": lengths, "actions": paths.actions}
+        return bq.pg.PathBatch.from_steps(steps, extras=extras)
 
     def state_dict(self) -> dict:
         """The calls made (they seed the next episodes) and the record so far: what a
@@ -142,6 +145,34 @@ class GymSampler:
         self.calls = int(state["calls"])
         if self.record is not None:
             self.record[:] = [tuple(entry) for entry in state["record"]]
+
+
+@dataclass
+class SampledKL:
+    r"""``kl(theta, new_theta, batch) -> runs``: the policy's divergence on a gym batch, the
+    mean over the steps that happened of Schulman's estimator :math:`(r - 1) - \log r` with
+    :math:`r = \pi_{\text{new}}(a_t \mid x_t) / \pi(a_t \mid x_t)`: unbiased for
+    :math:`\mathrm{KL}(\pi \,\|\, \pi_{\text{new}})` on the actions the batch drew from
+    :math:`\pi`, never negative (a :data:`bq.pg.PolicyDivergence` for
+    :class:`bq.pg.KLBacktracking`). Any :class:`policies.Policy` works: only its log-probabilities
+    are read, on a copy."""
+
+    policy: policies.Policy
+
+    def __call__(self, theta: Tensor, new_theta: Tensor, batch: bq.pg.PathBatch) -> Tensor:
+        inputs, actions = batch.steps.observations, batch.extras["actions"]
+        mask = (batch.steps.weights > 0).to(theta.dtype)
+        policy = copy.deepcopy(self.policy)
+        out = []
+        with torch.no_grad():
+            for r in range(theta.shape[0]):
+                policy.theta = theta[r]
+                before = policy.log_prob(inputs[r], actions[r])
+                policy.theta = new_theta[r]
+                log_ratio = policy.log_prob(inputs[r], actions[r]) - before
+                estimate = (torch.expm1(log_ratio) - log_ratio) * mask[r]
+                out.append(estimate.sum() / mask[r].sum().clamp_min(1.0))
+        return torch.stack(out)
 
 
 @dataclass
@@ -527,7 +558,13 @@ LEARNING_RATES = choices.GYM_STEP_LENGTHS
 class GymTrainConfig:
     """Learning curves of several estimators on one environment, over ``seeds`` runs.
 
-    ``learning_rate`` (the step length) overrides :data:`LEARNING_RATES` for every estimator;
+    ``update`` is a name of :data:`bpg.choices.GYM_UPDATES`: ``"normalised"`` steps of
+    length ``learning_rate`` along the estimate (:class:`NormalisedStep`), ``"trust-region"``
+    natural-gradient steps of KL radius ``learning_rate`` (:class:`bq.pg.TrustRegion`, then
+    halved until the batch's sampled KL is within the radius: :class:`bq.pg.KLBacktracking`
+    with :class:`SampledKL`; Monte Carlo estimators then take the damped empirical Fisher
+    information of the steps, :func:`step_fisher`, as the actor-critic does).
+    ``learning_rate`` overrides the default (:func:`default_rate`) for every estimator;
     ``evaluation_episodes > 0`` adds the mean return of that many fresh episodes (no scores)
     after every update; ``threshold`` defaults to the env's ``spec.reward_threshold``.
 
@@ -546,6 +583,7 @@ class GymTrainConfig:
     evaluation_episodes: int = 0
     threshold: float | None = None
     seed: int = 0
+    update: str = "normalised"
     workers: int = 0
     async_envs: int = 0
     address: str | None = None
@@ -583,6 +621,10 @@ def _check_train_config(config: GymTrainConfig) -> None:
     rate = config.learning_rate
     if rate is not None and not (math.isfinite(rate) and rate > 0):
         raise InputDataError(f"Expected `learning_rate` a finite number > 0, got {rate!r}.")
+    if config.update not in choices.GYM_UPDATES:
+        raise InputDataError(
+            f"Expected `update` among {list(choices.GYM_UPDATES)}, got {config.update!r}."
+        )
     check_sampler_options(config.workers, config.async_envs, config.address)
 
 
@@ -621,7 +663,7 @@ def train_estimator(
     )
     record: list = []
     estimator = make_estimator(name, task.horizon, training=True)
-    rate = config.learning_rate if config.learning_rate is not None else LEARNING_RATES[name]
+    rate, update, fisher, search = _update_rule(config, name, estimator, policy)
     episodes = episode_sampler(task, policy, config.workers, config.async_envs, config.address)
     sampler = GymSampler(task, policy, record, episodes, seed=config.seed)
     evaluate = None
@@ -636,13 +678,14 @@ def train_estimator(
             sample_size=config.sample_size,
             learning_rate=rate,
             schedule=bq.pg.ConstantSchedule(),
-            update=NormalisedStep(),
-            fisher=fisher_source if takes_step_fisher(estimator) else None,
+            update=update,
+            fisher=fisher,
             maximize=True,
             evaluate=evaluate,
             generator=torch.Generator().manual_seed(config.seed),
             callback=callback,
             covariance="diagonal",
+            line_search=search,
             checkpoint=checkpoint,
             checkpoint_every=checkpoint_every,
             resume=resume,
@@ -659,6 +702,41 @@ def train_estimator(
         "evaluation": torch.stack(history.expected_return) if evaluate is not None else None,
     }
     return history, records
+
+
+#: the solve of the trust-region step on gym tasks: TRPO's (Stable-Baselines3's defaults are
+#: 15 conjugate-gradient steps and a damping of 0.1)
+TRUST_REGION = {"damping": 0.1, "cg_iterations": 10}
+
+
+def _update_rule(config: GymTrainConfig, name: str, estimator, policy) -> tuple:
+    """``(learning_rate, update rule, Fisher source or None, line search or None)`` of
+    ``bq.pg.optimize`` for the estimator ``name`` under ``config``. A trust-region step takes its
+    radius, a learning rate of 1 and TRPO's backtracking on the batch's sampled KL
+    (:class:`SampledKL`), and gives Monte Carlo estimators the damped empirical Fisher information
+    of the steps (the actor-critic has its own)."""
+    rate = rate_used(config, name)
+    fisher = fisher_source if takes_step_fisher(estimator) else None
+    if config.update == "normalised":
+        return rate, NormalisedStep(), fisher, None
+    if estimator.fisher_use is bq.pg.FisherUse.CARRIED:
+        fisher = fisher_source
+    search = bq.pg.KLBacktracking(SampledKL(policy), max_kl=rate)
+    return 1.0, bq.pg.TrustRegion(rate, **TRUST_REGION), fisher, search
+
+
+def default_rate(update: str, name: str) -> float:
+    """The default ``learning_rate`` of the estimator ``name`` under the update rule ``update``:
+    its step length (:data:`LEARNING_RATES`), or the KL radius of a trust-region step
+    (:data:`bpg.choices.GYM_KL_RADIUS`)."""
+    return LEARNING_RATES[name] if update == "normalised" else choices.GYM_KL_RADIUS
+
+
+def rate_used(config: GymTrainConfig, name: str) -> float:
+    """The step length or KL radius that the estimator ``name`` runs with under ``config``."""
+    if config.learning_rate is not None:
+        return config.learning_rate
+    return default_rate(config.update, name)
 
 
 def train_fingerprint(config: GymTrainConfig, name: str) -> dict:
@@ -753,9 +831,7 @@ def gym_train(
             on_trained(name, history, records)
         out["num_parameters"] = history.theta[0].shape[-1]
         _add_estimator(out, label, history, records)
-        out["learning_rate"][label] = (
-            config.learning_rate if config.learning_rate is not None else LEARNING_RATES[name]
-        )
+        out["learning_rate"][label] = rate_used(config, name)
         if history.interrupted:  # Ctrl-C: the estimators after this one are not run
             out["interrupted"] = True
             break
@@ -765,18 +841,22 @@ def gym_train(
         "hidden_sizes": list(config.hidden_sizes),
         "learning_rate": _rates_used(config),
         "threshold": threshold,
-        "update": "NormalisedStep (step length = learning_rate), constant schedule",
+        "update": _UPDATE_RECORDS[config.update],
     }
     return out
+
+
+#: what a record says of each update rule
+_UPDATE_RECORDS = {
+    "normalised": "NormalisedStep (step length = learning_rate), constant schedule",
+    "trust-region": "TrustRegion (KL radius = learning_rate), constant schedule",
+}
 
 
 def _rates_used(config: GymTrainConfig) -> float | dict:
     """The step length the estimators used: one number when they all used the same, else one
     per estimator."""
-    rates = {
-        name: config.learning_rate if config.learning_rate is not None else LEARNING_RATES[name]
-        for name in config.estimators
-    }
+    rates = {name: rate_used(config, name) for name in config.estimators}
     return next(iter(rates.values())) if len(set(rates.values())) == 1 else rates
 
 

@@ -180,14 +180,18 @@ def _train_gym(args: argparse.Namespace) -> int:
         hidden_sizes=tuple(args.hidden or (32, 32)),
         learning_rate=args.learning_rate[0] if args.learning_rate else None,
         seed=args.seed,
+        update=args.update,
         workers=args.workers,
         async_envs=args.async_envs,
         address=args.address,
     )
-    given = args.learning_rate is not None
-    step = args.learning_rate[0] if given else choices.GYM_STEP_LENGTHS[args.estimator]
-    how = "given by --learning-rate" if given else f"the default of {args.estimator}"
-    note = _Note(f"bpg: step length {step:g} ({how})")
+    rate = gym.rate_used(config, args.estimator)
+    if args.learning_rate is not None:
+        how = "given by --learning-rate"
+    else:
+        how = f"the default of {args.estimator if args.update == 'normalised' else args.update}"
+    what = "step length" if args.update == "normalised" else "KL radius"
+    note = _Note(f"bpg: {what} {rate:g} ({how})")
     if not args.resume:  # else once the checkpoint is accepted
         note()
     trained = {}
@@ -399,7 +403,6 @@ _NOT_ON_LQR = {
 
 #: the options of ``bpg train`` that gym tasks do not take, and why
 _NOT_ON_GYM = {
-    "--update": "gym tasks take steps of fixed length along the estimate",
     "--fisher": "gym tasks use the damped empirical Fisher information of the steps",
     "--per-run": _PER_RUN,
 }
@@ -434,6 +437,11 @@ def check(args: argparse.Namespace) -> None:
         raise UsageError(
             f"argument --learning-rate: expected 2 arguments (K1 K2) for --task lqr, got "
             f"{len(args.learning_rate)}"
+        )
+    if args.update is not None and args.update not in choices.UPDATES:
+        raise UsageError(
+            f"argument --update: {args.update} is an update rule of gym tasks; the LQR takes "
+            f"{', '.join(list(choices.UPDATES)[:-1])} or {list(choices.UPDATES)[-1]}"
         )
     args.update = args.update or "conventional"
     _check_estimator_options(args, estimator)
@@ -474,6 +482,12 @@ def _check_train_gym(args: argparse.Namespace) -> None:
     if args.policy == "linear":
         _refuse_given(args, {"--policy": "gym tasks take an mlp policy"})
     _refuse_given(args, _NOT_ON_GYM)
+    args.update = args.update or "normalised"
+    if args.update not in choices.GYM_UPDATES:
+        raise UsageError(
+            f"argument --update: {args.update} is an update rule of the LQR; gym tasks take "
+            f"{' or '.join(choices.GYM_UPDATES)}"
+        )
     if args.learning_rate is not None and len(args.learning_rate) != 1:
         raise UsageError(
             f"argument --learning-rate: expected 1 argument (the step length) for a gym task, "
@@ -569,10 +583,12 @@ def _add_train_method(train: argparse.ArgumentParser) -> None:
     )
     train.add_argument(
         "--update",
-        choices=list(choices.UPDATES),
+        choices=list(dict.fromkeys([*choices.UPDATES, *choices.GYM_UPDATES])),
         default=None,
-        help="update rule of the LQR (conventional; Monte Carlo takes conventional steps only); "
-        "gym tasks take normalised steps",
+        help=f"update rule: on the LQR {', '.join(choices.UPDATES)} (conventional; Monte Carlo "
+        "takes conventional steps only); on gym tasks normalised (the default: steps of fixed "
+        "length along the estimate) or trust-region (the natural gradient scaled to a KL "
+        "radius)",
     )
     train.add_argument(
         "--fisher",
@@ -646,13 +662,14 @@ def _add_train_run(train: argparse.ArgumentParser) -> None:
 def _gym_step_help() -> str:
     """The help of the gym default step length, in values."""
     lengths = choices.GYM_STEP_LENGTHS
+    radius = f"or, with --update trust-region, its KL radius (default {choices.GYM_KL_RADIUS:g})"
     if len(set(lengths.values())) == 1:
         (value,) = set(lengths.values())
-        return f"one step length for gym tasks (default {value:g} for every estimator)"
+        return f"one step length for gym tasks (default {value:g} for every estimator) {radius}"
     return (
         "one step length for gym tasks (default "
         + ", ".join(f"{v:g} for {k}" for k, v in lengths.items())
-        + ")"
+        + f") {radius}"
     )
 
 

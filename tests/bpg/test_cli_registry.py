@@ -196,7 +196,7 @@ def test_the_experiments_and_the_parser_read_one_table_of_names():
 def test_train_offers_the_names_of_the_table(capsys):
     text = " ".join(_help(capsys, ["train"]).split())
     assert "{" + ",".join(choices.ESTIMATORS) + "}" in text
-    assert "{" + ",".join(choices.UPDATES) + "}" in text
+    assert "{" + ",".join([*choices.UPDATES, *choices.GYM_UPDATES]) + "}" in text
     assert "{" + ",".join(choices.FISHER_SOURCES) + "}" in text
     assert "mc-baseline and bac for gym tasks only" in text
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import math
@@ -173,6 +174,16 @@ def test_cli_train_on_a_gym_task(tmp_path, capsys):
     assert "MC-baseline" in capsys.readouterr().out
 
 
+def test_cli_train_with_a_trust_region_step(tmp_path, capsys):
+    argv = ["train", "--task", "CartPole-v1", "--hidden", "8", "--estimator", "bac"]
+    argv += ["--update", "trust-region", "--updates", "2", "--sample-size", "3"]
+    assert cli.main([*argv, "--out", str(tmp_path)]) == 0
+    assert capsys.readouterr().err.startswith("bpg: KL radius 0.01 (the default of trust-region)\n")
+    record = json.loads((tmp_path / "history.json").read_text())
+    assert record["config"]["update"].startswith("TrustRegion (KL radius = learning_rate)")
+    assert record["learning_rate"] == {"BAC": 0.01}
+
+
 def test_cli_reproduce_gym_gradient(tmp_path, monkeypatch, capsys):
     tiny = functools.partial(gym.GymGradientConfig, **TINY_GRADIENT, estimators=("mc", "model2"))
     monkeypatch.setattr(gym, "GymGradientConfig", tiny)
@@ -187,6 +198,53 @@ def test_cli_reproduce_gym_gradient(tmp_path, monkeypatch, capsys):
     assert keys | {"relative_mse", "relative_mse_stderr", "reference", "config"} <= set(out)
     assert all(len(v) == 2 for v in out["relative_mse"].values())
     assert "cosine similarity" in capsys.readouterr().out
+
+
+def test_sampled_kl_is_zero_at_the_same_policy_and_near_the_exact_kl(task, policy):
+    """Schulman's estimator on the batch's own actions: 0 for an unchanged policy, positive
+    otherwise, and, on 200 episodes, the exact mean KL of the action laws at the visited states
+    (the categorical's sum) to a few per cent."""
+    theta = policy.theta.unsqueeze(0)
+    batch = gym.GymSampler(task, policy)(theta, 200, None)
+    kl = gym.SampledKL(policy)
+    assert torch.equal(kl(theta, theta, batch), torch.zeros(1, dtype=torch.float64))
+    moved = theta + 0.05 * torch.randn(theta.shape, generator=torch.Generator().manual_seed(1))
+    sampled = kl(theta, moved, batch)
+    steps, keep = batch.steps, batch.steps.weights > 0
+    with torch.no_grad():
+        policy.theta = theta[0]
+        log_p = policy.logits(steps.observations[0][keep[0]])
+        policy.theta = moved[0]
+        log_q = policy.logits(steps.observations[0][keep[0]])
+    exact = (log_p.exp() * (log_p - log_q)).sum(-1).mean()
+    assert sampled.item() > 0
+    assert abs(sampled.item() / exact.item() - 1) < 0.05
+
+
+def test_a_trust_region_run_keeps_every_step_within_the_sampled_kl_radius(task, policy):
+    """With ``update="trust-region"`` the steps go through TRPO's backtracking: the sampled KL of
+    every step on its own batch is at most the radius; Monte Carlo takes the steps' Fisher."""
+    config = gym.GymTrainConfig(
+        estimators=("mc-baseline",), seeds=2, sample_size=3, num_updates=3,
+        hidden_sizes=HIDDEN, update="trust-region", learning_rate=0.02,
+    )  # fmt: skip
+    batches = []
+    original = gym.GymSampler.__call__
+
+    def keep(self, theta, m, generator):
+        batches.append(original(self, theta, m, generator))
+        return batches[-1]
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(gym.GymSampler, "__call__", keep)
+        history, _ = gym.train_estimator(config, "mc-baseline")
+    kl = gym.SampledKL(policy)
+    for j, batch in enumerate(batches):
+        divergence = kl(history.theta[j], history.theta[j + 1], batch)
+        assert (divergence <= 0.02 + 1e-12).all(), (j, divergence)
+    assert any(bool((h != history.theta[0]).any()) for h in history.theta[1:])
+    with pytest.raises(bq.exceptions.InputDataError, match="`update`"):
+        gym.train_estimator(dataclasses.replace(config, update="natural"), "mc")
 
 
 def test_normalised_step_has_unit_length_even_for_tiny_means():

@@ -203,10 +203,6 @@ BAD = {
         ["train", "--task", "CartPole-v1", "--learning-rate", "0.1", "0.2"],
         "argument --learning-rate: expected 1 argument (the step length) for a gym task, got 2",
     ),
-    "train-gym-update": (
-        ["train", "--task", "CartPole-v1", "--update", "natural"],
-        "argument --update: does not apply to --task CartPole-v1",
-    ),
     "train-gym-fisher": (
         ["train", "--task", "CartPole-v1", "--estimator", "model1", "--fisher", "exact"],
         "argument --fisher: does not apply to --task CartPole-v1",
@@ -215,6 +211,16 @@ BAD = {
         ["train", "--task", "CartPole-v1", "--resume", "--out", "{tmp}"],
         "argument --resume: no checkpoint at {tmp}/checkpoint.pt (run without --resume first, "
         "or name one with --checkpoint)",
+    ),
+    "train-gym-lqr-update": (
+        ["train", "--task", "CartPole-v1", "--update", "natural", "--out", "{tmp}"],
+        "argument --update: natural is an update rule of the LQR; gym tasks take normalised or "
+        "trust-region",
+    ),
+    "train-lqr-gym-update": (
+        ["train", "--update", "trust-region", "--out", "{tmp}"],
+        "argument --update: trust-region is an update rule of gym tasks; the LQR takes "
+        "conventional, natural, var or snr",
     ),
     "train-gym-per-run": (
         ["train", "--task", "CartPole-v1", "--per-run", "--out", "{tmp}"],
