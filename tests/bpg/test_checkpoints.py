@@ -213,10 +213,18 @@ def _train_args(out: Path, *extra: str) -> list[str]:
     ]  # fmt: skip
 
 
+def _default_sigint() -> None:
+    """In the child: SIGINT back to its default, so that Python raises KeyboardInterrupt even
+    when the tests run in a background job (whose SIGINT is ignored, and inherited so)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _interrupt_after(command: list[str], updates: int) -> tuple[int, str]:
     """Start ``command``, send SIGINT once its bar shows ``updates`` done (or more); return
     code, stderr."""
-    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    process = subprocess.Popen(
+        command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, preexec_fn=_default_sigint
+    )
     os.set_blocking(process.stderr.fileno(), False)
     seen, deadline = b"", time.monotonic() + 120
 

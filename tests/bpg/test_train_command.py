@@ -31,10 +31,18 @@ def _gym_args(out: Path, estimator: str, *extra: str) -> list[str]:
     ]  # fmt: skip
 
 
+def _default_sigint() -> None:
+    """In the child: SIGINT back to its default, so that Python raises KeyboardInterrupt even
+    when the tests run in a background job (whose SIGINT is ignored, and inherited so)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _interrupt_after_one_update(command: list[str]) -> tuple[int, str, str]:
     """Start ``command``, send SIGINT once its progress bar on stderr shows an update done;
     return code, stdout and stderr."""
-    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    process = subprocess.Popen(
+        command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, preexec_fn=_default_sigint
+    )
     os.set_blocking(process.stderr.fileno(), False)
     seen, deadline = b"", time.monotonic() + 120
     pattern = rb"\| *(\d+)/" + str(GYM_UPDATES).encode()
