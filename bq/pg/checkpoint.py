@@ -2,7 +2,7 @@
 
 A checkpoint holds the history so far, every random state the loop uses (its generator's and
 torch's global one), the state of the run's parts that keep one between updates (the sampler,
-the estimator and the evaluation, where they follow torch's ``state_dict`` /
+the estimator, the evaluation and the update rule, where they follow torch's ``state_dict`` /
 ``load_state_dict`` protocol: :func:`stateful`) and a fingerprint of the run's configuration:
 the caller's own description and the loop's (parameters, sample size, learning rates, schedule,
 update rule, estimator and Fisher source, by value or by type, never by an address). A resume

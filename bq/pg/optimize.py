@@ -85,8 +85,9 @@ def optimize(
         checkpoint: file to save the state to every ``checkpoint_every`` updates, after the
             last update and when the run is interrupted, atomically; with ``resume=True`` the
             run continues from it to exactly the result of an uninterrupted run (also to a
-            larger ``num_updates``). A sampler, estimator or ``evaluate`` that keeps a state
-            between updates (a call counter, a warm start) and has torch's ``state_dict()`` and
+            larger ``num_updates``). A sampler, estimator, ``evaluate`` or update rule that keeps
+            a state between updates (a call counter, a warm start, an optimiser's moments) and
+            has torch's ``state_dict()`` and
             ``load_state_dict()`` has it saved and restored with the rest
             (:func:`bq.pg.checkpoint.stateful`).
         resume: continue from ``checkpoint``; a missing, unreadable or foreign checkpoint (one
@@ -147,7 +148,12 @@ def run(config: OptimizeConfig) -> History:
         config.checkpoint, config.checkpoint_every, config.checkpoint_fingerprint()
     )
     parts = stateful(
-        {"sampler": config.sampler, "estimator": config.estimator, "evaluate": config.evaluate}
+        {
+            "sampler": config.sampler,
+            "estimator": config.estimator,
+            "evaluate": config.evaluate,
+            "update": config.update,
+        }
     )
     if config.resume:
         snapshot, history = checkpoint.load(config.num_updates, tuple(parts))

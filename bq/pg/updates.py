@@ -7,6 +7,7 @@ multiplies it by the per-component learning rate of the schedule. Every rule is 
 from __future__ import annotations
 
 import abc
+import copy
 import warnings
 from dataclasses import dataclass
 
@@ -26,6 +27,7 @@ __all__ = [
     "Natural",
     "Schedule",
     "SignalToNoise",
+    "TorchOptimizer",
     "TrustRegion",
     "UpdateRule",
     "VarianceScaled",
@@ -234,3 +236,94 @@ class TrustRegion(UpdateRule):
         positive = quadratic > 0
         scale = torch.where(positive, (2.0 * self.max_kl / quadratic.clamp_min(1e-300)).sqrt(), 0.0)
         return natural * scale
+
+
+class TorchOptimizer(UpdateRule):
+    r"""The posterior mean as the gradient of a ``torch.optim`` optimiser: Adam, or any other,
+    takes the step.
+
+    The optimiser is built by ``factory(params)`` on one parameter, a ``batch x n`` shadow of
+    the policies' parameters that starts at zero; each call writes :math:`-m` (the posterior
+    mean, negated: torch optimisers descend) into its ``.grad``, takes ``optimizer.step()`` and
+    returns the shadow's change, an ascent step for :func:`~bq.pg.optimize` (take
+    ``learning_rate=1`` and a constant schedule: the optimiser's own ``lr`` is the rate;
+    ``maximize=False`` then descends a cost). Elementwise optimisers (SGD, Adam, RMSprop, ...)
+    keep the batch's runs independent. The optimiser's state is the rule's state
+    (:meth:`state_dict`), which checkpoints of :func:`~bq.pg.optimize` save and restore.
+
+    Args:
+        factory: ``factory(params) -> torch.optim.Optimizer``, e.g.
+            ``lambda p: torch.optim.Adam(p, lr=3e-4)``. Its weight decay must be zero: the
+            shadow's values are not the parameters'.
+
+    Raises:
+        UnsupportedError: ``factory`` is not callable or builds no optimiser.
+        InputDataError: a weight decay, or a call with another shape than the first.
+    """
+
+    def __init__(self, factory) -> None:
+        if not callable(factory):
+            raise UnsupportedError(
+                f"Expected `factory` to be a callable returning a torch optimiser, got "
+                f"{type(factory).__name__}."
+            )
+        self.factory = factory
+        self._shadow: Tensor | None = None
+        self._optimizer = None
+        self._pending: dict | None = None  # a state loaded before the first call
+
+    def _build(self, like: Tensor) -> None:
+        self._shadow = torch.zeros_like(like).requires_grad_(True)
+        optimizer = self.factory([self._shadow])
+        if not isinstance(optimizer, torch.optim.Optimizer):
+            raise UnsupportedError(
+                f"Expected `factory` to return a torch.optim.Optimizer, got "
+                f"{type(optimizer).__name__}."
+            )
+        decay = [g.get("weight_decay", 0.0) for g in optimizer.param_groups]
+        if any(d != 0 for d in decay):
+            raise InputDataError(
+                f"Expected the optimiser of `factory` without weight decay (its parameter is a "
+                f"shadow of the policies' that starts at zero), got weight_decay {decay}."
+            )
+        self._optimizer = optimizer
+
+    def direction(self, posterior: GradientPosterior) -> Tensor:
+        mean = _check_posterior(posterior).mean.detach()
+        if self._optimizer is None:
+            self._build(mean)
+            if self._pending is not None:
+                self._restore(self._pending)
+        if self._shadow.shape != mean.shape:
+            raise InputDataError(
+                f"Expected posterior means of shape {tuple(self._shadow.shape)} (the first "
+                f"call's), got {tuple(mean.shape)}."
+            )
+        before = self._shadow.detach().clone()
+        self._shadow.grad = -mean.to(self._shadow.dtype)
+        self._optimizer.step()
+        return self._shadow.detach() - before
+
+    def state_dict(self) -> dict:
+        """The shadow and the optimiser's state (``{}`` before the first call)."""
+        if self._optimizer is None:
+            return dict(self._pending or {})
+        return {
+            "shadow": self._shadow.detach().clone(),
+            "optimizer": copy.deepcopy(self._optimizer.state_dict()),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore what :meth:`state_dict` returned (applied at the first call if the optimiser
+        is not built yet)."""
+        if not state:
+            return
+        if self._optimizer is None:
+            self._pending = dict(state)
+            return
+        self._restore(state)
+
+    def _restore(self, state: dict) -> None:
+        with torch.no_grad():
+            self._shadow.copy_(state["shadow"])
+        self._optimizer.load_state_dict(state["optimizer"])

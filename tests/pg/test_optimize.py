@@ -255,3 +255,63 @@ def test_a_checkpoint_of_the_previous_layout_still_resumes(tmp_path):
 def test_resume_needs_a_checkpoint(tmp_path):
     with pytest.raises(FileNotFoundError, match="No checkpoint"):
         optimize(checkpoint=tmp_path / "missing.pt", resume=True)
+
+
+# --- torch.optim as the update rule ------------------------------------------------------------
+def test_a_torch_optimiser_takes_the_step_from_the_posterior_mean():
+    """SGD at rate b steps b times the mean (an ascent step); Adam's first step is its rate
+    times the mean's signs; the runs of a batch stay independent."""
+    mean = torch.tensor([[1.0, -2.0, 0.5], [-3.0, 0.25, 4.0]], dtype=F64)
+    post = bq.pg.GradientPosterior(mean, torch.eye(3, dtype=F64).expand(2, 3, 3))
+    sgd = bq.pg.TorchOptimizer(lambda p: torch.optim.SGD(p, lr=0.1))
+    torch.testing.assert_close(sgd.direction(post), 0.1 * mean)
+    adam = bq.pg.TorchOptimizer(lambda p: torch.optim.Adam(p, lr=0.01))
+    torch.testing.assert_close(adam.direction(post), 0.01 * mean.sign(), rtol=1e-6, atol=0)
+    second = adam.direction(bq.pg.GradientPosterior(torch.stack([mean[0], 0 * mean[1]]), None))
+    alone = bq.pg.TorchOptimizer(lambda p: torch.optim.Adam(p, lr=0.01))
+    alone.direction(bq.pg.GradientPosterior(mean[:1], None))
+    torch.testing.assert_close(
+        second[0], alone.direction(bq.pg.GradientPosterior(mean[:1], None))[0]
+    )
+
+
+def test_a_torch_optimiser_refuses_what_it_cannot_serve():
+    with pytest.raises(bq.exceptions.UnsupportedError, match="`factory`"):
+        bq.pg.TorchOptimizer("adam")
+    post = bq.pg.GradientPosterior(torch.ones(1, 2, dtype=F64), None)
+    with pytest.raises(bq.exceptions.UnsupportedError, match=r"torch\.optim\.Optimizer"):
+        bq.pg.TorchOptimizer(lambda p: p).direction(post)
+    decayed = bq.pg.TorchOptimizer(lambda p: torch.optim.AdamW(p, lr=0.1, weight_decay=0.01))
+    with pytest.raises(bq.exceptions.InputDataError, match="weight decay"):
+        decayed.direction(post)
+    rule = bq.pg.TorchOptimizer(lambda p: torch.optim.SGD(p, lr=0.1))
+    rule.direction(post)
+    with pytest.raises(bq.exceptions.InputDataError, match="the first call's"):
+        rule.direction(bq.pg.GradientPosterior(torch.ones(2, 2, dtype=F64), None))
+
+
+def test_a_torch_optimisers_state_is_checkpointed_and_resumed(tmp_path):
+    """Adam's moments are the rule's state: a run cut after 5 updates and resumed ends where
+    the uninterrupted run ends, bit for bit."""
+
+    def run(**kwargs):
+        rule = bq.pg.TorchOptimizer(lambda p: torch.optim.Adam(p, lr=0.05))
+        return optimize(
+            num_updates=10, update=rule, learning_rate=1.0, schedule=bq.pg.ConstantSchedule(),
+            **kwargs,
+        )  # fmt: skip
+
+    full = run()
+    checkpoint = tmp_path / "adam.pt"
+
+    def interrupt(j, history):
+        if j == 4:
+            raise KeyboardInterrupt
+
+    assert run(checkpoint=checkpoint, checkpoint_every=3, callback=interrupt).completed == 5
+    state = torch.load(checkpoint, weights_only=True)["states"]["update"]
+    assert set(state) == {"shadow", "optimizer"}
+    resumed = run(checkpoint=checkpoint, resume=True)
+    for a, b in zip(resumed.theta, full.theta, strict=True):
+        assert torch.equal(a, b)
+    assert not torch.equal(full.theta[-1], full.theta[0])
