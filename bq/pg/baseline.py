@@ -33,13 +33,15 @@ def baseline_features(steps: StepBatch) -> Tensor:
 
 def _ridge_solve(matrix: Tensor, rhs: Tensor) -> Tensor:
     """``matrix^-1 rhs`` for symmetric positive semi-definite normal equations: by Cholesky
-    factors where every matrix of the batch has one (the same bits on every call: LAPACK's
-    least squares, ``gelsy``, rounds differently with the memory's alignment), else by least
-    squares (the minimum-norm solution of a singular system, with a zero ridge)."""
+    factors (the same bits on every call: LAPACK's least squares, ``gelsy``, rounds differently
+    with the memory's alignment), and by least squares for the entries of the batch that have
+    none (the minimum-norm solution of a singular system, with a zero ridge)."""
     chol, info = torch.linalg.cholesky_ex(matrix)
-    if bool((info == 0).all()):
-        return torch.cholesky_solve(rhs, chol)
-    return torch.linalg.lstsq(matrix, rhs).solution
+    solution = torch.cholesky_solve(rhs, chol)
+    singular = info != 0
+    if bool(singular.any()):  # only those entries: the others keep their bits
+        solution[singular] = torch.linalg.lstsq(matrix[singular], rhs[singular]).solution
+    return solution
 
 
 class MonteCarloBaseline(StepEstimator):

@@ -12,6 +12,7 @@ atomic.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import hashlib
 import json
@@ -85,8 +86,8 @@ class Snapshot:
         if generator is not None and self.generator is not None:
             generator.set_state(self.generator)
         torch.set_rng_state(self.torch_rng)
-        for name, part in (parts or {}).items():
-            part.load_state_dict(self.states[name])
+        for name, part in (parts or {}).items():  # a copy: the part may change it in place
+            part.load_state_dict(copy.deepcopy(self.states[name]))
 
 
 def _one_line(text: object) -> str:
@@ -111,15 +112,19 @@ def plain_fingerprint(fingerprint: dict | None) -> dict:
 
 
 def describe(obj: object) -> object:
-    """A stable description: a dataclass by its fields, a function by its name, a tensor by its
-    values (or hash), anything else by its type (never by an address that changes per process)."""
+    """A stable description: a dataclass by its fields (but those whose metadata says
+    ``fingerprint=False``: where the work runs, a state that changes along the run), a function
+    by its name, a tensor by its values (or hash), anything else by its type (never by an
+    address that changes per process)."""
     if obj is None or isinstance(obj, (bool, int, float, str)):
         return obj
     if isinstance(obj, Tensor):
         return _digest(obj)
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         fields = ", ".join(
-            f"{f.name}={describe(getattr(obj, f.name))}" for f in dataclasses.fields(obj)
+            f"{f.name}={describe(getattr(obj, f.name))}"
+            for f in dataclasses.fields(obj)
+            if f.metadata.get("fingerprint", True)
         )
         return f"{type(obj).__qualname__}({fields})"
     if callable(obj) and hasattr(obj, "__qualname__"):
@@ -201,16 +206,22 @@ def load(
         consistent = False
     if not consistent:
         raise InputDataError(f"Checkpoint {path} is incomplete or inconsistent (corrupted).")
-    if sorted(snapshot.states) != sorted(parts):
-        raise InputDataError(
-            f"Checkpoint {path} holds the states of {sorted(snapshot.states) or 'no parts'}, "
-            f"but this run's stateful parts are {sorted(parts) or 'none'}: it was written by "
-            "another sampler, estimator or evaluation."
-        )
     for group in ("config", "loop"):  # the caller's names first: they say it best
         wrong = _mismatches(stored.get(group, {}), fingerprint[group])
         if wrong:
             raise InputDataError(f"Checkpoint {path} was written by a run with {'; '.join(wrong)}.")
+    if sorted(snapshot.states) != sorted(parts):
+        older = state["format"] == PREVIOUS_FORMAT
+        raise InputDataError(
+            f"Checkpoint {path} holds the states of {sorted(snapshot.states) or 'no parts'}, "
+            f"but this run's stateful parts are {sorted(parts) or 'none'}: "
+            + (
+                "it was written before the parts' states were kept (layout version 2), and "
+                "this run cannot resume from it; rerun from the beginning."
+                if older
+                else "it was written by another sampler, estimator, evaluation or update rule."
+            )
+        )
     if done > num_updates:
         raise InputDataError(
             f"Checkpoint {path} holds {done} completed updates, more than "

@@ -189,7 +189,7 @@ def _update(config: OptimizeConfig, j: int, theta: Tensor, history: History) -> 
     direction = config.update.direction(posterior)
     step = config.sign * config.learning_rate * config.schedule(j) * direction
     if config.line_search is not None:
-        step = config.line_search.factor(theta, step, batch).unsqueeze(-1) * step
+        step = _line_search_factor(config.line_search, theta, step, batch).unsqueeze(-1) * step
     theta = theta + step
     if not torch.isfinite(theta).all():
         raise FloatingPointError(
@@ -203,6 +203,22 @@ def _update(config: OptimizeConfig, j: int, theta: Tensor, history: History) -> 
     if config.evaluate is not None:
         history.expected_return.append(config.evaluate(theta).detach())
     return theta
+
+
+def _line_search_factor(search, theta: Tensor, step: Tensor, batch: PathBatch) -> Tensor:
+    """The fractions of ``search``, checked: one per run, each in ``[0, 1]``."""
+    factor = torch.as_tensor(search.factor(theta, step, batch))
+    if factor.shape != theta.shape[:-1]:
+        raise InputDataError(
+            f"Expected `line_search.factor` to return one fraction per run, of shape "
+            f"{tuple(theta.shape[:-1])}, got {tuple(factor.shape)}."
+        )
+    if not bool(((factor >= 0) & (factor <= 1)).all()):
+        raise InputDataError(
+            f"Expected `line_search.factor` to return fractions in [0, 1], got values from "
+            f"{factor.min().item():g} to {factor.max().item():g}."
+        )
+    return factor.to(step.dtype)
 
 
 def _estimate(sampler, estimator, theta, sample_size, fisher, generator):

@@ -249,7 +249,9 @@ class TorchOptimizer(UpdateRule):
     ``learning_rate=1`` and a constant schedule: the optimiser's own ``lr`` is the rate;
     ``maximize=False`` then descends a cost). Elementwise optimisers (SGD, Adam, RMSprop, ...)
     keep the batch's runs independent. The optimiser's state is the rule's state
-    (:meth:`state_dict`), which checkpoints of :func:`~bq.pg.optimize` save and restore.
+    (:meth:`state_dict`), which checkpoints of :func:`~bq.pg.optimize` save and restore; a
+    checkpoint's fingerprint knows the rule by its type only, and a resumed optimiser takes the
+    checkpoint's hyperparameters (its ``param_groups``, the rate included), not the factory's.
 
     Args:
         factory: ``factory(params) -> torch.optim.Optimizer``, e.g.
@@ -286,6 +288,11 @@ class TorchOptimizer(UpdateRule):
                 f"Expected the optimiser of `factory` without weight decay (its parameter is a "
                 f"shadow of the policies' that starts at zero), got weight_decay {decay}."
             )
+        if any(g.get("maximize", False) for g in optimizer.param_groups):
+            raise InputDataError(
+                "Expected the optimiser of `factory` with maximize=False: the rule gives it the "
+                "negated mean, and bq.pg.optimize's `maximize` says ascent or descent."
+            )
         self._optimizer = optimizer
 
     def direction(self, posterior: GradientPosterior) -> Tensor:
@@ -294,6 +301,7 @@ class TorchOptimizer(UpdateRule):
             self._build(mean)
             if self._pending is not None:
                 self._restore(self._pending)
+                self._pending = None
         if self._shadow.shape != mean.shape:
             raise InputDataError(
                 f"Expected posterior means of shape {tuple(self._shadow.shape)} (the first "
@@ -316,14 +324,17 @@ class TorchOptimizer(UpdateRule):
     def load_state_dict(self, state: dict) -> None:
         """Restore what :meth:`state_dict` returned (applied at the first call if the optimiser
         is not built yet)."""
-        if not state:
+        if not state:  # the state before the first call: no optimiser yet
+            self._shadow = self._optimizer = self._pending = None
             return
         if self._optimizer is None:
-            self._pending = dict(state)
+            self._pending = copy.deepcopy(state)
             return
         self._restore(state)
 
     def _restore(self, state: dict) -> None:
+        """Into the built optimiser, by copies: ``load_state_dict`` keeps tensors of matching
+        dtype and device as they are, and the optimiser then changes them in place."""
         with torch.no_grad():
             self._shadow.copy_(state["shadow"])
-        self._optimizer.load_state_dict(state["optimizer"])
+        self._optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))

@@ -315,3 +315,70 @@ def test_a_torch_optimisers_state_is_checkpointed_and_resumed(tmp_path):
     for a, b in zip(resumed.theta, full.theta, strict=True):
         assert torch.equal(a, b)
     assert not torch.equal(full.theta[-1], full.theta[0])
+
+
+def test_a_resumed_optimisers_state_is_not_the_snapshots(tmp_path):
+    """Resumed, interrupted again during its first update (after the step, in the evaluation)
+    and resumed once more, an Adam run still ends where the uninterrupted one does: the state
+    loaded from a checkpoint is a copy, which the optimiser may change in place."""
+    sampler = BanditSampler()
+
+    class Evaluation:  # one description in every run's fingerprint
+        stop = False
+
+        def __call__(self, theta):
+            if self.stop:
+                self.stop = False
+                raise KeyboardInterrupt
+            return sampler.evaluate(theta)
+
+    evaluation = Evaluation()
+
+    def run(**kwargs):
+        rule = bq.pg.TorchOptimizer(lambda p: torch.optim.Adam(p, lr=0.05))
+        return optimize(
+            num_updates=8, update=rule, learning_rate=1.0, schedule=bq.pg.ConstantSchedule(),
+            evaluate=evaluation, **kwargs,
+        )  # fmt: skip
+
+    full = run()
+    checkpoint = tmp_path / "adam.pt"
+
+    def interrupt(j, history):
+        if j == 2:
+            raise KeyboardInterrupt
+
+    assert run(checkpoint=checkpoint, callback=interrupt).completed == 3
+    evaluation.stop = True  # the evaluation of update 4, after its step
+    cut = run(checkpoint=checkpoint, resume=True)
+    assert cut.interrupted and cut.completed == 3
+    resumed = run(checkpoint=checkpoint, resume=True)
+    for a, b in zip(resumed.theta, full.theta, strict=True):
+        assert torch.equal(a, b)
+
+
+def test_a_torch_optimiser_loaded_with_the_empty_state_starts_afresh():
+    post = bq.pg.GradientPosterior(torch.tensor([[1.0, -1.0]], dtype=F64), None)
+    rule = bq.pg.TorchOptimizer(lambda p: torch.optim.Adam(p, lr=0.1))
+    first = rule.direction(post)
+    rule.direction(post)
+    rule.load_state_dict({})  # what a checkpoint of update 0 holds
+    torch.testing.assert_close(rule.direction(post), first)
+    with pytest.raises(bq.exceptions.InputDataError, match="maximize=False"):
+        bq.pg.TorchOptimizer(lambda p: torch.optim.SGD(p, lr=0.1, maximize=True)).direction(post)
+
+
+def test_a_line_searchs_fractions_are_checked():
+    class Bad(bq.pg.LineSearch):
+        def __init__(self, value):
+            self.value = value
+
+        def factor(self, theta, step, batch):
+            return self.value
+
+    for value, match in (
+        (torch.ones(3), "one fraction per run"),
+        (torch.full((8,), 2.0), r"\[0, 1\]"),
+    ):
+        with pytest.raises(bq.exceptions.InputDataError, match=match):
+            optimize(num_updates=1, line_search=Bad(value))
