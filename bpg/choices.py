@@ -15,6 +15,7 @@ __all__ = [
     "DEFAULT_ESTIMATOR",
     "ESTIMATORS",
     "FISHER_SOURCES",
+    "GYM_ADAM_RATE",
     "GYM_ESTIMATORS",
     "GYM_KL_RADIUS",
     "GYM_STEP_LENGTHS",
@@ -124,13 +125,19 @@ GYM_STEP_LENGTHS: dict[str, float] = {
 }
 
 #: the update rules of gym tasks by command-line name: a step of fixed length along the
-#: estimate (``bpg.gym_experiments.NormalisedStep``), or the natural gradient scaled to a KL
-#: radius (``bq.pg.TrustRegion``); ``--learning-rate`` is the step length of the first and the
-#: radius of the second
+#: estimate (``bpg.gym_experiments.NormalisedStep``), the natural gradient scaled to a KL
+#: radius (``bq.pg.TrustRegion``), or Adam (``bq.pg.TorchOptimizer``); ``--learning-rate`` is
+#: the step length, the radius or Adam's rate
 GYM_UPDATES: dict[str, str] = {
     "normalised": "a step of fixed length along the estimate",
     "trust-region": "the natural gradient scaled to a KL radius",
+    "adam": "torch's Adam on the estimate",
 }
 
 #: the KL radius of ``--update trust-region`` on gym tasks, the default of its ``--learning-rate``
 GYM_KL_RADIUS = 0.01
+
+#: the rate of ``--update adam`` on gym tasks, the default of its ``--learning-rate``: of 0.003
+#: and 0.01 on CartPole-v1 (3 seeds, 60 updates of 10 episodes), 0.01 reached 475 first for
+#: both REINFORCE with the baseline and the actor-critic (docs/environments.md)
+GYM_ADAM_RATE = 0.01

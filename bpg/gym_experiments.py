@@ -18,9 +18,10 @@ This module wires ``tasks.GymTask``, the MLP policies of ``policies`` and ``bq.p
 from __future__ import annotations
 
 import copy
+import functools
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
@@ -89,6 +90,10 @@ def step_batch(paths, task: tasks.GymTask) -> bq.pg.StepBatch:
     )
 
 
+#: the metadata of a field that a checkpoint's fingerprint leaves out (bq.pg.checkpoint.describe)
+_NOT_FINGERPRINTED = {"fingerprint": False}
+
+
 @dataclass
 class GymSampler:
     """``bq.pg`` path sampler: ``sampler(theta, num_paths, generator) -> PathBatch``.
@@ -106,10 +111,14 @@ class GymSampler:
 
     task: tasks.GymTask
     policy: policies.Policy
-    record: list | None = None
-    episodes: tasks.samplers.EpisodeSampler | None = None
+    #: where the episodes run and what the sampler keeps along a run: not in a checkpoint's
+    #: fingerprint, so that a run resumes on another episode sampler
+    record: list | None = field(default=None, metadata=_NOT_FINGERPRINTED)
+    episodes: tasks.samplers.EpisodeSampler | None = field(
+        default=None, metadata=_NOT_FINGERPRINTED
+    )
     seed: int = 0
-    calls: int = 0
+    calls: int = field(default=0, metadata=_NOT_FINGERPRINTED)
 
     def __post_init__(self) -> None:
         if self.episodes is None:
@@ -159,10 +168,13 @@ class SampledKL:
 
     policy: policies.Policy
 
+    def __post_init__(self) -> None:
+        self._copy = copy.deepcopy(self.policy)  # the parameters it sets are not the sampler's
+
     def __call__(self, theta: Tensor, new_theta: Tensor, batch: bq.pg.PathBatch) -> Tensor:
         inputs, actions = batch.steps.observations, batch.extras["actions"]
         mask = (batch.steps.weights > 0).to(theta.dtype)
-        policy = copy.deepcopy(self.policy)
+        policy = self._copy
         out = []
         with torch.no_grad():
             for r in range(theta.shape[0]):
@@ -182,10 +194,10 @@ class GymEvaluation:
     of :func:`tasks.episode_seeds`, so that the ``k``-th call runs the same episodes on any
     sampler; its calls are its state (checkpointed with the run's)."""
 
-    episodes: tasks.samplers.EpisodeSampler
+    episodes: tasks.samplers.EpisodeSampler = field(metadata=_NOT_FINGERPRINTED)
     seed: int
     episodes_per_run: int
-    calls: int = 0
+    calls: int = field(default=0, metadata=_NOT_FINGERPRINTED)
 
     def __call__(self, theta: Tensor) -> Tensor:
         m = self.episodes_per_run
@@ -559,8 +571,10 @@ class GymTrainConfig:
     """Learning curves of several estimators on one environment, over ``seeds`` runs.
 
     ``update`` is a name of :data:`bpg.choices.GYM_UPDATES`: ``"normalised"`` steps of
-    length ``learning_rate`` along the estimate (:class:`NormalisedStep`), ``"trust-region"``
-    natural-gradient steps of KL radius ``learning_rate`` (:class:`bq.pg.TrustRegion`, then
+    length ``learning_rate`` along the estimate (:class:`NormalisedStep`), ``"adam"`` torch's
+    Adam at rate ``learning_rate`` on the posterior mean (:class:`bq.pg.TorchOptimizer`),
+    ``"trust-region"`` natural-gradient steps of KL radius ``learning_rate``
+    (:class:`bq.pg.TrustRegion`, then
     halved until the batch's sampled KL is within the radius: :class:`bq.pg.KLBacktracking`
     with :class:`SampledKL`; Monte Carlo estimators then take the damped empirical Fisher
     information of the steps, :func:`step_fisher`, as the actor-critic does).
@@ -719,6 +733,8 @@ def _update_rule(config: GymTrainConfig, name: str, estimator, policy) -> tuple:
     fisher = fisher_source if takes_step_fisher(estimator) else None
     if config.update == "normalised":
         return rate, NormalisedStep(), fisher, None
+    if config.update == "adam":
+        return 1.0, bq.pg.TorchOptimizer(functools.partial(torch.optim.Adam, lr=rate)), fisher, None
     if estimator.fisher_use is bq.pg.FisherUse.CARRIED:
         fisher = fisher_source
     search = bq.pg.KLBacktracking(SampledKL(policy), max_kl=rate)
@@ -727,9 +743,11 @@ def _update_rule(config: GymTrainConfig, name: str, estimator, policy) -> tuple:
 
 def default_rate(update: str, name: str) -> float:
     """The default ``learning_rate`` of the estimator ``name`` under the update rule ``update``:
-    its step length (:data:`LEARNING_RATES`), or the KL radius of a trust-region step
-    (:data:`bpg.choices.GYM_KL_RADIUS`)."""
-    return LEARNING_RATES[name] if update == "normalised" else choices.GYM_KL_RADIUS
+    its step length (:data:`LEARNING_RATES`), the KL radius of a trust-region step
+    (:data:`bpg.choices.GYM_KL_RADIUS`) or Adam's rate (:data:`bpg.choices.GYM_ADAM_RATE`)."""
+    if update == "normalised":
+        return LEARNING_RATES[name]
+    return choices.GYM_KL_RADIUS if update == "trust-region" else choices.GYM_ADAM_RATE
 
 
 def rate_used(config: GymTrainConfig, name: str) -> float:
@@ -850,6 +868,7 @@ def gym_train(
 _UPDATE_RECORDS = {
     "normalised": "NormalisedStep (step length = learning_rate), constant schedule",
     "trust-region": "TrustRegion (KL radius = learning_rate), constant schedule",
+    "adam": "TorchOptimizer(torch.optim.Adam, lr = learning_rate)",
 }
 
 

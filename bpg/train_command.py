@@ -190,7 +190,7 @@ def _train_gym(args: argparse.Namespace) -> int:
         how = "given by --learning-rate"
     else:
         how = f"the default of {args.estimator if args.update == 'normalised' else args.update}"
-    what = "step length" if args.update == "normalised" else "KL radius"
+    what = _RATE_NAMES[args.update]
     note = _Note(f"bpg: {what} {rate:g} ({how})")
     if not args.resume:  # else once the checkpoint is accepted
         note()
@@ -225,6 +225,10 @@ def _train_gym(args: argparse.Namespace) -> int:
         )
         return 130
     return 0
+
+
+#: what ``--learning-rate`` is under each update rule of gym tasks
+_RATE_NAMES = {"normalised": "step length", "trust-region": "KL radius", "adam": "Adam's rate"}
 
 
 class _Note:
@@ -486,12 +490,12 @@ def _check_train_gym(args: argparse.Namespace) -> None:
     if args.update not in choices.GYM_UPDATES:
         raise UsageError(
             f"argument --update: {args.update} is an update rule of the LQR; gym tasks take "
-            f"{' or '.join(choices.GYM_UPDATES)}"
+            f"{', '.join(list(choices.GYM_UPDATES)[:-1])} or {list(choices.GYM_UPDATES)[-1]}"
         )
     if args.learning_rate is not None and len(args.learning_rate) != 1:
         raise UsageError(
-            f"argument --learning-rate: expected 1 argument (the step length) for a gym task, "
-            f"got {len(args.learning_rate)}"
+            f"argument --learning-rate: expected 1 argument (the {_RATE_NAMES[args.update]}) for "
+            f"a gym task, got {len(args.learning_rate)}"
         )
     check_sampler(args)
     gym_task(args.task, "--task")
@@ -587,8 +591,8 @@ def _add_train_method(train: argparse.ArgumentParser) -> None:
         default=None,
         help=f"update rule: on the LQR {', '.join(choices.UPDATES)} (conventional; Monte Carlo "
         "takes conventional steps only); on gym tasks normalised (the default: steps of fixed "
-        "length along the estimate) or trust-region (the natural gradient scaled to a KL "
-        "radius)",
+        "length along the estimate), trust-region (the natural gradient scaled to a KL "
+        "radius) or adam (torch's Adam on the estimate)",
     )
     train.add_argument(
         "--fisher",
@@ -662,7 +666,10 @@ def _add_train_run(train: argparse.ArgumentParser) -> None:
 def _gym_step_help() -> str:
     """The help of the gym default step length, in values."""
     lengths = choices.GYM_STEP_LENGTHS
-    radius = f"or, with --update trust-region, its KL radius (default {choices.GYM_KL_RADIUS:g})"
+    radius = (
+        f"or, with --update trust-region, its KL radius (default {choices.GYM_KL_RADIUS:g}), "
+        f"with --update adam, Adam's rate (default {choices.GYM_ADAM_RATE:g})"
+    )
     if len(set(lengths.values())) == 1:
         (value,) = set(lengths.values())
         return f"one step length for gym tasks (default {value:g} for every estimator) {radius}"

@@ -184,6 +184,30 @@ def test_cli_train_with_a_trust_region_step(tmp_path, capsys):
     assert record["learning_rate"] == {"BAC": 0.01}
 
 
+def test_cli_train_with_adam(tmp_path, capsys):
+    argv = ["train", "--task", "CartPole-v1", "--hidden", "8", "--estimator", "mc-baseline"]
+    argv += ["--update", "adam", "--updates", "3", "--sample-size", "3"]
+    assert cli.main([*argv, "--out", str(tmp_path)]) == 0
+    assert capsys.readouterr().err.startswith("bpg: Adam's rate 0.01 (the default of adam)\n")
+    record = json.loads((tmp_path / "history.json").read_text())
+    assert record["config"]["update"] == "TorchOptimizer(torch.optim.Adam, lr = learning_rate)"
+    assert record["learning_rate"] == {"MC-baseline": 0.01}
+
+
+def test_adams_first_step_moves_every_parameter_by_its_rate():
+    """Whatever the estimate's scale: Adam's first step is its rate times ``g / (|g| + eps)``
+    for the posterior mean ``g`` (the signs, but where ``|g|`` is near Adam's ``eps``)."""
+    config = gym.GymTrainConfig(
+        estimators=("mc-baseline",), seeds=2, sample_size=3, num_updates=1,
+        hidden_sizes=HIDDEN, update="adam", learning_rate=0.02,
+    )  # fmt: skip
+    history, _ = gym.train_estimator(config, "mc-baseline")
+    step = history.theta[1] - history.theta[0]
+    mean = history.gradient_mean[0]
+    expected = 0.02 * mean / (mean.abs() + 1e-8)
+    torch.testing.assert_close(step, expected, rtol=1e-6, atol=1e-12)
+
+
 def test_cli_reproduce_gym_gradient(tmp_path, monkeypatch, capsys):
     tiny = functools.partial(gym.GymGradientConfig, **TINY_GRADIENT, estimators=("mc", "model2"))
     monkeypatch.setattr(gym, "GymGradientConfig", tiny)
@@ -245,6 +269,21 @@ def test_a_trust_region_run_keeps_every_step_within_the_sampled_kl_radius(task, 
     assert any(bool((h != history.theta[0]).any()) for h in history.theta[1:])
     with pytest.raises(bq.exceptions.InputDataError, match="`update`"):
         gym.train_estimator(dataclasses.replace(config, update="natural"), "mc")
+
+
+def test_a_checkpoints_fingerprint_ignores_where_the_episodes_run(task, policy):
+    """A run resumes on another episode sampler (the episodes are the same on any of them):
+    neither the sampler's backend nor its record and calls enter the fingerprint."""
+    here = gym.GymSampler(task, policy, [], tasks.samplers.InProcessSampler(task, policy))
+    there = gym.GymSampler(task, policy, None, object(), calls=7)
+    assert bq.pg.checkpoint.describe(here) == bq.pg.checkpoint.describe(there)
+    assert bq.pg.checkpoint.describe(gym.GymSampler(task, policy, seed=1)) != (
+        bq.pg.checkpoint.describe(here)
+    )
+    evaluation = gym.GymEvaluation(object(), 0, 10)
+    assert bq.pg.checkpoint.describe(evaluation) == bq.pg.checkpoint.describe(
+        gym.GymEvaluation(None, 0, 10, calls=3)
+    )
 
 
 def test_normalised_step_has_unit_length_even_for_tiny_means():

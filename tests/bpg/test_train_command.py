@@ -146,6 +146,9 @@ def test_a_gym_resume_with_other_options_is_refused_naming_them(tmp_path, monkey
     assert line.startswith(f"bpg: error: Checkpoint {tmp_path / 'checkpoint.pt'} was written by a ")
     assert "seed=0, not 3" in line
     assert _files(tmp_path) == before
+    assert cli.main([*argv, "--estimator", "bac", "--resume"]) == 2  # another stateful estimator
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert "estimators=['mc-baseline'], not ['bac']" in line, line
     # a longer run continues it
     assert cli.main([*argv, "--updates", "6", "--resume"]) == 0
     assert json.loads((tmp_path / "history.json").read_text())["completed"] == 6

@@ -214,8 +214,8 @@ BAD = {
     ),
     "train-gym-lqr-update": (
         ["train", "--task", "CartPole-v1", "--update", "natural", "--out", "{tmp}"],
-        "argument --update: natural is an update rule of the LQR; gym tasks take normalised or "
-        "trust-region",
+        "argument --update: natural is an update rule of the LQR; gym tasks take normalised, "
+        "trust-region or adam",
     ),
     "train-lqr-gym-update": (
         ["train", "--update", "trust-region", "--out", "{tmp}"],
