@@ -19,11 +19,23 @@ from bq.exceptions import InputDataError, NumericalError
 from bq.pg.batches import PathBatch
 from bq.validation import check_callable, check_int, check_real
 
-__all__ = ["KLBacktracking", "LineSearch", "PolicyDivergence"]
+__all__ = ["KLBacktracking", "LineSearch", "PolicyDivergence", "per_run"]
 
 #: ``kl(theta, new_theta, batch) -> batch``: a divergence of the policy at ``new_theta`` from
 #: the one at ``theta`` (``batch x n`` each), estimated on the paths of ``batch``
 PolicyDivergence = Callable[[Tensor, Tensor, PathBatch], Tensor]
+
+
+def per_run(value, theta: Tensor, name: str, what: str) -> Tensor:
+    """``value`` as a tensor of one ``what`` per run of ``theta`` (``batch x n``), else an
+    :class:`~bq.exceptions.InputDataError` naming ``name``, what returned it."""
+    value = torch.as_tensor(value)
+    if value.shape != theta.shape[:-1]:
+        raise InputDataError(
+            f"Expected {name} to return one {what} per run, of shape {tuple(theta.shape[:-1])}, "
+            f"got {tuple(value.shape)}."
+        )
+    return value
 
 
 class LineSearch(abc.ABC):
@@ -88,12 +100,7 @@ class KLBacktracking(LineSearch):
         return torch.where(accepted, fraction, torch.zeros_like(fraction))
 
     def _divergence(self, theta: Tensor, trial: Tensor, batch: PathBatch) -> Tensor:
-        value = torch.as_tensor(self.kl(theta, trial, batch))
-        if value.shape != theta.shape[:-1]:
-            raise InputDataError(
-                f"Expected `kl` to return one divergence per run, of shape "
-                f"{tuple(theta.shape[:-1])}, got {tuple(value.shape)}."
-            )
+        value = per_run(self.kl(theta, trial, batch), theta, "`kl`", "divergence")
         if not bool(torch.isfinite(value).all()):
             raise NumericalError("The line search's policy divergence `kl` is not finite.")
         return value

@@ -21,7 +21,7 @@ from bq.pg.checkpoint import Checkpoint, CheckpointNotFoundError, Snapshot, stat
 from bq.pg.config import AdaptiveSampleSize, FisherSource, OptimizeConfig, PathSampler
 from bq.pg.history import History
 from bq.pg.interface import GradientEstimator
-from bq.pg.line_search import LineSearch
+from bq.pg.line_search import LineSearch, per_run
 from bq.pg.posterior import GradientPosterior
 from bq.pg.updates import Conventional, HarmonicSchedule, Schedule, UpdateRule
 
@@ -207,12 +207,7 @@ def _update(config: OptimizeConfig, j: int, theta: Tensor, history: History) -> 
 
 def _line_search_factor(search, theta: Tensor, step: Tensor, batch: PathBatch) -> Tensor:
     """The fractions of ``search``, checked: one per run, each in ``[0, 1]``."""
-    factor = torch.as_tensor(search.factor(theta, step, batch))
-    if factor.shape != theta.shape[:-1]:
-        raise InputDataError(
-            f"Expected `line_search.factor` to return one fraction per run, of shape "
-            f"{tuple(theta.shape[:-1])}, got {tuple(factor.shape)}."
-        )
+    factor = per_run(search.factor(theta, step, batch), theta, "`line_search.factor`", "fraction")
     if not bool(((factor >= 0) & (factor <= 1)).all()):
         raise InputDataError(
             f"Expected `line_search.factor` to return fractions in [0, 1], got values from "
