@@ -23,6 +23,7 @@ __all__ = [
     "LQR_ESTIMATORS",
     "UPDATES",
     "Estimator",
+    "GymUpdate",
     "Update",
 ]
 
@@ -124,16 +125,6 @@ GYM_STEP_LENGTHS: dict[str, float] = {
     "bac": 0.1,
 }
 
-#: the update rules of gym tasks by command-line name: a step of fixed length along the
-#: estimate (``bpg.gym_experiments.NormalisedStep``), the natural gradient scaled to a KL
-#: radius (``bq.pg.TrustRegion``), or Adam (``bq.pg.TorchOptimizer``); ``--learning-rate`` is
-#: the step length, the radius or Adam's rate
-GYM_UPDATES: dict[str, str] = {
-    "normalised": "a step of fixed length along the estimate",
-    "trust-region": "the natural gradient scaled to a KL radius",
-    "adam": "torch's Adam on the estimate",
-}
-
 #: the KL radius of ``--update trust-region`` on gym tasks, the default of its ``--learning-rate``
 GYM_KL_RADIUS = 0.01
 
@@ -141,3 +132,53 @@ GYM_KL_RADIUS = 0.01
 #: and 0.01 on CartPole-v1 (3 seeds, 60 updates of 10 episodes), 0.01 reached 475 first for
 #: both REINFORCE with the baseline and the actor-critic (docs/environments.md)
 GYM_ADAM_RATE = 0.01
+
+
+@dataclass(frozen=True)
+class GymUpdate:
+    """An update rule of gym tasks by its command-line name.
+
+    Attributes:
+        name: The name on the command line (``trust-region``).
+        description: What it does, for the help.
+        rate: What ``--learning-rate`` is under it (``KL radius``).
+        record: What a run's ``history.json`` says of it.
+        default_rate: The default of ``--learning-rate``; ``None``: the estimator's step length
+            (:data:`GYM_STEP_LENGTHS`).
+    """
+
+    name: str
+    description: str
+    rate: str
+    record: str
+    default_rate: float | None = None
+
+
+#: the update rules of gym tasks by command-line name, the first the default: a step of fixed
+#: length along the estimate (``bpg.gym_experiments.NormalisedStep``), the natural gradient
+#: scaled to a KL radius (``bq.pg.TrustRegion``), or Adam (``bq.pg.TorchOptimizer``)
+GYM_UPDATES: dict[str, GymUpdate] = {
+    u.name: u
+    for u in (
+        GymUpdate(
+            "normalised",
+            "steps of fixed length along the estimate",
+            "step length",
+            "NormalisedStep (step length = learning_rate), constant schedule",
+        ),
+        GymUpdate(
+            "trust-region",
+            "the natural gradient scaled to a KL radius",
+            "KL radius",
+            "TrustRegion (KL radius = learning_rate), constant schedule",
+            GYM_KL_RADIUS,
+        ),
+        GymUpdate(
+            "adam",
+            "torch's Adam on the estimate",
+            "Adam's rate",
+            "TorchOptimizer(torch.optim.Adam, lr = learning_rate)",
+            GYM_ADAM_RATE,
+        ),
+    )
+}

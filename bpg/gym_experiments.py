@@ -742,16 +742,16 @@ def _update_rule(config: GymTrainConfig, name: str, estimator, policy) -> tuple:
 
 
 def default_rate(update: str, name: str) -> float:
-    """The default ``learning_rate`` of the estimator ``name`` under the update rule ``update``:
-    its step length (:data:`LEARNING_RATES`), the KL radius of a trust-region step
-    (:data:`bpg.choices.GYM_KL_RADIUS`) or Adam's rate (:data:`bpg.choices.GYM_ADAM_RATE`)."""
-    if update == "normalised":
-        return LEARNING_RATES[name]
-    return choices.GYM_KL_RADIUS if update == "trust-region" else choices.GYM_ADAM_RATE
+    """The default ``learning_rate`` of the estimator ``name`` under the update rule ``update``
+    (:data:`bpg.choices.GYM_UPDATES`): its step length (:data:`LEARNING_RATES`), the KL radius of
+    a trust-region step or Adam's rate."""
+    rate = choices.GYM_UPDATES[update].default_rate
+    return LEARNING_RATES[name] if rate is None else rate
 
 
 def rate_used(config: GymTrainConfig, name: str) -> float:
-    """The step length or KL radius that the estimator ``name`` runs with under ``config``."""
+    """The step length, KL radius or Adam's rate that the estimator ``name`` runs with under
+    ``config``."""
     if config.learning_rate is not None:
         return config.learning_rate
     return default_rate(config.update, name)
@@ -859,17 +859,9 @@ def gym_train(
         "hidden_sizes": list(config.hidden_sizes),
         "learning_rate": _rates_used(config),
         "threshold": threshold,
-        "update": _UPDATE_RECORDS[config.update],
+        "update": choices.GYM_UPDATES[config.update].record,
     }
     return out
-
-
-#: what a record says of each update rule
-_UPDATE_RECORDS = {
-    "normalised": "NormalisedStep (step length = learning_rate), constant schedule",
-    "trust-region": "TrustRegion (KL radius = learning_rate), constant schedule",
-    "adam": "TorchOptimizer(torch.optim.Adam, lr = learning_rate)",
-}
 
 
 def _rates_used(config: GymTrainConfig) -> float | dict:

@@ -190,7 +190,7 @@ def _train_gym(args: argparse.Namespace) -> int:
         how = "given by --learning-rate"
     else:
         how = f"the default of {args.estimator if args.update == 'normalised' else args.update}"
-    what = _RATE_NAMES[args.update]
+    what = choices.GYM_UPDATES[args.update].rate
     note = _Note(f"bpg: {what} {rate:g} ({how})")
     if not args.resume:  # else once the checkpoint is accepted
         note()
@@ -225,10 +225,6 @@ def _train_gym(args: argparse.Namespace) -> int:
         )
         return 130
     return 0
-
-
-#: what ``--learning-rate`` is under each update rule of gym tasks
-_RATE_NAMES = {"normalised": "step length", "trust-region": "KL radius", "adam": "Adam's rate"}
 
 
 class _Note:
@@ -493,9 +489,10 @@ def _check_train_gym(args: argparse.Namespace) -> None:
             f"{', '.join(list(choices.GYM_UPDATES)[:-1])} or {list(choices.GYM_UPDATES)[-1]}"
         )
     if args.learning_rate is not None and len(args.learning_rate) != 1:
+        rate = choices.GYM_UPDATES[args.update].rate
         raise UsageError(
-            f"argument --learning-rate: expected 1 argument (the {_RATE_NAMES[args.update]}) for "
-            f"a gym task, got {len(args.learning_rate)}"
+            f"argument --learning-rate: expected 1 argument (the {rate}) for a gym task, got "
+            f"{len(args.learning_rate)}"
         )
     check_sampler(args)
     gym_task(args.task, "--task")
@@ -590,9 +587,7 @@ def _add_train_method(train: argparse.ArgumentParser) -> None:
         choices=list(dict.fromkeys([*choices.UPDATES, *choices.GYM_UPDATES])),
         default=None,
         help=f"update rule: on the LQR {', '.join(choices.UPDATES)} (conventional; Monte Carlo "
-        "takes conventional steps only); on gym tasks normalised (the default: steps of fixed "
-        "length along the estimate), trust-region (the natural gradient scaled to a KL "
-        "radius) or adam (torch's Adam on the estimate)",
+        f"takes conventional steps only); on gym tasks {_gym_update_help()}",
     )
     train.add_argument(
         "--fisher",
@@ -663,12 +658,22 @@ def _add_train_run(train: argparse.ArgumentParser) -> None:
     )
 
 
+def _gym_update_help() -> str:
+    """The help of the gym update rules, from :data:`bpg.choices.GYM_UPDATES`."""
+    parts = [
+        f"{u.name} ({'the default: ' if k == 0 else ''}{u.description})"
+        for k, u in enumerate(choices.GYM_UPDATES.values())
+    ]
+    return ", ".join(parts[:-1]) + f" or {parts[-1]}"
+
+
 def _gym_step_help() -> str:
     """The help of the gym default step length, in values."""
     lengths = choices.GYM_STEP_LENGTHS
-    radius = (
-        f"or, with --update trust-region, its KL radius (default {choices.GYM_KL_RADIUS:g}), "
-        f"with --update adam, Adam's rate (default {choices.GYM_ADAM_RATE:g})"
+    others = [u for u in choices.GYM_UPDATES.values() if u.default_rate is not None]
+    radius = "or, " + ", ".join(
+        f"with --update {u.name}, {'its ' if k == 0 else ''}{u.rate} (default {u.default_rate:g})"
+        for k, u in enumerate(others)
     )
     if len(set(lengths.values())) == 1:
         (value,) = set(lengths.values())
