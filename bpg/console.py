@@ -30,6 +30,7 @@ __all__ = [
     "env_id",
     "gym_task",
     "integer",
+    "number",
     "one_line",
     "real",
     "report_json",
@@ -95,6 +96,17 @@ def real(minimum: float = 0.0, strict: bool = True) -> Callable[[str], float]:
         return value
 
     return parse
+
+
+def number(text: str) -> float:
+    """A parser ``type``: any finite number (a return threshold may be negative)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
 
 
 def task_id(text: str) -> str:

@@ -580,7 +580,10 @@ class GymTrainConfig:
     information of the steps, :func:`step_fisher`, as the actor-critic does).
     ``learning_rate`` overrides the default (:func:`default_rate`) for every estimator;
     ``evaluation_episodes > 0`` adds the mean return of that many fresh episodes (no scores)
-    after every update; ``threshold`` defaults to the env's ``spec.reward_threshold``.
+    after every update; ``threshold`` defaults to the env's ``spec.reward_threshold``. With
+    ``env_steps`` the training of an estimator ends after the update at which every seed has
+    run that many environment steps (a budget, as RL benchmarks count), ``num_updates`` being
+    then the most it runs.
 
     The episodes run in process, on ``async_envs`` subprocesses (gymnasium's ``AsyncVectorEnv``)
     or on ``workers`` Ray actors (joining the cluster at ``address``); the results are the same
@@ -598,6 +601,7 @@ class GymTrainConfig:
     threshold: float | None = None
     seed: int = 0
     update: str = "normalised"
+    env_steps: int | None = None
     workers: int = 0
     async_envs: int = 0
     address: str | None = None
@@ -632,6 +636,12 @@ def _check_train_config(config: GymTrainConfig) -> None:
     ):
         if not isinstance(value, int) or value < minimum:
             raise InputDataError(f"Expected `{name}` an integer >= {minimum}, got {value!r}.")
+    if config.env_steps is not None and (
+        not isinstance(config.env_steps, int) or config.env_steps < 1
+    ):
+        raise InputDataError(
+            f"Expected `env_steps` an integer >= 1 or None, got {config.env_steps!r}."
+        )
     rate = config.learning_rate
     if rate is not None and not (math.isfinite(rate) and rate > 0):
         raise InputDataError(f"Expected `learning_rate` a finite number > 0, got {rate!r}.")
@@ -704,6 +714,7 @@ def train_estimator(
             checkpoint_every=checkpoint_every,
             resume=resume,
             fingerprint=train_fingerprint(config, name),
+            until=None if config.env_steps is None else _budget_spent(record, config.env_steps),
         )
     finally:
         episodes.close()
@@ -716,6 +727,20 @@ def train_estimator(
         "evaluation": torch.stack(history.expected_return) if evaluate is not None else None,
     }
     return history, records
+
+
+def _budget_spent(record: list, env_steps: int):
+    """``until(history)`` of ``bq.pg.optimize``: whether every run's episodes of the completed
+    updates (the sampler's ``record``) add up to ``env_steps`` environment steps."""
+
+    def spent(history: bq.pg.History) -> bool:
+        done = record[: history.completed]
+        if not done:
+            return False
+        steps = torch.stack([lengths for _, lengths in done]).sum(dim=(0, -1))
+        return bool((steps >= env_steps).all())
+
+    return spent
 
 
 #: the solve of the trust-region step on gym tasks: TRPO's (Stable-Baselines3's defaults are
@@ -760,9 +785,9 @@ def rate_used(config: GymTrainConfig, name: str) -> float:
 def train_fingerprint(config: GymTrainConfig, name: str) -> dict:
     """What decides the result of :func:`train_estimator` with the estimator ``name``, as a
     checkpoint stores it and a resume compares it: the configuration without the fields that
-    say where the episodes run (:data:`SAMPLER_FIELDS`), how many updates (a resume may go
-    further) and the threshold (which only the summary reads)."""
-    ignored = (*SAMPLER_FIELDS, "num_updates", "threshold")
+    say where the episodes run (:data:`SAMPLER_FIELDS`), how many updates or environment steps
+    (a resume may go further) and the threshold (which only the summary reads)."""
+    ignored = (*SAMPLER_FIELDS, "num_updates", "env_steps", "threshold")
     fields = {k: v for k, v in asdict(config).items() if k not in ignored}
     return fields | {"estimators": [name], "hidden_sizes": list(config.hidden_sizes)}
 

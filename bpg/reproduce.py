@@ -18,7 +18,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from bpg.choices import GYM_ESTIMATORS
+from bpg.choices import GYM_ESTIMATORS, GYM_UPDATES
 from bpg.console import (
     Parser,
     Progress,
@@ -28,6 +28,7 @@ from bpg.console import (
     env_id,
     gym_task,
     integer,
+    number,
     real,
     report_json,
     writable_file,
@@ -57,8 +58,14 @@ OPTIONS: dict[str, dict] = {
     "--updates": {"type": integer(1)},
     "--sample-size": {"type": int, "choices": [5, 10, 20, 40]},
     "--reward-noise": {"type": real()},
+    "--update": {"choices": list(GYM_UPDATES)},
+    "--env-steps": {"type": integer(1), "metavar": "N"},
+    "--threshold": {"type": number, "metavar": "RETURN"},
     "--no-plot": {"action": "store_true", "default": False},
 }
+
+#: the most updates of ``reproduce gym-train --env-steps N`` without ``--updates``
+GYM_MAX_UPDATES = 10_000
 
 #: the options of where the episodes run (:func:`bpg.console.add_sampler_options`)
 SAMPLER = ("--workers", "--address", "--async-envs")
@@ -176,7 +183,10 @@ def _gym_train(args: argparse.Namespace, out_dir: Path) -> dict:
         async_envs=args.async_envs,
         address=args.address,
     )
-    given = {"seeds": args.seeds, "num_updates": args.updates}
+    given = {"seeds": args.seeds, "num_updates": args.updates, "update": args.update}
+    given |= {"env_steps": args.env_steps, "threshold": args.threshold}
+    if args.env_steps is not None and args.updates is None:  # the budget decides
+        given["num_updates"] = GYM_MAX_UPDATES
     given["estimators"] = None if args.estimators is None else _unique(args.estimators)
     config = dataclasses.replace(config, **{k: v for k, v in given.items() if v is not None})
     with Progress("update") as progress:
@@ -307,7 +317,12 @@ EXPERIMENTS: dict[str, Experiment] = {
                 "--env": "gymnasium id, required (e.g. CartPole-v1)",
                 "--seeds": "independent training runs (default 5)",
                 "--estimators": f"estimators (default mc bac), {_ESTIMATORS}",
-                "--updates": "policy updates of every run (default 200)",
+                "--updates": "policy updates of every run (default 200; at most "
+                f"{GYM_MAX_UPDATES} with a budget of env steps)",
+                "--update": "the update rule of every estimator (default normalised)",
+                "--env-steps": "a budget: every estimator trains until each seed has run N "
+                "environment steps",
+                "--threshold": "the return to reach (default: the env's reward_threshold)",
                 **dict.fromkeys(SAMPLER, ""),
                 "--no-plot": _PLOT,
             },

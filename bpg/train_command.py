@@ -22,6 +22,7 @@ from bpg.console import (
     check_sampler,
     gym_task,
     integer,
+    number,
     real,
     report_json,
     task_id,
@@ -181,6 +182,8 @@ def _train_gym(args: argparse.Namespace) -> int:
         learning_rate=args.learning_rate[0] if args.learning_rate else None,
         seed=args.seed,
         update=args.update,
+        env_steps=args.env_steps,
+        threshold=args.threshold,
         workers=args.workers,
         async_envs=args.async_envs,
         address=args.address,
@@ -399,7 +402,12 @@ _NOT_ON_LQR = {
     "--workers": _LQR_PATHS,
     "--async-envs": "the LQR is not a gymnasium env",
     "--address": _LQR_PATHS,
+    "--env-steps": "the LQR's paths have a fixed length; use --updates",
+    "--threshold": "the LQR's training reports its expected cost, not a return to reach",
 }
+
+#: the most updates of a gym run with ``--env-steps`` and no ``--updates``
+ENV_STEPS_MAX_UPDATES = 10_000
 
 #: the options of ``bpg train`` that gym tasks do not take, and why
 _NOT_ON_GYM = {
@@ -420,6 +428,9 @@ def check(args: argparse.Namespace) -> None:
     args.estimator = (
         args.estimator or choices.DEFAULT_ESTIMATOR["lqr" if args.task == "lqr" else "gym"]
     )
+    if args.updates is None:
+        budget = args.task != "lqr" and args.env_steps is not None
+        args.updates = ENV_STEPS_MAX_UPDATES if budget else 100
     if args.task != "lqr":
         _check_train_gym(args)
         return
@@ -607,7 +618,6 @@ def _add_train_run(train: argparse.ArgumentParser) -> None:
         help="paths (episodes on gym tasks) per update (10); the default learning rates of lqr "
         "depend on it",
     )
-    train.add_argument("--updates", type=_positive, default=100, help="policy updates (100)")
     train.add_argument("--runs", type=_positive, default=1, help="independent runs, batched (1)")
     train.add_argument("--seed", type=_seed, default=0, help="random seed (0)")
     train.add_argument(
@@ -658,6 +668,32 @@ def _add_train_run(train: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_train_budget(train: argparse.ArgumentParser) -> None:
+    """How long a run trains (updates, or a gym run's environment steps), and the return its
+    summary looks for."""
+    train.add_argument(
+        "--updates",
+        type=_positive,
+        default=None,
+        help=f"policy updates (100; with --env-steps at most {ENV_STEPS_MAX_UPDATES})",
+    )
+    train.add_argument(
+        "--env-steps",
+        type=_positive,
+        default=None,
+        metavar="N",
+        help="gym tasks: a budget, train until every run has taken N environment steps",
+    )
+    train.add_argument(
+        "--threshold",
+        type=number,
+        default=None,
+        metavar="RETURN",
+        help="gym tasks: the return to reach; the summary reports the environment steps until "
+        "an update's episodes first average it (default: the env's reward_threshold)",
+    )
+
+
 def _gym_update_help() -> str:
     """The help of the gym update rules, from :data:`bpg.choices.GYM_UPDATES`."""
     parts = [
@@ -689,3 +725,4 @@ def add_arguments(train: argparse.ArgumentParser) -> None:
     """The options of ``bpg train``."""
     _add_train_method(train)
     _add_train_run(train)
+    _add_train_budget(train)

@@ -259,8 +259,8 @@ class Checkpoint:
         if snapshot.update % self.every == 0:
             self.save(snapshot, history)
 
-    def at_end(self, snapshot: Snapshot, history: History, num_updates: int) -> None:
+    def at_end(self, snapshot: Snapshot, history: History) -> None:
         """Save the end of the run unless :meth:`after_update` just did (for a longer resumed
         run)."""
-        if num_updates % self.every != 0:
+        if snapshot.update % self.every != 0:
             self.save(snapshot, history)

@@ -116,6 +116,7 @@ class OptimizeConfig:
     callback: Callable[[int, object], None] | None = None
     covariance: str = "full"
     line_search: LineSearch | None = None
+    until: Callable[[object], bool] | None = None
 
     def __post_init__(self) -> None:
         check_callable(self.sampler, "sampler")
@@ -140,6 +141,7 @@ class OptimizeConfig:
         if not isinstance(self.resume, bool):
             raise InputDataError(f"Expected `resume` to be a bool, got {self.resume!r}.")
         check_callable(self.callback, "callback", optional=True)
+        check_callable(self.until, "until", optional=True)
         if self.line_search is not None and not isinstance(self.line_search, LineSearch):
             raise UnsupportedError(
                 "Expected `line_search` to be a bq.pg.LineSearch or None, got "

@@ -57,6 +57,7 @@ def optimize(
     callback: Callable[[int, History], None] | None = None,
     covariance: str = "full",
     line_search: LineSearch | None = None,
+    until: Callable[[History], bool] | None = None,
 ) -> History:
     r"""Policy-gradient ascent (or descent) with a gradient estimator: Algorithm 2.
 
@@ -104,6 +105,12 @@ def optimize(
         line_search: shortens each run's step after the estimate (a
             :class:`~bq.pg.LineSearch`, e.g. :class:`~bq.pg.KLBacktracking` with a trust-region
             step), seeing the parameters, the step and the batch of the estimate.
+        until: ``until(history) -> bool``, asked before every update (a resumed run asks it
+            first on the restored history): the loop ends early once it answers ``True`` (a
+            budget of environment steps, a target return); ``num_updates`` is then the most
+            it runs.
+            The condition is not part of the checkpoint's fingerprint: a resumed run may end
+            at another one.
 
     The keywords are checked, all before any work, by the :class:`~bq.pg.config.OptimizeConfig`
     they build; :func:`run` is the loop.
@@ -134,6 +141,7 @@ def optimize(
         callback=callback,
         covariance=covariance,
         line_search=line_search,
+        until=until,
     )
     return run(config)
 
@@ -168,12 +176,14 @@ def run(config: OptimizeConfig) -> History:
         snapshot = Snapshot.take(0, config.generator, parts)
     try:
         for j in range(snapshot.update, config.num_updates):
+            if config.until is not None and config.until(history):
+                break
             theta = _update(config, j, theta, history)
             snapshot = Snapshot.take(j + 1, config.generator, parts)  # update j is complete
             checkpoint.after_update(snapshot, history)
             if config.callback is not None:
                 config.callback(j, history)
-        checkpoint.at_end(snapshot, history, config.num_updates)
+        checkpoint.at_end(snapshot, history)
     except KeyboardInterrupt:
         history.truncate(snapshot.update)  # an update cut short leaves no trace
         history.interrupted = True

@@ -12,7 +12,7 @@ import torch
 
 import bq
 import tasks
-from bpg import cli
+from bpg import choices, cli, reproduce
 from bpg import gym_experiments as gym
 
 HIDDEN = (8,)
@@ -311,6 +311,40 @@ def test_cli_reproduce_gym_train(tmp_path, monkeypatch, capsys):
     assert cli.main(argv) == 0
     out = json.loads(path.read_text())
     assert list(out["curves"]) == ["MC-baseline"] and out["config"]["num_updates"] == 3
+
+
+def test_an_env_steps_budget_ends_each_estimator_once_every_seed_has_spent_it():
+    config = gym.GymTrainConfig(
+        estimators=("mc",), seeds=2, sample_size=2, num_updates=50, hidden_sizes=HIDDEN
+    )
+    full = gym.gym_train(dataclasses.replace(config, num_updates=12))
+    steps = torch.tensor(full["curves"]["MC"]["per_seed"]["env_steps"])  # seeds x updates
+    budget = int(steps[:, 3].max())  # both seeds have spent it after update 4, not before
+    out = gym.gym_train(dataclasses.replace(config, env_steps=budget))
+    curve = out["curves"]["MC"]
+    first = int((steps >= budget).all(0).nonzero()[0, 0]) + 1
+    assert curve["completed"] == first and not out["interrupted"]
+    assert curve["per_seed"]["env_steps"] == steps[:, :first].tolist()  # the same updates
+    assert out["config"]["env_steps"] == budget
+    with pytest.raises(bq.exceptions.InputDataError, match="`env_steps` an integer >= 1"):
+        gym.gym_train(dataclasses.replace(config, env_steps=0))
+
+
+def test_cli_reproduce_gym_train_takes_the_update_the_budget_and_the_threshold(
+    tmp_path, monkeypatch
+):
+    tiny = functools.partial(gym.GymTrainConfig, sample_size=2, hidden_sizes=HIDDEN)
+    monkeypatch.setattr(gym, "GymTrainConfig", tiny)
+    path = tmp_path / "t.json"
+    argv = ["reproduce", "gym-train", "--env", "Pendulum-v1", "--seeds", "1", "--no-plot"]
+    argv += ["--estimators", "mc-baseline", "--update", "adam", "--env-steps", "700"]
+    assert cli.main([*argv, "--threshold", "-1200", "--json", str(path)]) == 0
+    out = json.loads(path.read_text())
+    assert out["config"]["update"] == choices.GYM_UPDATES["adam"].record
+    assert out["config"]["env_steps"] == 700 and out["threshold"] == -1200.0
+    assert out["config"]["num_updates"] == reproduce.GYM_MAX_UPDATES
+    assert out["curves"]["MC-baseline"]["completed"] == 2  # 200-step episodes, 2 per update
+    assert out["median_steps_to_threshold"]["MC-baseline"] == 400
 
 
 @pytest.mark.parametrize(

@@ -354,6 +354,18 @@ def test_the_config_records_the_values_used(tmp_path, capsys):
     capsys.readouterr()
 
 
+def test_a_budget_of_env_steps_and_a_threshold_of_ones_own(tmp_path, capsys):
+    record = _gym_record(tmp_path, "--env-steps", "60", "--threshold", "12", "--updates", "40")
+    steps = record["curves"]["MC"]["per_seed"]["env_steps"][0]
+    assert steps[-1] >= 60 and (len(steps) == 1 or steps[-2] < 60)  # stops once spent
+    assert record["threshold"] == record["config"]["threshold"] == 12.0
+    assert record["config"]["env_steps"] == 60
+    returns = record["curves"]["MC"]["per_seed"]["return"][0]
+    hit = next((n for n, r in zip(steps, returns, strict=True) if r >= 12), None)
+    assert record["steps_to_threshold"]["MC"] == [hit]
+    capsys.readouterr()
+
+
 def test_the_gym_figure_marks_every_update_and_says_when_it_was_interrupted(tmp_path, capsys):
     from bpg import gym_experiments as gym
 

@@ -171,6 +171,26 @@ BAD = {
         ["train", "--workers", "2"],
         "argument --workers: does not apply to --task lqr",
     ),
+    "train-env-steps-lqr": (
+        ["train", "--env-steps", "1000"],
+        "argument --env-steps: does not apply to --task lqr",
+    ),
+    "train-threshold-lqr": (
+        ["train", "--threshold", "-200"],
+        "argument --threshold: does not apply to --task lqr",
+    ),
+    "train-threshold-word": (
+        ["train", "--task", "CartPole-v1", "--threshold", "high"],
+        "argument --threshold: expected a finite number, got 'high'",
+    ),
+    "reproduce-env-steps-zero": (
+        ["reproduce", "gym-train", "--env", "CartPole-v1", "--env-steps", "0"],
+        "argument --env-steps: expected an integer >= 1, got '0'",
+    ),
+    "reproduce-update-not-gym-train": (
+        ["reproduce", "fig3", "--update", "adam"],
+        "argument --update: applies to `reproduce gym-train` only, not fig3",
+    ),
     "train-async-envs-lqr": (
         ["train", "--async-envs", "2"],
         "argument --async-envs: does not apply to --task lqr",

@@ -186,6 +186,29 @@ def test_checkpoint_resume_continues_to_the_same_result(tmp_path):
     )
 
 
+def test_until_ends_the_loop_early_on_the_same_path(tmp_path):
+    full = optimize(num_updates=12)
+    seen = []
+
+    def five_done(history):
+        seen.append(history.completed)
+        return history.completed >= 5
+
+    checkpoint = tmp_path / "state.pt"
+    early = optimize(num_updates=12, until=five_done, checkpoint=checkpoint, checkpoint_every=4)
+    assert early.completed == 5 and not early.interrupted and seen == [0, 1, 2, 3, 4, 5]
+    torch.testing.assert_close(torch.stack(early.theta), torch.stack(full.theta[:6]))
+    # the end is saved although 5 is no multiple of 4; a resume asks `until` first
+    again = optimize(num_updates=12, until=five_done, checkpoint=checkpoint, resume=True)
+    assert again.completed == 5
+    longer = optimize(num_updates=12, checkpoint=checkpoint, resume=True)
+    torch.testing.assert_close(torch.stack(longer.theta), torch.stack(full.theta))
+    none = optimize(num_updates=12, until=lambda history: True)
+    assert none.completed == 0 and len(none.theta) == 1
+    with pytest.raises(bq.exceptions.UnsupportedError, match="`until`"):
+        optimize(num_updates=1, until=5)
+
+
 class CountingSampler(BanditSampler):
     """A sampler with a state: the ``k``-th call draws from a generator seeded by ``k`` (the
     loop's generator unused), as the gym sampler seeds its episodes by its calls."""
