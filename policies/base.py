@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import abc
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor, nn
@@ -27,6 +28,22 @@ class Policy(nn.Module, abc.ABC):
     @abc.abstractmethod
     def sample(self, states: Tensor, generator: torch.Generator | None = None) -> Tensor:
         """Draw actions (``... x A``) for ``... x S`` states."""
+
+    def sample_each(self, states: Tensor, generators: Sequence[torch.Generator]) -> Tensor:
+        """One action per row of ``K x S`` states, row ``i`` drawn with ``generators[i]``:
+        ``K x A``, row ``i`` bit for bit ``sample(states[i:i + 1], generators[i])``.
+
+        The episode samplers step several episodes at once with it, each episode keeping its own
+        generator (:mod:`tasks.episodes`). This default calls :meth:`sample` once per row; a
+        policy whose :meth:`sample` is invariant to the batch it evaluates (as the MLP
+        policies' are) overrides it with one evaluation of all rows.
+        """
+        if states.dim() != 2 or len(generators) != states.shape[0]:
+            raise InputDataError(
+                f"Expected `states` of shape `K x S` and K generators, got states of shape "
+                f"{tuple(states.shape)} and {len(generators)} generators."
+            )
+        return torch.cat([self.sample(states[i : i + 1], g) for i, g in enumerate(generators)])
 
     def forward(self, states: Tensor, actions: Tensor) -> Tensor:
         return self.log_prob(states, actions)

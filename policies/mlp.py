@@ -131,6 +131,50 @@ class _MLPPolicy(Policy):
             h = act(functional.linear(h, layer.weight, layer.bias))
         return functional.linear(h, last.weight, last.bias)
 
+    def _net_rows(self, states: Tensor) -> Tensor:
+        """:meth:`_net` on ``K x obs`` states, every row's output bit for bit the same whatever
+        the other rows: row-wise products summed over each row, where a matrix product's
+        rounding depends on the rows beside it. The draws of :meth:`sample` and
+        :meth:`sample_each` use it, so that episodes stepped together act as episodes stepped
+        one by one."""
+        act = ACTIVATIONS[self.activation]
+        *hidden, last = self.layers
+        h = states
+        for layer in hidden:
+            h = act((h.unsqueeze(-2) * layer.weight).sum(-1) + layer.bias)
+        return (h.unsqueeze(-2) * last.weight).sum(-1) + last.bias
+
+    def _draw(self, output: Tensor, generator: torch.Generator | None) -> Tensor:
+        """Actions ``N x A`` from the network's ``N x output_dim`` outputs, with ``generator``."""
+        raise NotImplementedError
+
+    def sample(self, states: Tensor, generator: torch.Generator | None = None) -> Tensor:
+        """Draw actions ``... x A`` (no graph) for ``... x obs`` states, seeded by
+        ``generator`` (the rows in order)."""
+        check_generator(generator)
+        states = self._check_states(states)
+        lead = states.shape[:-1]
+        with torch.no_grad():
+            output = self._net_rows(states.reshape(-1, self.observation_dim))
+            drawn = self._draw(output, generator)
+        return drawn.reshape(*lead, drawn.shape[-1])
+
+    def sample_each(self, states: Tensor, generators) -> Tensor:
+        """One action per row of ``K x obs`` states, row ``i`` drawn with ``generators[i]``,
+        from one evaluation of the network for all rows; row ``i`` is bit for bit
+        ``sample(states[i:i + 1], generators[i])`` (see :meth:`policies.Policy.sample_each`)."""
+        states = self._check_states(states)
+        if states.dim() != 2 or len(generators) != states.shape[0]:
+            raise InputDataError(
+                f"Expected `states` of shape `K x {self.observation_dim}` and K generators, got "
+                f"states of shape {_shape(states)} and {len(generators)} generators."
+            )
+        for generator in generators:
+            check_generator(generator)
+        with torch.no_grad():
+            output = self._net_rows(states)
+            return torch.cat([self._draw(output[i : i + 1], g) for i, g in enumerate(generators)])
+
     # --- checks ----------------------------------------------------------------------------
     def _check_states(self, states, values: bool = True) -> Tensor:
         like = self.layers[0].weight
@@ -359,17 +403,13 @@ class CategoricalMLPPolicy(_MLPPolicy):
         log_p = torch.log_softmax(self._net(states), -1)
         return log_p.gather(-1, actions.long()).squeeze(-1)
 
-    def sample(self, states: Tensor, generator: torch.Generator | None = None) -> Tensor:
-        """Draw action indices ``... x 1`` (floats of the policy's dtype, no graph) for
-        ``... x obs`` states; ``torch.multinomial`` with ``generator``, so a seed fixes them."""
-        check_generator(generator)
-        states = self._check_states(states)
-        with torch.no_grad():
-            probs = torch.softmax(self._net(states), -1).reshape(-1, self.num_actions)
-            if probs.shape[0] == 0:
-                return states.new_zeros((*states.shape[:-1], 1))
-            draws = torch.multinomial(probs, 1, generator=generator)
-        return draws.to(states.dtype).reshape(*states.shape[:-1], 1)
+    def _draw(self, output: Tensor, generator: torch.Generator | None) -> Tensor:
+        """Action indices ``N x 1`` (floats of the policy's dtype): ``torch.multinomial`` of
+        the softmax, with ``generator``, so a seed fixes them."""
+        if output.shape[0] == 0:
+            return output.new_zeros((0, 1))
+        probs = torch.softmax(output, -1)
+        return torch.multinomial(probs, 1, generator=generator).to(output.dtype)
 
 
 class GaussianMLPPolicy(_MLPPolicy):
@@ -461,14 +501,9 @@ class GaussianMLPPolicy(_MLPPolicy):
         z = (actions - self._net(states)) * torch.exp(-self.log_std)
         return (-0.5 * z.square() - self.log_std - _LOG_SQRT_2PI).sum(-1)
 
-    def sample(self, states: Tensor, generator: torch.Generator | None = None) -> Tensor:
-        """Draw unbounded actions ``... x action_dim`` (no graph) for ``... x obs`` states,
-        seeded by ``generator``."""
-        check_generator(generator)
-        states = self._check_states(states)
-        with torch.no_grad():
-            mean = self._net(states)
-            return mean + self.log_std.exp() * standard_normal(mean.shape, mean, generator)
+    def _draw(self, output: Tensor, generator: torch.Generator | None) -> Tensor:
+        """Unbounded actions ``N x action_dim`` about the means ``output``, with ``generator``."""
+        return output + self.log_std.exp() * standard_normal(output.shape, output, generator)
 
 
 __all__ = ["ACTIVATIONS", "CategoricalMLPPolicy", "GaussianMLPPolicy"]

@@ -3,7 +3,7 @@
 from tasks import samplers
 from tasks.bandit import Bandit
 from tasks.base import Task
-from tasks.episodes import episode_seeds, run_episode
+from tasks.episodes import episode_seeds, run_episode, run_episodes
 from tasks.gym import GymTask
 from tasks.lqr import LQR, fit_lqr
 from tasks.rollout import Paths, rollout
@@ -19,6 +19,7 @@ __all__ = [
     "mountain_car_task",
     "rollout",
     "run_episode",
+    "run_episodes",
     "samplers",
 ]
 

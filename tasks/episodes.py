@@ -21,7 +21,7 @@ from bq.exceptions import InputDataError
 from bq.validation import check_int
 from tasks.rollout import Paths, unflatten_paths
 
-__all__ = ["EpisodeRecorder", "collate_episodes", "episode_seeds", "run_episode"]
+__all__ = ["EpisodeRecorder", "collate_episodes", "episode_seeds", "run_episode", "run_episodes"]
 
 #: episode seeds are non-negative integers below this bound (63 bits: a torch seed and a numpy one)
 SEED_BOUND = 2**63
@@ -107,10 +107,18 @@ class EpisodeRecorder:
         array = np.asarray(observation, dtype=self.task.observation_space.dtype)
         return self.task.record_observation(array[None], self.dtype)
 
+    def state(self) -> Tensor:
+        """The policy's input at the last observation, ``1 x S``."""
+        return self.task.features(self.observations[-1])
+
     def act(self, policy):
         """Draw the next action; return what the environment is stepped with."""
-        state = self.task.features(self.observations[-1])
-        action = policy.sample(state, generator=self.generator)
+        return self.take(policy.sample(self.state(), generator=self.generator))
+
+    def take(self, action: Tensor):
+        """Record the ``1 x A`` action drawn with :attr:`generator` for :meth:`state` (by
+        :meth:`act`, or by ``policy.sample_each`` for several episodes at once); return what
+        the environment is stepped with."""
         if not self.actions:
             expected = (1, self.task.action_dim)
             if not isinstance(action, Tensor) or tuple(action.shape) != expected:
@@ -169,6 +177,33 @@ def run_episode(task, env, policy, seed: int, scores: bool = True) -> dict[str, 
             observation, reward, terminated, truncated, _ = env.step(episode.act(policy))
             episode.record(observation, reward, terminated, truncated)
     return episode.result(policy, scores)
+
+
+def run_episodes(task, envs, policy, seeds, scores: bool = True) -> list[dict[str, Tensor]]:
+    """Episodes of ``task`` under ``policy``, one per seed, stepped together: ``envs[i]`` (one
+    gymnasium environment per episode) runs the episode of ``seeds[i]``, and every step
+    evaluates the policy once for the episodes still running (``policy.sample_each``), each
+    drawing with its own generator. Each episode is bit for bit :func:`run_episode`'s.
+
+    Returns one :meth:`EpisodeRecorder.result` per seed.
+    """
+    if len(envs) < len(seeds):
+        raise InputDataError(f"Expected an environment per episode: {len(seeds)}, got {len(envs)}.")
+    dtype = next(iter(policy.parameters())).dtype
+    episodes = [EpisodeRecorder(task, seed, dtype) for seed in seeds]
+    for env, episode in zip(envs, episodes, strict=False):
+        observation, _ = env.reset(seed=episode.env_seed)
+        episode.start(observation)
+    live = list(range(len(episodes)))
+    with torch.no_grad():
+        while live:
+            states = torch.cat([episodes[i].state() for i in live])
+            actions = policy.sample_each(states, [episodes[i].generator for i in live])
+            for row, i in enumerate(live):
+                step = envs[i].step(episodes[i].take(actions[row : row + 1]))
+                episodes[i].record(*step[:4])
+            live = [i for i in live if not episodes[i].done]
+    return [episode.result(policy, scores) for episode in episodes]
 
 
 def collate_episodes(episodes: Sequence[dict[str, Tensor]], shape: tuple[int, ...]) -> Paths:

@@ -1,17 +1,24 @@
-"""Episodes one after another in this process, in one environment kept between calls."""
+"""Episodes in this process, each policy's episodes stepped together, in environments kept
+between calls."""
 
 from __future__ import annotations
 
+import itertools
+
 from torch import Tensor
 
-from tasks.episodes import run_episode
+from tasks.episodes import run_episodes
 from tasks.samplers.base import EpisodeSampler
 
 __all__ = ["InProcessSampler"]
 
 
 class InProcessSampler(EpisodeSampler):
-    """The reference sampler: every episode in this process, in turn, in one environment.
+    """The reference sampler: every episode in this process.
+
+    The episodes of one row of ``theta`` are stepped together, one environment each
+    (:func:`tasks.episodes.run_episodes`): every step evaluates the policy once for all of them
+    (``policy.sample_each``), and each episode still comes out bit for bit as run alone.
 
     Args:
         task: a :class:`~tasks.GymTask`.
@@ -30,20 +37,20 @@ class InProcessSampler(EpisodeSampler):
 
     def __init__(self, task, policy) -> None:
         super().__init__(task, policy)
-        self._env = None
+        self._envs: list = []
 
     def _run(self, theta: Tensor, jobs, scores: bool):
-        if self._env is None:
-            self._env = self.task.make_env()
-        out, row = [], None
-        for b, seed in jobs:
-            if b != row:
-                self.policy.theta, row = theta[b], b
-            out.append(run_episode(self.task, self._env, self.policy, seed, scores))
+        out = []
+        for b, group in itertools.groupby(jobs, key=lambda job: job[0]):
+            seeds = [seed for _, seed in group]
+            while len(self._envs) < len(seeds):
+                self._envs.append(self.task.make_env())
+            self.policy.theta = theta[b]
+            out += run_episodes(self.task, self._envs, self.policy, seeds, scores)
         return out
 
     def close(self) -> None:
-        if self._env is not None:
-            self._env.close()
-            self._env = None
+        for env in self._envs:
+            env.close()
+        self._envs = []
         super().close()

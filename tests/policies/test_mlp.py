@@ -9,7 +9,10 @@ import pickle
 
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
+from bq.exceptions import InputDataError
 from policies import CategoricalMLPPolicy, GaussianMLPPolicy, Policy
 
 F64 = torch.float64
@@ -261,3 +264,37 @@ def test_hidden_sizes_and_activations():
         s, a = _data(policy, (2, 3))
         expected = _autograd(policy, policy.log_prob(s[1], a[1]).sum())
         torch.testing.assert_close(policy.path_scores(s, a)[1], expected, rtol=1e-12, atol=1e-12)
+
+
+# --- several episodes' draws at once -------------------------------------------------------------
+@settings(max_examples=40, deadline=None)
+@given(
+    rows=st.integers(1, 40),
+    width=st.integers(1, 70),
+    depth=st.integers(0, 2),
+    gaussian=st.booleans(),
+    seed=st.integers(0, 2**16),
+)
+def test_each_rows_draw_is_the_draw_of_that_row_alone(rows, width, depth, gaussian, seed):
+    hidden = (width,) * depth
+    kind = GaussianMLPPolicy if gaussian else CategoricalMLPPolicy
+    policy = _perturbed(kind(5, 3, hidden_sizes=hidden, generator=_seed(seed)), seed=seed + 1)
+    states = 2 * torch.randn(rows, 5, generator=_seed(seed + 2), dtype=F64)
+    together = policy.sample_each(states, [_seed(seed + 3 + i) for i in range(rows)])
+    for i in range(rows):  # bit for bit: the network's rows do not see each other
+        alone = policy.sample(states[i : i + 1], _seed(seed + 3 + i))
+        assert torch.equal(together[i : i + 1], alone)
+    output = policy._net_rows(states)  # the same network as the one differentiated
+    torch.testing.assert_close(output, policy._net(states), rtol=1e-12, atol=1e-12)
+
+
+def test_sample_each_names_what_it_expected():
+    policy = _categorical()
+    with pytest.raises(InputDataError, match="K generators"):
+        policy.sample_each(torch.zeros(3, 4, dtype=F64), [_seed(0)])
+    with pytest.raises(InputDataError, match="K generators"):
+        Policy.sample_each(policy, torch.zeros(3, 4, dtype=F64), [_seed(0)])
+    states = torch.randn(4, 4, generator=_seed(1), dtype=F64)
+    generators = [_seed(i) for i in range(4)]
+    default = Policy.sample_each(policy, states, generators)  # one sample() per row
+    assert torch.equal(default, policy.sample_each(states, [_seed(i) for i in range(4)]))

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 import tasks
 from bq.exceptions import InputDataError, UnsupportedError
-from policies import LinearGaussianPolicy
+from policies import LinearGaussianPolicy, Policy
 from policies.mlp import CategoricalMLPPolicy, GaussianMLPPolicy
 from tasks.episodes import SEED_BOUND, collate_episodes
 from tests.tasks._paths import assert_same_paths
@@ -233,3 +233,43 @@ def test_a_policy_with_the_wrong_actions_is_named(cartpole):
         pytest.raises(InputDataError, match="Discrete"),
     ):
         sampler.sample(policy.theta, tasks.episode_seeds(0, 0, 3))
+
+
+@pytest.mark.parametrize("task_name", ["cartpole", "pendulum"])
+def test_episodes_stepped_together_are_the_episodes_run_alone(task_name, request):
+    task = request.getfixturevalue(task_name)
+    policy = _perturbed_policy(task)
+    seeds = tasks.episode_seeds(3, 1, 6)
+    envs = [task.make_env() for _ in seeds]
+    together = tasks.run_episodes(task, envs, policy, seeds)
+    env = task.make_env()
+    for seed, episode in zip(seeds, together, strict=True):
+        alone = tasks.run_episode(task, env, policy, seed)
+        assert all(torch.equal(episode[k], alone[k]) for k in alone)
+    with pytest.raises(InputDataError, match="an environment per episode: 6, got 2"):
+        tasks.run_episodes(task, envs[:2], policy, seeds)
+
+
+class _OneRowAtATime(GaussianMLPPolicy):
+    """A policy with the interface's own ``sample_each``: one ``sample`` per row."""
+
+    sample_each = Policy.sample_each
+
+
+def test_a_policy_without_its_own_sample_each_steps_together_too(pendulum):
+    policy = _OneRowAtATime(3, 1, hidden_sizes=(4,), generator=torch.Generator().manual_seed(2))
+    seeds = tasks.episode_seeds(0, 0, 3)
+    together = tasks.run_episodes(pendulum, [pendulum.make_env() for _ in seeds], policy, seeds)
+    for seed, episode in zip(seeds, together, strict=True):
+        alone = tasks.run_episode(pendulum, pendulum.make_env(), policy, seed)
+        assert all(torch.equal(episode[k], alone[k]) for k in alone)
+
+
+def _perturbed_policy(task):
+    """An MLP policy far from its initial near-uniform output: long, varied episodes."""
+    policy = _policy(task)
+    theta = policy.theta
+    policy.theta = theta + 0.7 * torch.randn(
+        theta.shape, generator=torch.Generator().manual_seed(5)
+    )
+    return policy
