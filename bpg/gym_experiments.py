@@ -265,27 +265,34 @@ TRAINING_BAC = {
 
 
 def make_estimator(
-    name: str, time_limit: int | None = None, training: bool = False
+    name: str, time_limit: int | None = None, training: bool = False, discount: float = 1.0
 ) -> bq.pg.GradientEstimator:
     """An estimator by name: ``mc``, ``mc-baseline``, ``model1``, ``model2`` or ``bac``.
 
     Models 1 and 2 take their Fisher information from the steps (:func:`step_fisher`, given by
     :func:`fisher_source` or :func:`estimate`). The actor-critic takes the env's ``time_limit``
     (the steps left join its state kernel's inputs on batches an episode of which reached it)
-    and, with ``training``, the cheaper options :data:`TRAINING_BAC`.
+    and, with ``training``, the cheaper options :data:`TRAINING_BAC`. ``discount < 1`` is the
+    discount of the per-step estimators' returns to go (``mc-baseline``, ``bac``); the others,
+    which see whole paths' returns, refuse it.
     """
     if name not in ESTIMATORS:
         raise InputDataError(f"Expected `estimator` to be one of {list(ESTIMATORS)}, got {name!r}.")
+    if discount != 1.0 and not choices.ESTIMATORS[name].needs_steps:
+        raise InputDataError(
+            f"Expected `discount` 1 for the estimator {name!r}, which sees whole paths' returns "
+            f"(a discount applies to mc-baseline and bac), got {discount!r}."
+        )
     if name == "mc":
         return bq.pg.MonteCarlo()
     if name == "mc-baseline":
-        return bq.pg.MonteCarloBaseline(discount=1.0)
+        return bq.pg.MonteCarloBaseline(discount=discount)
     if name == "model1":  # the journal's models (their calibration is measured on the LQR)
         return bq.pg.Model1(noise_model="homoscedastic")
     if name == "model2":
         return bq.pg.Model2(noise_model="homoscedastic")
     options = TRAINING_BAC if training else {}
-    return bq.pg.BayesianActorCritic(discount=1.0, time_limit=time_limit, **options)
+    return bq.pg.BayesianActorCritic(discount=discount, time_limit=time_limit, **options)
 
 
 def fisher_source(theta: Tensor, batch: bq.pg.PathBatch):
@@ -583,7 +590,8 @@ class GymTrainConfig:
     after every update; ``threshold`` defaults to the env's ``spec.reward_threshold``. With
     ``env_steps`` the training of an estimator ends after the update at which every seed has
     run that many environment steps (a budget, as RL benchmarks count), ``num_updates`` being
-    then the most it runs.
+    then the most it runs. ``discount`` is that of the per-step estimators' returns to go
+    (:func:`make_estimator`).
 
     The episodes run in process, on ``async_envs`` subprocesses (gymnasium's ``AsyncVectorEnv``)
     or on ``workers`` Ray actors (joining the cluster at ``address``); the results are the same
@@ -602,6 +610,7 @@ class GymTrainConfig:
     seed: int = 0
     update: str = "normalised"
     env_steps: int | None = None
+    discount: float = 1.0
     workers: int = 0
     async_envs: int = 0
     address: str | None = None
@@ -642,6 +651,10 @@ def _check_train_config(config: GymTrainConfig) -> None:
         raise InputDataError(
             f"Expected `env_steps` an integer >= 1 or None, got {config.env_steps!r}."
         )
+    if not (isinstance(config.discount, float | int) and 0 < config.discount <= 1):
+        raise InputDataError(f"Expected `discount` in (0, 1], got {config.discount!r}.")
+    for name in config.estimators:
+        make_estimator(name, discount=config.discount)  # refuses a discount it cannot take
     rate = config.learning_rate
     if rate is not None and not (math.isfinite(rate) and rate > 0):
         raise InputDataError(f"Expected `learning_rate` a finite number > 0, got {rate!r}.")
@@ -686,7 +699,7 @@ def train_estimator(
         ]
     )
     record: list = []
-    estimator = make_estimator(name, task.horizon, training=True)
+    estimator = make_estimator(name, task.horizon, training=True, discount=config.discount)
     rate, update, fisher, search = _update_rule(config, name, estimator, policy)
     episodes = episode_sampler(task, policy, config.workers, config.async_envs, config.address)
     sampler = GymSampler(task, policy, record, episodes, seed=config.seed)
@@ -788,6 +801,8 @@ def train_fingerprint(config: GymTrainConfig, name: str) -> dict:
     say where the episodes run (:data:`SAMPLER_FIELDS`), how many updates or environment steps
     (a resume may go further) and the threshold (which only the summary reads)."""
     ignored = (*SAMPLER_FIELDS, "num_updates", "env_steps", "threshold")
+    if config.discount == 1.0:  # so that checkpoints written before the option resume
+        ignored = (*ignored, "discount")
     fields = {k: v for k, v in asdict(config).items() if k not in ignored}
     return fields | {"estimators": [name], "hidden_sizes": list(config.hidden_sizes)}
 

@@ -330,6 +330,23 @@ def test_an_env_steps_budget_ends_each_estimator_once_every_seed_has_spent_it():
         gym.gym_train(dataclasses.replace(config, env_steps=0))
 
 
+def test_a_discount_reaches_the_per_step_estimators_and_is_refused_by_the_others():
+    assert gym.make_estimator("bac", discount=0.9).discount == 0.9
+    assert gym.make_estimator("mc-baseline", discount=0.9).discount == 0.9
+    for name in ("mc", "model1", "model2"):
+        with pytest.raises(bq.exceptions.InputDataError, match="`discount` 1 for the estimator"):
+            gym.make_estimator(name, discount=0.9)
+    config = gym.GymTrainConfig(estimators=("mc-baseline",), num_updates=1, seeds=1)
+    with pytest.raises(bq.exceptions.InputDataError, match=r"`discount` in \(0, 1\]"):
+        gym.gym_train(dataclasses.replace(config, discount=0.0))
+    with pytest.raises(bq.exceptions.InputDataError, match="estimator 'mc'"):
+        gym.gym_train(dataclasses.replace(config, estimators=("mc",), discount=0.9))
+    assert "discount" not in gym.train_fingerprint(config, "mc-baseline")  # older checkpoints
+    assert (
+        gym.train_fingerprint(dataclasses.replace(config, discount=0.9), "bac")["discount"] == 0.9
+    )
+
+
 def test_cli_reproduce_gym_train_takes_the_update_the_budget_and_the_threshold(
     tmp_path, monkeypatch
 ):
