@@ -32,6 +32,7 @@ from bq.pg.updates import (
     SignalToNoise,
     TorchOptimizer,
     TrustRegion,
+    UncertaintyAware,
     UpdateRule,
     VarianceScaled,
 )
@@ -65,6 +66,7 @@ __all__ = [
     "StepEstimator",
     "TorchOptimizer",
     "TrustRegion",
+    "UncertaintyAware",
     "UpdateRule",
     "VarianceScaled",
     "damped_empirical_fisher",

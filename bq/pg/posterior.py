@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable
 
 import torch
@@ -87,6 +88,18 @@ class GradientPosterior(Posterior):
     def mean(self) -> Tensor:
         """The ``batch x n`` posterior mean."""
         return self._mean
+
+    def with_mean(self, mean: Tensor) -> GradientPosterior:
+        """This posterior with another ``batch x n`` mean: the same covariance, Fisher
+        information and the rest (an update rule that adjusts the mean hands it on so)."""
+        if not isinstance(mean, Tensor) or mean.shape != self._mean.shape:
+            got = tuple(mean.shape) if isinstance(mean, Tensor) else type(mean).__name__
+            raise InputDataError(
+                f"Expected a mean of shape {tuple(self._mean.shape)} (this posterior's), got {got}."
+            )
+        other = copy.copy(self)
+        other._mean = mean
+        return other
 
     @property
     def batch_shape(self) -> torch.Size:

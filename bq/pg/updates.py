@@ -29,8 +29,10 @@ __all__ = [
     "SignalToNoise",
     "TorchOptimizer",
     "TrustRegion",
+    "UncertaintyAware",
     "UpdateRule",
     "VarianceScaled",
+    "top_eigenpairs",
 ]
 
 
@@ -338,3 +340,101 @@ class TorchOptimizer(UpdateRule):
         with torch.no_grad():
             self._shadow.copy_(state["shadow"])
         self._optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))
+
+
+class UncertaintyAware(UpdateRule):
+    r"""UAPG's uncertainty-aware rule on the posterior mean, then ``base`` (Akella et al., 2021).
+
+    With :math:`\lambda_1 \ge \dots \ge \lambda_k` the ``rank`` largest eigenvalues of the
+    posterior covariance and :math:`V` their eigenvectors, the mean :math:`m` becomes
+
+    .. math::
+        \tilde m = m + V \left(\sqrt{\lambda_k / \Lambda} - I\right) V^\top m,
+
+    its components along the :math:`k` most uncertain directions shrunk to the uncertainty of the
+    :math:`k`-th, the others kept; ``base`` (a fixed-length step, Adam through
+    :class:`TorchOptimizer`, a trust region, ...) then takes :math:`\tilde m` as the gradient.
+    The eigenpairs come from the covariance's operator (never formed dense) by ``power_steps``
+    subspace iterations from a fixed Gaussian start of ``rank + oversampling`` columns, so the
+    rule is deterministic; the base's state is the rule's (:meth:`state_dict`).
+
+    Args:
+        base: the rule that takes the shrunk mean (default :class:`Conventional`).
+        rank: :math:`k`, the directions shrunk, an integer >= 2 (at 1 nothing would change).
+        oversampling: extra columns of the subspace iteration.
+        power_steps: its iterations.
+
+    Raises:
+        UnsupportedError: ``base`` is not an :class:`UpdateRule`.
+        InputDataError: a bad ``rank``, ``oversampling`` or ``power_steps``.
+    """
+
+    def __init__(
+        self,
+        base: UpdateRule | None = None,
+        *,
+        rank: int = 10,
+        oversampling: int = 10,
+        power_steps: int = 4,
+    ) -> None:
+        base = Conventional() if base is None else base
+        if not isinstance(base, UpdateRule):
+            raise UnsupportedError(
+                f"Expected `base` to be a bq.pg.UpdateRule, got {type(base).__name__}."
+            )
+        self.base = base
+        self.rank = check_int(rank, "rank", minimum=2)
+        self.oversampling = check_int(oversampling, "oversampling", minimum=0)
+        self.power_steps = check_int(power_steps, "power_steps", minimum=1)
+
+    def shrunk_mean(self, posterior: GradientPosterior) -> Tensor:
+        """:math:`\\tilde m`, ``batch x n``."""
+        mean = _check_posterior(posterior).mean
+        n = mean.shape[-1]
+        rank = min(self.rank, n)
+        values, vectors = top_eigenpairs(
+            posterior.covariance_operator, rank, self.oversampling, self.power_steps
+        )
+        values = values.clamp_min(0.0)
+        floor = values[..., -1:]  # the k-th largest
+        factor = torch.where(values > 0, (floor / values.clamp_min(1e-300)).sqrt(), 1.0)
+        along = (vectors.mT @ mean.unsqueeze(-1)).squeeze(-1)  # batch x k
+        return mean + (vectors @ ((factor - 1.0) * along).unsqueeze(-1)).squeeze(-1)
+
+    def direction(self, posterior: GradientPosterior) -> Tensor:
+        return self.base.direction(posterior.with_mean(self.shrunk_mean(posterior)))
+
+    def state_dict(self) -> dict:
+        """The base rule's state (``{}`` for a rule without one)."""
+        state = getattr(self.base, "state_dict", None)
+        return {"base": state()} if callable(state) else {}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore what :meth:`state_dict` returned into the base rule."""
+        load = getattr(self.base, "load_state_dict", None)
+        if callable(load) and "base" in state:
+            load(state["base"])
+
+    def __repr__(self) -> str:
+        return f"UncertaintyAware({self.base!r}, rank={self.rank})"
+
+
+def top_eigenpairs(
+    operator, rank: int, oversampling: int = 10, power_steps: int = 4
+) -> tuple[Tensor, Tensor]:
+    """The ``rank`` largest eigenvalues (descending, ``batch x rank``) and eigenvectors
+    (``batch x n x rank``) of a symmetric positive semi-definite ``batch x n x n`` operator (a
+    tensor or a ``linear_operator`` operator: only its products are used), by subspace
+    iteration from a Gaussian start drawn from a generator seeded with 0 (deterministic)."""
+    n = operator.shape[-1]
+    width = min(n, rank + oversampling)
+    generator = torch.Generator().manual_seed(0)
+    dtype, device = operator.dtype, operator.device
+    start = torch.randn(n, width, generator=generator, dtype=dtype).to(device)
+    basis = torch.linalg.qr(operator @ start.expand(*operator.shape[:-2], n, width)).Q
+    for _ in range(power_steps - 1):
+        basis = torch.linalg.qr(operator @ basis).Q
+    small = basis.mT @ (operator @ basis)
+    values, vectors = torch.linalg.eigh(0.5 * (small + small.mT))
+    order = values.flip(-1)[..., :rank], vectors.flip(-1)[..., :rank]
+    return order[0], basis @ order[1]

@@ -67,6 +67,57 @@ def test_a_trust_region_step_meets_its_kl_radius(mean, root, radius):
     torch.testing.assert_close(cosine[nonzero], torch.ones_like(cosine[nonzero]))
 
 
+def test_the_uncertainty_aware_rule_shrinks_the_most_uncertain_directions_to_the_kth():
+    """Against the closed form on a known eigenbasis: the components along the ``k`` largest
+    eigenvalues scaled by ``sqrt(lambda_k / lambda_i)``, the rest kept; then the base rule."""
+    q = torch.linalg.qr(torch.randn(6, 6, generator=torch.Generator().manual_seed(3), dtype=F64)).Q
+    values = torch.tensor([16.0, 9.0, 4.0, 1.0, 0.25, 0.01], dtype=F64)
+    cov = (q * values) @ q.mT
+    mean = torch.tensor([[1.0, -2.0, 0.5, 3.0, -1.0, 2.0], [0.0] * 6], dtype=F64)
+    fisher = torch.eye(6, dtype=F64).expand(2, 6, 6)
+    post = bq.pg.GradientPosterior(mean, cov.expand(2, 6, 6), fisher, 10)
+    along = mean @ q  # components in the eigenbasis
+    factor = torch.tensor([(4 / 16) ** 0.5, (4 / 9) ** 0.5, 1.0, 1.0, 1.0, 1.0], dtype=F64)
+    expected = (along * factor) @ q.mT
+    rule = bq.pg.UncertaintyAware(rank=3)
+    torch.testing.assert_close(rule.shrunk_mean(post), expected, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(rule.direction(post), expected, rtol=1e-10, atol=1e-12)
+    natural = bq.pg.UncertaintyAware(bq.pg.TrustRegion(0.02), rank=3).direction(post)
+    torch.testing.assert_close(natural, bq.pg.TrustRegion(0.02).direction(post.with_mean(expected)))
+    # the eigenpairs from the operator's products only, the lazy covariance of a GradientPosterior
+    lazy = bq.pg.GradientPosterior(mean, post.covariance_operator, fisher, 10)
+    torch.testing.assert_close(rule.shrunk_mean(lazy), expected, rtol=1e-10, atol=1e-12)
+    values_found, _ = bq.pg.updates.top_eigenpairs(cov, 3)
+    torch.testing.assert_close(values_found, values[:3])
+    with pytest.raises(bq.exceptions.InputDataError, match="`rank`"):
+        bq.pg.UncertaintyAware(rank=1)
+    with pytest.raises(bq.exceptions.UnsupportedError, match="`base`"):
+        bq.pg.UncertaintyAware("adam")
+    with pytest.raises(bq.exceptions.InputDataError, match="a mean of shape"):
+        post.with_mean(torch.zeros(6, dtype=F64))
+
+
+def test_the_uncertainty_aware_rule_carries_its_bases_state(tmp_path):
+    """With Adam as the base, a resumed run continues Adam's moments: the uninterrupted path."""
+    adam = lambda: bq.pg.TorchOptimizer(lambda p: torch.optim.Adam(p, lr=0.05))  # noqa: E731
+    kwargs = dict(learning_rate=1.0, schedule=bq.pg.ConstantSchedule(), num_updates=6)
+    full = optimize(update=bq.pg.UncertaintyAware(adam(), rank=2), **kwargs)
+    checkpoint = tmp_path / "state.pt"
+
+    def interrupt(j, history):
+        if j == 3:
+            raise KeyboardInterrupt
+
+    rule = bq.pg.UncertaintyAware(adam(), rank=2)
+    optimize(update=rule, checkpoint=checkpoint, checkpoint_every=1, callback=interrupt, **kwargs)
+    assert set(rule.state_dict()) == {"base"}
+    resumed = optimize(
+        update=bq.pg.UncertaintyAware(adam(), rank=2), checkpoint=checkpoint, resume=True, **kwargs
+    )
+    torch.testing.assert_close(torch.stack(resumed.theta), torch.stack(full.theta))
+    assert bq.pg.UncertaintyAware(rank=2).state_dict() == {}
+
+
 def test_a_trust_region_step_refuses_a_bad_radius_and_a_posterior_without_fisher():
     for bad in (0.0, -1.0, float("nan"), float("inf"), "0.1"):
         with pytest.raises(bq.exceptions.InputDataError, match="`max_kl`"):
