@@ -17,14 +17,18 @@ __all__ = [
     "FISHER_SOURCES",
     "GYM_ADAM_RATE",
     "GYM_ESTIMATORS",
+    "GYM_FALLBACK",
     "GYM_KL_RADIUS",
+    "GYM_PRESETS",
     "GYM_STEP_LENGTHS",
     "GYM_UPDATES",
     "LQR_ESTIMATORS",
     "UPDATES",
     "Estimator",
+    "GymPreset",
     "GymUpdate",
     "Update",
+    "gym_preset",
 ]
 
 
@@ -182,3 +186,52 @@ GYM_UPDATES: dict[str, GymUpdate] = {
         ),
     )
 }
+
+
+@dataclass(frozen=True)
+class GymPreset:
+    """What ``bpg train --task ID`` runs with on one environment, for the options not given.
+
+    Attributes:
+        estimator: The estimator (``--estimator``).
+        update: The update rule (``--update``, a name of :data:`GYM_UPDATES`).
+        learning_rate: Its step length, KL radius or rate (``--learning-rate`` under that rule;
+            under another rule, that rule's default).
+        sample_size: Episodes per update (``--sample-size``).
+        discount: The discount of the per-step estimators' returns to go (``--discount``).
+        measured: The measurement that chose it (docs/benchmarks.md).
+    """
+
+    estimator: str
+    update: str
+    learning_rate: float
+    sample_size: int
+    discount: float = 1.0
+    measured: str = ""
+
+
+#: the configuration of a gym task without a preset: the actor-critic's fixed-length steps
+GYM_FALLBACK = GymPreset(
+    "bac", "normalised", GYM_STEP_LENGTHS["bac"], 10, 1.0, "the first gym training, untuned"
+)
+
+#: the recommended configuration per environment, chosen by ``benchmarks/bench_rl.py``
+#: (docs/benchmarks.md, "Policy optimisation against PPO"), the default of ``bpg train --task
+#: ID``; other environments take :data:`GYM_FALLBACK`
+GYM_PRESETS: dict[str, GymPreset] = {
+    "CartPole-v1": GymPreset(
+        "bac",
+        "adam",
+        0.01,
+        5,
+        1.0,
+        "5 seeds: a median of 21,624 environment steps to 475, against 26,168 for PPO (zoo); "
+        "of Adam's rates 0.005, 0.01, 0.015 and 0.02 at 5, 8 and 10 episodes per update, the "
+        "fastest that holds 475",
+    ),
+}
+
+
+def gym_preset(env_id: str) -> GymPreset:
+    """The preset of the gymnasium environment ``env_id`` (:data:`GYM_FALLBACK` without one)."""
+    return GYM_PRESETS.get(env_id, GYM_FALLBACK)

@@ -591,7 +591,9 @@ class GymTrainConfig:
     ``env_steps`` the training of an estimator ends after the update at which every seed has
     run that many environment steps (a budget, as RL benchmarks count), ``num_updates`` being
     then the most it runs. ``discount`` is that of the per-step estimators' returns to go
-    (:func:`make_estimator`).
+    (:func:`make_estimator`). ``uncertainty_rank = k > 0`` shrinks the posterior mean along the
+    ``k`` most uncertain directions of the covariance before the update rule
+    (:class:`bq.pg.UncertaintyAware`, UAPG's rule).
 
     The episodes run in process, on ``async_envs`` subprocesses (gymnasium's ``AsyncVectorEnv``)
     or on ``workers`` Ray actors (joining the cluster at ``address``); the results are the same
@@ -611,6 +613,7 @@ class GymTrainConfig:
     update: str = "normalised"
     env_steps: int | None = None
     discount: float = 1.0
+    uncertainty_rank: int = 0
     workers: int = 0
     async_envs: int = 0
     address: str | None = None
@@ -640,6 +643,7 @@ def _check_train_config(config: GymTrainConfig) -> None:
         ("sample_size", config.sample_size, 2),
         ("num_updates", config.num_updates, 1),
         ("evaluation_episodes", config.evaluation_episodes, 0),
+        ("uncertainty_rank", config.uncertainty_rank, 0),
         ("workers", config.workers, 0),
         ("async_envs", config.async_envs, 0),
     ):
@@ -762,6 +766,15 @@ TRUST_REGION = {"damping": 0.1, "cg_iterations": 10}
 
 
 def _update_rule(config: GymTrainConfig, name: str, estimator, policy) -> tuple:
+    """:func:`_base_rule`, its rule shrunk by :class:`bq.pg.UncertaintyAware` with
+    ``config.uncertainty_rank > 0``."""
+    rate, update, fisher, search = _base_rule(config, name, estimator, policy)
+    if config.uncertainty_rank > 0:
+        update = bq.pg.UncertaintyAware(update, rank=config.uncertainty_rank)
+    return rate, update, fisher, search
+
+
+def _base_rule(config: GymTrainConfig, name: str, estimator, policy) -> tuple:
     """``(learning_rate, update rule, Fisher source or None, line search or None)`` of
     ``bq.pg.optimize`` for the estimator ``name`` under ``config``. A trust-region step takes its
     radius, a learning rate of 1 and TRPO's backtracking on the batch's sampled KL
@@ -801,8 +814,9 @@ def train_fingerprint(config: GymTrainConfig, name: str) -> dict:
     say where the episodes run (:data:`SAMPLER_FIELDS`), how many updates or environment steps
     (a resume may go further) and the threshold (which only the summary reads)."""
     ignored = (*SAMPLER_FIELDS, "num_updates", "env_steps", "threshold")
-    if config.discount == 1.0:  # so that checkpoints written before the option resume
-        ignored = (*ignored, "discount")
+    for key, off in (("discount", 1.0), ("uncertainty_rank", 0)):
+        if getattr(config, key) == off:  # so that checkpoints written before the option resume
+            ignored = (*ignored, key)
     fields = {k: v for k, v in asdict(config).items() if k not in ignored}
     return fields | {"estimators": [name], "hidden_sizes": list(config.hidden_sizes)}
 

@@ -9,6 +9,7 @@ command line before any work (:class:`~bpg.console.UsageError` naming the option
 from __future__ import annotations
 
 import argparse
+import math
 import shlex
 import sys
 import time
@@ -33,6 +34,19 @@ from bpg.console import (
 __all__ = ["add_arguments", "check", "plot_history", "run"]
 
 _positive = integer(1)
+
+
+def _discount(text: str) -> float:
+    """A parser ``type``: a discount in ``(0, 1]``."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not 0 < value <= 1:  # also nan
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}")
+    return value
+
+
 _seed = integer(0, 2**63 - 1)
 
 
@@ -179,22 +193,18 @@ def _train_gym(args: argparse.Namespace) -> int:
         sample_size=args.sample_size,
         num_updates=args.updates,
         hidden_sizes=tuple(args.hidden or (32, 32)),
-        learning_rate=args.learning_rate[0] if args.learning_rate else None,
+        learning_rate=args.learning_rate[0] if args.learning_rate else args.preset_rate,
         seed=args.seed,
         update=args.update,
         env_steps=args.env_steps,
+        discount=args.discount,
+        uncertainty_rank=args.uncertainty_rank,
         threshold=args.threshold,
         workers=args.workers,
         async_envs=args.async_envs,
         address=args.address,
     )
-    rate = gym.rate_used(config, args.estimator)
-    if args.learning_rate is not None:
-        how = "given by --learning-rate"
-    else:
-        how = f"the default of {args.estimator if args.update == 'normalised' else args.update}"
-    what = choices.GYM_UPDATES[args.update].rate
-    note = _Note(f"bpg: {what} {rate:g} ({how})")
+    note = _Note(_gym_rate_line(args, gym.rate_used(config, args.estimator)))
     if not args.resume:  # else once the checkpoint is accepted
         note()
     trained = {}
@@ -228,6 +238,17 @@ def _train_gym(args: argparse.Namespace) -> int:
         )
         return 130
     return 0
+
+
+def _gym_rate_line(args: argparse.Namespace, rate: float) -> str:
+    """The line that says which step length, KL radius or rate a gym run uses, and why."""
+    if args.learning_rate is not None:
+        how = "given by --learning-rate"
+    elif args.preset_rate is not None:
+        how = f"the preset of {args.task}" if args.task in choices.GYM_PRESETS else "the default"
+    else:
+        how = f"the default of {args.estimator if args.update == 'normalised' else args.update}"
+    return f"bpg: {choices.GYM_UPDATES[args.update].rate} {rate:g} ({how})"
 
 
 class _Note:
@@ -404,7 +425,12 @@ _NOT_ON_LQR = {
     "--address": _LQR_PATHS,
     "--env-steps": "the LQR's paths have a fixed length; use --updates",
     "--threshold": "the LQR's training reports its expected cost, not a return to reach",
+    "--discount": "the LQR's cost is undiscounted",
+    "--uncertainty-rank": "the LQR's rules are --update var and snr",
 }
+
+#: the paths per update of an LQR run without ``--sample-size``
+LQR_SAMPLE_SIZE = 10
 
 #: the most updates of a gym run with ``--env-steps`` and no ``--updates``
 ENV_STEPS_MAX_UPDATES = 10_000
@@ -425,9 +451,9 @@ def _refuse_given(args: argparse.Namespace, refused: dict[str, str]) -> None:
 
 def check(args: argparse.Namespace) -> None:
     """The checks of ``bpg train`` that need more than one option, before any work."""
-    args.estimator = (
-        args.estimator or choices.DEFAULT_ESTIMATOR["lqr" if args.task == "lqr" else "gym"]
-    )
+    if args.task == "lqr":
+        args.estimator = args.estimator or choices.DEFAULT_ESTIMATOR["lqr"]
+        args.sample_size = args.sample_size or LQR_SAMPLE_SIZE
     if args.updates is None:
         budget = args.task != "lqr" and args.env_steps is not None
         args.updates = ENV_STEPS_MAX_UPDATES if budget else 100
@@ -489,11 +515,35 @@ def _check_estimator_options(args: argparse.Namespace, estimator: choices.Estima
         )
 
 
+def _apply_preset(args: argparse.Namespace, preset: choices.GymPreset) -> None:
+    """The options not given take the task's preset (:func:`bpg.choices.gym_preset`): its
+    estimator, update rule, episodes per update and discount, and its learning rate under its
+    own update rule (``args.preset_rate``; ``None`` under another, whose default applies)."""
+    args.estimator = args.estimator or preset.estimator
+    args.update = args.update or preset.update
+    args.sample_size = args.sample_size or preset.sample_size
+    if args.discount is None:
+        steps = choices.ESTIMATORS[args.estimator].needs_steps
+        args.discount = preset.discount if steps else 1.0
+    same = args.update == preset.update and args.learning_rate is None
+    args.preset_rate = preset.learning_rate if same else None
+
+
 def _check_train_gym(args: argparse.Namespace) -> None:
     if args.policy == "linear":
         _refuse_given(args, {"--policy": "gym tasks take an mlp policy"})
     _refuse_given(args, _NOT_ON_GYM)
-    args.update = args.update or "normalised"
+    _apply_preset(args, choices.gym_preset(args.task))
+    if args.uncertainty_rank == 1:
+        raise UsageError(
+            "argument --uncertainty-rank: expected 0 (off) or an integer >= 2 (along one "
+            "direction the rule changes nothing), got 1"
+        )
+    if args.discount != 1.0 and not choices.ESTIMATORS[args.estimator].needs_steps:
+        raise UsageError(
+            f"argument --discount: does not apply to --estimator {args.estimator} (it sees whole "
+            "episodes' returns; a discount applies to bac and mc-baseline)"
+        )
     if args.update not in choices.GYM_UPDATES:
         raise UsageError(
             f"argument --update: {args.update} is an update rule of the LQR; gym tasks take "
@@ -502,7 +552,8 @@ def _check_train_gym(args: argparse.Namespace) -> None:
     if args.learning_rate is not None and len(args.learning_rate) != 1:
         rate = choices.GYM_UPDATES[args.update].rate
         raise UsageError(
-            f"argument --learning-rate: expected 1 argument (the {rate}) for a gym task, got "
+            f"argument --learning-rate: expected 1 argument ({rate} under --update "
+            f"{args.update}) for a gym task, got "
             f"{len(args.learning_rate)}"
         )
     check_sampler(args)
@@ -569,7 +620,8 @@ def _add_train_method(train: argparse.ArgumentParser) -> None:
         type=task_id,
         default="lqr",
         metavar="TASK",
-        help="lqr, or a registered gymnasium id such as CartPole-v1 (lqr)",
+        help="lqr, or a registered gymnasium id such as CartPole-v1 (lqr); on a gym task the "
+        f"options not given take its preset: {_presets_help()}",
     )
     train.add_argument(
         "--policy",
@@ -609,14 +661,35 @@ def _add_train_method(train: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_train_gym_method(train: argparse.ArgumentParser) -> None:
+    """What a gym run's estimate and step take beside the estimator and the rule."""
+    train.add_argument(
+        "--discount",
+        type=_discount,
+        default=None,
+        metavar="GAMMA",
+        help="gym tasks: the discount in (0, 1] of the returns to go of bac and mc-baseline "
+        "(the preset's; 1 for the other estimators, which refuse another)",
+    )
+    train.add_argument(
+        "--uncertainty-rank",
+        type=integer(0),
+        default=0,
+        metavar="K",
+        help="gym tasks: shrink the posterior mean along its K most uncertain directions to the "
+        "uncertainty of the K-th before the update (UAPG's rule, bq.pg.UncertaintyAware; 0: "
+        "off, the default)",
+    )
+
+
 def _add_train_run(train: argparse.ArgumentParser) -> None:
     """How long ``bpg train`` runs, where, and what it writes."""
     train.add_argument(
         "--sample-size",
         type=integer(2),
-        default=10,
-        help="paths (episodes on gym tasks) per update (10); the default learning rates of lqr "
-        "depend on it",
+        default=None,
+        help=f"paths (episodes on gym tasks) per update (lqr {LQR_SAMPLE_SIZE}, its default "
+        "learning rates depend on it; gym tasks: the preset's)",
     )
     train.add_argument("--runs", type=_positive, default=1, help="independent runs, batched (1)")
     train.add_argument("--seed", type=_seed, default=0, help="random seed (0)")
@@ -694,6 +767,17 @@ def _add_train_budget(train: argparse.ArgumentParser) -> None:
     )
 
 
+def _presets_help() -> str:
+    """The presets of :data:`bpg.choices.GYM_PRESETS`, and the configuration of the others."""
+
+    def one(p: choices.GymPreset) -> str:
+        rate = f"{choices.GYM_UPDATES[p.update].rate} {p.learning_rate:g}"
+        return f"{p.estimator}, {p.update} ({rate}), {p.sample_size} episodes per update"
+
+    named = [f"{env} {one(p)}" for env, p in choices.GYM_PRESETS.items()]
+    return "; ".join([*named, f"other envs {one(choices.GYM_FALLBACK)}"])
+
+
 def _gym_update_help() -> str:
     """The help of the gym update rules, from :data:`bpg.choices.GYM_UPDATES`."""
     parts = [
@@ -724,5 +808,6 @@ def _gym_step_help() -> str:
 def add_arguments(train: argparse.ArgumentParser) -> None:
     """The options of ``bpg train``."""
     _add_train_method(train)
+    _add_train_gym_method(train)
     _add_train_run(train)
     _add_train_budget(train)

@@ -188,7 +188,7 @@ def test_cli_train_with_adam(tmp_path, capsys):
     argv = ["train", "--task", "CartPole-v1", "--hidden", "8", "--estimator", "mc-baseline"]
     argv += ["--update", "adam", "--updates", "3", "--sample-size", "3"]
     assert cli.main([*argv, "--out", str(tmp_path)]) == 0
-    assert capsys.readouterr().err.startswith("bpg: Adam's rate 0.01 (the default of adam)\n")
+    assert capsys.readouterr().err.startswith("bpg: Adam's rate 0.01 (the preset of CartPole-v1)\n")
     record = json.loads((tmp_path / "history.json").read_text())
     assert record["config"]["update"] == "TorchOptimizer(torch.optim.Adam, lr = learning_rate)"
     assert record["learning_rate"] == {"MC-baseline": 0.01}

@@ -238,7 +238,8 @@ def test_train_help_speaks_of_values_not_of_the_source(capsys):
     assert "bpg.gym_experiments" not in text and "LEARNING_RATES" not in text
     assert "one step length for gym tasks (default 0.1 for every estimator)" in text
     assert "default: model1 on lqr, bac on gym tasks" in text
-    assert "the default learning rates of lqr depend on it" in text  # --sample-size
+    assert "(lqr 10, its default learning rates depend on it" in text  # --sample-size
+    assert "CartPole-v1 bac, adam (Adam's rate 0.01), 5 episodes per update" in text  # presets
     assert "at the tabulated sample size nearest --sample-size" in text  # --learning-rate
     options = text.split("options:", 1)[1]
 
@@ -315,6 +316,7 @@ def test_a_resumed_run_says_its_learning_rates_once_the_checkpoint_is_accepted(t
 )
 def test_every_gym_run_says_its_step_length_first(tmp_path, capsys, extra, line):
     argv = ["train", "--task", "CartPole-v1", "--estimator", "mc", "--hidden", "4"]
+    argv += ["--update", "normalised"]  # not the preset's
     argv += ["--updates", "1", "--sample-size", "2", "--eval-episodes", "0"]
     assert cli.main([*argv, "--out", str(tmp_path), *extra]) == 0
     err = capsys.readouterr().err
@@ -324,6 +326,7 @@ def test_every_gym_run_says_its_step_length_first(tmp_path, capsys, extra, line)
 # --- what the tables, the figures and the records say --------------------------------------------
 def _gym_record(tmp_path, *extra) -> dict:
     argv = ["train", "--task", "CartPole-v1", "--estimator", "mc", "--hidden", "4"]
+    argv += ["--update", "normalised"]  # not the preset's
     argv += ["--updates", "3", "--sample-size", "2", "--eval-episodes", "0", *extra]
     assert cli.main([*argv, "--out", str(tmp_path)]) == 0
     return json.loads((tmp_path / "history.json").read_text())
@@ -352,6 +355,32 @@ def test_the_config_records_the_values_used(tmp_path, capsys):
     given = _gym_record(tmp_path / "given", "--learning-rate", "0.05")
     assert given["config"]["learning_rate"] == given["learning_rate"]["MC"] == 0.05
     capsys.readouterr()
+
+
+def test_a_gym_task_with_a_preset_runs_it_for_the_options_not_given(tmp_path, capsys):
+    from bpg import choices
+
+    preset = choices.GYM_PRESETS["CartPole-v1"]
+    argv = ["train", "--task", "CartPole-v1", "--hidden", "4", "--updates", "1"]
+    assert cli.main([*argv, "--eval-episodes", "0", "--out", str(tmp_path)]) == 0
+    record = json.loads((tmp_path / "history.json").read_text())
+    assert record["config"]["estimators"] == [preset.estimator]
+    assert record["config"]["update"] == choices.GYM_UPDATES[preset.update].record
+    assert record["config"]["learning_rate"] == preset.learning_rate
+    assert record["sample_size"] == preset.sample_size
+    assert capsys.readouterr().err.startswith("bpg: Adam's rate 0.01 (the preset of CartPole-v1)")
+    # an option given replaces the preset's; another rule takes that rule's own default
+    argv += ["--update", "trust-region", "--sample-size", "3", "--discount", "0.99"]
+    assert cli.main([*argv, "--eval-episodes", "0", "--out", str(tmp_path / "tr")]) == 0
+    record = json.loads((tmp_path / "tr" / "history.json").read_text())
+    assert record["config"]["learning_rate"] == choices.GYM_KL_RADIUS
+    assert record["sample_size"] == 3 and record["config"]["discount"] == 0.99
+    assert "(the default of trust-region)" in capsys.readouterr().err
+    assert choices.gym_preset("Acrobot-v1") is choices.GYM_FALLBACK
+    argv += ["--uncertainty-rank", "4"]
+    assert cli.main([*argv, "--eval-episodes", "0", "--out", str(tmp_path / "ua")]) == 0
+    record = json.loads((tmp_path / "ua" / "history.json").read_text())
+    assert record["config"]["uncertainty_rank"] == 4
 
 
 def test_a_budget_of_env_steps_and_a_threshold_of_ones_own(tmp_path, capsys):

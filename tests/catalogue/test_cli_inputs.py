@@ -171,6 +171,26 @@ BAD = {
         ["train", "--workers", "2"],
         "argument --workers: does not apply to --task lqr",
     ),
+    "train-discount-lqr": (
+        ["train", "--discount", "0.9"],
+        "argument --discount: does not apply to --task lqr",
+    ),
+    "train-discount-above-one": (
+        ["train", "--task", "CartPole-v1", "--discount", "1.5"],
+        "argument --discount: expected a number in (0, 1], got '1.5'",
+    ),
+    "train-discount-path-estimator": (
+        ["train", "--task", "CartPole-v1", "--estimator", "mc", "--discount", "0.9"],
+        "argument --discount: does not apply to --estimator mc",
+    ),
+    "train-uncertainty-rank-one": (
+        ["train", "--task", "CartPole-v1", "--uncertainty-rank", "1"],
+        "argument --uncertainty-rank: expected 0 (off) or an integer >= 2",
+    ),
+    "train-uncertainty-rank-lqr": (
+        ["train", "--uncertainty-rank", "5"],
+        "argument --uncertainty-rank: does not apply to --task lqr",
+    ),
     "train-env-steps-lqr": (
         ["train", "--env-steps", "1000"],
         "argument --env-steps: does not apply to --task lqr",
@@ -221,7 +241,8 @@ BAD = {
     ),
     "train-gym-two-rates": (
         ["train", "--task", "CartPole-v1", "--learning-rate", "0.1", "0.2"],
-        "argument --learning-rate: expected 1 argument (the step length) for a gym task, got 2",
+        "argument --learning-rate: expected 1 argument (Adam's rate under --update adam) for a gym "
+        "task, got 2",
     ),
     "train-gym-fisher": (
         ["train", "--task", "CartPole-v1", "--estimator", "model1", "--fisher", "exact"],
