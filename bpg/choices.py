@@ -138,6 +138,10 @@ GYM_KL_RADIUS = 0.01
 GYM_ADAM_RATE = 0.01
 
 
+#: the rate of ``--update clipped-surrogate`` on gym tasks (PPO's on Pendulum in the zoo)
+GYM_SURROGATE_RATE = 1e-3
+
+
 @dataclass(frozen=True)
 class GymUpdate:
     """An update rule of gym tasks by its command-line name.
@@ -183,6 +187,14 @@ GYM_UPDATES: dict[str, GymUpdate] = {
             "Adam's rate",
             "TorchOptimizer(torch.optim.Adam, lr = learning_rate)",
             GYM_ADAM_RATE,
+        ),
+        GymUpdate(
+            "clipped-surrogate",
+            "epochs of Adam on PPO's clipped surrogate of the estimate's step weights",
+            "Adam's rate",
+            "ClippedSurrogate (Adam's rate = learning_rate, 10 epochs of minibatches of 64, "
+            "clip 0.2)",
+            GYM_SURROGATE_RATE,
         ),
     )
 }

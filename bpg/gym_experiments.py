@@ -31,7 +31,8 @@ import bq
 import policies
 import tasks
 from bpg import choices
-from bq.exceptions import InputDataError, NumericalError
+from bq.exceptions import InputDataError, NumericalError, UnsupportedError
+from bq.validation import check_int, check_real
 
 #: the estimators by command-line name (:data:`bpg.choices.ESTIMATORS`), and their labels in
 #: tables and JSON
@@ -185,6 +186,93 @@ class SampledKL:
                 estimate = (torch.expm1(log_ratio) - log_ratio) * mask[r]
                 out.append(estimate.sum() / mask[r].sum().clamp_min(1.0))
         return torch.stack(out)
+
+
+class ClippedSurrogate(bq.pg.BatchUpdateRule):
+    r"""Several Adam steps per batch on PPO's clipped surrogate, with the estimator's step
+    weights as the steps' advantages: for each run,
+
+    .. math::
+        L(\theta) = \frac1N \sum_t \min\big(r_t(\theta) A_t,\;
+        \mathrm{clip}(r_t(\theta), 1 - \epsilon, 1 + \epsilon) A_t\big), \qquad
+        r_t = \pi_\theta(a_t \mid x_t) / \pi_{\theta_0}(a_t \mid x_t),
+
+    over the steps the posterior weighs (:attr:`bq.pg.GradientPosterior.step_weights`: those of
+    the actor-critic, the Gaussian process's weights of its steps, or REINFORCE's advantages),
+    :math:`A_t` the weights over their standard deviation. Its gradient at the batch's
+    parameters :math:`\theta_0` is the posterior mean (up to that scale), so one step of it is
+    the estimator's gradient step; ``epochs`` passes over shuffled minibatches of ``minibatch``
+    steps move further on the same batch while the clipping keeps the ratios near 1 (PPO's
+    batch reuse, here on a Bayesian estimate). The shuffles are drawn from a generator seeded by
+    ``(seed, call)``; the calls are the rule's state. Take ``learning_rate=1`` and a constant
+    schedule in :func:`bq.pg.optimize`.
+    """
+
+    def __init__(
+        self,
+        policy: policies.Policy,
+        *,
+        rate: float = 1e-3,
+        epochs: int = 10,
+        minibatch: int = 64,
+        clip: float = 0.2,
+        seed: int = 0,
+    ) -> None:
+        self._copy = copy.deepcopy(policy)  # the parameters it trains are not the sampler's
+        self.rate = check_real(rate, "rate", minimum=0.0, strict=True)
+        self.epochs = check_int(epochs, "epochs", minimum=1)
+        self.minibatch = check_int(minibatch, "minibatch", minimum=1)
+        self.clip = check_real(clip, "clip", minimum=0.0, strict=True)
+        self.seed = check_int(seed, "seed", minimum=0)
+        self.calls = 0
+
+    def step(self, theta: Tensor, posterior, batch: bq.pg.PathBatch) -> Tensor:
+        weights = posterior.step_weights
+        if weights is None:
+            raise UnsupportedError(
+                "ClippedSurrogate needs the posterior's step weights: an estimator whose mean "
+                "weighs the steps' scores (bac, mc-baseline)."
+            )
+        generator = torch.Generator().manual_seed(self.seed * 1_000_003 + self.calls)
+        self.calls += 1
+        inputs, actions = batch.steps.observations, batch.extras["actions"]
+        moved = []
+        for r in range(theta.shape[0]):
+            kept = weights[r] != 0
+            moved.append(
+                self._train(
+                    theta[r], inputs[r][kept], actions[r][kept], weights[r][kept], generator
+                )
+            )
+        return torch.stack(moved) - theta
+
+    def _train(self, theta: Tensor, x: Tensor, a: Tensor, w: Tensor, generator) -> Tensor:
+        policy = self._copy
+        policy.theta = theta
+        if w.numel() < 2:
+            return theta
+        with torch.no_grad():
+            before = policy.log_prob(x, a)
+        advantage = w / w.std().clamp_min(torch.finfo(w.dtype).tiny)
+        optimizer = torch.optim.Adam(policy.parameters(), lr=self.rate)
+        with torch.enable_grad():
+            for _ in range(self.epochs):
+                for chunk in torch.randperm(w.numel(), generator=generator).split(self.minibatch):
+                    ratio = (policy.log_prob(x[chunk], a[chunk]) - before[chunk]).exp()
+                    clipped = ratio.clamp(1.0 - self.clip, 1.0 + self.clip)
+                    gain = torch.minimum(ratio * advantage[chunk], clipped * advantage[chunk])
+                    optimizer.zero_grad()
+                    (-gain.mean()).backward()
+                    optimizer.step()
+        return policy.theta
+
+    def state_dict(self) -> dict:
+        """The calls made (they seed the next shuffles)."""
+        return {"calls": self.calls}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore what :meth:`state_dict` returned."""
+        self.calls = int(state["calls"])
 
 
 @dataclass
@@ -659,6 +747,11 @@ def _check_train_config(config: GymTrainConfig) -> None:
         raise InputDataError(f"Expected `discount` in (0, 1], got {config.discount!r}.")
     for name in config.estimators:
         make_estimator(name, discount=config.discount)  # refuses a discount it cannot take
+        if config.update == "clipped-surrogate" and not choices.ESTIMATORS[name].needs_steps:
+            raise InputDataError(
+                f"Expected the estimators of `update` 'clipped-surrogate' among bac and "
+                f"mc-baseline (whose means weigh the steps' scores), got {name!r}."
+            )
     rate = config.learning_rate
     if rate is not None and not (math.isfinite(rate) and rate > 0):
         raise InputDataError(f"Expected `learning_rate` a finite number > 0, got {rate!r}.")
@@ -760,6 +853,10 @@ def _budget_spent(record: list, env_steps: int):
     return spent
 
 
+#: the passes of :class:`ClippedSurrogate` on gym tasks: PPO's (Stable-Baselines3's defaults
+#: are 10 epochs of minibatches of 64 and a clip range of 0.2)
+SURROGATE = {"epochs": 10, "minibatch": 64, "clip": 0.2}
+
 #: the solve of the trust-region step on gym tasks: TRPO's (Stable-Baselines3's defaults are
 #: 15 conjugate-gradient steps and a damping of 0.1)
 TRUST_REGION = {"damping": 0.1, "cg_iterations": 10}
@@ -786,6 +883,9 @@ def _base_rule(config: GymTrainConfig, name: str, estimator, policy) -> tuple:
         return rate, NormalisedStep(), fisher, None
     if config.update == "adam":
         return 1.0, bq.pg.TorchOptimizer(functools.partial(torch.optim.Adam, lr=rate)), fisher, None
+    if config.update == "clipped-surrogate":
+        rule = ClippedSurrogate(policy, rate=rate, seed=config.seed, **SURROGATE)
+        return 1.0, rule, fisher, None
     if estimator.fisher_use is bq.pg.FisherUse.CARRIED:
         fisher = fisher_source
     search = bq.pg.KLBacktracking(SampledKL(policy), max_kl=rate)

@@ -534,6 +534,11 @@ def _check_train_gym(args: argparse.Namespace) -> None:
         _refuse_given(args, {"--policy": "gym tasks take an mlp policy"})
     _refuse_given(args, _NOT_ON_GYM)
     _apply_preset(args, choices.gym_preset(args.task))
+    if args.update == "clipped-surrogate" and not choices.ESTIMATORS[args.estimator].needs_steps:
+        raise UsageError(
+            f"argument --update: clipped-surrogate does not apply to --estimator {args.estimator} "
+            "(it re-weights the steps that the mean of bac or mc-baseline weighs)"
+        )
     if args.uncertainty_rank == 1:
         raise UsageError(
             "argument --uncertainty-rank: expected 0 (off) or an integer >= 2 (along one "

@@ -24,6 +24,7 @@ from bq.pg.optimize import AdaptiveSampleSize, History, OptimizeConfig, optimize
 from bq.pg.posterior import GradientPosterior
 from bq.pg.steps import StepEstimator
 from bq.pg.updates import (
+    BatchUpdateRule,
     ConstantSchedule,
     Conventional,
     HarmonicSchedule,
@@ -39,6 +40,7 @@ from bq.pg.updates import (
 
 __all__ = [
     "AdaptiveSampleSize",
+    "BatchUpdateRule",
     "BayesianActorCritic",
     "ConstantSchedule",
     "Conventional",

@@ -250,14 +250,16 @@ class BayesianActorCritic(StepEstimator, fisher_use=FisherUse.STEPS):
         if self.warm_start and self._warm is not None and self._warm[:2] == (batch, width):
             starts = self._warm[2]
         fitted, parts = [], []
+        weights = torch.zeros_like(steps.weights)
         for k, (index, entry) in enumerate(self._entries(steps)):
             m = metric_at(metric, index)
             start = None if starts is None else starts[k]
-            *part, state = self._one(entry, m, sparse, start)
+            *part, coefficients, state = self._one(entry, m, sparse, start)
+            weights[index][mask[index]] = coefficients
             fitted.append(state)
             parts.append((*part, part[2] * m.diagonal()))
         self._warm = (batch, width, fitted) if self.warm_start else None
-        return _assemble(batch, parts, metric, steps.num_paths)
+        return _assemble(batch, parts, metric, steps.num_paths).with_step_weights(weights)
 
     def _entries(self, steps: StepBatch):
         """``(index, _Entry)`` for each batch entry: the steps that happened, flattened."""
@@ -301,19 +303,20 @@ class BayesianActorCritic(StepEstimator, fisher_use=FisherUse.STEPS):
         self.hyperparameters.append(gp.describe())
         with torch.no_grad():
             if not sparse:
-                mean, root, alpha = gp.exact_posterior(x, y)
+                mean, root, alpha, coefficients = gp.exact_posterior(x, y)
                 size = None
             else:
                 index = self._dictionary(gp, x, entry.scores)
-                mean, root, alpha = gp.sparse_posterior(x, y, index)
+                mean, root, alpha, coefficients = gp.sparse_posterior(x, y, index)
                 size = index.numel()
             df = None
             if self.posterior == "deshrunk":
                 mean, root, df, shrinkage = _deshrunk(mean, root, alpha, gp, entry)
+                coefficients = coefficients / shrinkage
                 self.hyperparameters[-1]["shrinkage"] = float(shrinkage)
         scale = gp.fisher_scale * y_std**2
         state = {k: v.detach().clone() for k, v in gp.state_dict().items()}
-        return mean * y_std, root * y_std, scale, size, df, state
+        return mean * y_std, root * y_std, scale, size, df, coefficients * y_std, state
 
     def _dictionary(self, gp: _Hyperparameters, x: Tensor, scores: Tensor) -> Tensor:
         total = x.shape[0]
@@ -467,9 +470,9 @@ class _Hyperparameters(torch.nn.Module):
         alpha = torch.cholesky_solve((y - self.constant.detach()).unsqueeze(-1), chol).squeeze(-1)
         mean = s * (scores.mT @ alpha)
         root = s * torch.linalg.solve_triangular(chol, scores, upper=False).mT  # n x T
-        return mean, root, alpha
+        return mean, root, alpha, s * alpha
 
-    def sparse_posterior(self, x, y, index) -> tuple[Tensor, Tensor, Tensor]:
+    def sparse_posterior(self, x, y, index) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         r"""Subset of regressors on the dictionary ``index`` (journal Proposition 7).
 
         With :math:`A = K_{mm} + K_{mT} K_{Tm} / \sigma^2`: mean
@@ -483,7 +486,8 @@ class _Hyperparameters(torch.nn.Module):
         coefficients of the steps are their residuals after the fit over the noise,
         :math:`(y - m - K_{Tm} \beta) / \sigma^2` with
         :math:`\beta = A^{-1} K_{mT} (y - m) / \sigma^2` (the exact ones when every step is in
-        the dictionary).
+        the dictionary). The mean's weights of the steps' scores are :math:`s_F \beta` on the
+        dictionary's steps, zero elsewhere.
         """
         s, scores = self.fisher_scale, self.scores
         u_m = scores[index]
@@ -511,7 +515,9 @@ class _Hyperparameters(torch.nn.Module):
         mean = s * (u_m.mT @ beta)
         root = s * (u_m.mT @ (weights * (1.0 - 1.0 / vals).sqrt()))  # n x m
         alpha = (centred - k_mt.mT @ beta) / noise
-        return mean, root, alpha
+        coefficients = torch.zeros_like(alpha)
+        coefficients[index] = s * beta
+        return mean, root, alpha, coefficients
 
 
 def _root_solves(k_mm: Tensor):

@@ -107,4 +107,5 @@ class MonteCarloBaseline(StepEstimator):
         weight = advantage * steps.discounts(self.discount) * steps.weights
         terms = (steps.scores * weight.unsqueeze(-1)).sum(-2)  # batch x M x n
         ones = torch.ones(terms.shape[:-1], dtype=terms.dtype, device=terms.device)
-        return self._mc.estimate_paths(terms, ones, fisher=fisher)
+        posterior = self._mc.estimate_paths(terms, ones, fisher=fisher)
+        return posterior.with_step_weights(weight / steps.num_paths)  # the mean over episodes

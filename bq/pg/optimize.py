@@ -23,7 +23,7 @@ from bq.pg.history import History
 from bq.pg.interface import GradientEstimator
 from bq.pg.line_search import LineSearch, per_run
 from bq.pg.posterior import GradientPosterior
-from bq.pg.updates import Conventional, HarmonicSchedule, Schedule, UpdateRule
+from bq.pg.updates import BatchUpdateRule, Conventional, HarmonicSchedule, Schedule, UpdateRule
 
 __all__ = [
     "AdaptiveSampleSize",
@@ -196,7 +196,10 @@ def _update(config: OptimizeConfig, j: int, theta: Tensor, history: History) -> 
     posterior, used, batch = _estimate(
         config.sampler, config.estimator, theta, config.sample_size, config.fisher, config.generator
     )
-    direction = config.update.direction(posterior)
+    if isinstance(config.update, BatchUpdateRule):
+        direction = config.update.step(theta, posterior, batch)
+    else:
+        direction = config.update.direction(posterior)
     step = config.sign * config.learning_rate * config.schedule(j) * direction
     if config.line_search is not None:
         step = _line_search_factor(config.line_search, theta, step, batch).unsqueeze(-1) * step

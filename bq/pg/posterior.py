@@ -83,6 +83,9 @@ class GradientPosterior(Posterior):
         self._sampler = sampler
         self._variance = variance
         self._structure = structure  # (s^2, B): the covariance is s^2 G - B B^T
+        #: ``batch x M x T`` weights of the steps whose scores the mean sums, or ``None``
+        #: (:meth:`with_step_weights`)
+        self.step_weights: Tensor | None = None
 
     @property
     def mean(self) -> Tensor:
@@ -99,6 +102,24 @@ class GradientPosterior(Posterior):
             )
         other = copy.copy(self)
         other._mean = mean
+        other.step_weights = None  # they gave the old mean
+        return other
+
+    def with_step_weights(self, weights: Tensor) -> GradientPosterior:
+        r"""This posterior, saying that its mean is :math:`\sum_{m, t} w_{mt} u_{mt}` over the
+        per-step scores of the batch it was estimated from (``weights``: ``batch x M x T``,
+        zero on padding; :attr:`step_weights`). Estimators whose mean is such a linear
+        functional of the steps' scores (the actor-critic, REINFORCE with a baseline) give it,
+        so that an update rule can re-weight the same steps at other parameters (a surrogate,
+        :class:`~bq.pg.BatchUpdateRule`)."""
+        if not isinstance(weights, Tensor) or weights.shape[:-2] != self._mean.shape[:-1]:
+            got = tuple(weights.shape) if isinstance(weights, Tensor) else type(weights).__name__
+            raise InputDataError(
+                f"Expected step weights of shape `{tuple(self._mean.shape[:-1])} x M x T`, got "
+                f"{got}."
+            )
+        other = copy.copy(self)
+        other.step_weights = weights
         return other
 
     @property

@@ -21,6 +21,7 @@ from bq.pg.posterior import GradientPosterior
 from bq.validation import check_int, check_real
 
 __all__ = [
+    "BatchUpdateRule",
     "ConstantSchedule",
     "Conventional",
     "HarmonicSchedule",
@@ -92,6 +93,23 @@ class UpdateRule(abc.ABC):
 
     @abc.abstractmethod
     def direction(self, posterior: GradientPosterior) -> Tensor: ...
+
+
+class BatchUpdateRule(UpdateRule):
+    """A rule that reads the batch of the estimate as well as its posterior: ``step(theta,
+    posterior, batch) -> batch x n``, e.g. several optimiser steps on a surrogate that
+    re-weights the batch's steps at new parameters. :func:`~bq.pg.optimize` calls :meth:`step`
+    in place of :meth:`direction` (which it cannot serve without the batch).
+    """
+
+    @abc.abstractmethod
+    def step(self, theta: Tensor, posterior: GradientPosterior, batch) -> Tensor: ...
+
+    def direction(self, posterior: GradientPosterior) -> Tensor:
+        raise UnsupportedError(
+            f"{type(self).__name__} needs the batch of the estimate: call step(theta, posterior, "
+            "batch), as bq.pg.optimize does."
+        )
 
 
 @dataclass(frozen=True)

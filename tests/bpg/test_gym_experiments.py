@@ -389,3 +389,66 @@ def test_the_episode_sampler_follows_the_options(task, policy):
         gym.episode_sampler(task, policy, workers=1, async_envs=1)
     with pytest.raises(bq.exceptions.InputDataError, match="`address`"):
         gym.episode_sampler(task, policy, address="auto")
+
+
+def _surrogate_batch(policy_seed=0):
+    config = gym.GymTrainConfig(
+        estimators=("mc-baseline",), seeds=2, sample_size=3, num_updates=1, hidden_sizes=HIDDEN
+    )
+    task = gym.make_task(config.env)
+    policy = gym.mlp_policy(task, HIDDEN, seed=policy_seed)
+    sampler = gym.GymSampler(task, policy, seed=0)
+    theta = torch.stack([policy.theta, 0.5 * policy.theta])
+    batch = sampler(theta, 3, None)
+    return policy, theta, batch
+
+
+def test_one_pass_of_the_clipped_surrogate_is_adams_first_step_along_the_posterior_mean():
+    policy, theta, batch = _surrogate_batch()
+    post = gym.make_estimator("mc-baseline").estimate(batch.steps)
+    rule = gym.ClippedSurrogate(policy, rate=0.01, epochs=1, minibatch=10_000, clip=10.0)
+    step = rule.step(theta, post, batch)
+    # the surrogate's gradient: the mean over the N weighted steps of A_t u_t, A = w / std(w)
+    for r, w in enumerate(post.step_weights):
+        kept = w[w != 0]
+        g = post.mean[r] / (kept.numel() * kept.std())
+        expected = 0.01 * g / (g.abs() + 1e-8)  # Adam's first step, its eps 1e-8
+        torch.testing.assert_close(step[r], expected, rtol=1e-6, atol=1e-12)
+    assert rule.state_dict() == {"calls": 1}
+    # more epochs move further on the same batch, deterministically for the same call
+    again = gym.ClippedSurrogate(policy, rate=0.01, epochs=3, minibatch=16)
+    other = gym.ClippedSurrogate(policy, rate=0.01, epochs=3, minibatch=16)
+    torch.testing.assert_close(again.step(theta, post, batch), other.step(theta, post, batch))
+    assert (again.step(theta, post, batch) - step).abs().max() > 0  # the next call's shuffles
+
+
+def test_the_clipped_surrogate_needs_step_weights_and_a_step_estimator():
+    policy, theta, batch = _surrogate_batch()
+    post = bq.pg.MonteCarlo().estimate(batch)
+    with pytest.raises(bq.exceptions.UnsupportedError, match="step weights"):
+        gym.ClippedSurrogate(policy).step(theta, post, batch)
+    with pytest.raises(bq.exceptions.UnsupportedError, match="needs the batch"):
+        gym.ClippedSurrogate(policy).direction(post)
+    config = gym.GymTrainConfig(estimators=("mc",), update="clipped-surrogate", num_updates=1)
+    with pytest.raises(bq.exceptions.InputDataError, match="among bac and mc-baseline"):
+        gym.gym_train(config)
+    with pytest.raises(bq.exceptions.InputDataError, match="`epochs`"):
+        gym.ClippedSurrogate(policy, epochs=0)
+
+
+def test_gym_training_with_the_clipped_surrogate_learns_and_resumes(tmp_path):
+    config = gym.GymTrainConfig(
+        estimators=("bac",), seeds=1, sample_size=3, num_updates=4, hidden_sizes=HIDDEN,
+        update="clipped-surrogate",
+    )  # fmt: skip
+    full, _ = gym.train_estimator(config, "bac")
+    checkpoint = tmp_path / "run.pt"
+
+    def stop(j, history):
+        if j == 1:
+            raise KeyboardInterrupt
+
+    part, _ = gym.train_estimator(config, "bac", callback=stop, checkpoint=checkpoint)
+    assert part.interrupted and part.completed == 2
+    resumed, _ = gym.train_estimator(config, "bac", checkpoint=checkpoint, resume=True)
+    torch.testing.assert_close(torch.stack(resumed.theta), torch.stack(full.theta), rtol=0, atol=0)

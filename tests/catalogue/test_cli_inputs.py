@@ -183,6 +183,18 @@ BAD = {
         ["train", "--task", "CartPole-v1", "--estimator", "mc", "--discount", "0.9"],
         "argument --discount: does not apply to --estimator mc",
     ),
+    "train-surrogate-path-estimator": (
+        [
+            "train",
+            "--task",
+            "CartPole-v1",
+            "--estimator",
+            "model2",
+            "--update",
+            "clipped-surrogate",
+        ],
+        "argument --update: clipped-surrogate does not apply to --estimator model2",
+    ),
     "train-uncertainty-rank-one": (
         ["train", "--task", "CartPole-v1", "--uncertainty-rank", "1"],
         "argument --uncertainty-rank: expected 0 (off) or an integer >= 2",
@@ -256,7 +268,7 @@ BAD = {
     "train-gym-lqr-update": (
         ["train", "--task", "CartPole-v1", "--update", "natural", "--out", "{tmp}"],
         "argument --update: natural is an update rule of the LQR; gym tasks take normalised, "
-        "trust-region or adam",
+        "trust-region, adam or clipped-surrogate",
     ),
     "train-lqr-gym-update": (
         ["train", "--update", "trust-region", "--out", "{tmp}"],

@@ -527,3 +527,28 @@ def test_an_indefinite_dictionary_matrix_falls_back_to_clamped_eigenvalues():
     floor = 1e-8 * bad.diagonal().mean()
     expected = vecs @ torch.diag(1 / vals.clamp_min(floor)) @ vecs.mT @ m
     torch.testing.assert_close(solve_t(solve(m)), expected)
+
+
+@pytest.mark.parametrize(
+    "build",
+    [
+        lambda: bq.pg.BayesianActorCritic(max_iterations=3),
+        lambda: bq.pg.BayesianActorCritic(max_iterations=3, discount=0.9),
+        lambda: bq.pg.BayesianActorCritic(max_iterations=3, posterior="deshrunk"),
+        lambda: bq.pg.BayesianActorCritic(max_iterations=3, max_exact=10, num_inducing=7),
+        lambda: bq.pg.MonteCarloBaseline(),
+        lambda: bq.pg.MonteCarloBaseline(discount=0.8),
+    ],
+    ids=["bac", "bac-discounted", "bac-deshrunk", "bac-sparse", "mc-baseline", "mc-discounted"],
+)
+def test_the_mean_is_the_step_weights_times_the_steps_scores(build):
+    """The step weights the posterior carries give its mean back from the per-step scores, on
+    the steps that happened (zero on padding), for every batch entry."""
+    steps = bq.pg.StepBatch.stack([random_steps(m=4, t=6, n=3, seed=s) for s in range(2)])
+    post = build().estimate(steps)
+    weights = post.step_weights
+    assert weights.shape == steps.weights.shape
+    assert (weights[steps.weights == 0] == 0).all()
+    mean = (steps.scores * weights.unsqueeze(-1)).sum((-3, -2))
+    torch.testing.assert_close(mean, post.mean, rtol=1e-9, atol=1e-12)
+    assert post.with_mean(post.mean * 2).step_weights is None  # they gave the old mean
