@@ -466,11 +466,16 @@ class _Hyperparameters(torch.nn.Module):
         s, scores = self.fisher_scale, self.scores
         everything = torch.arange(x.shape[0])
         cov = self.kernel(x, self.metric.gram(scores)) + self.noise_matrix(everything)
-        chol = cholesky(cov.detach(), name="actor-critic kernel matrix plus noise")
-        alpha = torch.cholesky_solve((y - self.constant.detach()).unsqueeze(-1), chol).squeeze(-1)
+        centred = (y - self.constant.detach()).unsqueeze(-1)
+        try:
+            chol = cholesky(cov.detach(), name="actor-critic kernel matrix plus noise")
+        except NumericalError:  # the Fisher kernel's solves rounded it indefinite
+            alpha, root = _eigen_solves(cov.detach(), centred, scores)
+        else:
+            alpha = torch.cholesky_solve(centred, chol).squeeze(-1)
+            root = torch.linalg.solve_triangular(chol, scores, upper=False).mT  # n x T
         mean = s * (scores.mT @ alpha)
-        root = s * torch.linalg.solve_triangular(chol, scores, upper=False).mT  # n x T
-        return mean, root, alpha, s * alpha
+        return mean, s * root, alpha, s * alpha
 
     def sparse_posterior(self, x, y, index) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         r"""Subset of regressors on the dictionary ``index`` (journal Proposition 7).
@@ -518,6 +523,25 @@ class _Hyperparameters(torch.nn.Module):
         coefficients = torch.zeros_like(alpha)
         coefficients[index] = s * beta
         return mean, root, alpha, coefficients
+
+
+def _eigen_solves(cov: Tensor, centred: Tensor, scores: Tensor) -> tuple[Tensor, Tensor]:
+    """``(cov^-1 centred, U^T L^-T)`` of an exact posterior whose kernel matrix plus noise is
+    not numerically positive definite even with jitter: from its eigendecomposition, the
+    eigenvalues raised to :data:`INDUCING_JITTER` times the mean diagonal, with a warning (a
+    training run goes on, as the dictionary's fallback does)."""
+    vals, vecs = torch.linalg.eigh(0.5 * (cov + cov.mT))
+    floor = INDUCING_JITTER * cov.diagonal().mean()
+    warnings.warn(
+        f"The actor-critic kernel matrix plus noise {tuple(cov.shape)} is indefinite (smallest "
+        f"eigenvalue {float(vals.min()):.1e}, mean diagonal {float(cov.diagonal().mean()):.1e}): "
+        f"its eigenvalues were raised to {float(floor):.1e}.",
+        NumericalWarning,
+        stacklevel=4,
+    )
+    inv_root = vals.clamp_min(floor).rsqrt()
+    alpha = vecs @ (inv_root.square().unsqueeze(-1) * (vecs.mT @ centred))
+    return alpha.squeeze(-1), (scores.mT @ vecs) * inv_root
 
 
 def _root_solves(k_mm: Tensor):

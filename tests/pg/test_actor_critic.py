@@ -529,6 +529,26 @@ def test_an_indefinite_dictionary_matrix_falls_back_to_clamped_eigenvalues():
     torch.testing.assert_close(solve_t(solve(m)), expected)
 
 
+def test_an_indefinite_exact_kernel_matrix_falls_back_to_clamped_eigenvalues():
+    """The exact posterior's solves from the eigendecomposition when the Cholesky factor fails:
+    the clamped inverse, and a root whose outer product is the scores' reduction by it."""
+    from bq.exceptions import NumericalWarning
+    from bq.pg.actor_critic import _eigen_solves
+
+    g = torch.Generator().manual_seed(12)
+    vecs = torch.linalg.qr(torch.randn(5, 5, dtype=F64, generator=g)).Q
+    vals = torch.tensor([-1e-3, 0.5, 1.0, 2.0, 3.0], dtype=F64)
+    bad = (vecs * vals) @ vecs.mT
+    centred = torch.randn(5, 1, dtype=F64, generator=g)
+    scores = torch.randn(5, 3, dtype=F64, generator=g)
+    with pytest.warns(NumericalWarning, match="kernel matrix plus noise"):
+        alpha, root = _eigen_solves(bad, centred, scores)
+    floor = 1e-8 * bad.diagonal().mean()
+    inverse = (vecs / vals.clamp_min(floor)) @ vecs.mT
+    torch.testing.assert_close(alpha, (inverse @ centred).squeeze(-1))
+    torch.testing.assert_close(root @ root.mT, scores.mT @ inverse @ scores)
+
+
 @pytest.mark.parametrize(
     "build",
     [
