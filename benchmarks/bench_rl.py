@@ -24,7 +24,9 @@ PPO is ``stable_baselines3.PPO`` with the zoo's ``hyperparams/ppo.yml`` entry fo
 environment (:data:`ZOO_PPO`; the MuJoCo entries are the zoo's for the ``-v3`` tasks): its
 learning-rate and clipping schedules are laid over the zoo's ``n_timesteps``, and training
 stops at the budget. The project's methods run :func:`bpg.gym_experiments.train_estimator` with
-one seed per run and ``env_steps`` as the budget (:data:`PROJECT`).
+one seed per run and ``env_steps`` as the budget, in the configuration that ``bpg train --task
+ID`` takes by default on the environment (its preset, ``bpg.choices.GYM_PRESETS``), with the
+actor-critic and with REINFORCE with the baseline (:func:`project_method`).
 """
 
 from __future__ import annotations
@@ -112,11 +114,36 @@ class ProjectMethod:
     uncertainty_rank: int = 0
 
 
-#: the project's Bayesian configuration and Monte Carlo under the same optimiser
-PROJECT = (
-    ProjectMethod("BAC + Adam", "bac", "adam", 0.01, sample_size=5),
-    ProjectMethod("MC-baseline + Adam", "mc-baseline", "adam", 0.01, sample_size=5),
-)
+#: the update rules by name, as the table says them
+RULES = {
+    "normalised": "fixed step",
+    "trust-region": "trust region",
+    "adam": "Adam",
+    "clipped-surrogate": "clipped surrogate",
+}
+
+#: the methods of the table: PPO, the project's configuration for the env, Monte Carlo under it
+METHODS = ("ppo", "bayesian", "mc")
+
+
+def project_method(env_id: str, which: str) -> ProjectMethod:
+    """The environment's preset (``bpg train --task ID``'s defaults, ``bpg.choices.gym_preset``)
+    with the actor-critic (``which="bayesian"``) or with REINFORCE with the baseline under the
+    same rule, rate, episodes per update and discount (``which="mc"``)."""
+    from bpg import choices
+
+    preset = choices.gym_preset(env_id)
+    estimator = "bac" if which == "bayesian" else "mc-baseline"
+    label = f"{'BAC' if which == 'bayesian' else 'MC-baseline'} + {RULES[preset.update]}"
+    return ProjectMethod(
+        label,
+        estimator,
+        preset.update,
+        preset.learning_rate,
+        preset.sample_size,
+        preset.discount,
+    )
+
 
 #: the last training episodes whose mean return is the learning curve
 WINDOW = 10
@@ -198,7 +225,8 @@ def ppo_model(env_id: str, seed: int):
 
 def run_ppo(env_id: str, seed: int, budget: int) -> Curve:
     """One PPO training of ``budget`` environment steps (the zoo's schedules over its own
-    ``n_timesteps``); the returns of its monitored episodes."""
+    ``n_timesteps``, or over the budget where that is longer); the returns of its monitored
+    episodes."""
     from stable_baselines3.common.callbacks import BaseCallback
 
     model, total = ppo_model(env_id, seed)
@@ -331,8 +359,9 @@ def benchmark(env_id: str, seeds: int, budget: int | None, methods: tuple[str, .
     if budget is not None:
         environment = dataclasses.replace(environment, budget=budget)
     runs: dict[str, list[Curve]] = {}
-    for label in methods:
-        project = next((m for m in PROJECT if m.label == label), None)
+    for which in methods:
+        project = None if which == "ppo" else project_method(env_id, which)
+        label = "PPO (zoo)" if project is None else project.label
         runs[label] = []
         for seed in range(seeds):
             if project is None:
@@ -350,12 +379,17 @@ def benchmark(env_id: str, seeds: int, budget: int | None, methods: tuple[str, .
 
 
 def main() -> None:
-    labels = ["PPO (zoo)", *(m.label for m in PROJECT)]
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--envs", nargs="+", default=list(ENVIRONMENTS), choices=ENVIRONMENTS)
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--budget", type=int, default=None, help="steps (default: per env)")
-    parser.add_argument("--methods", nargs="+", default=labels, choices=labels)
+    parser.add_argument(
+        "--methods",
+        nargs="+",
+        default=list(METHODS),
+        choices=METHODS,
+        help="ppo, bayesian (the env's preset), mc (Monte Carlo under the preset's rule)",
+    )
     parser.add_argument("--quick", action="store_true", help="CartPole, 1 seed, 5000 steps")
     parser.add_argument("--json", default=None)
     parser.add_argument("--figures", default=None, help="folder for one figure per env")

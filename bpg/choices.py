@@ -28,6 +28,7 @@ __all__ = [
     "GymPreset",
     "GymUpdate",
     "Update",
+    "gym_default_rate",
     "gym_preset",
 ]
 
@@ -208,7 +209,8 @@ class GymPreset:
         estimator: The estimator (``--estimator``).
         update: The update rule (``--update``, a name of :data:`GYM_UPDATES`).
         learning_rate: Its step length, KL radius or rate (``--learning-rate`` under that rule;
-            under another rule, that rule's default).
+            under another rule, that rule's default); ``None``: the rule's default for the
+            estimator.
         sample_size: Episodes per update (``--sample-size``).
         discount: The discount of the per-step estimators' returns to go (``--discount``).
         measured: The measurement that chose it (docs/benchmarks.md).
@@ -216,16 +218,18 @@ class GymPreset:
 
     estimator: str
     update: str
-    learning_rate: float
+    learning_rate: float | None
     sample_size: int
     discount: float = 1.0
     measured: str = ""
 
 
 #: the configuration of a gym task without a preset: the actor-critic's fixed-length steps
-GYM_FALLBACK = GymPreset(
-    "bac", "normalised", GYM_STEP_LENGTHS["bac"], 10, 1.0, "the first gym training, untuned"
-)
+GYM_FALLBACK = GymPreset("bac", "normalised", None, 10, 1.0, "the first gym training, untuned")
+
+#: the most updates of a gym training with a budget of environment steps and no ``--updates``
+#: (``bpg train --env-steps``, ``bpg reproduce gym-train --env-steps``)
+GYM_MAX_UPDATES = 10_000
 
 #: the recommended configuration per environment, chosen by ``benchmarks/bench_rl.py``
 #: (docs/benchmarks.md, "Policy optimisation against PPO"), the default of ``bpg train --task
@@ -241,7 +245,31 @@ GYM_PRESETS: dict[str, GymPreset] = {
         "of Adam's rates 0.005, 0.01, 0.015 and 0.02 at 5, 8 and 10 episodes per update, the "
         "fastest that holds 475",
     ),
+    "Acrobot-v1": GymPreset(
+        "bac",
+        "clipped-surrogate",
+        GYM_SURROGATE_RATE,
+        5,
+        0.99,
+        "ACROBOT_MEASURED",
+    ),
+    "Pendulum-v1": GymPreset(
+        "bac",
+        "clipped-surrogate",
+        GYM_SURROGATE_RATE,
+        5,
+        0.95,
+        "PENDULUM_MEASURED",
+    ),
 }
+
+
+def gym_default_rate(update: str, estimator: str) -> float:
+    """The default ``--learning-rate`` of the gym update rule ``update`` for ``estimator``: the
+    rule's own (a KL radius, Adam's rate), or the estimator's step length
+    (:data:`GYM_STEP_LENGTHS`) for the fixed-length step."""
+    rate = GYM_UPDATES[update].default_rate
+    return GYM_STEP_LENGTHS[estimator] if rate is None else rate
 
 
 def gym_preset(env_id: str) -> GymPreset:

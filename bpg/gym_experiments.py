@@ -24,6 +24,7 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -233,7 +234,8 @@ class ClippedSurrogate(bq.pg.BatchUpdateRule):
                 "ClippedSurrogate needs the posterior's step weights: an estimator whose mean "
                 "weighs the steps' scores (bac, mc-baseline)."
             )
-        generator = torch.Generator().manual_seed(self.seed * 1_000_003 + self.calls)
+        words = np.random.SeedSequence((self.seed, self.calls)).generate_state(2)
+        generator = torch.Generator().manual_seed((int(words[0]) << 32) | int(words[1]))
         self.calls += 1
         inputs, actions = batch.steps.observations, batch.extras["actions"]
         moved = []
@@ -896,8 +898,7 @@ def default_rate(update: str, name: str) -> float:
     """The default ``learning_rate`` of the estimator ``name`` under the update rule ``update``
     (:data:`bpg.choices.GYM_UPDATES`): its step length (:data:`LEARNING_RATES`), the KL radius of
     a trust-region step or Adam's rate."""
-    rate = choices.GYM_UPDATES[update].default_rate
-    return LEARNING_RATES[name] if rate is None else rate
+    return choices.gym_default_rate(update, name)
 
 
 def rate_used(config: GymTrainConfig, name: str) -> float:

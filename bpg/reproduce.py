@@ -18,7 +18,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from bpg.choices import GYM_ESTIMATORS, GYM_UPDATES
+from bpg.choices import GYM_ESTIMATORS, GYM_MAX_UPDATES, GYM_UPDATES
 from bpg.console import (
     Parser,
     Progress,
@@ -63,9 +63,6 @@ OPTIONS: dict[str, dict] = {
     "--threshold": {"type": number, "metavar": "RETURN"},
     "--no-plot": {"action": "store_true", "default": False},
 }
-
-#: the most updates of ``reproduce gym-train --env-steps N`` without ``--updates``
-GYM_MAX_UPDATES = 10_000
 
 #: the options of where the episodes run (:func:`bpg.console.add_sampler_options`)
 SAMPLER = ("--workers", "--address", "--async-envs")

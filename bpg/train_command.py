@@ -9,6 +9,7 @@ command line before any work (:class:`~bpg.console.UsageError` naming the option
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import shlex
 import sys
@@ -432,8 +433,6 @@ _NOT_ON_LQR = {
 #: the paths per update of an LQR run without ``--sample-size``
 LQR_SAMPLE_SIZE = 10
 
-#: the most updates of a gym run with ``--env-steps`` and no ``--updates``
-ENV_STEPS_MAX_UPDATES = 10_000
 
 #: the options of ``bpg train`` that gym tasks do not take, and why
 _NOT_ON_GYM = {
@@ -456,7 +455,7 @@ def check(args: argparse.Namespace) -> None:
         args.sample_size = args.sample_size or LQR_SAMPLE_SIZE
     if args.updates is None:
         budget = args.task != "lqr" and args.env_steps is not None
-        args.updates = ENV_STEPS_MAX_UPDATES if budget else 100
+        args.updates = choices.GYM_MAX_UPDATES if budget else 100
     if args.task != "lqr":
         _check_train_gym(args)
         return
@@ -515,16 +514,23 @@ def _check_estimator_options(args: argparse.Namespace, estimator: choices.Estima
         )
 
 
+#: the gym update rules that read the posterior's step weights (bac and mc-baseline give them)
+STEP_WEIGHT_RULES = ("clipped-surrogate",)
+
+
 def _apply_preset(args: argparse.Namespace, preset: choices.GymPreset) -> None:
     """The options not given take the task's preset (:func:`bpg.choices.gym_preset`): its
     estimator, update rule, episodes per update and discount, and its learning rate under its
     own update rule (``args.preset_rate``; ``None`` under another, whose default applies)."""
     args.estimator = args.estimator or preset.estimator
+    steps = choices.ESTIMATORS[args.estimator].needs_steps
+    if args.update is None and preset.update in STEP_WEIGHT_RULES and not steps:
+        preset = dataclasses.replace(preset, update=choices.GYM_FALLBACK.update, learning_rate=None)
     args.update = args.update or preset.update
     args.sample_size = args.sample_size or preset.sample_size
     if args.discount is None:
-        steps = choices.ESTIMATORS[args.estimator].needs_steps
         args.discount = preset.discount if steps else 1.0
+    args.uncertainty_rank = args.uncertainty_rank or 0
     same = args.update == preset.update and args.learning_rate is None
     args.preset_rate = preset.learning_rate if same else None
 
@@ -534,7 +540,12 @@ def _check_train_gym(args: argparse.Namespace) -> None:
         _refuse_given(args, {"--policy": "gym tasks take an mlp policy"})
     _refuse_given(args, _NOT_ON_GYM)
     _apply_preset(args, choices.gym_preset(args.task))
-    if args.update == "clipped-surrogate" and not choices.ESTIMATORS[args.estimator].needs_steps:
+    if args.update in STEP_WEIGHT_RULES and args.uncertainty_rank:
+        raise UsageError(
+            f"argument --uncertainty-rank: does not apply to --update {args.update} (it "
+            "re-weights the estimate's steps, which a shrunk mean no longer sums)"
+        )
+    if args.update in STEP_WEIGHT_RULES and not choices.ESTIMATORS[args.estimator].needs_steps:
         raise UsageError(
             f"argument --update: clipped-surrogate does not apply to --estimator {args.estimator} "
             "(it re-weights the steps that the mean of bac or mc-baseline weighs)"
@@ -679,7 +690,7 @@ def _add_train_gym_method(train: argparse.ArgumentParser) -> None:
     train.add_argument(
         "--uncertainty-rank",
         type=integer(0),
-        default=0,
+        default=None,
         metavar="K",
         help="gym tasks: shrink the posterior mean along its K most uncertain directions to the "
         "uncertainty of the K-th before the update (UAPG's rule, bq.pg.UncertaintyAware; 0: "
@@ -753,7 +764,7 @@ def _add_train_budget(train: argparse.ArgumentParser) -> None:
         "--updates",
         type=_positive,
         default=None,
-        help=f"policy updates (100; with --env-steps at most {ENV_STEPS_MAX_UPDATES})",
+        help=f"policy updates (100; with --env-steps at most {choices.GYM_MAX_UPDATES})",
     )
     train.add_argument(
         "--env-steps",
@@ -776,8 +787,12 @@ def _presets_help() -> str:
     """The presets of :data:`bpg.choices.GYM_PRESETS`, and the configuration of the others."""
 
     def one(p: choices.GymPreset) -> str:
-        rate = f"{choices.GYM_UPDATES[p.update].rate} {p.learning_rate:g}"
-        return f"{p.estimator}, {p.update} ({rate}), {p.sample_size} episodes per update"
+        value = p.learning_rate
+        if value is None:
+            value = choices.gym_default_rate(p.update, p.estimator)
+        rate = f"{choices.GYM_UPDATES[p.update].rate} {value:g}"
+        discount = "" if p.discount == 1.0 else f", discount {p.discount:g}"
+        return f"{p.estimator}, {p.update} ({rate}), {p.sample_size} episodes per update{discount}"
 
     named = [f"{env} {one(p)}" for env, p in choices.GYM_PRESETS.items()]
     return "; ".join([*named, f"other envs {one(choices.GYM_FALLBACK)}"])

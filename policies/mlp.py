@@ -134,14 +134,16 @@ class _MLPPolicy(Policy):
     def _net_rows(self, states: Tensor) -> Tensor:
         """:meth:`_net` on ``K x obs`` states, every row's output bit for bit the same whatever
         the other rows: row-wise products summed over each row, where a matrix product's
-        rounding depends on the rows beside it. The draws of :meth:`sample` and
-        :meth:`sample_each` use it, so that episodes stepped together act as episodes stepped
-        one by one."""
+        rounding depends on the rows beside it, and the activation applied to each row alone,
+        where a vectorised kernel rounds a row by its place in the batch. The draws of
+        :meth:`sample` for one state and of :meth:`sample_each` use it, so that episodes stepped
+        together act as episodes stepped one by one."""
         act = ACTIVATIONS[self.activation]
         *hidden, last = self.layers
         h = states
         for layer in hidden:
-            h = act((h.unsqueeze(-2) * layer.weight).sum(-1) + layer.bias)
+            pre = (h.unsqueeze(-2) * layer.weight).sum(-1) + layer.bias
+            h = torch.cat([act(pre[i : i + 1]) for i in range(pre.shape[0])])
         return (h.unsqueeze(-2) * last.weight).sum(-1) + last.bias
 
     def _draw(self, output: Tensor, generator: torch.Generator | None) -> Tensor:
@@ -150,12 +152,14 @@ class _MLPPolicy(Policy):
 
     def sample(self, states: Tensor, generator: torch.Generator | None = None) -> Tensor:
         """Draw actions ``... x A`` (no graph) for ``... x obs`` states, seeded by
-        ``generator`` (the rows in order)."""
+        ``generator`` (the rows in order). One state is evaluated by :meth:`_net_rows`, as each
+        row of :meth:`sample_each` is; more at once by the batched :meth:`_net`."""
         check_generator(generator)
         states = self._check_states(states)
         lead = states.shape[:-1]
+        flat = states.reshape(-1, self.observation_dim)
         with torch.no_grad():
-            output = self._net_rows(states.reshape(-1, self.observation_dim))
+            output = self._net_rows(flat) if flat.shape[0] == 1 else self._net(flat)
             drawn = self._draw(output, generator)
         return drawn.reshape(*lead, drawn.shape[-1])
 

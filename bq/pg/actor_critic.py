@@ -461,8 +461,9 @@ class _Hyperparameters(torch.nn.Module):
             out[f"state.{name.replace('raw_', '')}"] = value.detach().flatten().tolist()
         return out
 
-    def exact_posterior(self, x: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """Mean, root ``B`` (covariance :math:`s G - B B^\\top`) and the dual coefficients."""
+    def exact_posterior(self, x: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Mean, root ``B`` (covariance :math:`s G - B B^\\top`), the dual coefficients and the
+        mean's weights of the steps' scores (``mean = scores^T weights``)."""
         s, scores = self.fisher_scale, self.scores
         everything = torch.arange(x.shape[0])
         cov = self.kernel(x, self.metric.gram(scores)) + self.noise_matrix(everything)

@@ -261,6 +261,6 @@ class Checkpoint:
 
     def at_end(self, snapshot: Snapshot, history: History) -> None:
         """Save the end of the run unless :meth:`after_update` just did (for a longer resumed
-        run)."""
-        if snapshot.update % self.every != 0:
+        run); a run that ended before its first update saves its start."""
+        if snapshot.update % self.every != 0 or snapshot.update == 0:
             self.save(snapshot, history)

@@ -360,6 +360,11 @@ class TorchOptimizer(UpdateRule):
         self._optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))
 
 
+#: eigenvalues below this fraction of the largest are directions the covariance does not have
+RANK_TOLERANCE = 1e-10
+
+
+@dataclass(eq=False)
 class UncertaintyAware(UpdateRule):
     r"""UAPG's uncertainty-aware rule on the posterior mean, then ``base`` (Akella et al., 2021).
 
@@ -370,8 +375,10 @@ class UncertaintyAware(UpdateRule):
         \tilde m = m + V \left(\sqrt{\lambda_k / \Lambda} - I\right) V^\top m,
 
     its components along the :math:`k` most uncertain directions shrunk to the uncertainty of the
-    :math:`k`-th, the others kept; ``base`` (a fixed-length step, Adam through
-    :class:`TorchOptimizer`, a trust region, ...) then takes :math:`\tilde m` as the gradient.
+    :math:`k`-th, the others kept (an eigenvalue below :data:`RANK_TOLERANCE` times the largest
+    is a direction the covariance does not have: kept too); ``base`` (a fixed-length step, Adam
+    through :class:`TorchOptimizer`, a trust region, ...) then takes :math:`\tilde m` as the
+    gradient.
     The eigenpairs come from the covariance's operator (never formed dense) by ``power_steps``
     subspace iterations from a fixed Gaussian start of ``rank + oversampling`` columns, so the
     rule is deterministic; the base's state is the rule's (:meth:`state_dict`).
@@ -387,23 +394,20 @@ class UncertaintyAware(UpdateRule):
         InputDataError: a bad ``rank``, ``oversampling`` or ``power_steps``.
     """
 
-    def __init__(
-        self,
-        base: UpdateRule | None = None,
-        *,
-        rank: int = 10,
-        oversampling: int = 10,
-        power_steps: int = 4,
-    ) -> None:
-        base = Conventional() if base is None else base
-        if not isinstance(base, UpdateRule):
+    base: UpdateRule | None = None
+    rank: int = 10
+    oversampling: int = 10
+    power_steps: int = 4
+
+    def __post_init__(self) -> None:
+        self.base = Conventional() if self.base is None else self.base
+        if not isinstance(self.base, UpdateRule):
             raise UnsupportedError(
-                f"Expected `base` to be a bq.pg.UpdateRule, got {type(base).__name__}."
+                f"Expected `base` to be a bq.pg.UpdateRule, got {type(self.base).__name__}."
             )
-        self.base = base
-        self.rank = check_int(rank, "rank", minimum=2)
-        self.oversampling = check_int(oversampling, "oversampling", minimum=0)
-        self.power_steps = check_int(power_steps, "power_steps", minimum=1)
+        self.rank = check_int(self.rank, "rank", minimum=2)
+        self.oversampling = check_int(self.oversampling, "oversampling", minimum=0)
+        self.power_steps = check_int(self.power_steps, "power_steps", minimum=1)
 
     def shrunk_mean(self, posterior: GradientPosterior) -> Tensor:
         """:math:`\\tilde m`, ``batch x n``."""
@@ -413,9 +417,13 @@ class UncertaintyAware(UpdateRule):
         values, vectors = top_eigenpairs(
             posterior.covariance_operator, rank, self.oversampling, self.power_steps
         )
+        # directions the covariance does not have (a Monte Carlo covariance has rank M - 1 at
+        # most) are not uncertain: they keep their component, and the floor is the smallest
+        # eigenvalue of the ones it has
         values = values.clamp_min(0.0)
-        floor = values[..., -1:]  # the k-th largest
-        factor = torch.where(values > 0, (floor / values.clamp_min(1e-300)).sqrt(), 1.0)
+        present = values > RANK_TOLERANCE * values[..., :1]
+        floor = torch.where(present, values, torch.inf).amin(-1, keepdim=True)
+        factor = torch.where(present, (floor / values.clamp_min(1e-300)).sqrt(), 1.0)
         along = (vectors.mT @ mean.unsqueeze(-1)).squeeze(-1)  # batch x k
         return mean + (vectors @ ((factor - 1.0) * along).unsqueeze(-1)).squeeze(-1)
 
@@ -430,11 +438,14 @@ class UncertaintyAware(UpdateRule):
     def load_state_dict(self, state: dict) -> None:
         """Restore what :meth:`state_dict` returned into the base rule."""
         load = getattr(self.base, "load_state_dict", None)
-        if callable(load) and "base" in state:
+        if callable(load) != ("base" in state):
+            raise InputDataError(
+                f"Expected the state of UncertaintyAware({type(self.base).__name__}) "
+                f"{'with' if callable(load) else 'without'} its base rule's, got keys "
+                f"{sorted(state)}."
+            )
+        if callable(load):
             load(state["base"])
-
-    def __repr__(self) -> str:
-        return f"UncertaintyAware({self.base!r}, rank={self.rank})"
 
 
 def top_eigenpairs(

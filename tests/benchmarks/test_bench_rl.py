@@ -59,7 +59,9 @@ def test_the_summary_counts_a_seed_that_never_reaches_as_beyond_the_budget(bench
 def test_the_projects_methods_train_to_their_budget(bench):
     method = bench.ProjectMethod("BAC + Adam", "bac", "adam", 0.01, sample_size=3)
     curve = bench.run_project("CartPole-v1", method, seed=0, budget=300)
-    assert curve.total_steps >= 300 and len(curve.returns) % 3 == 0
+    assert (
+        curve.total_steps >= 300 and curve.total_steps - 3 * 500 < 300
+    )  # the update that spent it
     assert curve.steps[-1] == curve.total_steps and curve.steps == sorted(curve.steps)
     assert len(curve.seconds) == len(curve.returns) == len(curve.steps)
 
@@ -72,3 +74,16 @@ def test_ppo_runs_the_zoo_hyperparameters_to_the_budget(bench):
     curve = bench.run_ppo("CartPole-v1", seed=0, budget=512)
     assert 512 <= curve.total_steps < 512 + 256 and curve.returns
     assert all(n <= curve.total_steps for n in curve.steps)
+
+
+def test_the_projects_methods_are_the_envs_preset_with_either_estimator(bench):
+    from bpg import choices
+
+    preset = choices.gym_preset("CartPole-v1")
+    bayesian = bench.project_method("CartPole-v1", "bayesian")
+    mc = bench.project_method("CartPole-v1", "mc")
+    assert (bayesian.estimator, mc.estimator) == ("bac", "mc-baseline")
+    for method in (bayesian, mc):  # one optimiser for both
+        assert (method.update, method.rate) == (preset.update, preset.learning_rate)
+        assert (method.sample_size, method.discount) == (preset.sample_size, preset.discount)
+    assert bayesian.label == "BAC + Adam" and mc.label == "MC-baseline + Adam"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
 import json
 import math
 
@@ -12,7 +13,7 @@ import torch
 
 import bq
 import tasks
-from bpg import choices, cli, reproduce
+from bpg import choices, cli
 from bpg import gym_experiments as gym
 
 HIDDEN = (8,)
@@ -359,7 +360,7 @@ def test_cli_reproduce_gym_train_takes_the_update_the_budget_and_the_threshold(
     out = json.loads(path.read_text())
     assert out["config"]["update"] == choices.GYM_UPDATES["adam"].record
     assert out["config"]["env_steps"] == 700 and out["threshold"] == -1200.0
-    assert out["config"]["num_updates"] == reproduce.GYM_MAX_UPDATES
+    assert out["config"]["num_updates"] == choices.GYM_MAX_UPDATES
     assert out["curves"]["MC-baseline"]["completed"] == 2  # 200-step episodes, 2 per update
     assert out["median_steps_to_threshold"]["MC-baseline"] == 400
 
@@ -436,12 +437,14 @@ def test_the_clipped_surrogate_needs_step_weights_and_a_step_estimator():
         gym.ClippedSurrogate(policy, epochs=0)
 
 
-def test_gym_training_with_the_clipped_surrogate_learns_and_resumes(tmp_path):
+def test_gym_training_with_the_clipped_surrogate_resumes_to_the_uninterrupted_run(tmp_path):
     config = gym.GymTrainConfig(
         estimators=("bac",), seeds=1, sample_size=3, num_updates=4, hidden_sizes=HIDDEN,
         update="clipped-surrogate",
     )  # fmt: skip
     full, _ = gym.train_estimator(config, "bac")
+    steps = [b - a for a, b in itertools.pairwise(full.theta)]
+    assert all(bool(step.abs().max() > 0) for step in steps)  # every update moved the policy
     checkpoint = tmp_path / "run.pt"
 
     def stop(j, history):

@@ -376,7 +376,13 @@ def test_a_gym_task_with_a_preset_runs_it_for_the_options_not_given(tmp_path, ca
     assert record["config"]["learning_rate"] == choices.GYM_KL_RADIUS
     assert record["sample_size"] == 3 and record["config"]["discount"] == 0.99
     assert "(the default of trust-region)" in capsys.readouterr().err
-    assert choices.gym_preset("Acrobot-v1") is choices.GYM_FALLBACK
+    assert choices.gym_preset("MountainCar-v0") is choices.GYM_FALLBACK
+    # a preset's rule that the estimator given cannot take gives way to the fallback's rule
+    argv = ["train", "--task", "Pendulum-v1", "--hidden", "4", "--updates", "1", "--estimator"]
+    assert cli.main([*argv, "mc", "--eval-episodes", "0", "--out", str(tmp_path / "mc")]) == 0
+    record = json.loads((tmp_path / "mc" / "history.json").read_text())
+    assert record["config"]["update"] == choices.GYM_UPDATES["normalised"].record
+    assert "bpg: step length 0.1 (the default of mc)" in capsys.readouterr().err
     argv += ["--uncertainty-rank", "4"]
     assert cli.main([*argv, "--eval-episodes", "0", "--out", str(tmp_path / "ua")]) == 0
     record = json.loads((tmp_path / "ua" / "history.json").read_text())

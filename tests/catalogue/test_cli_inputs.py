@@ -195,6 +195,18 @@ BAD = {
         ],
         "argument --update: clipped-surrogate does not apply to --estimator model2",
     ),
+    "train-surrogate-uncertainty-rank": (
+        [
+            "train",
+            "--task",
+            "CartPole-v1",
+            "--update",
+            "clipped-surrogate",
+            "--uncertainty-rank",
+            "3",
+        ],
+        "argument --uncertainty-rank: does not apply to --update clipped-surrogate",
+    ),
     "train-uncertainty-rank-one": (
         ["train", "--task", "CartPole-v1", "--uncertainty-rank", "1"],
         "argument --uncertainty-rank: expected 0 (off) or an integer >= 2",

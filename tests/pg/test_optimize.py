@@ -97,6 +97,22 @@ def test_the_uncertainty_aware_rule_shrinks_the_most_uncertain_directions_to_the
         post.with_mean(torch.zeros(6, dtype=F64))
 
 
+def test_the_uncertainty_aware_rule_keeps_the_directions_a_low_rank_covariance_lacks():
+    """A Monte Carlo covariance of M - 1 = 2 directions and rank 5: the two are shrunk to the
+    smaller's uncertainty, the four it lacks keep the mean's components."""
+    q = torch.linalg.qr(torch.randn(6, 6, generator=torch.Generator().manual_seed(4), dtype=F64)).Q
+    cov = (q[:, :2] * torch.tensor([9.0, 1.0], dtype=F64)) @ q[:, :2].mT
+    mean = torch.tensor([[1.0, -2.0, 0.5, 3.0, -1.0, 2.0]], dtype=F64)
+    post = bq.pg.GradientPosterior(mean, cov.unsqueeze(0), None, 3)
+    along = mean @ q
+    expected = (along * torch.tensor([1 / 3, 1.0, 1.0, 1.0, 1.0, 1.0], dtype=F64)) @ q.mT
+    shrunk = bq.pg.UncertaintyAware(rank=5).shrunk_mean(post)
+    torch.testing.assert_close(shrunk, expected, rtol=1e-8, atol=1e-10)
+    with pytest.raises(bq.exceptions.InputDataError, match="with its base rule's"):
+        adam = bq.pg.TorchOptimizer(lambda p: torch.optim.Adam(p, lr=0.1))
+        bq.pg.UncertaintyAware(adam).load_state_dict({})
+
+
 def test_the_uncertainty_aware_rule_carries_its_bases_state(tmp_path):
     """With Adam as the base, a resumed run continues Adam's moments: the uninterrupted path."""
     adam = lambda: bq.pg.TorchOptimizer(lambda p: torch.optim.Adam(p, lr=0.05))  # noqa: E731

@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 
 from bq.exceptions import InputDataError
 from policies import CategoricalMLPPolicy, GaussianMLPPolicy, Policy
+from policies.mlp import ACTIVATIONS
 
 F64 = torch.float64
 TOLERANCE = {torch.float64: 1e-12, torch.float32: 1e-5}
@@ -267,18 +268,22 @@ def test_hidden_sizes_and_activations():
 
 
 # --- several episodes' draws at once -------------------------------------------------------------
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=80, deadline=None)
 @given(
     rows=st.integers(1, 40),
     width=st.integers(1, 70),
     depth=st.integers(0, 2),
     gaussian=st.booleans(),
+    activation=st.sampled_from(sorted(ACTIVATIONS)),
     seed=st.integers(0, 2**16),
 )
-def test_each_rows_draw_is_the_draw_of_that_row_alone(rows, width, depth, gaussian, seed):
+def test_each_rows_draw_is_the_draw_of_that_row_alone(
+    rows, width, depth, gaussian, activation, seed
+):
     hidden = (width,) * depth
     kind = GaussianMLPPolicy if gaussian else CategoricalMLPPolicy
-    policy = _perturbed(kind(5, 3, hidden_sizes=hidden, generator=_seed(seed)), seed=seed + 1)
+    built = kind(5, 3, hidden_sizes=hidden, activation=activation, generator=_seed(seed))
+    policy = _perturbed(built, seed=seed + 1)
     states = 2 * torch.randn(rows, 5, generator=_seed(seed + 2), dtype=F64)
     together = policy.sample_each(states, [_seed(seed + 3 + i) for i in range(rows)])
     for i in range(rows):  # bit for bit: the network's rows do not see each other
