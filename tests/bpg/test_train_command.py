@@ -378,8 +378,8 @@ def test_a_gym_task_with_a_preset_runs_it_for_the_options_not_given(tmp_path, ca
     assert "(the default of trust-region)" in capsys.readouterr().err
     assert choices.gym_preset("MountainCar-v0") is choices.GYM_FALLBACK
     # a preset's rule that the estimator given cannot take gives way to the fallback's rule
-    argv = ["train", "--task", "Pendulum-v1", "--hidden", "4", "--updates", "1", "--estimator"]
-    assert cli.main([*argv, "mc", "--eval-episodes", "0", "--out", str(tmp_path / "mc")]) == 0
+    mc = ["train", "--task", "Pendulum-v1", "--hidden", "4", "--updates", "1", "--estimator"]
+    assert cli.main([*mc, "mc", "--eval-episodes", "0", "--out", str(tmp_path / "mc")]) == 0
     record = json.loads((tmp_path / "mc" / "history.json").read_text())
     assert record["config"]["update"] == choices.GYM_UPDATES["normalised"].record
     assert "bpg: step length 0.1 (the default of mc)" in capsys.readouterr().err
