@@ -531,18 +531,25 @@ def _eigen_solves(cov: Tensor, centred: Tensor, scores: Tensor) -> tuple[Tensor,
     not numerically positive definite even with jitter: from its eigendecomposition, the
     eigenvalues raised to :data:`INDUCING_JITTER` times the mean diagonal, with a warning (a
     training run goes on, as the dictionary's fallback does)."""
-    vals, vecs = torch.linalg.eigh(0.5 * (cov + cov.mT))
-    floor = INDUCING_JITTER * cov.diagonal().mean()
-    warnings.warn(
-        f"The actor-critic kernel matrix plus noise {tuple(cov.shape)} is indefinite (smallest "
-        f"eigenvalue {float(vals.min()):.1e}, mean diagonal {float(cov.diagonal().mean()):.1e}): "
-        f"its eigenvalues were raised to {float(floor):.1e}.",
-        NumericalWarning,
-        stacklevel=4,
-    )
-    inv_root = vals.clamp_min(floor).rsqrt()
+    inv_root, vecs = _clamped_inverse_root(cov, "kernel matrix plus noise")
     alpha = vecs @ (inv_root.square().unsqueeze(-1) * (vecs.mT @ centred))
     return alpha.squeeze(-1), (scores.mT @ vecs) * inv_root
+
+
+def _clamped_inverse_root(matrix: Tensor, what: str) -> tuple[Tensor, Tensor]:
+    """``(lambda^-1/2, V)`` of a symmetric ``matrix`` that is not numerically positive definite,
+    its eigenvalues raised to :data:`INDUCING_JITTER` times its mean diagonal, with a warning
+    naming it (``what``) and its smallest eigenvalue."""
+    vals, vecs = torch.linalg.eigh(0.5 * (matrix + matrix.mT))
+    floor = INDUCING_JITTER * matrix.diagonal().mean()
+    warnings.warn(
+        f"The actor-critic {what} {tuple(matrix.shape)} is indefinite (smallest eigenvalue "
+        f"{float(vals.min()):.1e}, mean diagonal {float(matrix.diagonal().mean()):.1e}): its "
+        f"eigenvalues were raised to {float(floor):.1e}.",
+        NumericalWarning,
+        stacklevel=5,
+    )
+    return vals.clamp_min(floor).rsqrt(), vecs
 
 
 def _root_solves(k_mm: Tensor):
@@ -553,17 +560,7 @@ def _root_solves(k_mm: Tensor):
     try:
         chol = cholesky(k_mm, name="actor-critic kernel matrix of the dictionary")
     except NumericalError:
-        vals, vecs = torch.linalg.eigh(k_mm)
-        floor = INDUCING_JITTER * k_mm.diagonal().mean()
-        warnings.warn(
-            f"The actor-critic kernel matrix of the dictionary {tuple(k_mm.shape)} is indefinite "
-            f"(smallest eigenvalue {float(vals.min()):.1e}, mean diagonal "
-            f"{float(k_mm.diagonal().mean()):.1e}): its eigenvalues were raised to "
-            f"{float(floor):.1e}.",
-            NumericalWarning,
-            stacklevel=4,
-        )
-        inv_root = vals.clamp_min(floor).rsqrt()
+        inv_root, vecs = _clamped_inverse_root(k_mm, "kernel matrix of the dictionary")
         return (lambda m: inv_root.unsqueeze(-1) * (vecs.mT @ m)), (
             lambda m: vecs @ (inv_root.unsqueeze(-1) * m)
         )
