@@ -246,12 +246,15 @@ GYM_PRESETS: dict[str, GymPreset] = {
         "fastest that holds 475",
     ),
     "Acrobot-v1": GymPreset(
-        "bac",
+        "mc-baseline",
         "clipped-surrogate",
         GYM_SURROGATE_RATE,
         5,
         0.99,
-        "ACROBOT_MEASURED",
+        "5 seeds: REINFORCE with the baseline reached -100 on all, a median of 63,970 "
+        "environment steps (PPO (zoo): 51,440), the actor-critic on 3 (122,747; two of its seeds "
+        "stayed at -500, where every return is a function of the time left); with Adam at 0.01 "
+        "REINFORCE reached it on 3 of 5",
     ),
     "Pendulum-v1": GymPreset(
         "bac",
@@ -259,7 +262,11 @@ GYM_PRESETS: dict[str, GymPreset] = {
         GYM_SURROGATE_RATE,
         5,
         0.95,
-        "PENDULUM_MEASURED",
+        "5 seeds: 3 reached -200, a median of 92,400 environment steps, against 44,800 for PPO "
+        "(zoo); Adam reached it on no seed (at 0.01 with 5 and 10 episodes per update and "
+        "discounts 1 and 0.95 in 1e5 steps, at 0.01 and 0.03 with 3 episodes in 6e4); of the "
+        "surrogate's rates 0.001 and 0.003 and discounts 0.9 and 0.95 on 3 seeds, this one "
+        "reached it with 2",
     ),
 }
 
