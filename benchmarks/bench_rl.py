@@ -8,6 +8,8 @@ Run from the repository root on a quiet machine (``pip install -e ".[ppo,mujoco]
     python benchmarks/bench_rl.py --envs CartPole-v1 --seeds 5      # one row of docs/benchmarks.md
     python benchmarks/bench_rl.py --quick                           # a smoke run (minutes)
     python benchmarks/bench_rl.py --envs Pendulum-v1 --json out.json --figures figures/
+    python benchmarks/bench_rl.py --envs Hopper-v5 --seeds 3 --methods bayesian mc --update \\
+        trust-region --rate 0.01 --episodes 10    # the two estimators under TRPO's step
 
 Every method trains ``--seeds`` times (seeds 0, 1, ...) until it has run the environment's
 budget of environment steps, one thread each, one after the other. Its learning curve is the
@@ -126,13 +128,14 @@ RULES = {
 METHODS = ("ppo", "bayesian", "mc")
 
 
-def project_method(env_id: str, which: str) -> ProjectMethod:
+def project_method(env_id: str, which: str, **override) -> ProjectMethod:
     """The environment's preset (``bpg train --task ID``'s defaults, ``bpg.choices.gym_preset``)
     with the actor-critic (``which="bayesian"``) or with REINFORCE with the baseline under the
-    same rule, rate, episodes per update and discount (``which="mc"``)."""
+    same rule, rate, episodes per update and discount (``which="mc"``); ``override`` replaces
+    fields of the preset (``update``, ``learning_rate``, ``sample_size``, ``discount``)."""
     from bpg import choices
 
-    preset = choices.gym_preset(env_id)
+    preset = dataclasses.replace(choices.gym_preset(env_id), **override)
     estimator = "bac" if which == "bayesian" else "mc-baseline"
     label = f"{'BAC' if which == 'bayesian' else 'MC-baseline'} + {RULES[preset.update]}"
     return ProjectMethod(
@@ -302,6 +305,21 @@ def summary(curves: list[Curve], environment: Environment) -> dict:
     }
 
 
+def steps_to_monte_carlos_final(runs: dict[str, list[Curve]], budget: int) -> dict | None:
+    """DBQPG's measure: the median steps each method's curve needs to first reach Monte Carlo's
+    final return (the mean over its seeds at the budget), ``None`` without a Monte Carlo row."""
+    mc = next((label for label in runs if label.startswith("MC-baseline")), None)
+    if mc is None:
+        return None
+    level = statistics.fmean(c.at(budget) for c in runs[mc])
+    out = {"level": level}
+    for label, curves in runs.items():
+        reached = [c.first_reach(level, budget) for c in curves]
+        steps = statistics.median(r[0] if r else math.inf for r in reached)
+        out[label] = None if math.isinf(steps) else steps
+    return out
+
+
 def _cell(value, fmt: str) -> str:
     return "-" if value is None or (isinstance(value, float) and math.isnan(value)) else fmt % value
 
@@ -354,13 +372,15 @@ def plot(env_id: str, environment: Environment, runs: dict[str, list[Curve]], pa
 
 
 # --- main ----------------------------------------------------------------------------------------
-def benchmark(env_id: str, seeds: int, budget: int | None, methods: tuple[str, ...]) -> tuple:
+def benchmark(
+    env_id: str, seeds: int, budget: int | None, methods: tuple[str, ...], override: dict
+) -> tuple:
     environment = ENVIRONMENTS[env_id]
     if budget is not None:
         environment = dataclasses.replace(environment, budget=budget)
     runs: dict[str, list[Curve]] = {}
     for which in methods:
-        project = None if which == "ppo" else project_method(env_id, which)
+        project = None if which == "ppo" else project_method(env_id, which, **override)
         label = "PPO (zoo)" if project is None else project.label
         runs[label] = []
         for seed in range(seeds):
@@ -390,19 +410,33 @@ def main() -> None:
         choices=METHODS,
         help="ppo, bayesian (the env's preset), mc (Monte Carlo under the preset's rule)",
     )
+    parser.add_argument("--update", default=None, help="the project's rule (default: preset's)")
+    parser.add_argument("--rate", type=float, default=None, help="its rate (default: preset's)")
+    parser.add_argument("--episodes", type=int, default=None, help="episodes per update")
+    parser.add_argument("--discount", type=float, default=None)
     parser.add_argument("--quick", action="store_true", help="CartPole, 1 seed, 5000 steps")
     parser.add_argument("--json", default=None)
     parser.add_argument("--figures", default=None, help="folder for one figure per env")
     args = parser.parse_args()
     if args.quick:
         args.envs, args.seeds, args.budget = ["CartPole-v1"], 1, 5000
+    given = {"update": args.update, "learning_rate": args.rate, "sample_size": args.episodes}
+    given["discount"] = args.discount
+    override = {k: v for k, v in given.items() if v is not None}
     torch.set_num_threads(1)
     out = {"machine": platform.processor() or platform.machine(), "threads": 1, "envs": {}}
     for env_id in args.envs:
-        environment, runs = benchmark(env_id, args.seeds, args.budget, tuple(args.methods))
+        environment, runs = benchmark(
+            env_id, args.seeds, args.budget, tuple(args.methods), override
+        )
         rows = {label: summary(curves, environment) for label, curves in runs.items()}
         print(format_table(env_id, environment, rows, args.seeds), flush=True)
+        to_mc = steps_to_monte_carlos_final(runs, environment.budget)
+        if to_mc is not None:
+            cells = ", ".join(f"{k} {_cell(v, '%.0f')}" for k, v in to_mc.items() if k != "level")
+            print(f"median steps to Monte Carlo's final return {to_mc['level']:.1f}: {cells}")
         out["envs"][env_id] = {"environment": dataclasses.asdict(environment), "methods": rows}
+        out["envs"][env_id]["steps_to_monte_carlos_final"] = to_mc
         out["envs"][env_id]["curves"] = {
             label: [dataclasses.asdict(c) for c in curves] for label, curves in runs.items()
         }

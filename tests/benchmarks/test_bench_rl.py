@@ -87,3 +87,15 @@ def test_the_projects_methods_are_the_envs_preset_with_either_estimator(bench):
         assert (method.update, method.rate) == (preset.update, preset.learning_rate)
         assert (method.sample_size, method.discount) == (preset.sample_size, preset.discount)
     assert bayesian.label == "BAC + Adam" and mc.label == "MC-baseline + Adam"
+
+
+def test_the_steps_to_monte_carlos_final_return(bench):
+    slow = _curve(bench, [float(i) for i in range(1, 21)])  # ends at mean(11..20) = 15.5
+    fast = _curve(bench, [float(2 * i) for i in range(1, 21)])
+    out = bench.steps_to_monte_carlos_final(
+        {"BAC + x": [fast], "MC-baseline + x": [slow]}, budget=1_000
+    )
+    assert out["level"] == 15.5
+    assert out["MC-baseline + x"] == 200.0  # its own last episode
+    assert out["BAC + x"] == 130.0  # 2 x mean(3..12) = 15 < 15.5, 2 x mean(4..13) = 17
+    assert bench.steps_to_monte_carlos_final({"BAC + x": [fast]}, budget=1_000) is None
