@@ -278,6 +278,40 @@ class ClippedSurrogate(bq.pg.BatchUpdateRule):
 
 
 @dataclass
+class SampledSurrogate:
+    r"""``surrogate(theta, new_theta, batch) -> runs``: TRPO's importance-weighted surrogate
+    improvement on a gym batch, :math:`\frac1N \sum_t (r_t - 1)(G_t - \bar G)` over the steps
+    that happened, :math:`r_t` the new policy's probability ratio on the action taken,
+    :math:`G_t` the step's return to go (discounted by ``discount``) and :math:`\bar G` its mean
+    over the run's steps (a constant baseline). Positive where the new policy puts more weight
+    on the actions that were followed by more return: the check of
+    :class:`bq.pg.KLBacktracking`'s ``surrogate``. Any :class:`policies.Policy` works (its
+    log-probabilities on a copy)."""
+
+    policy: policies.Policy
+    discount: float = 1.0
+
+    def __post_init__(self) -> None:
+        self._copy = copy.deepcopy(self.policy)
+
+    def __call__(self, theta: Tensor, new_theta: Tensor, batch: bq.pg.PathBatch) -> Tensor:
+        steps = batch.steps
+        inputs, actions = steps.observations, batch.extras["actions"]
+        mask = steps.weights > 0
+        returns = steps.returns_to_go(self.discount)
+        policy, out = self._copy, []
+        with torch.no_grad():
+            for r in range(theta.shape[0]):
+                x, a, g = inputs[r][mask[r]], actions[r][mask[r]], returns[r][mask[r]]
+                policy.theta = theta[r]
+                before = policy.log_prob(x, a)
+                policy.theta = new_theta[r]
+                ratio = (policy.log_prob(x, a) - before).exp()
+                out.append(((ratio - 1.0) * (g - g.mean())).mean())
+        return torch.stack(out)
+
+
+@dataclass
 class GymEvaluation:
     """``evaluate(theta) -> runs``: the mean return of ``episodes_per_run`` fresh episodes per
     run (no scores), seeded from ``(seed, call, episode index)`` on the ``"evaluation"`` stream
@@ -890,7 +924,8 @@ def _base_rule(config: GymTrainConfig, name: str, estimator, policy) -> tuple:
         return 1.0, rule, fisher, None
     if estimator.fisher_use is bq.pg.FisherUse.CARRIED:
         fisher = fisher_source
-    search = bq.pg.KLBacktracking(SampledKL(policy), max_kl=rate)
+    surrogate = SampledSurrogate(policy, config.discount)
+    search = bq.pg.KLBacktracking(SampledKL(policy), max_kl=rate, surrogate=surrogate)
     return 1.0, bq.pg.TrustRegion(rate, **TRUST_REGION), fisher, search
 
 

@@ -51,8 +51,9 @@ class KLBacktracking(LineSearch):
     r"""Halve the step until the policy's divergence on the batch is at most ``max_kl``.
 
     The fractions tried are :math:`1, \rho, \rho^2, \dots, \rho^k` (``shrink`` :math:`\rho`,
-    ``max_halvings`` :math:`k`); each run keeps the first within the radius, or takes no step
-    when none is (TRPO's rule without its check of the surrogate). ``kl`` estimates the
+    ``max_halvings`` :math:`k`); each run keeps the first within the radius (and, with
+    ``surrogate``, whose surrogate improvement is positive: TRPO's rule), or takes no step when
+    none is. ``kl`` estimates the
     divergence, for example the mean over the batch's steps of Schulman's estimator
     :math:`(r - 1) - \log r`, :math:`r = \pi_{\text{new}}(a \mid x) / \pi(a \mid x)`, which is
     unbiased for :math:`\mathrm{KL}(\pi \,\|\, \pi_{\text{new}})` on actions drawn from
@@ -61,6 +62,9 @@ class KLBacktracking(LineSearch):
     Args:
         kl: a :data:`PolicyDivergence`.
         max_kl: the radius, a finite number > 0.
+        surrogate: ``surrogate(theta, new_theta, batch) -> batch``, the importance-weighted
+            estimate of the return's change from ``theta`` to ``new_theta`` on the batch's
+            steps (e.g. :math:`\frac1N \sum_t (r_t - 1) A_t`), or ``None`` for no check.
         shrink: :math:`\rho \in (0, 1)`.
         max_halvings: :math:`k`, an integer >= 0.
 
@@ -73,9 +77,11 @@ class KLBacktracking(LineSearch):
     max_kl: float = 0.01
     shrink: float = 0.5
     max_halvings: int = 10
+    surrogate: PolicyDivergence | None = None
 
     def __post_init__(self) -> None:
         check_callable(self.kl, "kl")
+        check_callable(self.surrogate, "surrogate", optional=True)
         object.__setattr__(
             self, "max_kl", check_real(self.max_kl, "max_kl", minimum=0.0, strict=True)
         )
@@ -93,11 +99,19 @@ class KLBacktracking(LineSearch):
         for _ in range(self.max_halvings + 1):
             trial = theta + fraction.unsqueeze(-1) * step
             within = self._divergence(theta, trial, batch) <= self.max_kl
+            if self.surrogate is not None:
+                within = within & (self._improvement(theta, trial, batch) > 0)
             accepted = accepted | within
             if bool(accepted.all()):
                 break
             fraction = torch.where(accepted, fraction, fraction * self.shrink)
         return torch.where(accepted, fraction, torch.zeros_like(fraction))
+
+    def _improvement(self, theta: Tensor, trial: Tensor, batch: PathBatch) -> Tensor:
+        value = per_run(self.surrogate(theta, trial, batch), theta, "`surrogate`", "improvement")
+        if not bool(torch.isfinite(value).all()):
+            raise NumericalError("The line search's surrogate improvement is not finite.")
+        return value
 
     def _divergence(self, theta: Tensor, trial: Tensor, batch: PathBatch) -> Tensor:
         value = per_run(self.kl(theta, trial, batch), theta, "`kl`", "divergence")

@@ -455,3 +455,28 @@ def test_gym_training_with_the_clipped_surrogate_resumes_to_the_uninterrupted_ru
     assert part.interrupted and part.completed == 2
     resumed, _ = gym.train_estimator(config, "bac", checkpoint=checkpoint, resume=True)
     torch.testing.assert_close(torch.stack(resumed.theta), torch.stack(full.theta), rtol=0, atol=0)
+
+
+def test_the_sampled_surrogate_weighs_the_ratios_by_the_centred_returns_to_go():
+    policy, theta, batch = _surrogate_batch()
+    surrogate = gym.SampledSurrogate(policy)
+    assert torch.equal(surrogate(theta, theta, batch), torch.zeros(2, dtype=torch.float64))
+    new = theta + 0.05 * torch.randn(theta.shape, generator=torch.Generator().manual_seed(1)).to(
+        theta.dtype
+    )
+    got = surrogate(theta, new, batch)
+    steps, mask = batch.steps, batch.steps.weights > 0
+    g = steps.returns_to_go()
+    for r in range(2):  # written out with the policy's log-probabilities
+        x, a = steps.observations[r][mask[r]], batch.extras["actions"][r][mask[r]]
+        policy.theta = theta[r]
+        before = policy.log_prob(x, a)
+        policy.theta = new[r]
+        ratio = (policy.log_prob(x, a) - before).exp()
+        centred = g[r][mask[r]] - g[r][mask[r]].mean()
+        torch.testing.assert_close(got[r], ((ratio - 1) * centred).mean())
+    # a step along the posterior mean of REINFORCE improves it; against it, not
+    mean = gym.make_estimator("mc-baseline").estimate(steps).mean
+    up = theta + 1e-3 * mean / mean.norm(dim=-1, keepdim=True)
+    down = theta - 1e-3 * mean / mean.norm(dim=-1, keepdim=True)
+    assert (surrogate(theta, up, batch) > 0).all() and (surrogate(theta, down, batch) < 0).all()

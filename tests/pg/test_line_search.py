@@ -37,6 +37,29 @@ def test_each_run_keeps_the_first_halving_within_the_radius():
         assert math.isclose(kept[k].item(), 0.5 * (fraction * length) ** 2)
 
 
+def test_with_a_surrogate_a_fraction_must_also_improve_it():
+    """A surrogate that improves only for steps shorter than 0.3 in the first coordinate: the
+    runs halve past the radius until it does, and a run whose surrogate never improves takes no
+    step."""
+
+    def improvement(theta, new_theta, batch):
+        moved = (new_theta - theta)[:, 0]
+        return torch.where(moved.abs() < 0.3, moved.abs(), -moved.abs())
+
+    search = bq.pg.KLBacktracking(half_square, max_kl=0.5, surrogate=improvement)
+    theta = torch.zeros(3, 2, dtype=F64)
+    step = torch.tensor([[0.2, 0.0], [1.0, 0.0], [0.0, 0.5]], dtype=F64)
+    factor = search.factor(theta, step, batch=None)
+    # 0.2 is within both; 1.0 is within the radius (KL 0.5) but needs 1/4 for the surrogate;
+    # the third moves no first coordinate: no improvement at any fraction, no step
+    torch.testing.assert_close(factor, torch.tensor([1.0, 0.25, 0.0], dtype=F64), rtol=0, atol=0)
+    with pytest.raises(bq.exceptions.UnsupportedError, match="`surrogate`"):
+        bq.pg.KLBacktracking(half_square, surrogate=3)
+    with pytest.raises(bq.exceptions.NumericalError, match="surrogate improvement"):
+        nan = bq.pg.KLBacktracking(half_square, surrogate=lambda t, n, b: t[:, 0] * math.nan)
+        nan.factor(theta, step, batch=None)
+
+
 def test_bad_arguments_and_divergences_are_refused():
     for kwargs, name in (
         ({"max_kl": 0.0}, "max_kl"),
