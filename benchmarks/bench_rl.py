@@ -86,7 +86,8 @@ ZOO_PPO = {
 @dataclasses.dataclass(frozen=True)
 class Environment:
     """An environment of the benchmark: its threshold (the mean return of the last 10 training
-    episodes to reach) and its budget of environment steps."""
+    episodes to reach: the env's ``reward_threshold`` where its spec has one, -200 for
+    Pendulum-v1, as the issue tracker's targets say) and its budget of environment steps."""
 
     threshold: float
     budget: int
@@ -98,7 +99,7 @@ ENVIRONMENTS = {
     "Pendulum-v1": Environment(-200.0, 100_000),
     "InvertedPendulum-v5": Environment(950.0, 300_000),
     "InvertedDoublePendulum-v5": Environment(9100.0, 300_000),
-    "Hopper-v5": Environment(3000.0, 300_000),
+    "Hopper-v5": Environment(3800.0, 300_000),
 }
 
 
