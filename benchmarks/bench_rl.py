@@ -14,7 +14,7 @@ Run from the repository root on a quiet machine (``pip install -e ".[ppo,mujoco]
 Every method trains ``--seeds`` times (seeds 0, 1, ...) until it has run the environment's
 budget of environment steps, one thread each, one after the other. Its learning curve is the
 mean return of its last 10 training episodes against the environment steps at the end of each
-episode (the criterion of the issue tracker and of RL papers); the script prints per method:
+episode (the criterion of RL papers and of Stable-Baselines3's logs); the script prints per method:
 
 * the median environment steps to the threshold (``-`` when fewer than half of the seeds reach
   it; a seed that never reaches it counts as beyond the budget) and how many seeds reach it;
@@ -87,7 +87,7 @@ ZOO_PPO = {
 class Environment:
     """An environment of the benchmark: its threshold (the mean return of the last 10 training
     episodes to reach: the env's ``reward_threshold`` where its spec has one, -200 for
-    Pendulum-v1, as the issue tracker's targets say) and its budget of environment steps."""
+    Pendulum-v1, whose spec has none) and its budget of environment steps."""
 
     threshold: float
     budget: int
