@@ -158,6 +158,25 @@ class GymSampler:
             self.record[:] = [tuple(entry) for entry in state["record"]]
 
 
+def log_ratios(
+    policy: policies.Policy, theta: Tensor, new_theta: Tensor, batch: bq.pg.PathBatch
+) -> list[tuple[Tensor, Tensor]]:
+    r"""Per run of ``theta`` (``runs x n``), the log-ratio :math:`\log \pi_{\text{new}}(a_t \mid
+    x_t) - \log \pi(a_t \mid x_t)` on the steps of ``batch`` that happened, and the mask of those
+    steps (``M x T``); ``policy`` (a copy the caller owns) is set to each run's parameters."""
+    inputs, actions = batch.steps.observations, batch.extras["actions"]
+    mask = batch.steps.weights > 0
+    out = []
+    with torch.no_grad():
+        for r in range(theta.shape[0]):
+            x, a = inputs[r][mask[r]], actions[r][mask[r]]
+            policy.theta = theta[r]
+            before = policy.log_prob(x, a)
+            policy.theta = new_theta[r]
+            out.append((policy.log_prob(x, a) - before, mask[r]))
+    return out
+
+
 @dataclass
 class SampledKL:
     r"""``kl(theta, new_theta, batch) -> runs``: the policy's divergence on a gym batch, the
@@ -174,19 +193,8 @@ class SampledKL:
         self._copy = copy.deepcopy(self.policy)  # the parameters it sets are not the sampler's
 
     def __call__(self, theta: Tensor, new_theta: Tensor, batch: bq.pg.PathBatch) -> Tensor:
-        inputs, actions = batch.steps.observations, batch.extras["actions"]
-        mask = (batch.steps.weights > 0).to(theta.dtype)
-        policy = self._copy
-        out = []
-        with torch.no_grad():
-            for r in range(theta.shape[0]):
-                policy.theta = theta[r]
-                before = policy.log_prob(inputs[r], actions[r])
-                policy.theta = new_theta[r]
-                log_ratio = policy.log_prob(inputs[r], actions[r]) - before
-                estimate = (torch.expm1(log_ratio) - log_ratio) * mask[r]
-                out.append(estimate.sum() / mask[r].sum().clamp_min(1.0))
-        return torch.stack(out)
+        ratios = log_ratios(self._copy, theta, new_theta, batch)
+        return torch.stack([(torch.expm1(lr) - lr).mean() for lr, _ in ratios])
 
 
 class ClippedSurrogate(bq.pg.BatchUpdateRule):
@@ -295,19 +303,11 @@ class SampledSurrogate:
         self._copy = copy.deepcopy(self.policy)
 
     def __call__(self, theta: Tensor, new_theta: Tensor, batch: bq.pg.PathBatch) -> Tensor:
-        steps = batch.steps
-        inputs, actions = steps.observations, batch.extras["actions"]
-        mask = steps.weights > 0
-        returns = steps.returns_to_go(self.discount)
-        policy, out = self._copy, []
-        with torch.no_grad():
-            for r in range(theta.shape[0]):
-                x, a, g = inputs[r][mask[r]], actions[r][mask[r]], returns[r][mask[r]]
-                policy.theta = theta[r]
-                before = policy.log_prob(x, a)
-                policy.theta = new_theta[r]
-                ratio = (policy.log_prob(x, a) - before).exp()
-                out.append(((ratio - 1.0) * (g - g.mean())).mean())
+        returns = batch.steps.returns_to_go(self.discount)
+        out = []
+        for r, (log_ratio, kept) in enumerate(log_ratios(self._copy, theta, new_theta, batch)):
+            g = returns[r][kept]
+            out.append((torch.expm1(log_ratio) * (g - g.mean())).mean())
         return torch.stack(out)
 
 
