@@ -12,11 +12,14 @@ atomic.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import hashlib
 import json
 import os
+import signal
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -32,6 +35,7 @@ __all__ = [
     "CheckpointNotFoundError",
     "Snapshot",
     "describe",
+    "interrupts_held",
     "load",
     "plain_fingerprint",
     "save",
@@ -162,14 +166,35 @@ def save(path: Path, snapshot: Snapshot, history: History, fingerprint: dict) ->
         "fingerprint": fingerprint,
     }
     tmp = path.with_name(path.name + ".tmp")
+    with interrupts_held():  # Ctrl-C inside torch.save breaks its writer: held till the end
+        try:
+            with open(tmp, "wb") as file:
+                torch.save(state, file)
+                file.flush()
+                os.fsync(file.fileno())
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
+
+
+@contextlib.contextmanager
+def interrupts_held():
+    """Hold a Ctrl-C (SIGINT) that arrives inside the block and raise its
+    ``KeyboardInterrupt`` when the block ends: a signal inside ``torch.save`` surfaces from its
+    C++ writer as a ``RuntimeError`` and leaves no file. Only in the main thread, and only
+    where SIGINT raises ``KeyboardInterrupt`` (an ignored or custom handler is left alone)."""
+    main = threading.current_thread() is threading.main_thread()
+    if not main or signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        yield
+        return
+    held = []
+    signal.signal(signal.SIGINT, lambda number, frame: held.append(number))
     try:
-        with open(tmp, "wb") as file:
-            torch.save(state, file)
-            file.flush()
-            os.fsync(file.fileno())
-        os.replace(tmp, path)
+        yield
     finally:
-        tmp.unlink(missing_ok=True)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    if held:
+        raise KeyboardInterrupt
 
 
 def load(

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import signal
+
 import hypothesis.strategies as st
 import numpy as np
 import pytest
@@ -472,3 +475,28 @@ def test_a_line_searchs_fractions_are_checked():
     ):
         with pytest.raises(bq.exceptions.InputDataError, match=match):
             optimize(num_updates=1, line_search=Bad(value))
+
+
+@pytest.mark.skipif(not hasattr(signal, "SIGINT"), reason="needs SIGINT")
+def test_a_ctrl_c_during_a_checkpoints_write_waits_for_the_whole_file(tmp_path, monkeypatch):
+    """The signal arrives inside torch.save: the file is written whole, then the interrupt."""
+    from bq.pg import checkpoint as module
+
+    real = torch.save
+
+    def interrupted_save(obj, file):
+        os.kill(os.getpid(), signal.SIGINT)  # delivered at once, inside the write
+        real(obj, file)
+
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        monkeypatch.setattr(module.torch, "save", interrupted_save)
+        path = tmp_path / "state.pt"
+        snapshot = module.Snapshot(0, None, torch.get_rng_state(), {})
+        with pytest.raises(KeyboardInterrupt):
+            module.save(path, snapshot, bq.pg.History(), {"config": None})
+        monkeypatch.setattr(module.torch, "save", real)
+        assert torch.load(path, weights_only=True)["update"] == 0  # whole, readable
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    finally:
+        signal.signal(signal.SIGINT, previous)
