@@ -115,6 +115,7 @@ class ProjectMethod:
     sample_size: int = 10
     discount: float = 1.0
     uncertainty_rank: int = 0
+    decay: bool = False
 
 
 #: the update rules by name, as the table says them
@@ -139,6 +140,7 @@ def project_method(env_id: str, which: str, **override) -> ProjectMethod:
     preset = dataclasses.replace(choices.gym_preset(env_id), **override)
     estimator = "bac" if which == "bayesian" else "mc-baseline"
     label = f"{'BAC' if which == 'bayesian' else 'MC-baseline'} + {RULES[preset.update]}"
+    label += " (decaying)" if preset.decay else ""
     return ProjectMethod(
         label,
         estimator,
@@ -146,6 +148,7 @@ def project_method(env_id: str, which: str, **override) -> ProjectMethod:
         preset.learning_rate,
         preset.sample_size,
         preset.discount,
+        decay=preset.decay,
     )
 
 
@@ -268,6 +271,7 @@ def run_project(env_id: str, method: ProjectMethod, seed: int, budget: int) -> C
         env_steps=budget,
         discount=method.discount,
         uncertainty_rank=method.uncertainty_rank,
+        decay=method.decay,
     )
     ends: list[float] = []
     start = time.perf_counter()
@@ -415,6 +419,7 @@ def main() -> None:
     parser.add_argument("--rate", type=float, default=None, help="its rate (default: preset's)")
     parser.add_argument("--episodes", type=int, default=None, help="episodes per update")
     parser.add_argument("--discount", type=float, default=None)
+    parser.add_argument("--decay", action=argparse.BooleanOptionalAction, default=None)
     parser.add_argument("--quick", action="store_true", help="CartPole, 1 seed, 5000 steps")
     parser.add_argument("--json", default=None)
     parser.add_argument("--figures", default=None, help="folder for one figure per env")
@@ -422,7 +427,7 @@ def main() -> None:
     if args.quick:
         args.envs, args.seeds, args.budget = ["CartPole-v1"], 1, 5000
     given = {"update": args.update, "learning_rate": args.rate, "sample_size": args.episodes}
-    given["discount"] = args.discount
+    given |= {"discount": args.discount, "decay": args.decay}
     override = {k: v for k, v in given.items() if v is not None}
     torch.set_num_threads(1)
     out = {"machine": platform.processor() or platform.machine(), "threads": 1, "envs": {}}

@@ -214,6 +214,7 @@ class GymPreset:
         sample_size: Episodes per update (``--sample-size``).
         discount: The discount of the per-step estimators' returns to go (``--discount``).
         measured: The measurement that chose it (docs/benchmarks.md).
+        decay: Whether the rate falls linearly to zero over the run (``--decay``).
     """
 
     estimator: str
@@ -222,6 +223,7 @@ class GymPreset:
     sample_size: int
     discount: float = 1.0
     measured: str = ""
+    decay: bool = False
 
 
 #: the configuration of a gym task without a preset: the actor-critic's fixed-length steps
@@ -241,9 +243,11 @@ GYM_PRESETS: dict[str, GymPreset] = {
         0.01,
         5,
         1.0,
-        "5 seeds: a median of 21,624 environment steps to 475, against 26,168 for PPO (zoo); "
-        "of Adam's rates 0.005, 0.01, 0.015 and 0.02 at 5, 8 and 10 episodes per update, the "
-        "fastest that holds 475",
+        "5 seeds, 1e5 steps: with the decay a median of 20,306 environment steps to 475 and 500 "
+        "at the end, without it 21,624 and 411 (one seed fell), against 26,168 and 500 for PPO "
+        "(zoo); of Adam's rates 0.005 to 0.02 at 5, 8 and 10 episodes per update (6e4 steps), "
+        "the fastest that held 475",
+        decay=True,
     ),
     "Acrobot-v1": GymPreset(
         "mc-baseline",

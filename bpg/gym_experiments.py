@@ -717,7 +717,8 @@ class GymTrainConfig:
     then the most it runs. ``discount`` is that of the per-step estimators' returns to go
     (:func:`make_estimator`). ``uncertainty_rank = k > 0`` shrinks the posterior mean along the
     ``k`` most uncertain directions of the covariance before the update rule
-    (:class:`bq.pg.UncertaintyAware`, UAPG's rule).
+    (:class:`bq.pg.UncertaintyAware`, UAPG's rule). ``decay`` (with ``env_steps``) lowers the
+    rate linearly to zero over the budget, as PPO's zoo schedules do (:class:`BudgetSchedule`).
 
     The episodes run in process, on ``async_envs`` subprocesses (gymnasium's ``AsyncVectorEnv``)
     or on ``workers`` Ray actors (joining the cluster at ``address``); the results are the same
@@ -738,6 +739,7 @@ class GymTrainConfig:
     env_steps: int | None = None
     discount: float = 1.0
     uncertainty_rank: int = 0
+    decay: bool = False
     workers: int = 0
     async_envs: int = 0
     address: str | None = None
@@ -779,6 +781,8 @@ def _check_train_config(config: GymTrainConfig) -> None:
         raise InputDataError(
             f"Expected `env_steps` an integer >= 1 or None, got {config.env_steps!r}."
         )
+    if not isinstance(config.decay, bool):
+        raise InputDataError(f"Expected `decay` True or False, got {config.decay!r}.")
     if not (isinstance(config.discount, float | int) and 0 < config.discount <= 1):
         raise InputDataError(f"Expected `discount` in (0, 1], got {config.discount!r}.")
     for name in config.estimators:
@@ -847,7 +851,7 @@ def train_estimator(
             num_updates=config.num_updates,
             sample_size=config.sample_size,
             learning_rate=rate,
-            schedule=bq.pg.ConstantSchedule(),
+            schedule=_schedule(config, record),
             update=update,
             fisher=fisher,
             maximize=True,
@@ -873,6 +877,34 @@ def train_estimator(
         "evaluation": torch.stack(history.expected_return) if evaluate is not None else None,
     }
     return history, records
+
+
+@dataclass(frozen=True)
+class BudgetSchedule(bq.pg.Schedule):
+    """``1 - s_j / N``, floored at 0: the rate falls linearly to zero over a budget of ``N``
+    environment steps, ``s_j`` those the run with the fewest had taken before update ``j``
+    (from the sampler's ``record`` of the completed updates, so a resumed run has the same).
+    Without ``env_steps``, ``1 - j / num_updates``: the same over the run's updates."""
+
+    record: list = field(metadata=_NOT_FINGERPRINTED)
+    env_steps: int | None = None
+    num_updates: int = 1
+
+    def __call__(self, j: int) -> float:
+        if self.env_steps is None:
+            return max(0.0, 1.0 - j / self.num_updates)
+        done = self.record[:j]
+        if not done:
+            return 1.0
+        spent = torch.stack([lengths for _, lengths in done]).sum(dim=(0, -1)).min()
+        return max(0.0, 1.0 - float(spent) / self.env_steps)
+
+
+def _schedule(config: GymTrainConfig, record: list) -> bq.pg.Schedule:
+    """A constant rate, or with ``config.decay`` one falling to zero over the budget."""
+    if not config.decay:
+        return bq.pg.ConstantSchedule()
+    return BudgetSchedule(record, config.env_steps, config.num_updates)
 
 
 def _budget_spent(record: list, env_steps: int):
@@ -949,8 +981,13 @@ def train_fingerprint(config: GymTrainConfig, name: str) -> dict:
     checkpoint stores it and a resume compares it: the configuration without the fields that
     say where the episodes run (:data:`SAMPLER_FIELDS`), how many updates or environment steps
     (a resume may go further) and the threshold (which only the summary reads)."""
-    ignored = (*SAMPLER_FIELDS, "num_updates", "env_steps", "threshold")
-    for key, off in (("discount", 1.0), ("uncertainty_rank", 0)):
+    # the length of the run decides a decaying rate; otherwise a resume may go further
+    ignored = (
+        (*SAMPLER_FIELDS, "threshold")
+        if config.decay
+        else (*SAMPLER_FIELDS, "num_updates", "env_steps", "threshold")
+    )
+    for key, off in (("discount", 1.0), ("uncertainty_rank", 0), ("decay", False)):
         if getattr(config, key) == off:  # so that checkpoints written before the option resume
             ignored = (*ignored, key)
     fields = {k: v for k, v in asdict(config).items() if k not in ignored}

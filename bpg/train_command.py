@@ -428,6 +428,7 @@ _NOT_ON_LQR = {
     "--threshold": "the LQR's training reports its expected cost, not a return to reach",
     "--discount": "the LQR's cost is undiscounted",
     "--uncertainty-rank": "the LQR's rules are --update var and snr",
+    "--decay": "the LQR's rate follows the journal's harmonic schedule",
 }
 
 #: the paths per update of an LQR run without ``--sample-size``
@@ -530,6 +531,8 @@ def _apply_preset(args: argparse.Namespace, preset: choices.GymPreset) -> None:
     args.sample_size = args.sample_size or preset.sample_size
     if args.discount is None:
         args.discount = preset.discount if steps else 1.0
+    if args.decay is None:
+        args.decay = preset.decay
     args.uncertainty_rank = args.uncertainty_rank or 0
     same = args.update == preset.update and args.learning_rate is None
     args.preset_rate = preset.learning_rate if same else None
@@ -688,6 +691,13 @@ def _add_train_gym_method(train: argparse.ArgumentParser) -> None:
         "(the preset's; 1 for the other estimators, which refuse another)",
     )
     train.add_argument(
+        "--decay",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="gym tasks: lower the rate linearly to zero over the run (--env-steps, else "
+        "--updates), as PPO's zoo schedules do (default: the preset's)",
+    )
+    train.add_argument(
         "--uncertainty-rank",
         type=integer(0),
         default=None,
@@ -792,7 +802,11 @@ def _presets_help() -> str:
             value = choices.gym_default_rate(p.update, p.estimator)
         rate = f"{choices.GYM_UPDATES[p.update].rate} {value:g}"
         discount = "" if p.discount == 1.0 else f", discount {p.discount:g}"
-        return f"{p.estimator}, {p.update} ({rate}), {p.sample_size} episodes per update{discount}"
+        decay = ", decaying" if p.decay else ""
+        return (
+            f"{p.estimator}, {p.update} ({rate}{decay}), {p.sample_size} episodes per update"
+            f"{discount}"
+        )
 
     named = [f"{env} {one(p)}" for env, p in choices.GYM_PRESETS.items()]
     return "; ".join([*named, f"other envs {one(choices.GYM_FALLBACK)}"])

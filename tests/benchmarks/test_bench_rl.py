@@ -86,7 +86,8 @@ def test_the_projects_methods_are_the_envs_preset_with_either_estimator(bench):
     for method in (bayesian, mc):  # one optimiser for both
         assert (method.update, method.rate) == (preset.update, preset.learning_rate)
         assert (method.sample_size, method.discount) == (preset.sample_size, preset.discount)
-    assert bayesian.label == "BAC + Adam" and mc.label == "MC-baseline + Adam"
+    assert bayesian.decay == mc.decay == preset.decay
+    assert bayesian.label == "BAC + Adam (decaying)" and mc.label == "MC-baseline + Adam (decaying)"
 
 
 def test_the_steps_to_monte_carlos_final_return(bench):

@@ -480,3 +480,33 @@ def test_the_sampled_surrogate_weighs_the_ratios_by_the_centred_returns_to_go():
     up = theta + 1e-3 * mean / mean.norm(dim=-1, keepdim=True)
     down = theta - 1e-3 * mean / mean.norm(dim=-1, keepdim=True)
     assert (surrogate(theta, up, batch) > 0).all() and (surrogate(theta, down, batch) < 0).all()
+
+
+def test_the_budget_schedule_falls_linearly_with_the_steps_the_slowest_run_took():
+    lengths = [torch.tensor([[10, 20], [5, 5]]), torch.tensor([[30, 40], [15, 15]])]
+    record = [(None, n) for n in lengths]  # (returns, lengths) per update, runs x M
+    schedule = gym.BudgetSchedule(record, env_steps=100)
+    assert schedule(0) == 1.0  # nothing taken before the first update
+    assert schedule(1) == 1.0 - 10 / 100  # the second run had taken 10, the first 30
+    assert schedule(2) == 1.0 - 40 / 100  # 10 + 30 against 30 + 70
+    assert gym.BudgetSchedule(record, env_steps=20)(2) == 0.0  # floored past the budget
+    over_updates = gym.BudgetSchedule(record, num_updates=4)  # without a budget of steps
+    assert [over_updates(j) for j in range(6)] == [1.0, 0.75, 0.5, 0.25, 0.0, 0.0]
+    config = gym.GymTrainConfig(estimators=("mc",), num_updates=1, seeds=1, decay=1)
+    with pytest.raises(bq.exceptions.InputDataError, match="`decay` True or False"):
+        gym.gym_train(config)
+    decaying = gym.train_fingerprint(dataclasses.replace(config, decay=True), "mc")
+    assert decaying["num_updates"] == 1 and decaying["env_steps"] is None  # a resume keeps them
+
+
+def test_a_decaying_rate_shortens_each_later_step_by_its_budgets_share():
+    config = gym.GymTrainConfig(
+        estimators=("mc-baseline",), seeds=1, sample_size=2, num_updates=40, hidden_sizes=HIDDEN,
+        update="normalised", env_steps=400, decay=True,
+    )  # fmt: skip
+    history, records = gym.train_estimator(config, "mc-baseline")
+    spent = records["lengths"].sum(-1)[:, 0].cumsum(0)  # after each update
+    steps = torch.stack(history.theta).diff(dim=0)[:, 0].norm(dim=-1)
+    expected = 0.1 * (1 - torch.cat([torch.zeros(1), spent[:-1].double()]) / 400).clamp_min(0)
+    torch.testing.assert_close(steps, expected.to(steps.dtype), rtol=1e-9, atol=1e-12)
+    assert "decay" not in gym.train_fingerprint(dataclasses.replace(config, decay=False), "mc")

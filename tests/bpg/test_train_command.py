@@ -239,7 +239,7 @@ def test_train_help_speaks_of_values_not_of_the_source(capsys):
     assert "one step length for gym tasks (default 0.1 for every estimator)" in text
     assert "default: model1 on lqr, bac on gym tasks" in text
     assert "(lqr 10, its default learning rates depend on it" in text  # --sample-size
-    assert "CartPole-v1 bac, adam (Adam's rate 0.01), 5 episodes per update" in text  # presets
+    assert "CartPole-v1 bac, adam (Adam's rate 0.01, decaying), 5 episodes per update" in text
     assert "at the tabulated sample size nearest --sample-size" in text  # --learning-rate
     options = text.split("options:", 1)[1]
 
