@@ -200,6 +200,7 @@ def _train_gym(args: argparse.Namespace) -> int:
         env_steps=args.env_steps,
         discount=args.discount,
         uncertainty_rank=args.uncertainty_rank,
+        decay=args.decay,
         threshold=args.threshold,
         workers=args.workers,
         async_envs=args.async_envs,

@@ -368,13 +368,15 @@ def test_a_gym_task_with_a_preset_runs_it_for_the_options_not_given(tmp_path, ca
     assert record["config"]["update"] == choices.GYM_UPDATES[preset.update].record
     assert record["config"]["learning_rate"] == preset.learning_rate
     assert record["sample_size"] == preset.sample_size
+    assert record["config"]["decay"] is preset.decay is True
     assert capsys.readouterr().err.startswith("bpg: Adam's rate 0.01 (the preset of CartPole-v1)")
     # an option given replaces the preset's; another rule takes that rule's own default
-    argv += ["--update", "trust-region", "--sample-size", "3", "--discount", "0.99"]
+    argv += ["--update", "trust-region", "--sample-size", "3", "--discount", "0.99", "--no-decay"]
     assert cli.main([*argv, "--eval-episodes", "0", "--out", str(tmp_path / "tr")]) == 0
     record = json.loads((tmp_path / "tr" / "history.json").read_text())
     assert record["config"]["learning_rate"] == choices.GYM_KL_RADIUS
     assert record["sample_size"] == 3 and record["config"]["discount"] == 0.99
+    assert record["config"]["decay"] is False
     assert "(the default of trust-region)" in capsys.readouterr().err
     assert choices.gym_preset("MountainCar-v0") is choices.GYM_FALLBACK
     # a preset's rule that the estimator given cannot take gives way to the fallback's rule
