@@ -16,7 +16,7 @@ from bpg import gym_experiments as gym
 #: a tiny CartPole-v1 run: 2 seeds, 3 updates of 2 episodes, an MLP (8,), evaluation on 4
 ARGV = ["train", "--task", "CartPole-v1", "--estimator", "mc", "--hidden", "8", "--runs", "2"]
 ARGV += ["--updates", "3", "--sample-size", "2", "--seed", "5", "--eval-episodes", "4"]
-ARGV += ["--update", "normalised"]  # not CartPole's preset (Adam): the config below
+ARGV += ["--update", "normalised", "--no-decay"]  # not CartPole's preset: the config below
 
 
 @pytest.fixture(scope="module")

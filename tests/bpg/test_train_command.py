@@ -105,6 +105,7 @@ def _small_gym_run(estimator: str) -> list[str]:
     return [
         "train", "--task", "CartPole-v1", "--estimator", estimator, "--hidden", "8",
         "--sample-size", "3", "--updates", "5", "--runs", "2", "--eval-episodes", "2",
+        "--no-decay",  # a constant rate: a resume may go further
     ]  # fmt: skip
 
 
@@ -153,6 +154,17 @@ def test_a_gym_resume_with_other_options_is_refused_naming_them(tmp_path, monkey
     assert cli.main([*argv, "--updates", "6", "--resume"]) == 0
     assert json.loads((tmp_path / "history.json").read_text())["completed"] == 6
     capsys.readouterr()
+
+
+def test_a_run_whose_rate_decays_resumes_to_its_own_length_only(tmp_path, monkeypatch, capsys):
+    argv = [*_small_gym_run("mc-baseline")[:-1], "--decay", "--out", str(tmp_path)]
+    with monkeypatch.context() as patch:
+        patch.setattr(train_command, "Progress", _StopAfter)
+        assert cli.main(argv) == 130
+    capsys.readouterr()
+    assert cli.main([*argv, "--updates", "6", "--resume"]) == 2  # its steps depend on 5
+    assert "num_updates=5, not 6" in capsys.readouterr().err
+    assert cli.main([*argv, "--resume"]) == 0
 
 
 # --- an output folder that holds a run ------------------------------------------------------------
