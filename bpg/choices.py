@@ -260,6 +260,16 @@ GYM_PRESETS: dict[str, GymPreset] = {
         "stayed at -500, where every return is a function of the time left); with Adam at 0.01 "
         "REINFORCE reached it on 3 of 5",
     ),
+    "InvertedPendulum-v5": GymPreset(
+        "mc-baseline",
+        "clipped-surrogate",
+        GYM_SURROGATE_RATE,
+        5,
+        0.99,
+        "3 seeds, 1e5 steps: REINFORCE with the baseline reached 950 on all, a median of 34,781 "
+        "environment steps (PPO (zoo): 18,921), the actor-critic on 2 (92,227); with Adam at "
+        "0.01, decaying, REINFORCE on 2 (90,347) and the actor-critic on 1",
+    ),
     "Pendulum-v1": GymPreset(
         "bac",
         "clipped-surrogate",
