@@ -717,8 +717,9 @@ class GymTrainConfig:
     then the most it runs. ``discount`` is that of the per-step estimators' returns to go
     (:func:`make_estimator`). ``uncertainty_rank = k > 0`` shrinks the posterior mean along the
     ``k`` most uncertain directions of the covariance before the update rule
-    (:class:`bq.pg.UncertaintyAware`, UAPG's rule). ``decay`` (with ``env_steps``) lowers the
-    rate linearly to zero over the budget, as PPO's zoo schedules do (:class:`BudgetSchedule`).
+    (:class:`bq.pg.UncertaintyAware`, UAPG's rule). ``decay`` lowers the rate linearly to zero
+    over the budget of ``env_steps`` (else over the ``num_updates``), as PPO's zoo schedules do
+    (:class:`BudgetSchedule`).
 
     The episodes run in process, on ``async_envs`` subprocesses (gymnasium's ``AsyncVectorEnv``)
     or on ``workers`` Ray actors (joining the cluster at ``address``); the results are the same
@@ -879,6 +880,14 @@ def train_estimator(
     return history, records
 
 
+def steps_taken(record: list, updates: int) -> Tensor:
+    """The environment steps each run took in its first ``updates`` updates (``runs``), from
+    the sampler's ``record`` of ``(returns, lengths)``; zeros before the first."""
+    if updates == 0 or not record:
+        return torch.zeros(())
+    return torch.stack([lengths for _, lengths in record[:updates]]).sum(dim=(0, -1))
+
+
 @dataclass(frozen=True)
 class BudgetSchedule(bq.pg.Schedule):
     """``1 - s_j / N``, floored at 0: the rate falls linearly to zero over a budget of ``N``
@@ -893,10 +902,7 @@ class BudgetSchedule(bq.pg.Schedule):
     def __call__(self, j: int) -> float:
         if self.env_steps is None:
             return max(0.0, 1.0 - j / self.num_updates)
-        done = self.record[:j]
-        if not done:
-            return 1.0
-        spent = torch.stack([lengths for _, lengths in done]).sum(dim=(0, -1)).min()
+        spent = steps_taken(self.record, j).min()
         return max(0.0, 1.0 - float(spent) / self.env_steps)
 
 
@@ -912,11 +918,9 @@ def _budget_spent(record: list, env_steps: int):
     updates (the sampler's ``record``) add up to ``env_steps`` environment steps."""
 
     def spent(history: bq.pg.History) -> bool:
-        done = record[: history.completed]
-        if not done:
-            return False
-        steps = torch.stack([lengths for _, lengths in done]).sum(dim=(0, -1))
-        return bool((steps >= env_steps).all())
+        return history.completed > 0 and bool(
+            (steps_taken(record, history.completed) >= env_steps).all()
+        )
 
     return spent
 
