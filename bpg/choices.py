@@ -280,7 +280,8 @@ GYM_PRESETS: dict[str, GymPreset] = {
         "(zoo); Adam reached it on no seed (at 0.01 with 5 and 10 episodes per update and "
         "discounts 1 and 0.95 in 1e5 steps, at 0.01 and 0.03 with 3 episodes in 6e4); of the "
         "surrogate's rates 0.001 and 0.003 and discounts 0.9 and 0.95 on 3 seeds, this one "
-        "reached it with 2",
+        "reached it with 2; on 5 seeds discount 0.9 (PPO's) reached it on 2 and 10 episodes "
+        "per update at 0.002 on none",
     ),
 }
 
