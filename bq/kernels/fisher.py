@@ -10,6 +10,7 @@ structured ``linear_operator`` operator, applied only through solves (:mod:`bq._
 
 from __future__ import annotations
 
+import copy
 import math
 
 import torch
@@ -21,9 +22,17 @@ from linear_operator.operators import (
 )
 from torch import Tensor
 
-from bq._metric import Metric, MetricLike, as_metric
+from bq._metric import PART_DIMS, Metric, MetricLike, as_metric, check_metric
 from bq.exceptions import InputDataError
-from bq.validation import check_real
+from bq.kernels._batch import (
+    batch_index,
+    batch_sizes,
+    check_expansion,
+    common_device,
+    common_dtype,
+    index_buffers,
+)
+from bq.validation import broadcast_batch, check_real
 
 
 class FisherKernel(Kernel):
@@ -37,7 +46,12 @@ class FisherKernel(Kernel):
         bias: the constant :math:`c \ge 0` (default 0, the papers' kernel). Under the gradient
             measure the constant integrates to zero, so it absorbs the mean return like a
             baseline.
-        **kwargs: passed to ``gpytorch.kernels.Kernel``.
+        **kwargs: passed to ``gpytorch.kernels.Kernel``; a ``batch_shape`` broadcasts with the
+            metric's.
+
+    The metric's tensors are buffers: ``.to()``, ``.double()`` and ``.cuda()`` move them,
+    ``kernel.dtype`` and ``kernel.device`` are theirs, and ``kernel[i]`` indexes them with the
+    batch.
 
     Example:
         >>> import torch
@@ -52,8 +66,12 @@ class FisherKernel(Kernel):
     def __init__(self, fisher: MetricLike, bias: float = 0.0, **kwargs) -> None:
         metric = as_metric(fisher, "fisher")
         bias = check_real(bias, "bias", minimum=0.0)
-        kwargs.setdefault("batch_shape", metric.batch_shape)
-        super().__init__(**kwargs)
+        batch_shape = broadcast_batch(
+            kwargs.pop("batch_shape", None) or (),
+            metric.batch_shape,
+            names=("batch_shape", "fisher"),
+        )
+        super().__init__(batch_shape=batch_shape, **kwargs)
         self._metric_kind = metric.kind
         self._num_metric_parts = len(metric.parts)
         for i, part in enumerate(metric.parts):
@@ -62,15 +80,56 @@ class FisherKernel(Kernel):
         self._metric_key = _key(metric.parts)
         self.bias = bias
 
+    def _metric_parts(self) -> tuple[Tensor, ...]:
+        return tuple(getattr(self, f"metric_part{i}") for i in range(self._num_metric_parts))
+
     @property
     def metric(self) -> Metric:
         """The metric :math:`G`, rebuilt (with fresh factorisations) whenever its buffers change:
-        ``.to()``, ``.double()``, in-place edits or new data."""
-        parts = tuple(getattr(self, f"metric_part{i}") for i in range(self._num_metric_parts))
+        ``.to()``, ``.double()``, in-place edits or new data. A new dtype is checked again: a
+        matrix positive definite in float64 can be singular in float32."""
+        parts = self._metric_parts()
         key = _key(parts)
         if key != self._metric_key:
-            self._metric, self._metric_key = Metric(self._metric_kind, parts), key
+            metric = Metric(self._metric_kind, parts)
+            if metric.dtype != self._metric.dtype:
+                metric = check_metric(metric, "fisher")
+            self._metric, self._metric_key = metric, key
         return self._metric
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """The metric's dtype (GPyTorch's ``Kernel.dtype`` reads only parameters, and this
+        kernel has none); a ``RuntimeError`` if parameters added to it have another."""
+        return common_dtype([*self.parameters(), *self._metric_parts()])
+
+    @property
+    def device(self) -> torch.device:
+        """The metric's device; a ``RuntimeError`` if parameters added to it are elsewhere."""
+        return common_device([*self.parameters(), *self._metric_parts()])
+
+    def __getitem__(self, index) -> FisherKernel:
+        """The kernel of the batch ``index`` picks, its metric indexed with it (as GPyTorch's
+        ``Kernel.__getitem__`` indexes parameters; a part shared by the batch is expanded
+        first)."""
+        if not self.batch_shape:
+            return self
+        trailing = {f"metric_part{i}": dims for i, dims in enumerate(PART_DIMS[self._metric_kind])}
+        new = copy.deepcopy(self)
+        new.batch_shape = index_buffers(
+            new, trailing, self.batch_shape, batch_index(index, self.batch_shape)
+        )
+        return new
+
+    def expand_batch(self, *sizes) -> FisherKernel:
+        """The kernel with a larger batch shape (its metric broadcasts to it, uncopied)."""
+        batch_shape = batch_sizes(sizes)
+        if batch_shape == self.batch_shape:
+            return self
+        check_expansion(self.batch_shape, batch_shape)
+        new = copy.deepcopy(self)
+        new.batch_shape = batch_shape
+        return new
 
     @property
     def fisher(self) -> MetricLike:

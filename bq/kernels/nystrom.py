@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import gpytorch
 import torch
 from gpytorch.kernels import Kernel
@@ -11,7 +13,8 @@ from torch import Tensor
 
 from bq import _linalg
 from bq.exceptions import InputDataError
-from bq.validation import as_tensor, check_finite
+from bq.kernels._batch import batch_index, batch_sizes, check_expansion, index_buffers
+from bq.validation import as_tensor, broadcast_batch, check_finite
 
 #: rows of ``k(x, Z)`` built at a time by :meth:`NystromKernel.features` outside autograd
 CHUNK_SIZE = 16384
@@ -28,16 +31,19 @@ class NystromKernel(Kernel):
     :math:`a = L^{-1} z_Z`, :math:`z_Z = \int k(Z, x) \, d\nu(x)`, and :math:`Z_0 = a^\top a`.
 
     The base kernel is a submodule: its hyperparameters are parameters of this kernel (they train
-    through it). The inducing points are a buffer (fixed; they follow ``.to()``). The factor
-    :math:`L` is cached while no gradient is needed and recomputed when a hyperparameter or the
-    inducing points change; if :math:`K_{ZZ}` is numerically singular, jitter is added with a
-    :class:`~bq.exceptions.NumericalWarning`.
+    through it). The inducing points are a buffer (fixed; they follow ``.to()``). The batch shape
+    is the base kernel's and the inducing points' broadcast, and ``kernel[i]`` indexes both with
+    it. The factor :math:`L` is cached while no gradient is needed and recomputed when a
+    hyperparameter or the inducing points change; if :math:`K_{ZZ}` is numerically singular,
+    jitter is added with a :class:`~bq.exceptions.NumericalWarning`.
 
     Args:
-        base_kernel: the GPyTorch kernel to approximate (its batch shape is this kernel's).
+        base_kernel: the GPyTorch kernel to approximate (its batch shape broadcasts with the
+            inducing points').
         inducing_points: ``batch x m x D`` inducing points :math:`Z` (``m`` when ``D = 1``),
             finite, ``m >= 1``; e.g. from :func:`bq.inducing_points` or :func:`bq.ald_dictionary`.
-        **kwargs: passed to ``gpytorch.kernels.Kernel`` (``active_dims``, ...).
+        **kwargs: passed to ``gpytorch.kernels.Kernel`` (``active_dims``, ...; a
+            ``batch_shape`` broadcasts with the others).
 
     Example:
         >>> import torch, gpytorch, bq
@@ -65,11 +71,64 @@ class NystromKernel(Kernel):
                 "Expected `inducing_points` of shape `batch x m x D` with m >= 1, got shape "
                 f"{tuple(points.shape)}."
             )
-        kwargs.setdefault("batch_shape", base_kernel.batch_shape)
-        super().__init__(**kwargs)
+        batch_shape = broadcast_batch(
+            kwargs.pop("batch_shape", None) or (),
+            base_kernel.batch_shape,
+            points.shape[:-2],
+            names=("batch_shape", "base_kernel", "inducing_points"),
+        )
+        super().__init__(batch_shape=batch_shape, **kwargs)
         self.base_kernel = base_kernel
         self.register_buffer("inducing_points", points.clone())
         self._cache: tuple | None = None
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """The parameters' dtype as for any GPyTorch kernel; without parameters (a Fisher base
+        kernel), the base kernel's if it reports one, else the inducing points'."""
+        if next(self.parameters(), None) is not None:
+            return super().dtype
+        if self.base_kernel.device is not None:
+            return self.base_kernel.dtype
+        return self.inducing_points.dtype
+
+    @property
+    def device(self) -> torch.device:
+        """The parameters' device; without parameters found as for :attr:`dtype`."""
+        if next(self.parameters(), None) is not None:
+            return super().device
+        if self.base_kernel.device is not None:
+            return self.base_kernel.device
+        return self.inducing_points.device
+
+    def __getitem__(self, index) -> NystromKernel:
+        """The kernel of the batch ``index`` picks: the inducing points and the base kernel
+        indexed with it (as GPyTorch's ``Kernel.__getitem__`` indexes parameters), each expanded
+        to the batch shape first where it broadcasts over it."""
+        batch_shape = self.batch_shape
+        if not batch_shape:
+            return self
+        index = batch_index(index, batch_shape)
+        new = copy.deepcopy(self)
+        base = new.base_kernel
+        if base.batch_shape:
+            if base.batch_shape != batch_shape:
+                base = base.expand_batch(batch_shape)
+            new.base_kernel = base[index]
+        new.batch_shape = index_buffers(new, {"inducing_points": 2}, batch_shape, index)
+        new._cache = None
+        return new
+
+    def expand_batch(self, *sizes) -> NystromKernel:
+        """The kernel with a larger batch shape (the base kernel and the inducing points
+        broadcast to it, uncopied)."""
+        batch_shape = batch_sizes(sizes)
+        if batch_shape == self.batch_shape:
+            return self
+        check_expansion(self.batch_shape, batch_shape)
+        new = copy.deepcopy(self)
+        new.batch_shape = batch_shape
+        return new
 
     @property
     def num_features(self) -> int:
