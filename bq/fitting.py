@@ -379,9 +379,17 @@ def _likelihood(noise, min_noise: float, y_var: float, std: _Standardisation, x:
     return likelihood
 
 
-def _fit(kernel, x, Y, *, noise, min_noise, constant_mean, max_iter, initialize) -> _StandardFit:
+def _fit(kernel, x, Y, **options) -> _StandardFit:
     """Fit ``kernel`` (a working copy in ``x``'s dtype) to checked ``M x D`` inputs and
-    ``M x d`` outputs, in place."""
+    ``M x d`` outputs, in place, with every GPyTorch module of the fit built on ``x``'s device
+    (not moved there from the default device)."""
+    with torch.device(x.device):
+        return _fit_on_device(kernel, x, Y, **options)
+
+
+def _fit_on_device(
+    kernel, x, Y, *, noise, min_noise, constant_mean, max_iter, initialize
+) -> _StandardFit:
     std = _standardisation(kernel, x, Y, constant_mean)
     xs = x / std.x_scale
     train_y = ((Y - std.y_shift) / std.y_scale).mT  # d x M: one batch entry per output

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numbers
 from collections.abc import Sequence
 
@@ -313,3 +315,21 @@ def check_callable(value, name: str, *, optional: bool = False):
         expected = "a callable or None" if optional else "a callable"
         raise UnsupportedError(f"Expected `{name}` to be {expected}, got {type(value).__name__}.")
     return value
+
+
+def built_on_input_device(method):
+    """Run ``method(self, inputs, ...)`` with the device of ``inputs`` (a tensor, or a batch with
+    a ``scores`` tensor) as torch's default device, so that everything it makes, the GPyTorch
+    modules of a fit among them, is made there rather than on the default device and moved."""
+
+    @functools.wraps(method)
+    def wrapper(self, inputs, *args, **kwargs):
+        device = getattr(inputs, "device", None) or getattr(
+            getattr(inputs, "scores", None), "device", None
+        )
+        if not isinstance(device, torch.device):
+            return method(self, inputs, *args, **kwargs)
+        with torch.device(device):
+            return method(self, inputs, *args, **kwargs)
+
+    return wrapper

@@ -86,12 +86,13 @@ class EpisodeRecorder:
     episode's tensors. The policy is evaluated on this episode's observation alone.
     """
 
-    def __init__(self, task, seed: int, dtype: torch.dtype) -> None:
+    def __init__(self, task, seed: int, dtype: torch.dtype, device=None) -> None:
         self.task = task
         self.seed = check_seed(seed)
         self.env_seed = self.seed
         words = np.random.SeedSequence(self.seed).generate_state(2)
-        self.generator = torch.Generator().manual_seed(_join(words))
+        self.device = torch.device("cpu") if device is None else torch.device(device)
+        self.generator = torch.Generator(device=self.device).manual_seed(_join(words))
         self.dtype = dtype
         self.observations: list[Tensor] = []
         self.actions: list[Tensor] = []
@@ -105,7 +106,7 @@ class EpisodeRecorder:
     def _record(self, observation) -> Tensor:
         # in the space's dtype, as a vector env would store it
         array = np.asarray(observation, dtype=self.task.observation_space.dtype)
-        return self.task.record_observation(array[None], self.dtype)
+        return self.task.record_observation(array[None], self.dtype, self.device)
 
     def state(self) -> Tensor:
         """The policy's input at the last observation, ``1 x S``."""
@@ -149,7 +150,7 @@ class EpisodeRecorder:
             raise InputDataError("The episode has not ended yet.")
         visited = torch.cat(self.observations)
         actions = torch.cat(self.actions)
-        rewards = torch.tensor(self.rewards, dtype=self.dtype)
+        rewards = torch.tensor(self.rewards, dtype=self.dtype, device=self.device)
         if scores:
             with torch.enable_grad():
                 step_scores = policy.scores(self.task.features(visited[:-1]), actions).detach()
@@ -168,8 +169,8 @@ def run_episode(task, env, policy, seed: int, scores: bool = True) -> dict[str, 
 
     Returns :meth:`EpisodeRecorder.result`.
     """
-    dtype = next(iter(policy.parameters())).dtype
-    episode = EpisodeRecorder(task, seed, dtype)
+    like = next(iter(policy.parameters()))
+    episode = EpisodeRecorder(task, seed, like.dtype, like.device)
     observation, _ = env.reset(seed=episode.env_seed)
     episode.start(observation)
     with torch.no_grad():
@@ -189,8 +190,8 @@ def run_episodes(task, envs, policy, seeds, scores: bool = True) -> list[dict[st
     """
     if len(envs) < len(seeds):
         raise InputDataError(f"Expected an environment per episode: {len(seeds)}, got {len(envs)}.")
-    dtype = next(iter(policy.parameters())).dtype
-    episodes = [EpisodeRecorder(task, seed, dtype) for seed in seeds]
+    like = next(iter(policy.parameters()))
+    episodes = [EpisodeRecorder(task, seed, like.dtype, like.device) for seed in seeds]
     for env, episode in zip(envs, episodes, strict=False):
         observation, _ = env.reset(seed=episode.env_seed)
         episode.start(observation)
@@ -222,7 +223,7 @@ def collate_episodes(episodes: Sequence[dict[str, Tensor]], shape: tuple[int, ..
     actions = first["actions"].new_zeros((count, steps, first["actions"].shape[-1]))
     rewards = first["rewards"].new_zeros((count, steps))
     step_scores = first["step_scores"].new_zeros((count, steps, first["step_scores"].shape[-1]))
-    mask = torch.zeros((count, steps), dtype=torch.bool)
+    mask = torch.zeros((count, steps), dtype=torch.bool, device=rewards.device)
     for i, e in enumerate(episodes):
         t = e["rewards"].shape[0]
         visited[i, : t + 1] = e["visited"]

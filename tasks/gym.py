@@ -235,12 +235,14 @@ class GymTask:
         flat = actions.detach().cpu().numpy().reshape(-1, *space.shape)
         return np.clip(flat, space.low, space.high).astype(space.dtype)
 
-    def record_observation(self, obs, dtype: torch.dtype) -> Tensor:
-        """Vector-env observations as ``num_envs x obs`` tensors, exactly as returned."""
+    def record_observation(self, obs, dtype: torch.dtype, device=None) -> Tensor:
+        """Vector-env observations as ``num_envs x obs`` tensors, exactly as returned, on
+        ``device`` (the policy's; the CPU by default)."""
         array = np.asarray(obs)
+        device = torch.device("cpu") if device is None else device
         if self.discrete_observations:
-            return torch.as_tensor(array, dtype=dtype).reshape(-1, 1)
-        return torch.as_tensor(array, dtype=dtype).reshape(array.shape[0], -1)
+            return torch.as_tensor(array, dtype=dtype, device=device).reshape(-1, 1)
+        return torch.as_tensor(array, dtype=dtype, device=device).reshape(array.shape[0], -1)
 
     def __repr__(self) -> str:
         name = self.env_id if self.env_id is not None else type(self._env).__name__

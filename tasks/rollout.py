@@ -255,7 +255,7 @@ def _gym_rollout(task, policy, num_paths, generator, batch_shape, scores) -> Pat
     batch_shape = check_shape(() if batch_shape is None else batch_shape, "batch_shape")
     shape = (*batch_shape, num_paths)
     total = math.prod(shape)
-    dtype = next(iter(policy.parameters())).dtype
+    dtype, device = policy.theta.dtype, policy.theta.device
     horizon = task.horizon
     seeds = torch.randint(0, 2**31 - 1, (total,), generator=generator).tolist()
     env = task.make_vector_env(total)
@@ -264,12 +264,12 @@ def _gym_rollout(task, policy, num_paths, generator, batch_shape, scores) -> Pat
             obs, _ = env.reset(seed=seeds)
         except (task.gym_error, TypeError, ValueError):  # a native vector env: one seed for all
             obs, _ = env.reset(seed=seeds[0])
-        first = task.record_observation(obs, dtype)
+        first = task.record_observation(obs, dtype, device)
         visited = first.new_zeros((total, horizon + 1, first.shape[-1]))
         visited[:, 0] = first
         actions = rewards = None
-        mask = torch.zeros((total, horizon), dtype=torch.bool)
-        alive = torch.ones(total, dtype=torch.bool)
+        mask = torch.zeros((total, horizon), dtype=torch.bool, device=device)
+        alive = torch.ones(total, dtype=torch.bool, device=device)
         steps = 0
         with torch.no_grad():
             for t in range(horizon):
@@ -284,15 +284,16 @@ def _gym_rollout(task, policy, num_paths, generator, batch_shape, scores) -> Pat
                         )
                     task.check_actions(action)
                     actions = action.new_zeros((total, horizon, task.action_dim))
-                    rewards = torch.zeros((total, horizon), dtype=dtype)
+                    rewards = torch.zeros((total, horizon), dtype=dtype, device=device)
                 obs, reward, terminated, truncated, _ = env.step(task.env_action(action))
-                now = task.record_observation(obs, dtype)
+                now = task.record_observation(obs, dtype, device)
                 actions[alive, t] = action[alive]
-                rewards[alive, t] = torch.as_tensor(np.asarray(reward), dtype=dtype)[alive]
+                reward = torch.as_tensor(np.asarray(reward), dtype=dtype, device=device)
+                rewards[alive, t] = reward[alive]
                 mask[:, t] = alive
                 visited[:, t + 1] = torch.where(alive.unsqueeze(-1), now, visited[:, t])
-                ended = torch.as_tensor(np.asarray(terminated) | np.asarray(truncated))
-                alive = alive & ~ended
+                ended = np.asarray(terminated) | np.asarray(truncated)
+                alive = alive & ~torch.as_tensor(ended, device=device)
                 steps = t + 1
     finally:
         env.close()

@@ -54,7 +54,7 @@ from bq.pg.interface import FisherUse
 from bq.pg.posterior import GradientPosterior
 from bq.pg.steps import StepBatch, StepEstimator, check_discount
 from bq.sparsify import ald_dictionary
-from bq.validation import check_int, check_real
+from bq.validation import built_on_input_device, check_int, check_real
 
 __all__ = ["BayesianActorCritic"]
 
@@ -215,6 +215,7 @@ class BayesianActorCritic(StepEstimator, fisher_use=FisherUse.STEPS):
             return
         self._warm = (torch.Size(warm["batch"]), int(warm["width"]), list(warm["entries"]))
 
+    @built_on_input_device
     def estimate_steps(
         self, steps: StepBatch, *, fisher: MetricLike | None = None
     ) -> GradientPosterior:

@@ -277,7 +277,8 @@ def _check_df(df):
     """``None``, or degrees of freedom above 2 (a number or a tensor), for a t with a variance."""
     if df is None:
         return None
-    values = torch.as_tensor(df, dtype=torch.float64)
+    device = df.device if isinstance(df, Tensor) else "cpu"  # a number is checked on the CPU
+    values = torch.as_tensor(df, dtype=torch.float64, device=device)
     if not bool(torch.isfinite(values).all()) or not bool((values > 2).all()):
         raise InputDataError(
             f"Expected `df` above 2 and finite (a Student-t with a variance), got {df!r}."

@@ -54,7 +54,7 @@ def student_t_quantile(df, prob) -> Tensor:
     """
     from scipy.special import stdtrit  # scipy takes a second to import
 
-    return torch.as_tensor(stdtrit(_numpy(df), _numpy(prob)), dtype=torch.float64)
+    return torch.as_tensor(stdtrit(_numpy(df), _numpy(prob)), dtype=torch.float64, device="cpu")
 
 
 def student_t_cdf(df, value: Tensor) -> Tensor:
@@ -87,9 +87,11 @@ def half_width(level: float, df=None, *, like: Tensor) -> Tensor:
         A 0-d tensor, or one value per entry of ``df``.
     """
     if df is None:
-        q = math.sqrt(2.0) * torch.erfinv(torch.tensor(level, dtype=torch.float64)).item()
+        from scipy.special import erfinv
+
+        q = math.sqrt(2.0) * float(erfinv(level))
         return torch.tensor(q, dtype=like.dtype, device=like.device)
-    nu = torch.as_tensor(df, dtype=torch.float64).cpu()
+    nu = torch.as_tensor(df, dtype=torch.float64, device="cpu")  # SciPy's quantile, on the host
     q = student_t_quantile(nu, 0.5 + level / 2)
     q = q * ((nu - 2) / nu).sqrt()  # the t's scale from its standard deviation
     return q.to(dtype=like.dtype, device=like.device)

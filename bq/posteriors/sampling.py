@@ -125,8 +125,10 @@ def student_t_scale(
 
     u = torch.rand(shape, dtype=torch.float64, generator=generator, device=like.device).cpu()
     u = u.clamp(torch.finfo(torch.float64).tiny, 1 - torch.finfo(torch.float64).eps)
-    nu = torch.as_tensor(df, dtype=torch.float64).cpu()
-    chi2 = 2.0 * torch.as_tensor(gammaincinv((nu / 2).numpy(), u.numpy()), dtype=torch.float64)
+    nu = torch.as_tensor(df, dtype=torch.float64, device="cpu")
+    chi2 = 2.0 * torch.as_tensor(
+        gammaincinv((nu / 2).numpy(), u.numpy()), dtype=torch.float64, device="cpu"
+    )
     return ((nu - 2) / chi2).sqrt().to(dtype=like.dtype, device=like.device)
 
 

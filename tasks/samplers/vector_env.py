@@ -49,7 +49,9 @@ class VectorEnvSampler(EpisodeSampler):
             )
         self.context = context
         self._env = None
-        self._idle_action = task.env_action(torch.zeros(1, task.action_dim, dtype=torch.float64))[0]
+        self._idle_action = task.env_action(
+            torch.zeros(1, task.action_dim, dtype=torch.float64, device="cpu")
+        )[0]
 
     def _vector_env(self):
         if self._env is None:
@@ -94,7 +96,10 @@ class VectorEnvSampler(EpisodeSampler):
                 mask[j] = True
                 if waiting:
                     k = waiting.popleft()
-                    slots[j] = (k, EpisodeRecorder(self.task, jobs[k][1], dtype))
+                    slots[j] = (
+                        k,
+                        EpisodeRecorder(self.task, jobs[k][1], dtype, self.policy.theta.device),
+                    )
                     seeds[j] = slots[j][1].env_seed
                 else:
                     slots[j], seeds[j] = None, IDLE_SEED
