@@ -3,25 +3,31 @@
 * ``ScaleKernel``: :math:`s^2` times the base kernel's embeddings.
 * ``AdditiveKernel`` (``k1 + k2``): sums of the parts' embeddings.
 * ``ProductKernel`` (``k1 * k2``) over disjoint ``active_dims``, under a measure that factorises
-  over those coordinates (a diagonal Gaussian, a box): products of the parts' embeddings.
+  over those coordinates (a diagonal Gaussian, a box, a ``ProductMeasure`` whose factors' blocks
+  the parts' ``active_dims`` follow): products of the parts' embeddings.
+
+Each also gives the cross terms :math:`\\iint k \\, d\\nu \\, d\\nu'` between two measures from its
+parts' (what a mixture's :math:`Z_0` needs).
 """
 
 from __future__ import annotations
 
 import torch
-from gpytorch.kernels import AdditiveKernel, ProductKernel, RBFKernel, ScaleKernel
+from gpytorch.kernels import AdditiveKernel, MaternKernel, ProductKernel, RBFKernel, ScaleKernel
 from torch import Tensor
 
 from bq.embeddings.registry import (
     Embedding,
     check_pair,
+    cross_variance,
+    embedded_cross_variance,
     get_embedding,
     initial_variance,
     kernel_mean,
     register_embedding,
 )
 from bq.exceptions import UnsupportedError
-from bq.measures import GaussianMeasure, Measure, UniformMeasure
+from bq.measures import GaussianMeasure, Measure, ProductMeasure, UniformMeasure
 from bq.measures.base import normalize_dims
 
 
@@ -47,6 +53,10 @@ class ScaleEmbedding(Embedding):
         base = kernel.base_kernel
         z0 = get_embedding(base, measure).initial_variance(base, measure)
         return z0 * _outputscale(kernel, z0, 2)
+
+    def cross_variance(self, kernel: ScaleKernel, measure: Measure, other: Measure) -> Tensor:
+        cross = embedded_cross_variance(kernel.base_kernel, measure, other)
+        return cross * _outputscale(kernel, cross, 2)
 
     def kernel_mean_and_initial_variance(
         self, kernel: ScaleKernel, measure: Measure, x: Tensor
@@ -83,6 +93,10 @@ class AdditiveEmbedding(Embedding):
         terms = [initial_variance(part, measure) for part in kernel.kernels]
         return torch.stack(torch.broadcast_tensors(*terms)).sum(0)
 
+    def cross_variance(self, kernel: AdditiveKernel, measure: Measure, other: Measure) -> Tensor:
+        terms = [cross_variance(part, measure, other) for part in kernel.kernels]
+        return torch.stack(torch.broadcast_tensors(*terms)).sum(0)
+
     def examples(self):
         k1 = RBFKernel(active_dims=[0]).double()
         k2 = ScaleKernel(RBFKernel(active_dims=[1])).double()
@@ -107,6 +121,15 @@ class ProductEmbedding(Embedding):
             check_pair(part, measure)
 
     def _check(self, kernel: ProductKernel, measure: Measure) -> None:
+        groups = self._groups(kernel, measure)
+        if measure.num_components != 1 or not measure.factorizes(groups):
+            raise UnsupportedError(
+                f"ProductKernel embedding under {type(measure).__name__}: the measure does not "
+                f"factorise over the factors' coordinate groups {groups} (use a diagonal "
+                "covariance or a box)."
+            )
+
+    def _groups(self, kernel: ProductKernel, measure: Measure) -> list[list[int]]:
         groups = []
         for part in kernel.kernels:
             if part.active_dims is None:
@@ -118,12 +141,7 @@ class ProductEmbedding(Embedding):
             raise UnsupportedError(
                 f"ProductKernel embeddings need factors on disjoint active_dims, got {groups}."
             )
-        if measure.num_components != 1 or not measure.factorizes(groups):
-            raise UnsupportedError(
-                f"ProductKernel embedding under {type(measure).__name__}: the measure does not "
-                f"factorise over the factors' coordinate groups {groups} (use a diagonal "
-                "covariance or a box)."
-            )
+        return groups
 
     def kernel_mean(self, kernel: ProductKernel, measure: Measure, x: Tensor) -> Tensor:
         self._check(kernel, measure)
@@ -141,6 +159,19 @@ class ProductEmbedding(Embedding):
             z0 = term if z0 is None else z0 * term
         return z0 / _mass(measure, z0, 2 * (len(kernel.kernels) - 1))
 
+    def cross_variance(self, kernel: ProductKernel, measure: Measure, other: Measure) -> Tensor:
+        """With both measures products over the factors' groups,
+        :math:`\\prod_g C_g / (\\nu(X) \\nu'(X))^{G-1}`, where :math:`C_g` is factor
+        :math:`g`'s cross term of the two push-forwards."""
+        self._check(kernel, measure)
+        self._check(kernel, other)
+        cross = None
+        for part in kernel.kernels:
+            term = cross_variance(part, measure, other)
+            cross = term if cross is None else cross * term
+        power = len(kernel.kernels) - 1
+        return cross / (_mass(measure, cross, power) * _mass(other, cross, power))
+
     def examples(self):
         k1 = RBFKernel(active_dims=[0]).double()
         k2 = RBFKernel(active_dims=[2], ard_num_dims=1).double()
@@ -153,7 +184,18 @@ class ProductEmbedding(Embedding):
                 ),
             ),
             (k1 * k2, UniformMeasure([0.0, 0.0, -1.0], [1.0, 3.0, 1.0])),
+            _gaussian_times_interval(),
         ]
+
+
+def _gaussian_times_interval() -> tuple[ProductKernel, ProductMeasure]:
+    """A product of 1-d kernels under the product of a 1-d Gaussian and an interval."""
+    scaled = ScaleKernel(RBFKernel(active_dims=[0])).double()
+    scaled.outputscale, scaled.base_kernel.lengthscale = 1.5, 0.7
+    matern = MaternKernel(nu=1.5, active_dims=[1]).double()
+    matern.lengthscale = 0.6
+    gauss = GaussianMeasure(torch.tensor([0.3], dtype=torch.float64), 0.8)
+    return scaled * matern, ProductMeasure([gauss, UniformMeasure([-1.0], [1.0])])
 
 
 def _mass(measure: Measure, like: Tensor, power: int) -> Tensor:

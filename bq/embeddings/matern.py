@@ -52,7 +52,7 @@ import torch
 from gpytorch.kernels import MaternKernel
 from torch import Tensor
 
-from bq.embeddings.registry import Embedding, register_embedding
+from bq.embeddings.registry import Embedding, get_embedding, register_embedding
 from bq.exceptions import UnsupportedError
 from bq.measures import GaussianMeasure, UniformMeasure
 
@@ -229,6 +229,22 @@ class MaternGaussianEmbedding(Embedding):
         sd = (2 * var).sqrt()
         z0 = 2 * _one_sided(kernel.nu, c, torch.zeros_like(sd), sd)[..., 0]
         return z0[..., None, None].to(measure.mean.dtype)
+
+    def cross_variance(self, kernel: MaternKernel, measure: GaussianMeasure, other) -> Tensor:
+        """Another Gaussian :math:`N(\\mu', \\sigma'^2)`: the difference of independent draws is
+        :math:`N(\\mu' - \\mu, \\sigma^2 + \\sigma'^2)`, so the cross term is the kernel mean of
+        :math:`N(\\mu', \\sigma^2 + \\sigma'^2)` at :math:`\\mu`."""
+        if type(get_embedding(kernel, other)) is not MaternGaussianEmbedding:
+            return super().cross_variance(kernel, measure, other)
+        self.check(kernel, measure)
+        x = measure.mean.double().unsqueeze(-2)  # b x 1 x 1
+        c = _rate(kernel, x).unsqueeze(-2)  # kernel_batch x 1 x 1
+        var = measure.covariance_matrix.double()[..., 0, :1]
+        var = var + other.covariance_matrix.double()[..., 0, :1]
+        sd = var.sqrt().unsqueeze(-2)
+        m = other.mean.double().unsqueeze(-2) - x
+        cross = _one_sided(kernel.nu, c, m, sd) + _one_sided(kernel.nu, c, -m, sd)
+        return cross.to(measure.mean.dtype)  # ... x 1 x 1
 
     def examples(self):
         out = []

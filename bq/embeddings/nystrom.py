@@ -10,8 +10,10 @@ With :math:`K_{ZZ} = L L^\\top` on the inducing points :math:`Z`, features
 
 and ``a`` is the feature mean, so ``bq.integrate`` works in the ``m``-dimensional weight space.
 One registration covers every measure: the pair is supported exactly when the base kernel has an
-embedding under the measure (Gaussian, uniform, score and score-gradient measures, composites such
-as ``ScaleKernel(RBFKernel())``), and fails before any work otherwise.
+embedding under the measure (Gaussian, uniform, score and score-gradient measures, mixtures, point
+masses and products, composites such as ``ScaleKernel(RBFKernel())``), and fails before any work
+otherwise. Between two measures the cross term is :math:`a^\\top a'`, so a mixture under a Nystrom
+kernel needs no cross term of the base kernel.
 
 GPyTorch's ``InducingPointKernel`` is the SGPR kernel: it adds its own diagonal correction in
 training mode and is meant for ``SGPR``'s likelihood hooks. It is registered as unsupported, with
@@ -72,6 +74,14 @@ class NystromEmbedding(Embedding):
     def initial_variance(self, kernel: NystromKernel, measure: Measure) -> Tensor:
         a = self.feature_mean(kernel, measure)
         return a.mT @ a
+
+    def cross_variance(self, kernel: NystromKernel, measure: Measure, other: Measure) -> Tensor:
+        """:math:`a^\\top a'`, the feature means under the two measures (each needs the base
+        kernel's kernel mean only, never a cross term of the base kernel)."""
+        self.check(kernel, measure)
+        self.check(kernel, other)
+        mean = self.feature_mean(kernel, measure)
+        return mean.mT @ self.feature_mean(kernel, other).to(mean)
 
     def examples(self):
         scaled = ScaleKernel(RBFKernel(ard_num_dims=2)).double()

@@ -23,6 +23,8 @@ __all__ = [
     "Embedding",
     "ResolvedPair",
     "check_pair",
+    "cross_variance",
+    "embedded_cross_variance",
     "feature_mean",
     "get_embedding",
     "initial_variance",
@@ -72,6 +74,19 @@ class Embedding(abc.ABC):
         between them (the kernel's hyperparameters, say). It must return exactly what the two
         calls return; by default it makes them."""
         return self.kernel_mean(kernel, measure, x), self.initial_variance(kernel, measure)
+
+    def cross_variance(self, kernel: Kernel, measure: Measure, other: Measure) -> Tensor:
+        """Optional: the cross term :math:`\\iint k(x, x') \\, d\\nu(x) \\, d\\nu'(x')^\\top` of
+        ``measure`` (:math:`\\nu`, this embedding's type) and another measure ``other``
+        (:math:`\\nu'`, any type, on the same coordinates): a ``... x m x m'`` tensor. Mixtures
+        need it for their :math:`Z_0`. Both measures arrive restricted to the kernel's
+        ``active_dims``. Raise :class:`~bq.exceptions.UnsupportedError` for an ``other`` it has
+        no closed form with; :func:`embedded_cross_variance` then asks ``other``'s embedding."""
+        raise UnsupportedError(
+            f"No closed-form cross term for kernel {type(kernel).__name__} between measures "
+            f"{type(measure).__name__} and {type(other).__name__} ({type(self).__name__} has "
+            "none)."
+        )
 
     def check(self, kernel: Kernel, measure: Measure) -> None:
         """Optional: raise :class:`~bq.exceptions.UnsupportedError` before any work when this
@@ -311,3 +326,50 @@ def feature_mean(kernel: Kernel, measure: Measure) -> Tensor | None:
 def initial_variance(kernel: Kernel, measure: Measure) -> Tensor:
     """:math:`Z_0 = \\iint k \\, d\\nu \\, d\\nu^T`: ``... x m x m``."""
     return resolve_pair(kernel, measure).initial_variance(kernel)
+
+
+def embedded_cross_variance(kernel: Kernel, measure: Measure, other: Measure) -> Tensor:
+    """:math:`\\iint k \\, d\\nu \\, d\\nu'^\\top` (``... x m x m'``) for measures already
+    restricted to the kernel's ``active_dims``, as an embedding receives them: what an embedding
+    built on other embeddings calls (a mixture's, a scaled kernel's).
+
+    Asks the embedding of ``(kernel, measure)`` for :meth:`Embedding.cross_variance` with
+    ``other``, and if it has none, the embedding of ``(kernel, other)`` with ``measure``
+    (transposed). Raises :class:`~bq.exceptions.UnsupportedError` naming the kernel and both
+    measures when neither has a closed form.
+    """
+    reasons: list[str] = []
+    for first, second, flip in ((measure, other, False), (other, measure, True)):
+        try:
+            value = get_embedding(kernel, first).cross_variance(kernel, first, second)
+        except UnsupportedError as exc:
+            if str(exc) not in reasons:
+                reasons.append(str(exc))
+            continue
+        return value.mT if flip else value
+    raise UnsupportedError(
+        f"No closed-form cross term for kernel {type(kernel).__name__} between measures "
+        f"{type(measure).__name__} and {type(other).__name__}: " + " | ".join(reasons)
+    )
+
+
+def cross_variance(kernel: Kernel, measure: Measure, other: Measure) -> Tensor:
+    """:math:`\\iint k(x, x') \\, d\\nu(x) \\, d\\nu'(x')^\\top` of two measures on the same
+    :math:`\\mathbb{R}^D`: ``... x m x m'`` (``initial_variance(kernel, measure)`` when ``other``
+    is ``measure``). Like :func:`initial_variance`, it pushes both measures forward onto the
+    kernel's ``active_dims`` first; then :func:`embedded_cross_variance`."""
+    _check_types(kernel, measure)
+    _check_types(kernel, other)
+    if other.dim != measure.dim:
+        raise InputDataError(
+            f"Expected `other` on the space of `measure` (R^{measure.dim}), got a measure on "
+            f"R^{other.dim}."
+        )
+    dims = _active_coordinates(kernel, measure)
+    if dims is None:
+        return embedded_cross_variance(kernel, measure, other)
+    sub, sub_other = measure.marginal(dims), other.marginal(dims)
+    value = embedded_cross_variance(kernel, sub, sub_other)
+    factor = _mass_factor(measure.mass / sub.mass, measure, 2)
+    factor_other = _mass_factor(other.mass / sub_other.mass, other, 2)
+    return value * factor * factor_other

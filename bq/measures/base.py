@@ -82,9 +82,51 @@ class Measure(abc.ABC):
         shape = x.shape[:-1] + torch.Size(self.event_shape)
         return mass.expand(torch.broadcast_shapes(shape, mass.shape))
 
+    @property
+    def has_constant_weights(self) -> bool:
+        """Whether :meth:`weights` is the constant :attr:`mass` everywhere (the measure is a
+        multiple of the law it samples from): true exactly when a subclass keeps the default
+        :meth:`weights`. A measure built from others (a mixture, a product) overrides it."""
+        return type(self).weights is Measure.weights
+
     def log_density(self, x: Tensor) -> Tensor:
         """Log-density of the measure with respect to Lebesgue measure at ``x`` (``... x D``)."""
         raise UnsupportedError(f"{type(self).__name__} does not provide a log-density.")
+
+    def first_moment(self) -> Tensor:
+        r""":math:`\int x \, d\nu(x)`, of shape ``batch_shape + event_shape + (D,)``: what the
+        integral of a linear prior mean needs."""
+        raise UnsupportedError(f"{type(self).__name__} does not provide its first moment.")
+
+    def affine(self, scale: Tensor, shift: Tensor) -> Measure:
+        r"""The push-forward of the measure under :math:`x \mapsto s \odot x + t`: the measure
+        :math:`\nu'` with :math:`\int g \, d\nu' = \int g(s \odot x + t) \, d\nu(x)`.
+
+        Args:
+            scale: ``D`` (or ``batch x D``) positive factors :math:`s`.
+            shift: ``D`` (or ``batch x D``) offsets :math:`t`.
+
+        How a measure given in a model's original units meets inputs that the model normalised
+        (BoTorch's ``Normalize``).
+        """
+        raise UnsupportedError(f"{type(self).__name__} does not provide affine push-forwards.")
+
+    def _check_affine(self, scale, shift) -> tuple[Tensor, Tensor]:
+        """``scale`` and ``shift`` as tensors in the measure's dtype and device, checked."""
+        out = []
+        for value, name in ((scale, "scale"), (shift, "shift")):
+            value = torch.as_tensor(value, dtype=self.dtype, device=self.device)
+            if value.dim() == 0:
+                value = value.expand(self.dim)
+            if value.shape[-1] != self.dim or not torch.isfinite(value).all():
+                raise InputDataError(
+                    f"Expected `{name}` to be finite, of shape `... x {self.dim}`, got shape "
+                    f"{tuple(value.shape)}."
+                )
+            out.append(value)
+        if not (out[0] > 0).all():
+            raise InputDataError(f"Expected `scale` > 0 everywhere, got {out[0].tolist()}.")
+        return out[0], out[1]
 
     def marginal(self, dims: Sequence[int] | Tensor) -> Measure:
         """The factor of the measure on the coordinates ``dims``.
@@ -104,7 +146,9 @@ class Measure(abc.ABC):
         (as ``Tensor.to``), else a copy of the same type.
 
         The default converts every tensor attribute (floating ones to ``dtype``, all to
-        ``device``) and copies the others, so a subclass's own state comes along. Like
+        ``device``), every measure attribute and every tuple or list of measures (the
+        components of a mixture, the factors of a product), and copies the others, so a
+        subclass's own state comes along. Like
         :meth:`torch.Tensor.to`, it returns the measure itself when every tensor is already in
         ``dtype`` on ``device`` (measures are never modified in place).
         """
@@ -117,6 +161,10 @@ class Measure(abc.ABC):
                 changes[key] = value.to(dtype=target, device=device or value.device)
             elif isinstance(value, Measure):
                 changes[key] = value.to(dtype=dtype, device=device)
+            elif _is_measure_sequence(value):
+                moved = [part.to(dtype=dtype, device=device) for part in value]
+                if any(new is not old for new, old in zip(moved, value, strict=True)):
+                    changes[key] = type(value)(moved)
         if all(changes[key] is vars(self)[key] for key in changes):
             return self
         return self._replace(**changes)
@@ -138,6 +186,15 @@ class Measure(abc.ABC):
             )
 
 
+def _is_measure_sequence(value) -> bool:
+    """Whether ``value`` is a non-empty tuple or list of measures."""
+    return (
+        isinstance(value, tuple | list)
+        and len(value) > 0
+        and all(isinstance(part, Measure) for part in value)
+    )
+
+
 def normalize_dims(dims: Sequence[int] | Tensor, dim: int, name: str = "dims") -> list[int]:
     """Turn ``dims`` into a list of distinct valid coordinate indices."""
     try:
@@ -153,3 +210,56 @@ def normalize_dims(dims: Sequence[int] | Tensor, dim: int, name: str = "dims") -
             f"Expected `{name}` to be one or more distinct coordinates in [0, {dim}), got {out}."
         )
     return out
+
+
+def check_measure_sequence(value, name: str, *, same_dim: bool) -> tuple[Measure, ...]:
+    """``value`` as a tuple of scalar measures that share a dtype and a device (and, with
+    ``same_dim``, a dimension): the parts of a measure built from others.
+
+    Raises :class:`~bq.exceptions.InputDataError` naming ``name`` for anything else, and
+    :class:`~bq.exceptions.UnsupportedError` for parts with several components.
+    """
+    if isinstance(value, Measure | Tensor | str) or not isinstance(value, Sequence):
+        raise InputDataError(
+            f"Expected `{name}` to be a non-empty sequence of bq Measures, got "
+            f"{type(value).__name__}."
+        )
+    parts = tuple(value)
+    if not parts:
+        raise InputDataError(
+            f"Expected `{name}` to be a non-empty sequence of bq Measures, got ()."
+        )
+    for i, part in enumerate(parts):
+        if not isinstance(part, Measure):
+            raise InputDataError(
+                f"Expected `{name}[{i}]` to be a bq Measure, got {type(part).__name__}."
+            )
+        if torch.Size(part.event_shape) != torch.Size():
+            raise UnsupportedError(
+                f"Expected `{name}[{i}]` to be a scalar measure (event_shape ()), got "
+                f"{type(part).__name__} with event_shape {tuple(part.event_shape)}."
+            )
+    first = parts[0]
+    for i, part in enumerate(parts[1:], 1):
+        for attribute in ("dim", "dtype", "device") if same_dim else ("dtype", "device"):
+            if getattr(part, attribute) != getattr(first, attribute):
+                raise InputDataError(
+                    f"Expected every measure of `{name}` to have the {attribute} of `{name}[0]` "
+                    f"({getattr(first, attribute)}), got {getattr(part, attribute)} for "
+                    f"`{name}[{i}]` ({type(part).__name__})."
+                )
+    return parts
+
+
+def draw_categories(
+    probabilities: Tensor, num_samples: int, generator: torch.Generator | None = None
+) -> Tensor:
+    """``num_samples`` indices into the last dimension of ``probabilities`` (``batch x K``,
+    non-negative, not all zero), drawn with replacement with probabilities proportional to it:
+    a ``batch x num_samples`` tensor of ``torch.long``."""
+    batch, size = probabilities.shape[:-1], probabilities.shape[-1]
+    if num_samples == 0:
+        return torch.zeros(*batch, 0, dtype=torch.long, device=probabilities.device)
+    flat = probabilities.detach().reshape(-1, size)
+    index = torch.multinomial(flat, num_samples, replacement=True, generator=generator)
+    return index.reshape(*batch, num_samples)

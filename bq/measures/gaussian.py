@@ -140,6 +140,17 @@ class GaussianMeasure(Measure):
             logdet = 2 * chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)
         return -0.5 * (quad + logdet + self.dim * math.log(2 * math.pi))
 
+    def first_moment(self) -> Tensor:
+        return self.mean.expand(*self.batch_shape, self.dim)
+
+    def affine(self, scale, shift) -> GaussianMeasure:
+        scale, shift = self._check_affine(scale, shift)
+        if self._diagonal:
+            covariance = self.covariance * scale**2
+        else:
+            covariance = self.covariance * scale.unsqueeze(-1) * scale.unsqueeze(-2)
+        return self._replace(mean=self.mean * scale + shift, covariance=covariance)
+
     def marginal(self, dims: Sequence[int] | Tensor) -> GaussianMeasure:
         idx = torch.tensor(normalize_dims(dims, self.dim), device=self.device)
         mean = self.mean.index_select(-1, idx)

@@ -9,6 +9,7 @@ from torch import Tensor
 
 from bq.exceptions import InputDataError
 from bq.measures.base import Measure, normalize_dims
+from bq.measures.mixture import MixtureMeasure
 from bq.validation import as_tensor, broadcast_batch, check_finite
 
 
@@ -96,6 +97,20 @@ class UniformMeasure(Measure):
         value = -self.volume.log() if self.normalized else torch.zeros_like(self.volume)
         value = value.expand(torch.broadcast_shapes(value.shape, inside.shape))
         return torch.where(inside, value, torch.full_like(value, -torch.inf))
+
+    def first_moment(self) -> Tensor:
+        return 0.5 * (self.lower + self.upper) * self.mass.unsqueeze(-1)
+
+    def affine(self, scale, shift) -> Measure:
+        """The push-forward under :math:`x \\mapsto s \\odot x + t`: the uniform law on the moved
+        box when ``normalized``; for Lebesgue measure on a box :math:`B`, :math:`1 / \\prod_d s_d`
+        times Lebesgue measure on the moved box (a one-component
+        :class:`~bq.measures.MixtureMeasure`), whose mass is the volume of :math:`B`."""
+        scale, shift = self._check_affine(scale, shift)
+        moved = self._replace(lower=self.lower * scale + shift, upper=self.upper * scale + shift)
+        if self.normalized:
+            return moved
+        return MixtureMeasure(weights=scale.prod(-1, keepdim=True).reciprocal(), components=[moved])
 
     def marginal(self, dims: Sequence[int] | Tensor) -> UniformMeasure:
         idx = torch.tensor(normalize_dims(dims, self.dim), device=self.device)

@@ -23,7 +23,14 @@ from bq._metric import Metric
 from bq.embeddings import initial_variance, kernel_mean, registered_embeddings
 from bq.embeddings.registry import resolve_pair
 from bq.exceptions import UnsupportedError
-from bq.measures import GaussianMeasure, Measure, UniformMeasure
+from bq.measures import (
+    EmpiricalMeasure,
+    GaussianMeasure,
+    Measure,
+    MixtureMeasure,
+    ProductMeasure,
+    UniformMeasure,
+)
 
 F64 = torch.float64
 
@@ -57,13 +64,18 @@ def stacked_kernel(kernels: list[Kernel]) -> Kernel:
 
 
 def measure_tensors(measure: Measure) -> dict[str, torch.Tensor]:
-    """The measure's floating tensors by name; a metric's parts are ``"<name>.<i>"``."""
+    """The measure's floating tensors by name; a metric's parts are ``"<name>.<i>"``, and the
+    tensors of the measures it is built from (a mixture's components, a product's factors)
+    ``"<name>.<i>.<their name>"``."""
     out = {}
     for key, value in vars(measure).items():
         if _is_float_tensor(value):
             out[key] = value
         elif isinstance(value, Metric):
             out |= {f"{key}.{i}": part for i, part in enumerate(value.parts)}
+        elif _is_measures(value):
+            for i, part in enumerate(value):
+                out |= {f"{key}.{i}.{k}": t for k, t in measure_tensors(part).items()}
     return out
 
 
@@ -74,7 +86,19 @@ def with_tensors(measure: Measure, tensors: dict[str, torch.Tensor]) -> Measure:
         if isinstance(value, Metric):
             parts = tuple(tensors.get(f"{key}.{i}", p) for i, p in enumerate(value.parts))
             changes[key] = Metric(value.kind, parts)
+        elif _is_measures(value):
+            changes[key] = tuple(
+                with_tensors(part, _nested(tensors, f"{key}.{i}.")) for i, part in enumerate(value)
+            )
     return measure._replace(**changes)
+
+
+def _is_measures(value) -> bool:
+    return isinstance(value, tuple) and bool(value) and all(isinstance(v, Measure) for v in value)
+
+
+def _nested(tensors: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:
+    return {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
 
 
 def scaled_measure(measure: Measure, factor: float) -> Measure:
@@ -103,6 +127,10 @@ def extended_measure(measure: Measure) -> tuple[Measure, float] | None:
         lower = torch.cat([torch.tensor([-0.5], dtype=measure.dtype), measure.lower], -1)
         upper = torch.cat([torch.tensor([1.5], dtype=measure.dtype), measure.upper], -1)
         return measure._replace(lower=lower, upper=upper), 1.0 if measure.normalized else 2.0
+    if isinstance(measure, EmpiricalMeasure | MixtureMeasure | ProductMeasure):
+        # a measure built from others: Lebesgue measure on [-0.5, 1.5] times it
+        first = UniformMeasure(torch.tensor([-0.5], dtype=measure.dtype), [1.5])
+        return ProductMeasure([first, measure]), 2.0
     return None
 
 
