@@ -12,7 +12,19 @@ and the closed-form kernel embeddings of ``(kernel, measure)`` (see ``docs/mathe
 (torch.Size([]), torch.Size([]))
 """
 
-from bq import embeddings, exceptions, genz, kernels, measures, noise, pg, solve, spectral, testing
+from bq import (
+    embeddings,
+    exceptions,
+    genz,
+    kernels,
+    measures,
+    models,
+    noise,
+    pg,
+    solve,
+    spectral,
+    testing,
+)
 from bq.design import AdaptiveResult, adaptive_integrate, integral_variance, select_points
 from bq.fitting import (
     FitResult,
@@ -50,6 +62,7 @@ __all__ = [
     "integrate_marginal",
     "kernels",
     "measures",
+    "models",
     "noise",
     "pg",
     "select_points",

@@ -19,6 +19,7 @@ from bq.inputs import (
     prior_mean_terms,
 )
 from bq.measures import Measure
+from bq.models import model_parts
 from bq.noise import Fixed, NoiseModel
 from bq.posterior import IntegralPosterior
 from bq.solve import kernel_space, low_rank_features, weight_space
@@ -28,10 +29,10 @@ __all__ = ["integrate"]
 
 
 def integrate(
-    kernel: Kernel,
+    kernel: Kernel | gpytorch.models.ExactGP,
     measure: Measure,
-    x: Tensor,
-    y: Tensor,
+    x: Tensor | None = None,
+    y: Tensor | None = None,
     *,
     noise=0.0,
     prior_mean=None,
@@ -45,9 +46,17 @@ def integrate(
         E[\rho_j] = \rho_{0,j} + (y_j - f_{0,j})^\top C Z, \qquad
         \mathrm{Cov}[\rho_j, \rho_l] = \delta_{jl} (Z_0 - Z^\top C Z).
 
+    ``bq.integrate(model, measure)`` integrates a trained model instead: a GPyTorch
+    ``ExactGP`` in eval mode (a zero, constant or linear mean; a ``GaussianLikelihood`` or
+    ``FixedNoiseGaussianLikelihood``), or a BoTorch ``SingleTaskGP`` with ``Normalize`` and
+    ``Standardize`` (``measure`` in the original units). The result is ``bq.integrate`` on the
+    model's parts (:func:`bq.models.model_parts`), mapped back through ``Standardize``; a batch
+    or multi-output model gives one integral per batch entry (its outputs last).
+
     Args:
         kernel: a GPyTorch kernel with a registered embedding under ``measure``. Its
             hyperparameters are used as they are (see :func:`bq.integrate_fitted` to fit them).
+            Or a trained ``gpytorch.models.ExactGP``, with ``x`` and ``y`` left out.
         measure: the measure :math:`\nu` (``m`` components).
         x: ``batch x M x D`` inputs (``M`` or ``M x 1`` when ``D = 1``).
         y: ``batch x M`` values of a scalar integrand, or ``batch x M x d`` for ``d`` outputs.
@@ -78,6 +87,9 @@ def integrate(
         >>> round(post.mean.item(), 2), post.stddev.item() < 1e-3
         (1.0, True)
     """
+    if isinstance(kernel, gpytorch.models.ExactGP):
+        return _integrate_model(kernel, measure, x, y, noise, prior_mean)
+    _check_data_given(x, y)
     if isinstance(noise, Fixed):
         noise = noise.variance
     elif isinstance(noise, NoiseModel):
@@ -89,10 +101,7 @@ def integrate(
             )
         check_kernel(kernel)
         return noise.integral_posterior(kernel, measure, x, y)
-    if not isinstance(measure, Measure):
-        raise InputDataError(
-            f"Expected `measure` to be a bq Measure, got {type(measure).__name__}."
-        )
+    _check_measure(measure)
     x = check_points(x, measure)
     num_points = x.shape[-2]
     Y, output_shape = check_values(y, x)
@@ -131,6 +140,47 @@ def integrate(
     mean = mean.expand(*batch, *mean.shape[-2:])
     cov = cov.expand(*batch, *cov.shape[-3:])
     return IntegralPosterior(mean, cov, output_shape, measure.event_shape)
+
+
+def _check_measure(measure) -> None:
+    if not isinstance(measure, Measure):
+        raise InputDataError(
+            f"Expected `measure` to be a bq Measure, got {type(measure).__name__}."
+        )
+
+
+def _check_data_given(x, y) -> None:
+    if x is None or y is None:
+        raise InputDataError(
+            "Expected `x` and `y` with a kernel (only a trained model brings its own data), got "
+            f"x={'None' if x is None else 'a tensor'} and y={'None' if y is None else 'a tensor'}."
+        )
+
+
+def _integrate_model(model, measure, x, y, noise, prior_mean) -> IntegralPosterior:
+    """``bq.integrate(model, measure)``: the model's parts integrated, ``Standardize`` undone."""
+    default_noise = isinstance(noise, (int, float)) and not isinstance(noise, bool) and noise == 0
+    given = [name for name, v in (("x", x), ("y", y), ("prior_mean", prior_mean)) if v is not None]
+    given += [] if default_noise else ["noise"]
+    if given:
+        raise InputDataError(
+            "A trained model brings its own data, prior mean and noise; expected none of them "
+            f"besides it, got {', '.join(given)}."
+        )
+    parts = model_parts(model, measure)
+    posterior = integrate(
+        parts.kernel,
+        parts.measure,
+        parts.x,
+        parts.y,
+        noise=parts.noise,
+        prior_mean=parts.prior_mean,
+    )
+    if parts.outcome is None:
+        return posterior
+    shift, event = parts.outcome.shift, parts.measure.event_shape
+    offset = shift.reshape(shift.shape + (1,) * len(event)) * parts.measure.mass
+    return posterior.affine(parts.outcome.scale, offset)
 
 
 def _batch_of(term: Tensor | None) -> tuple[int, ...]:

@@ -106,6 +106,23 @@ class IntegralPosterior(Posterior):
         ``batch x N x N`` with ``N = d * m``."""
         return BlockDiagLinearOperator(DenseLinearOperator(self.output_covariance), block_dim=-3)
 
+    def affine(self, scale: Tensor, offset: Tensor) -> IntegralPosterior:
+        r"""The posterior of :math:`a \rho + b`: mean :math:`a E[\rho] + b`, covariance
+        :math:`a^2 \mathrm{Cov}[\rho]`.
+
+        Args:
+            scale: :math:`a`, one number per problem: broadcastable to ``batch_shape``.
+            offset: :math:`b`, broadcastable to ``batch_shape + event_shape``.
+        """
+        scale = torch.as_tensor(scale, dtype=self.dtype, device=self.device)
+        offset = torch.as_tensor(offset, dtype=self.dtype, device=self.device)
+        batch = torch.broadcast_shapes(scale.shape, self.batch_shape)
+        offset = offset.expand(batch + self.event_shape)
+        d, m = self.num_outputs, self.num_components
+        mean = scale[..., None, None] * self._mean + offset.reshape(*batch, d, m)
+        cov = scale[..., None, None, None] ** 2 * self._cov
+        return IntegralPosterior(mean, cov, self.output_shape, self.component_shape)
+
     # --- draws ----------------------------------------------------------------------------------
     def centred_draws(
         self, sample_shape: torch.Size, generator: torch.Generator | None = None

@@ -7,11 +7,13 @@ Run from the repository root::
 
 The blocks of one page run in order in one namespace, as a reader would paste them; each page
 runs in its own process (a page may register embeddings). Blocks fenced as ```text or ```console
-are not run.
+are not run. A block whose first line is ``# requires: name, ...`` runs only where those optional
+packages are installed (an extra such as BoTorch), and is reported as skipped elsewhere.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import re
 import subprocess
 import sys
@@ -22,6 +24,14 @@ from pathlib import Path
 
 DOCS = Path(__file__).resolve().parents[1]
 BLOCK = re.compile(r"^( *)```python\n(.*?)^\1```", re.DOTALL | re.MULTILINE)
+REQUIRES = re.compile(r"\A# requires: *(.+)\n")
+
+
+def missing(block: str) -> list[str]:
+    """The optional packages that ``block`` declares and this environment lacks."""
+    found = REQUIRES.match(block)
+    names = [n.strip() for n in found.group(1).split(",")] if found else []
+    return [n for n in names if importlib.util.find_spec(n) is None]
 
 
 def run_page(path: Path) -> bool:
@@ -30,6 +40,9 @@ def run_page(path: Path) -> bool:
     blocks = [textwrap.dedent(body) for _, body in BLOCK.findall(source)]
     start = time.perf_counter()
     for i, block in enumerate(blocks, 1):
+        if lacking := missing(block):
+            print(f"skip {path.name}, block {i}: needs {', '.join(lacking)}")
+            continue
         try:
             exec(compile(block, f"{path.name}[block {i}]", "exec"), namespace)
         except Exception:
