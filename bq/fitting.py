@@ -46,6 +46,7 @@ from bq.validation import (
     check_int,
     check_positive,
     check_real,
+    on_device,
     rcond_tolerance,
     relative_eigenvalues,
 )
@@ -383,7 +384,7 @@ def _fit(kernel, x, Y, **options) -> _StandardFit:
     """Fit ``kernel`` (a working copy in ``x``'s dtype) to checked ``M x D`` inputs and
     ``M x d`` outputs, in place, with every GPyTorch module of the fit built on ``x``'s device
     (not moved there from the default device)."""
-    with torch.device(x.device):
+    with on_device(x.device):
         return _fit_on_device(kernel, x, Y, **options)
 
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import functools
+import contextlib
 import numbers
 from collections.abc import Sequence
 
@@ -316,19 +316,12 @@ def check_callable(value, name: str, *, optional: bool = False):
     return value
 
 
-def built_on_input_device(method):
-    """Run ``method(self, inputs, ...)`` with the device of ``inputs`` (a tensor, or a batch with
-    a ``scores`` tensor) as torch's default device, so that everything it makes, the GPyTorch
-    modules of a fit among them, is made there rather than on the default device and moved."""
-
-    @functools.wraps(method)
-    def wrapper(self, inputs, *args, **kwargs):
-        device = getattr(inputs, "device", None) or getattr(
-            getattr(inputs, "scores", None), "device", None
-        )
-        if not isinstance(device, torch.device):
-            return method(self, inputs, *args, **kwargs)
-        with torch.device(device):
-            return method(self, inputs, *args, **kwargs)
-
-    return wrapper
+def on_device(device: torch.device):
+    """A context in which tensors are made on ``device`` by default: for building GPyTorch
+    modules (whose constraints and buffers are made on the default device) beside the data they
+    are for, rather than on the default device and moved. Nothing when ``device`` already is the
+    default (the context costs every torch call inside it a dispatch)."""
+    device = torch.device(device)
+    if device == torch.get_default_device():
+        return contextlib.nullcontext()
+    return torch.device(device)

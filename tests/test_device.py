@@ -34,7 +34,8 @@ def cpu_finite(*tensors) -> bool:
 
 
 def points(num=12, dim=1, seed=0):
-    return torch.randn(num, dim, dtype=F64, generator=torch.Generator().manual_seed(seed))
+    generator = torch.Generator().manual_seed(seed)
+    return torch.randn(num, dim, dtype=F64, device="cpu", generator=generator)
 
 
 def rbf(dim=1):
@@ -144,4 +145,29 @@ def test_integrate_a_trained_model(meta_default):
         model = Model().double().eval()
         measure = bq.measures.GaussianMeasure(torch.zeros(1, dtype=F64), 1.0)
     post = bq.integrate(model, measure)
+    assert cpu_finite(post.mean, post.variance)
+
+
+def test_integrate_under_composed_measures(meta_default):
+    with torch.device("cpu"):
+        gaussian = bq.measures.GaussianMeasure(torch.zeros(1, dtype=F64), 1.0)
+        box = bq.measures.UniformMeasure(
+            torch.tensor([-1.0], dtype=F64), torch.tensor([2.0], dtype=F64)
+        )
+        mixture = bq.measures.MixtureMeasure([0.3, 0.7], [gaussian, gaussian.affine(2.0, 1.0)])
+        empirical = bq.measures.EmpiricalMeasure(points(50, seed=3))
+        x2 = points(20, dim=2, seed=4)
+        product = bq.measures.ProductMeasure([gaussian, box])
+        kernels = [rbf(), gpytorch.kernels.MaternKernel(nu=2.5).double()]
+        ard = rbf(dim=2)
+    x = points(15, seed=5)
+    y = torch.cos(x).squeeze(-1)
+    for measure, kernel in (
+        (mixture, kernels[0]),
+        (empirical, kernels[1]),
+        (empirical, kernels[0]),
+    ):
+        post = bq.integrate(kernel, measure, x, y, noise=1e-6)
+        assert cpu_finite(post.mean, post.variance)
+    post = bq.integrate(ard, product, x2, torch.sin(x2).sum(-1), noise=1e-6)
     assert cpu_finite(post.mean, post.variance)

@@ -32,7 +32,7 @@ from bq.kernels._batch import (
     common_dtype,
     index_buffers,
 )
-from bq.validation import broadcast_batch, check_real
+from bq.validation import broadcast_batch, check_real, on_device
 
 
 class FisherKernel(Kernel):
@@ -71,7 +71,8 @@ class FisherKernel(Kernel):
             metric.batch_shape,
             names=("batch_shape", "fisher"),
         )
-        super().__init__(batch_shape=batch_shape, **kwargs)
+        with on_device(metric.device):  # GPyTorch's own buffers on the metric's device
+            super().__init__(batch_shape=batch_shape, **kwargs)
         self._metric_kind = metric.kind
         self._num_metric_parts = len(metric.parts)
         for i, part in enumerate(metric.parts):

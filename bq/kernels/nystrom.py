@@ -14,7 +14,7 @@ from torch import Tensor
 from bq import _linalg
 from bq.exceptions import InputDataError
 from bq.kernels._batch import batch_index, batch_sizes, check_expansion, index_buffers
-from bq.validation import as_tensor, broadcast_batch, check_finite
+from bq.validation import as_tensor, broadcast_batch, check_finite, on_device
 
 #: rows of ``k(x, Z)`` built at a time by :meth:`NystromKernel.features` outside autograd
 CHUNK_SIZE = 16384
@@ -77,7 +77,8 @@ class NystromKernel(Kernel):
             points.shape[:-2],
             names=("batch_shape", "base_kernel", "inducing_points"),
         )
-        super().__init__(batch_shape=batch_shape, **kwargs)
+        with on_device(points.device):  # GPyTorch's own buffers beside the points
+            super().__init__(batch_shape=batch_shape, **kwargs)
         self.base_kernel = base_kernel
         self.register_buffer("inducing_points", points.clone())
         self._cache: tuple | None = None

@@ -54,7 +54,7 @@ from bq.pg.interface import FisherUse
 from bq.pg.posterior import GradientPosterior
 from bq.pg.steps import StepBatch, StepEstimator, check_discount
 from bq.sparsify import ald_dictionary
-from bq.validation import built_on_input_device, check_int, check_real
+from bq.validation import check_int, check_real, on_device
 
 __all__ = ["BayesianActorCritic"]
 
@@ -215,7 +215,6 @@ class BayesianActorCritic(StepEstimator, fisher_use=FisherUse.STEPS):
             return
         self._warm = (torch.Size(warm["batch"]), int(warm["width"]), list(warm["entries"]))
 
-    @built_on_input_device
     def estimate_steps(
         self, steps: StepBatch, *, fisher: MetricLike | None = None
     ) -> GradientPosterior:
@@ -297,7 +296,8 @@ class BayesianActorCritic(StepEstimator, fisher_use=FisherUse.STEPS):
         y = (y - y_mean) / y_std
         total = y.shape[0]
         fit_index = _evenly_spaced(total, min(total, self.fit_size), y.device)
-        gp = _Hyperparameters(self.state_kernel, x, metric, entry, fit_index)
+        with on_device(x.device):  # the fit's modules are built on the steps' device
+            gp = _Hyperparameters(self.state_kernel, x, metric, entry, fit_index)
         if start is not None and _same_shapes(start, gp.state_dict()):
             gp.load_state_dict(start)
         gp.fit(x, y, fit_index, self.max_iterations)
@@ -323,7 +323,8 @@ class BayesianActorCritic(StepEstimator, fisher_use=FisherUse.STEPS):
         total = x.shape[0]
         if self.sparsify is None:
             return _evenly_spaced(total, min(total, self.num_inducing), x.device)
-        joint = _JointKernel(gp, x.shape[-1])
+        with on_device(x.device):
+            joint = _JointKernel(gp, x.shape[-1])
         z = torch.cat([x, scores], dim=-1)
         index = ald_dictionary(joint, z, self.sparsify, max_size=self.num_inducing)
         if index.numel() == 0:

@@ -13,7 +13,7 @@ from bq.pg.interface import FisherUse
 from bq.pg.monte_carlo import MonteCarlo
 from bq.pg.posterior import GradientPosterior
 from bq.pg.steps import StepBatch, StepEstimator, check_discount
-from bq.validation import built_on_input_device, check_real
+from bq.validation import check_real
 
 __all__ = ["MonteCarloBaseline", "baseline_features"]
 
@@ -98,7 +98,6 @@ class MonteCarloBaseline(StepEstimator):
             coef = torch.zeros_like(coef)
         return (x @ coef.unsqueeze(-1)).squeeze(-1) * w
 
-    @built_on_input_device
     def estimate_steps(self, steps: StepBatch, *, fisher=None) -> GradientPosterior:
         if not isinstance(steps, StepBatch):
             raise UnsupportedError(

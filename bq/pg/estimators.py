@@ -58,7 +58,7 @@ from bq.pg.fisher_solves import (
 from bq.pg.interface import FisherModelEstimator, GradientEstimator
 from bq.pg.monte_carlo import MonteCarlo
 from bq.pg.posterior import GradientPosterior
-from bq.validation import broadcast_shapes, built_on_input_device, check_real, spd_defect
+from bq.validation import broadcast_shapes, check_real, spd_defect
 
 #: the aliases of the noise models (kept for code that read them here)
 NOISE_MODELS = tuple(ALIASES)
@@ -254,7 +254,6 @@ class _BayesianEstimator(FisherModelEstimator):
             noise = match_noise(noise, scores)
         return scores, returns, metric, noise
 
-    @built_on_input_device
     def estimate_paths(self, scores, returns, *, fisher=None, noise=None) -> GradientPosterior:
         if noise is not None and self.exclusive_noise:
             hint = (

@@ -13,7 +13,7 @@ from bq.exceptions import InputDataError
 from bq.pg._checks import check_fisher, check_paths, match_fisher
 from bq.pg.interface import FisherMixin, FisherUse, GradientEstimator
 from bq.pg.posterior import GradientPosterior
-from bq.validation import broadcast_shapes, built_on_input_device
+from bq.validation import broadcast_shapes
 
 __all__ = ["MonteCarlo"]
 
@@ -40,7 +40,6 @@ class MonteCarlo(FisherMixin, GradientEstimator):
     def __init__(self, fisher: MetricLike | None = None) -> None:
         self.fisher = fisher
 
-    @built_on_input_device
     def estimate_paths(self, scores, returns, *, fisher=None) -> GradientPosterior:
         scores, returns = check_paths(scores, returns, finite=False)
         metric = check_fisher(fisher, like=scores) if fisher is not None else self._metric
