@@ -723,3 +723,66 @@ def test_push_forwards_integrate_the_moved_kernel(scale, shift):
             rtol=1e-10,
             atol=0,
         )
+
+
+def _rbf_1d(ell):
+    return lambda x, y: math.exp(-((x - y) ** 2) / (2 * ell**2))
+
+
+def test_two_d_cross_terms_of_disjoint_boxes_and_a_gaussian_match_quadrature():
+    """An ARD RBF factorises over the coordinates, so each 2-D cross term is the product of two
+    1-D double integrals, computed here by SciPy without the library's closed forms."""
+    ells, scale = (0.7, 1.3), 1.7
+    kernel = rbf(list(ells), outputscale=scale)
+    a = UniformMeasure([0.0, -1.0], [1.0, 0.5])  # Lebesgue
+    b = UniformMeasure([2.0, 1.0], [3.5, 2.0], normalized=True)  # disjoint from a
+    g = GaussianMeasure([0.5, 0.2], [0.4, 1.1])
+    boxes = scale
+    for d in range(2):
+        value, _ = spi.dblquad(
+            _rbf_1d(ells[d]), float(a.lower[d]), float(a.upper[d]), float(b.lower[d]),
+            float(b.upper[d]), epsabs=1e-14, epsrel=1e-12,
+        )  # fmt: skip
+        boxes *= value / float(b.upper[d] - b.lower[d])
+    mixed = scale
+    for d in range(2):
+        mean, var = float(g.mean[d]), float(g.covariance[d])
+        sd = math.sqrt(var)
+
+        def density(x, mean=mean, var=var):
+            return math.exp(-((x - mean) ** 2) / (2 * var)) / math.sqrt(2 * math.pi * var)
+
+        value, _ = spi.dblquad(
+            lambda y, x, ell=ells[d], density=density: _rbf_1d(ell)(x, y) * density(x),
+            mean - 12 * sd, mean + 12 * sd, float(a.lower[d]), float(a.upper[d]),
+            epsabs=1e-14, epsrel=1e-12,
+        )  # fmt: skip
+        mixed *= value
+    assert cross_variance(kernel, a, b).item() == pytest.approx(boxes, rel=1e-9)
+    assert cross_variance(kernel, b, a).item() == pytest.approx(boxes, rel=1e-9)
+    assert cross_variance(kernel, g, a).item() == pytest.approx(mixed, rel=1e-9)
+    assert cross_variance(kernel, a, g).item() == pytest.approx(mixed, rel=1e-9)
+
+
+@pytest.mark.parametrize("nu", [0.5, 1.5, 2.5])
+def test_matern_cross_term_of_two_gaussians_matches_quadrature(nu):
+    """The difference of independent draws of N(0, 0.5) and N(1, 0.3) is N(-1, 0.8): the cross
+    term is the Matern kernel's expectation at it, here by SciPy's quadrature of the closed-form
+    kernel."""
+    ell = 0.9
+    kernel = gpytorch.kernels.MaternKernel(nu=nu).double().requires_grad_(False)
+    kernel.lengthscale = torch.tensor(ell, dtype=F64)  # a Python float is set through float32
+
+    def matern(r):
+        s = math.sqrt(2 * nu) * abs(r) / ell
+        poly = {0.5: 1.0, 1.5: 1 + s, 2.5: 1 + s + s**2 / 3}[nu]
+        return poly * math.exp(-s)
+
+    var = 0.8
+    ref, _ = spi.quad(
+        lambda r: matern(r) * math.exp(-((r + 1) ** 2) / (2 * var)) / math.sqrt(2 * math.pi * var),
+        -15, 15, points=[0.0], epsabs=1e-14, epsrel=1e-12, limit=200,
+    )  # fmt: skip
+    a, b = GaussianMeasure([0.0], [0.5]), GaussianMeasure([1.0], [0.3])
+    assert cross_variance(kernel, a, b).item() == pytest.approx(ref, rel=1e-9)
+    assert cross_variance(kernel, b, a).item() == pytest.approx(ref, rel=1e-9)
