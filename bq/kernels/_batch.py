@@ -10,6 +10,7 @@ broadcast.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Iterable, Mapping
 
 import torch
@@ -62,6 +63,18 @@ def index_buffers(
         setattr(kernel, name, indexed)
         new_shape = indexed.shape[: indexed.dim() - dims]
     return new_shape
+
+
+def expanded(kernel: Kernel, sizes: tuple) -> Kernel:
+    """``kernel.expand_batch(*sizes)`` for a kernel whose tensors broadcast to any larger batch:
+    itself when the shape is its own, else a copy with the larger ``batch_shape`` only."""
+    batch_shape = batch_sizes(sizes)
+    if batch_shape == kernel.batch_shape:
+        return kernel
+    check_expansion(kernel.batch_shape, batch_shape)
+    new = copy.deepcopy(kernel)
+    new.batch_shape = batch_shape
+    return new
 
 
 def check_expansion(old: torch.Size, new: torch.Size) -> None:

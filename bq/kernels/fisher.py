@@ -26,10 +26,9 @@ from bq._metric import PART_DIMS, Metric, MetricLike, as_metric, check_metric
 from bq.exceptions import InputDataError
 from bq.kernels._batch import (
     batch_index,
-    batch_sizes,
-    check_expansion,
     common_device,
     common_dtype,
+    expanded,
     index_buffers,
 )
 from bq.validation import broadcast_batch, check_real, on_device
@@ -124,13 +123,7 @@ class FisherKernel(Kernel):
 
     def expand_batch(self, *sizes) -> FisherKernel:
         """The kernel with a larger batch shape (its metric broadcasts to it, uncopied)."""
-        batch_shape = batch_sizes(sizes)
-        if batch_shape == self.batch_shape:
-            return self
-        check_expansion(self.batch_shape, batch_shape)
-        new = copy.deepcopy(self)
-        new.batch_shape = batch_shape
-        return new
+        return expanded(self, sizes)
 
     @property
     def fisher(self) -> MetricLike:

@@ -13,7 +13,7 @@ from torch import Tensor
 
 from bq import _linalg
 from bq.exceptions import InputDataError
-from bq.kernels._batch import batch_index, batch_sizes, check_expansion, index_buffers
+from bq.kernels._batch import batch_index, expanded, index_buffers
 from bq.validation import as_tensor, broadcast_batch, check_finite, on_device
 
 #: rows of ``k(x, Z)`` built at a time by :meth:`NystromKernel.features` outside autograd
@@ -123,13 +123,7 @@ class NystromKernel(Kernel):
     def expand_batch(self, *sizes) -> NystromKernel:
         """The kernel with a larger batch shape (the base kernel and the inducing points
         broadcast to it, uncopied)."""
-        batch_shape = batch_sizes(sizes)
-        if batch_shape == self.batch_shape:
-            return self
-        check_expansion(self.batch_shape, batch_shape)
-        new = copy.deepcopy(self)
-        new.batch_shape = batch_shape
-        return new
+        return expanded(self, sizes)
 
     @property
     def num_features(self) -> int:

@@ -26,21 +26,11 @@ from bq.measures import (
     ProductMeasure,
     UniformMeasure,
 )
+from tests.bq._kernels import rbf
 
 F64 = torch.float64
 FULL = torch.tensor([[1.0, 0.4], [0.4, 0.7]], dtype=F64)
 PROPERTY = settings(max_examples=25, deadline=None, derandomize=True)
-
-
-def rbf(lengthscale, outputscale=None, **kwargs):
-    ell = torch.tensor(np.asarray(lengthscale, float), dtype=F64).reshape(-1)
-    base = gpytorch.kernels.RBFKernel(ard_num_dims=ell.numel(), **kwargs).double()
-    base.lengthscale = ell
-    if outputscale is None:
-        return base.requires_grad_(False)
-    kernel = gpytorch.kernels.ScaleKernel(base).double()
-    kernel.outputscale = torch.as_tensor(outputscale, dtype=F64)
-    return kernel.requires_grad_(False)
 
 
 def gaussian_cross(m1, s1, m2, s2, ell):

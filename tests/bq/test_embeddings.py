@@ -22,19 +22,9 @@ from bq.embeddings import (
 from bq.exceptions import InputDataError, UnsupportedError
 from bq.measures import GaussianMeasure, UniformMeasure
 from tests.bq import reference
+from tests.bq._kernels import rbf
 
 F64 = torch.float64
-
-
-def rbf(lengthscale, outputscale=None, **kwargs):
-    ell = torch.tensor(np.asarray(lengthscale, float), dtype=F64).reshape(-1)
-    base = gpytorch.kernels.RBFKernel(ard_num_dims=ell.numel(), **kwargs).double()
-    base.lengthscale = ell
-    if outputscale is None:
-        return base.requires_grad_(False)
-    kernel = gpytorch.kernels.ScaleKernel(base).double()
-    kernel.outputscale = torch.as_tensor(outputscale, dtype=F64)  # a float would pass via float32
-    return kernel.requires_grad_(False)
 
 
 EXAMPLES = [
