@@ -54,8 +54,9 @@ def test_gradient_estimators_on_device():
             gpu.covariance, cpu.covariance, rtol=1e-6
         )
     steps = bq.pg.StepBatch(paths.step_scores, paths.rewards, paths.states, paths.mask)
+    mask = None if paths.mask is None else paths.mask.to(CUDA)
     on_device = bq.pg.StepBatch(
-        *(t.to(CUDA) for t in (paths.step_scores, paths.rewards, paths.states)), paths.mask.to(CUDA)
+        *(t.to(CUDA) for t in (paths.step_scores, paths.rewards, paths.states)), mask
     )
     cpu = bq.pg.BayesianActorCritic().estimate_steps(steps)
     gpu = bq.pg.BayesianActorCritic().estimate_steps(on_device)
@@ -72,3 +73,31 @@ def test_mlp_policy_episodes_on_device():
     with tasks.samplers.InProcessSampler(task, policy) as sampler:
         paths = sampler.sample(policy.theta, tasks.episode_seeds(0, 0, 3))
     assert paths.scores.device.type == "cuda" and torch.isfinite(paths.returns).all()
+
+
+def test_trained_model_and_composed_measures_on_device():
+    x = torch.linspace(-2, 2, 12, dtype=F64).unsqueeze(-1)
+    y = torch.sin(x).squeeze(-1)
+
+    class Model(gpytorch.models.ExactGP):
+        def __init__(self):
+            super().__init__(x, y, gpytorch.likelihoods.GaussianLikelihood())
+            self.mean_module = gpytorch.means.ConstantMean()
+            self.covar_module = rbf()
+
+        def forward(self, z):
+            return gpytorch.distributions.MultivariateNormal(
+                self.mean_module(z), self.covar_module(z)
+            )
+
+    model = Model().double().eval()
+    gaussian = bq.measures.GaussianMeasure(torch.zeros(1, dtype=F64), 1.0)
+    mixture = bq.measures.MixtureMeasure([0.4, 0.6], [gaussian, gaussian.affine(2.0, 1.0)])
+    for measure in (gaussian, mixture, bq.measures.EmpiricalMeasure(x[::2])):
+        cpu = bq.integrate(model, measure)
+        model.to(CUDA)
+        try:
+            gpu = bq.integrate(model, measure)  # the measure follows the model's data
+        finally:
+            model.cpu()
+        assert close(gpu.mean, cpu.mean) and close(gpu.variance, cpu.variance)
