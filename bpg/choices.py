@@ -257,8 +257,8 @@ GYM_PRESETS: dict[str, GymPreset] = {
         0.99,
         "5 seeds: REINFORCE with the baseline reached -100 on all, a median of 63,970 "
         "environment steps (PPO (zoo): 51,440), the actor-critic on 3 (122,747; two of its seeds "
-        "stayed at -500, where every return is a function of the time left); with Adam at 0.01 "
-        "REINFORCE reached it on 3 of 5",
+        "stayed at -500, and 3 of 5 again without the time left in its state kernel); with "
+        "Adam at 0.01 REINFORCE reached it on 3 of 5",
     ),
     "InvertedPendulum-v5": GymPreset(
         "mc-baseline",
