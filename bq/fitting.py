@@ -380,17 +380,8 @@ def _likelihood(noise, min_noise: float, y_var: float, std: _Standardisation, x:
     return likelihood
 
 
-def _fit(kernel, x, Y, **options) -> _StandardFit:
-    """Fit ``kernel`` (a working copy in ``x``'s dtype) to checked ``M x D`` inputs and
-    ``M x d`` outputs, in place, with every GPyTorch module of the fit built on ``x``'s device
-    (not moved there from the default device)."""
-    with on_device(x.device):
-        return _fit_on_device(kernel, x, Y, **options)
-
-
-def _fit_on_device(
-    kernel, x, Y, *, noise, min_noise, constant_mean, max_iter, initialize
-) -> _StandardFit:
+def _fit_model(kernel, x, Y, noise, min_noise, constant_mean: bool, initialize: bool):
+    """The standardisation, the standardised data and the GP of a fit, in training mode."""
     std = _standardisation(kernel, x, Y, constant_mean)
     xs = x / std.x_scale
     train_y = ((Y - std.y_shift) / std.y_scale).mT  # d x M: one batch entry per output
@@ -399,7 +390,6 @@ def _fit_on_device(
     else:
         std.kernel_to_standard()
     y_var = float(train_y.var().clamp_min(1e-12)) if train_y.numel() > 1 else 1.0
-
     likelihood = _likelihood(noise, min_noise, y_var, std, x)
     if constant_mean:
         mean = gpytorch.means.ConstantMean(batch_shape=torch.Size([train_y.shape[0]])).to(x)
@@ -409,6 +399,19 @@ def _fit_on_device(
     model = _GP(xs, train_y, likelihood, kernel, mean)
     model.train()
     likelihood.train()
+    return std, xs, train_y, model
+
+
+def _fit(kernel, x, Y, *, noise, min_noise, constant_mean, max_iter, initialize) -> _StandardFit:
+    """Fit ``kernel`` (a working copy in ``x``'s dtype) to checked ``M x D`` inputs and
+    ``M x d`` outputs, in place. Every GPyTorch module of the fit is built on ``x``'s device
+    (not built on the default device and moved there); the optimisation runs outside that
+    context, which would cost each of its torch calls a dispatch."""
+    with on_device(x.device):
+        std, xs, train_y, model = _fit_model(
+            kernel, x, Y, noise, min_noise, constant_mean, initialize
+        )
+    likelihood, mean = model.likelihood, model.mean_module
     mll = gpytorch.mlls.ExactMarginalLogLikelihood(likelihood, model)
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.LBFGS(params, lr=1.0, max_iter=max_iter, line_search_fn="strong_wolfe")

@@ -4,9 +4,9 @@ r"""A trained GPyTorch or BoTorch model taken apart into what :func:`bq.integrat
 model's parts, exactly as GPyTorch's exact prediction uses them: the training inputs and
 targets, the kernel (``covar_module``), the prior mean (``mean_module``: zero, constant or
 linear, whose integrals are closed forms), and the likelihood's noise (``GaussianLikelihood``,
-``FixedNoiseGaussianLikelihood``). A BoTorch model's ``Normalize`` input transform becomes the
-affine push-forward of the measure (the measure stays in the original units) and its
-``Standardize`` outcome transform an affine map of the integral,
+``FixedNoiseGaussianLikelihood``). A BoTorch model's ``Normalize`` (or ``InputStandardize``)
+input transform becomes the affine push-forward of the measure (the measure stays in the
+original units) and its ``Standardize`` outcome transform an affine map of the integral,
 
 .. math::
     \rho = \int f \, d\nu = \mu_y\, \nu(\mathbb{R}^D) + \sigma_y \int f_{\mathrm{std}} \, dT_\#\nu,
@@ -56,7 +56,7 @@ class ModelParts:
     Attributes:
         kernel: the model's ``covar_module``.
         measure: the measure in the model's input coordinates (pushed forward through BoTorch's
-            ``Normalize`` where the model has one).
+            ``Normalize`` or ``InputStandardize`` where the model has one).
         x: ``batch x M x D`` training inputs, as the model holds them.
         y: ``batch x M`` training targets, as the model holds them (standardised for BoTorch's
             ``Standardize``).
@@ -80,8 +80,8 @@ def model_parts(model: gpytorch.models.ExactGP, measure: Measure) -> ModelParts:
     Args:
         model: an ``ExactGP`` in eval mode with one training input tensor, a ``mean_module`` of
             a type in :data:`MEANS`, a ``covar_module`` and a likelihood in :data:`LIKELIHOODS`;
-            for BoTorch, an input transform that is ``Normalize`` (or none) and an outcome
-            transform that is ``Standardize`` (or none).
+            for BoTorch, an input transform that is ``Normalize`` or ``InputStandardize`` (or
+            none) and an outcome transform that is ``Standardize`` (or none).
         measure: the measure, in the units of the user's inputs.
 
     Raises:

@@ -322,6 +322,6 @@ def on_device(device: torch.device):
     are for, rather than on the default device and moved. Nothing when ``device`` already is the
     default (the context costs every torch call inside it a dispatch)."""
     device = torch.device(device)
-    if device == torch.get_default_device():
+    if device == torch.empty(0).device:  # the default device (torch.get_default_device, 2.3+)
         return contextlib.nullcontext()
-    return torch.device(device)
+    return device

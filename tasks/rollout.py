@@ -246,6 +246,12 @@ def check_one_policy(policy, who: str, hint: str = "") -> None:
         )
 
 
+def _dtype_and_device(policy) -> tuple[torch.dtype, torch.device]:
+    """The dtype and device of the policy's parameters (without copying them, as ``theta``)."""
+    first = next(iter(policy.parameters()))
+    return first.dtype, first.device
+
+
 def _gym_rollout(task, policy, num_paths, generator, batch_shape, scores) -> Paths:
     """One episode per sub-environment of a gymnasium vector env, seeded from ``generator``."""
     check_one_policy(policy, "A GymTask is rolled out", " (use `batch_shape` for repetitions)")
@@ -255,7 +261,7 @@ def _gym_rollout(task, policy, num_paths, generator, batch_shape, scores) -> Pat
     batch_shape = check_shape(() if batch_shape is None else batch_shape, "batch_shape")
     shape = (*batch_shape, num_paths)
     total = math.prod(shape)
-    dtype, device = policy.theta.dtype, policy.theta.device
+    dtype, device = _dtype_and_device(policy)
     horizon = task.horizon
     seeds = torch.randint(0, 2**31 - 1, (total,), generator=generator).tolist()
     env = task.make_vector_env(total)

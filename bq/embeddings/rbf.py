@@ -270,6 +270,13 @@ class RBFProductEmbedding(Embedding):
         lam = squared_lengthscales(kernel, measure.dim, like)
         return _factor_initial_variance(lam, measure)[..., None, None]
 
+    def cross_variance(self, kernel: RBFKernel, measure: ProductMeasure, other) -> Tensor:
+        """Another product over the same blocks, a diagonal Gaussian, a box or a mixture of
+        those: block by block (:func:`_block_cross`)."""
+        like = torch.empty(0, dtype=measure.dtype, device=measure.device)
+        lam = squared_lengthscales(kernel, measure.dim, like)
+        return _block_cross(lam, measure, other)[..., None, None]
+
     def examples(self):
         gauss = GaussianMeasure(torch.tensor([0.5], dtype=torch.float64), 0.7)
         plane = GaussianMeasure(
@@ -361,8 +368,24 @@ def _mixture_initial_variance(lam: Tensor, mixture: MixtureMeasure) -> Tensor:
 
 
 def _block_cross(lam: Tensor, first, second) -> Tensor:
-    """The RBF cross term of two Gaussian or box factors: ``batch``."""
+    r"""The RBF cross term :math:`\iint k \, d\nu \, d\nu'` of two factors on the same
+    coordinates: Gaussians and boxes in closed form, mixtures as their weighted sums, products
+    block by block (the other measure split into the same blocks by its marginals): ``batch``."""
     for a, b in ((first, second), (second, first)):
+        if isinstance(a, MixtureMeasure):
+            terms = [
+                a.component_weights[..., i] * _block_cross(lam, c, b)
+                for i, c in enumerate(a.components)
+            ]
+            return torch.stack(torch.broadcast_tensors(*terms)).sum(0)
+    for a, b in ((first, second), (second, first)):
+        if isinstance(a, ProductMeasure) and _splits_into(b, a):
+            value = None
+            for (part, lam_g), dims in zip(_split(lam, a), a.blocks, strict=True):
+                other = b.marginal(dims) if not isinstance(b, ProductMeasure) else _part_of(b, dims)
+                term = _block_cross(lam_g, part, other)
+                value = term if value is None else value * term
+            return value
         if isinstance(a, GaussianMeasure) and isinstance(b, GaussianMeasure):
             return _gaussian_cross(lam, a, b)[..., 0, 0]
         if isinstance(a, GaussianMeasure) and isinstance(b, UniformMeasure) and a.is_diagonal:
@@ -371,8 +394,26 @@ def _block_cross(lam: Tensor, first, second) -> Tensor:
             return _box_box_cross(lam.sqrt(), a, b)
     raise UnsupportedError(
         f"No closed-form cross term for kernel RBFKernel between measures {type(first).__name__} "
-        f"and {type(second).__name__} inside a mixture factor of a ProductMeasure."
+        f"and {type(second).__name__} (RBF has them between Gaussians, between boxes, between a "
+        "diagonal Gaussian and a box, and between mixtures and products of those)."
     )
+
+
+def _splits_into(measure, product: ProductMeasure) -> bool:
+    """Whether ``measure`` is a product over the coordinate blocks of ``product``."""
+    if isinstance(measure, ProductMeasure):
+        return [list(b) for b in measure.blocks] == [list(b) for b in product.blocks]
+    if isinstance(measure, GaussianMeasure):
+        return measure.is_diagonal
+    return isinstance(measure, UniformMeasure)
+
+
+def _part_of(product: ProductMeasure, dims) -> object:
+    """The factor of ``product`` on the coordinate block ``dims`` (one of its blocks)."""
+    for factor, block in zip(product.factors, product.blocks, strict=True):
+        if list(block) == list(dims):
+            return factor
+    raise UnsupportedError(f"No factor of the ProductMeasure on the coordinates {list(dims)}.")
 
 
 def _with_lengthscale(kernel, values):

@@ -77,7 +77,8 @@ class VectorEnvSampler(EpisodeSampler):
 
     def _episodes(self, env, theta: Tensor, jobs, scores: bool):
         n = self.num_envs
-        dtype = self.policy.theta.dtype
+        like = next(iter(self.policy.parameters()))
+        dtype, device = like.dtype, like.device
         rows = {}  # one policy per row of theta met in this call
 
         def policy_of(b):
@@ -98,7 +99,7 @@ class VectorEnvSampler(EpisodeSampler):
                     k = waiting.popleft()
                     slots[j] = (
                         k,
-                        EpisodeRecorder(self.task, jobs[k][1], dtype, self.policy.theta.device),
+                        EpisodeRecorder(self.task, jobs[k][1], dtype, device),
                     )
                     seeds[j] = slots[j][1].env_seed
                 else:

@@ -776,3 +776,37 @@ def test_matern_cross_term_of_two_gaussians_matches_quadrature(nu):
     a, b = GaussianMeasure([0.0], [0.5]), GaussianMeasure([1.0], [0.3])
     assert cross_variance(kernel, a, b).item() == pytest.approx(ref, rel=1e-9)
     assert cross_variance(kernel, b, a).item() == pytest.approx(ref, rel=1e-9)
+
+
+def _one_d(mean, var):
+    return GaussianMeasure(torch.tensor([mean], dtype=F64), torch.tensor([var], dtype=F64))
+
+
+def _ard_and_product_rbf(ells):
+    ard = rbf(list(ells))
+    parts = [rbf([ell], active_dims=[d]) for d, ell in enumerate(ells)]
+    return ard, gpytorch.kernels.ProductKernel(*parts)
+
+
+@pytest.mark.parametrize("case", ["pushed-forward box factor", "mixture of products"])
+def test_ard_rbf_under_products_with_mixtures_inside(case):
+    """The cross terms that a mixture's Z0 needs between products, and between a product and a
+    Gaussian or a box, are taken block by block: what an affine push-forward of a product with a
+    Lebesgue box factor (BoTorch's Normalize) asks for."""
+    g1, g2 = _one_d(0.2, 0.5), _one_d(1.0, 0.3)
+    box = UniformMeasure(torch.tensor([-1.0], dtype=F64), torch.tensor([1.5], dtype=F64))
+    if case == "pushed-forward box factor":
+        product = ProductMeasure([MixtureMeasure([0.4, 0.6], [g1, box]), g2])
+        measure = product.affine(
+            torch.tensor([2.0, 0.5], dtype=F64), torch.tensor([0.1, -0.3], dtype=F64)
+        )
+    else:
+        measure = MixtureMeasure([0.3, 0.7], [ProductMeasure([g1, box]), ProductMeasure([g2, g1])])
+    ard, product_kernel = _ard_and_product_rbf((0.8, 0.6))
+    torch.testing.assert_close(
+        initial_variance(ard, measure),
+        initial_variance(product_kernel, measure),
+        rtol=1e-12,
+        atol=0,
+    )
+    assert bq.testing.check_embedding(ard, measure, num_samples=100_000).passed
