@@ -343,27 +343,12 @@ def _factor_initial_variance(lam: Tensor, factor) -> Tensor:
         return _gaussian_initial_variance(lam, factor)[..., 0, 0]
     if isinstance(factor, UniformMeasure):
         return _box_initial_variance(lam.sqrt(), factor)
-    if isinstance(factor, MixtureMeasure):
-        return _mixture_initial_variance(lam, factor)
+    if isinstance(factor, MixtureMeasure):  # sum_ij w_i w_j of the components' cross terms
+        return _block_cross(lam, factor, factor)
     z0 = None
     for part, lam_g in _split(lam, factor):
         term = _factor_initial_variance(lam_g, part)
         z0 = term if z0 is None else z0 * term
-    return z0
-
-
-def _mixture_initial_variance(lam: Tensor, mixture: MixtureMeasure) -> Tensor:
-    """:math:`\\sum_{ij} w_i w_j \\iint k \\, d\\nu_i \\, d\\nu_j` of a mixture factor."""
-    components, weights = mixture.components, mixture.component_weights
-    z0 = None
-    for i, first in enumerate(components):
-        for j in range(i, len(components)):
-            if i == j:
-                term = _factor_initial_variance(lam, first)
-            else:
-                term = 2 * _block_cross(lam, first, components[j])
-            term = term * weights[..., i] * weights[..., j]
-            z0 = term if z0 is None else z0 + term
     return z0
 
 
