@@ -17,6 +17,7 @@ from bq.fitting import check_lengthscales, fit_hyperparameters
 from bq.inputs import check_kernel, evaluate_integrand, kernel_like
 from bq.integrate import integrate
 from bq.measures import Measure, UniformMeasure
+from bq.measures.base import check_measure
 from bq.posterior import IntegralPosterior
 from bq.validation import as_tensor, check_finite, check_generator, check_int, check_real
 
@@ -155,10 +156,7 @@ def _points(
 def _check_design_pair(kernel, measure, caller: str) -> None:
     """The kernel and a scalar measure without batch dimensions, with an embedding."""
     check_kernel(kernel)
-    if not isinstance(measure, Measure):
-        raise InputDataError(
-            f"Expected `measure` to be a bq Measure, got {type(measure).__name__}."
-        )
+    check_measure(measure)
     if measure.num_components != 1:
         raise UnsupportedError(
             f"{caller} supports scalar measures only, got `measure` {type(measure).__name__} "

@@ -29,6 +29,7 @@ from bq.exceptions import InputDataError, NumericalError, NumericalWarning
 from bq.inputs import check_kernel, check_outputs
 from bq.integrate import integrate
 from bq.measures import Measure
+from bq.measures.base import check_measure
 from bq.posterior import IntegralPosterior
 from bq.spectral import (
     feature_spectrum,
@@ -592,10 +593,7 @@ def integrate_fitted(
             f"Unknown keyword argument(s) {named} of `integrate_fitted`; expected some of "
             f"{', '.join(sorted(defaults))} (passed to `fit_hyperparameters`)."
         )
-    if not isinstance(measure, Measure):
-        raise InputDataError(
-            f"Expected `measure` to be a bq Measure, got {type(measure).__name__}."
-        )
+    check_measure(measure)
     options = {**defaults, **fit_kwargs}
     x, Y, noise, min_noise, max_iter = _check_fit_arguments(
         kernel, x, y, **options, measure=measure

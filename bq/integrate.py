@@ -19,6 +19,7 @@ from bq.inputs import (
     prior_mean_terms,
 )
 from bq.measures import Measure
+from bq.measures.base import check_measure
 from bq.models import model_parts
 from bq.noise import Fixed, NoiseModel
 from bq.posterior import IntegralPosterior
@@ -101,7 +102,7 @@ def integrate(
             )
         check_kernel(kernel)
         return noise.integral_posterior(kernel, measure, x, y)
-    _check_measure(measure)
+    check_measure(measure)
     x = check_points(x, measure)
     num_points = x.shape[-2]
     Y, output_shape = check_values(y, x)
@@ -140,13 +141,6 @@ def integrate(
     mean = mean.expand(*batch, *mean.shape[-2:])
     cov = cov.expand(*batch, *cov.shape[-3:])
     return IntegralPosterior(mean, cov, output_shape, measure.event_shape)
-
-
-def _check_measure(measure) -> None:
-    if not isinstance(measure, Measure):
-        raise InputDataError(
-            f"Expected `measure` to be a bq Measure, got {type(measure).__name__}."
-        )
 
 
 def _check_data_given(x, y) -> None:

@@ -53,6 +53,7 @@ from bq.embeddings.registry import check_pair
 from bq.exceptions import InputDataError, NumericalError, NumericalWarning, UnsupportedError
 from bq.fitting import column_spread, constant_outputs, lengthscale_modules
 from bq.measures import Measure
+from bq.measures.base import check_measure
 from bq.posterior import IntegralPosterior
 from bq.posteriors import (
     as_sample_shape,
@@ -327,10 +328,7 @@ def _check_arguments(kernel, measure, x, y, constant_mean, num_samples, lengthsc
         raise UnsupportedError(
             f"Expected `kernel` to be a GPyTorch Kernel, got {type(kernel).__name__}."
         )
-    if not isinstance(measure, Measure):
-        raise InputDataError(
-            f"Expected `measure` to be a bq Measure, got {type(measure).__name__}."
-        )
+    check_measure(measure)
     if measure.batch_shape != torch.Size() or measure.num_components != 1:
         raise UnsupportedError(
             "Expected a `measure` with no batch shape and one component (a scalar integral), "

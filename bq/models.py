@@ -29,6 +29,7 @@ from torch import Tensor
 
 from bq.exceptions import InputDataError, UnsupportedError
 from bq.measures import Measure
+from bq.measures.base import check_measure
 
 __all__ = ["ModelParts", "OutcomeScaling", "model_parts"]
 
@@ -193,10 +194,7 @@ def _check_forward(model, kernel: Kernel, x: Tensor, prior_mean) -> None:
 
 
 def _model_measure(model, measure: Measure, x: Tensor) -> Measure:
-    if not isinstance(measure, Measure):
-        raise InputDataError(
-            f"Expected `measure` to be a bq Measure, got {type(measure).__name__}."
-        )
+    check_measure(measure)
     measure = measure.to(dtype=x.dtype, device=x.device)
     transform = getattr(model, "input_transform", None)
     if transform is None:

@@ -39,6 +39,7 @@ from bq.embeddings.registry import resolve_pair
 from bq.exceptions import InputDataError, UnsupportedError
 from bq.inputs import check_points, check_values, kernel_like
 from bq.measures import Measure
+from bq.measures.base import check_measure
 from bq.posterior import IntegralPosterior
 from bq.spectral import Spectrum, fit_spectrum, gram_spectrum, spectral_posterior
 from bq.validation import check_int, check_real
@@ -459,10 +460,7 @@ class _KernelFit:
 
     @classmethod
     def of(cls, kernel, measure, x, y, floor: float) -> _KernelFit:
-        if not isinstance(measure, Measure):
-            raise InputDataError(
-                f"Expected `measure` to be a bq Measure, got {type(measure).__name__}."
-            )
+        check_measure(measure)
         x = check_points(x, measure)
         Y, output_shape = check_values(y, x)
         if x.dim() > 2 or Y.dim() > 2 or measure.batch_shape or kernel.batch_shape:

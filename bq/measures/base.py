@@ -212,6 +212,14 @@ def normalize_dims(dims: Sequence[int] | Tensor, dim: int, name: str = "dims") -
     return out
 
 
+def check_measure(value, name: str = "measure") -> Measure:
+    """``value`` itself when it is a bq :class:`Measure`; else an
+    :class:`~bq.exceptions.InputDataError` naming ``name``."""
+    if not isinstance(value, Measure):
+        raise InputDataError(f"Expected `{name}` to be a bq Measure, got {type(value).__name__}.")
+    return value
+
+
 def check_measure_sequence(value, name: str, *, same_dim: bool) -> tuple[Measure, ...]:
     """``value`` as a tuple of scalar measures that share a dtype and a device (and, with
     ``same_dim``, a dimension): the parts of a measure built from others.
